@@ -1,0 +1,31 @@
+# The README's two commands: `make test` and `make demo`. Both build .venv from nothing.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+# Keep DDS discovery on this machine and away from other ROS graphs.
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+export ROS_DOMAIN_ID ?= 42
+export MAVLINK20 := 1
+export OMP_NUM_THREADS ?= 2
+
+.PHONY: venv test demo bench clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements-dev.txt constraints-dev.txt setup.py
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements-dev.txt -c constraints-dev.txt
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+test: $(STAMP)
+	ROS_PYTHON_CHECK_FIELDS=1 $(PY) -m pytest -q -p no:cacheprovider test
+
+demo: $(STAMP)
+	$(PY) -m hi2gsloc_ros.cli.demo --out demo_out
+
+clean:
+	rm -rf $(VENV) build install log demo_out
