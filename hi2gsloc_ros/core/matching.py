@@ -1,0 +1,385 @@
+"""Feature matching for both localization stages (METHOD.md §4, §5).
+
+- ``cosine_topk``: keypoint descriptors against landmark features (sparse stage), chunked so the similarity
+  matrix never exceeds ``chunk_size × M`` floats.
+- ``pmm_matches`` / ``mnn_matches``: probabilistic mutual matching P = softmax_rows(M/τ) ⊙ softmax_cols(M/τ)
+  followed by mutual nearest neighbours on P (Hi²-GSLoc), and plain mutual nearest neighbours on M (ablation).
+  Both accept batched similarity matrices [..., N, M] (the fine stage matches many windows at once).
+- ``coarse_to_fine_matches``: coarse PMM between two 1/s feature maps, then for each coarse match PMM between the
+  s×s fine windows of the two cells, then sub-pixel refinement of the query-side position (Gauss-Newton feature alignment by default).
+
+All inputs are torch tensors; descriptors are re-normalised here (cheap, and callers may pass float16 maps).
+Pixel coordinates follow the project convention: the centre of pixel (x, y) is (x + 0.5, y + 0.5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+MATCHERS = ("pmm", "mnn")
+SUBPIXEL_METHODS = ("gauss_newton", "quadratic", "softargmax", "none")
+# Similarity written into masked-out (invalid) entries: far below any cosine (>= -1) so that, after /τ, its
+# softmax weight is ~exp(-100) and it can never be anyone's nearest neighbour, while staying finite (-inf would
+# turn a fully masked row's softmax into NaN).
+_MASKED_SIM = -10.0
+
+
+def _normalize(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    x = x.float()
+    return x / x.norm(dim=dim, keepdim=True).clamp_min(1e-12)
+
+
+@dataclass
+class Matches:
+    """Index pairs. idx_a [P] int64 into the first set, idx_b [P] int64 into the second, score [P] float32
+    (cosine similarity, or the PMM probability for ``pmm_matches``). ``batch`` [P] int64 for batched inputs."""
+
+    idx_a: torch.Tensor
+    idx_b: torch.Tensor
+    score: torch.Tensor
+    batch: torch.Tensor | None = None
+
+    def __len__(self) -> int:
+        return int(self.idx_a.numel())
+
+
+def cosine_topk(
+    query: torch.Tensor,
+    ref: torch.Tensor,
+    k: int = 1,
+    min_similarity: float | None = None,
+    ratio: float | None = None,
+    chunk_size: int = 1024,
+) -> Matches:
+    """For each query descriptor, its k most similar reference descriptors.
+
+    query: [N, D], ref: [M, D] (any float dtype; normalised here). k: candidates per query (each becomes its own
+    correspondence; RANSAC picks). min_similarity: drop pairs with cosine below it. ratio: Lowe's test on the
+    descriptor *distance* d = sqrt(2 - 2·cos) of the best vs second best reference (kept if d1 < ratio·d2);
+    when set, it decides for all k candidates of that query. chunk_size: queries per block, bounding memory to
+    chunk_size × M floats (1024 × 16384 × 4 B = 64 MiB).
+    Returns Matches with idx_a = query index, idx_b = ref index, score = cosine, ordered by query then rank.
+    """
+    if query.ndim != 2 or ref.ndim != 2 or query.shape[1] != ref.shape[1]:
+        raise ValueError(f"expected query [N, D] and ref [M, D] with equal D, got {tuple(query.shape)} and {tuple(ref.shape)}")
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    dev = query.device
+    n, m = query.shape[0], ref.shape[0]
+    if n == 0 or m == 0:
+        e = torch.zeros(0, dtype=torch.long, device=dev)
+        return Matches(e, e.clone(), torch.zeros(0, device=dev))
+    k_eff = min(k, m)
+    k_search = min(max(k_eff, 2 if ratio is not None else 1), m)
+    refn = _normalize(ref.to(dev))
+    qa, rb, sc = [], [], []
+    for s in range(0, n, chunk_size):
+        q = _normalize(query[s : s + chunk_size])
+        sim = q @ refn.T  # [chunk, M]
+        vals, idx = sim.topk(k_search, dim=1)
+        keep = torch.ones_like(vals[:, :k_eff], dtype=torch.bool)
+        if ratio is not None and k_search >= 2:
+            d = torch.sqrt((2.0 - 2.0 * vals[:, :2]).clamp_min(0.0))
+            keep &= (d[:, :1] < ratio * d[:, 1:2])
+        vals, idx = vals[:, :k_eff], idx[:, :k_eff]
+        if min_similarity is not None:
+            keep &= vals >= min_similarity
+        rows = torch.arange(s, s + q.shape[0], device=dev)[:, None].expand_as(idx)
+        qa.append(rows[keep])
+        rb.append(idx[keep])
+        sc.append(vals[keep])
+    return Matches(torch.cat(qa), torch.cat(rb), torch.cat(sc))
+
+
+def _mutual_argmax(score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """score [B, N, M] -> (b, i, j) [P] of entries that are the maximum of both their row and their column."""
+    j_of_i = score.argmax(dim=2)  # [B, N]
+    i_of_j = score.argmax(dim=1)  # [B, M]
+    i = torch.arange(score.shape[1], device=score.device)[None, :].expand_as(j_of_i)
+    mutual = torch.gather(i_of_j, 1, j_of_i) == i
+    b, ii = torch.nonzero(mutual, as_tuple=True)
+    return b, ii, j_of_i[b, ii]
+
+
+def _as_batched(sim: torch.Tensor) -> tuple[torch.Tensor, bool]:
+    if sim.ndim == 2:
+        return sim[None], False
+    if sim.ndim == 3:
+        return sim, True
+    raise ValueError(f"similarity must be [N, M] or [B, N, M], got shape {tuple(sim.shape)}")
+
+
+def pmm_log_probabilities(sim: torch.Tensor, temperature: float = 0.1) -> torch.Tensor:
+    """log P for P = softmax_rows(sim/τ) ⊙ softmax_cols(sim/τ); sim [..., N, M] -> [..., N, M].
+
+    Computed in the log domain (2·sim/τ − logsumexp_rows − logsumexp_cols): one [N, M] temporary instead of
+    three, no underflow for small τ, and argmax/mutual tests are the same on log P as on P.
+    """
+    if temperature <= 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    s = sim.float() / temperature
+    lse_r = torch.logsumexp(s, dim=-1, keepdim=True)
+    lse_c = torch.logsumexp(s, dim=-2, keepdim=True)
+    return 2.0 * s - lse_r - lse_c
+
+
+def pmm_matches(sim: torch.Tensor, temperature: float = 0.1, min_prob: float = 0.0) -> Matches:
+    """Probabilistic mutual matching on sim [N, M] or [B, N, M] (cosine similarities).
+
+    Keeps (i, j) when j = argmax_j P[i, :] and i = argmax_i P[:, j], and P[i, j] >= min_prob. score = P[i, j].
+    A smaller τ sharpens both softmaxes (P of a clear match -> 1, of an ambiguous one -> 0.5·0.5 or less), so
+    min_prob rejects ambiguous pairs that plain MNN would keep.
+    """
+    s, batched = _as_batched(sim)
+    logp = pmm_log_probabilities(s, temperature)
+    b, i, j = _mutual_argmax(logp)
+    p = logp[b, i, j].exp()
+    keep = p >= min_prob
+    b, i, j, p = b[keep], i[keep], j[keep], p[keep]
+    return Matches(i, j, p, b if batched else None)
+
+
+def mnn_matches(sim: torch.Tensor, min_similarity: float | None = None) -> Matches:
+    """Plain mutual nearest neighbours on sim [N, M] or [B, N, M] (the ablation of PMM). score = cosine."""
+    s, batched = _as_batched(sim)
+    b, i, j = _mutual_argmax(s)
+    v = s[b, i, j].float()
+    if min_similarity is not None:
+        keep = v >= min_similarity
+        b, i, j, v = b[keep], i[keep], j[keep], v[keep]
+    return Matches(i, j, v, b if batched else None)
+
+
+def mutual_matches(sim: torch.Tensor, method: str = "pmm", temperature: float = 0.1, threshold: float = 0.0) -> Matches:
+    """Dispatch: method "pmm" (threshold = min probability) or "mnn" (threshold = min cosine)."""
+    if method == "pmm":
+        return pmm_matches(sim, temperature, threshold)
+    if method == "mnn":
+        return mnn_matches(sim, threshold if threshold > 0 else None)
+    raise ValueError(f"unknown matcher {method!r}; expected one of {MATCHERS}")
+
+
+@dataclass
+class DenseMatches:
+    """Fine correspondences between a query and a reference (rendered) feature map, fine-grid pixels.
+
+    query_uv [P, 2] float32: sub-pixel query positions (x, y), pixel centres at +0.5.
+    ref_uv [P, 2] float32: reference pixel centres (x + 0.5, y + 0.5).
+    ref_pix [P, 2] int64: the reference integer pixel (x, y), for depth look-up without interpolation.
+    score [P] float32: the fine-window match score (PMM probability, or cosine for MNN).
+    num_coarse: number of coarse matches the fine stage started from.
+    """
+
+    query_uv: torch.Tensor
+    ref_uv: torch.Tensor
+    ref_pix: torch.Tensor
+    score: torch.Tensor
+    num_coarse: int = 0
+
+    def __len__(self) -> int:
+        return int(self.query_uv.shape[0])
+
+
+def _windows(fine: torch.Tensor, hc: int, wc: int, s: int) -> torch.Tensor:
+    """fine [D, Hf, Wf] (Hf >= s·hc, Wf >= s·wc) -> [hc·wc, s·s, D]; window c covers fine rows
+    s·(c // wc) .. +s and columns s·(c % wc) .. +s; window-local index = dy·s + dx."""
+    d = fine.shape[0]
+    f = fine[:, : hc * s, : wc * s].reshape(d, hc, s, wc, s)
+    return f.permute(1, 3, 2, 4, 0).reshape(hc * wc, s * s, d)
+
+
+def _bilinear(fine: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """fine [D, H, W] sampled at continuous pixel coordinates x, y [P] (centres at +0.5) -> [P, D].
+    grid_sample with align_corners=False uses exactly this convention (-1 = left edge of the first pixel)."""
+    _, h, w = fine.shape
+    grid = torch.stack([2.0 * x / w - 1.0, 2.0 * y / h - 1.0], dim=-1)[None, None]  # [1, 1, P, 2]
+    out = torch.nn.functional.grid_sample(fine[None].float(), grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out[0, :, 0].T
+
+
+def _refine_subpixel(
+    query_fine: torch.Tensor, xq: torch.Tensor, yq: torch.Tensor, ref_feat: torch.Tensor, method: str, temperature: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sub-pixel offsets (dx, dy) [P] of the query position (xq + 0.5, yq + 0.5) where ref_feat [P, D] fits best.
+
+    - "gauss_newton" (default): minimise ||f_q(x + δ) − f_ref||² over δ, f_q bilinearly interpolated, Jacobian by
+      central differences (±0.5 px), 3 Gauss-Newton steps, |δ| <= 1 px per axis. This aligns the feature vectors
+      themselves (Lucas-Kanade style), so an exact match stays exactly at δ = 0 and a fractional shift of a smooth
+      map is recovered to ~0.02 px (test_matching). Preferred because it is unbiased where the similarity peak
+      is asymmetric.
+    - "quadratic": per axis, the vertex of the parabola through the cosine similarities at offsets -1, 0, +1,
+      clamped to ±0.5 px. Cheap, but biased by up to ~0.2 px when the similarity peak is not symmetric.
+    - "softargmax": the softmax(sim/τ)-weighted mean offset over the 3×3 patch; smooth but biased toward the
+      centre.
+    Offsets along an axis at the image border stay 0 for "quadratic" (no neighbour on one side).
+    """
+    d, h, w = query_fine.shape
+    p = xq.numel()
+    zero = torch.zeros(p, device=query_fine.device)
+    if method == "none" or p == 0:
+        return zero, zero.clone()
+    if method == "gauss_newton":
+        x0 = xq.float() + 0.5
+        y0 = yq.float() + 0.5
+        target = _normalize(ref_feat)
+        delta = torch.zeros(p, 2, device=query_fine.device)
+        eye = 1e-6 * torch.eye(2, device=query_fine.device)
+        for _ in range(3):
+            x, y = x0 + delta[:, 0], y0 + delta[:, 1]
+            f0 = _bilinear(query_fine, x, y)
+            jx = _bilinear(query_fine, x + 0.5, y) - _bilinear(query_fine, x - 0.5, y)
+            jy = _bilinear(query_fine, x, y + 0.5) - _bilinear(query_fine, x, y - 0.5)
+            J = torch.stack([jx, jy], dim=-1)  # [P, D, 2]
+            A = J.transpose(1, 2) @ J + eye
+            b = (J.transpose(1, 2) @ (target - f0)[..., None])[..., 0]
+            delta = (delta + torch.linalg.solve(A, b)).clamp(-1.0, 1.0)
+        return delta[:, 0], delta[:, 1]
+    offs = torch.tensor([-1, 0, 1], device=query_fine.device)
+    xs = (xq[:, None, None] + offs[None, None, :]).clamp(0, w - 1)  # [P, 1, 3]
+    ys = (yq[:, None, None] + offs[None, :, None]).clamp(0, h - 1)  # [P, 3, 1]
+    patch = query_fine[:, ys, xs]  # [D, P, 3, 3]
+    patch = _normalize(patch, dim=0)
+    sim = torch.einsum("dpij,pd->pij", patch, _normalize(ref_feat))  # [P, 3 (y), 3 (x)]
+    if method == "softargmax":
+        wgt = torch.softmax(sim.reshape(p, 9) / temperature, dim=1).reshape(p, 3, 3)
+        dx = (wgt.sum(dim=1) * offs.float()).sum(dim=1)
+        dy = (wgt.sum(dim=2) * offs.float()).sum(dim=1)
+    elif method == "quadratic":
+
+        def vertex(sm, s0, sp, inside):
+            den = sm - 2.0 * s0 + sp
+            ok = inside & (den < -1e-9)
+            off = torch.where(ok, 0.5 * (sm - sp) / torch.where(ok, den, torch.ones_like(den)), torch.zeros_like(den))
+            return off.clamp(-0.5, 0.5)
+
+        dx = vertex(sim[:, 1, 0], sim[:, 1, 1], sim[:, 1, 2], (xq > 0) & (xq < w - 1))
+        dy = vertex(sim[:, 0, 1], sim[:, 1, 1], sim[:, 2, 1], (yq > 0) & (yq < h - 1))
+    else:
+        raise ValueError(f"unknown sub-pixel method {method!r}; expected one of {SUBPIXEL_METHODS}")
+    return dx, dy
+
+
+def coarse_to_fine_matches(
+    query_fine: torch.Tensor,
+    ref_fine: torch.Tensor,
+    query_coarse: torch.Tensor,
+    ref_coarse: torch.Tensor,
+    *,
+    method: str = "pmm",
+    temperature: float = 0.1,
+    coarse_threshold: float = 0.0,
+    fine_threshold: float = 0.0,
+    ref_valid_coarse: torch.Tensor | None = None,
+    ref_valid_fine: torch.Tensor | None = None,
+    subpixel: str = "gauss_newton",
+    max_matches: int | None = None,
+    window_chunk: int = 1024,
+) -> DenseMatches:
+    """Coarse-to-fine dense matching (METHOD.md §5).
+
+    query_fine [D, Hq, Wq], ref_fine [D, Hr, Wr]: fine maps; query_coarse [D, hq, wq], ref_coarse [D, hr, wr]:
+    the coarse maps, one cell per s×s fine window with s = Hq // hq (the same ratio on both sides; fine rows or
+    columns beyond s·h are ignored). ref_valid_coarse [hr, wr] / ref_valid_fine [Hr, Wr] bool: reference cells /
+    pixels allowed to match (rendered with enough opacity and a valid depth).
+    method: "pmm" (thresholds are minimum probabilities) or "mnn" (thresholds are minimum cosines).
+    subpixel: refinement of the query position ("gauss_newton", "quadratic", "softargmax", "none"; see
+    _refine_subpixel).
+    max_matches: keep at most this many fine matches, best score first (bounds the PnP cost).
+    window_chunk: coarse matches processed per block in the fine stage (memory: chunk × s⁴ floats).
+    """
+    if method not in MATCHERS:
+        raise ValueError(f"unknown matcher {method!r}; expected one of {MATCHERS}")
+    if subpixel not in SUBPIXEL_METHODS:
+        raise ValueError(f"unknown sub-pixel method {subpixel!r}; expected one of {SUBPIXEL_METHODS}")
+    for name, t in (("query_fine", query_fine), ("ref_fine", ref_fine), ("query_coarse", query_coarse), ("ref_coarse", ref_coarse)):
+        if t.ndim != 3:
+            raise ValueError(f"{name} must be [D, H, W], got shape {tuple(t.shape)}")
+    d, hq, wq = query_coarse.shape
+    _, hr, wr = ref_coarse.shape
+    s = query_fine.shape[1] // hq
+    if s < 1 or ref_fine.shape[1] // hr != s or query_fine.shape[2] // wq != s or ref_fine.shape[2] // wr != s:
+        raise ValueError(
+            "fine/coarse size ratio must be the same integer on both sides and axes: query "
+            f"{tuple(query_fine.shape[1:])}/{(hq, wq)}, ref {tuple(ref_fine.shape[1:])}/{(hr, wr)}"
+        )
+    dev = query_fine.device
+    empty = DenseMatches(
+        torch.zeros(0, 2, device=dev), torch.zeros(0, 2, device=dev), torch.zeros(0, 2, dtype=torch.long, device=dev),
+        torch.zeros(0, device=dev), 0,
+    )
+
+    # Coarse: all query cells against the valid reference cells.
+    qc = _normalize(query_coarse.reshape(d, -1).T)  # [hq·wq, D]
+    rc_all = _normalize(ref_coarse.reshape(d, -1).T)  # [hr·wr, D]
+    if ref_valid_coarse is not None:
+        rc_ids = torch.nonzero(ref_valid_coarse.reshape(-1), as_tuple=True)[0]
+    else:
+        rc_ids = torch.arange(hr * wr, device=dev)
+    if rc_ids.numel() == 0:
+        return empty
+    coarse = mutual_matches(qc @ rc_all[rc_ids].T, method, temperature, coarse_threshold)
+    if len(coarse) == 0:
+        return empty
+    cq = coarse.idx_a
+    cr = rc_ids[coarse.idx_b]
+
+    # Fine: PMM between the s×s windows of each coarse pair, in chunks.
+    qwin = _windows(_normalize(query_fine, dim=0), hq, wq, s)  # [hq·wq, s², D]
+    rwin = _windows(_normalize(ref_fine, dim=0), hr, wr, s)
+    rvalid = None
+    if ref_valid_fine is not None:
+        rvalid = _windows(ref_valid_fine[None].float(), hr, wr, s)[..., 0] > 0.5  # [hr·wr, s²]
+    out_q, out_r, out_s = [], [], []
+    for c0 in range(0, len(cq), window_chunk):
+        bq, br = cq[c0 : c0 + window_chunk], cr[c0 : c0 + window_chunk]
+        sim = qwin[bq] @ rwin[br].transpose(1, 2)  # [B, s², s²]
+        if rvalid is not None:
+            sim = sim.masked_fill(~rvalid[br][:, None, :], _MASKED_SIM)
+        fm = mutual_matches(sim, method, temperature, fine_threshold)
+        if rvalid is not None and len(fm):
+            ok = rvalid[br[fm.batch], fm.idx_b]
+            fm = Matches(fm.idx_a[ok], fm.idx_b[ok], fm.score[ok], fm.batch[ok])
+        if len(fm) == 0:
+            continue
+        cell_q, cell_r = bq[fm.batch], br[fm.batch]
+        xq = (cell_q % wq) * s + fm.idx_a % s
+        yq = (cell_q // wq) * s + fm.idx_a // s
+        xr = (cell_r % wr) * s + fm.idx_b % s
+        yr = (cell_r // wr) * s + fm.idx_b // s
+        out_q.append(torch.stack([xq, yq], 1))
+        out_r.append(torch.stack([xr, yr], 1))
+        out_s.append(fm.score.float())
+    if not out_q:
+        return DenseMatches(empty.query_uv, empty.ref_uv, empty.ref_pix, empty.score, len(coarse))
+    pq = torch.cat(out_q)
+    pr = torch.cat(out_r)
+    sc = torch.cat(out_s)
+    if max_matches is not None and len(sc) > max_matches:
+        top = sc.topk(max_matches).indices
+        pq, pr, sc = pq[top], pr[top], sc[top]
+    ref_feat = ref_fine[:, pr[:, 1], pr[:, 0]].T  # [P, D]
+    dx, dy = _refine_subpixel(query_fine, pq[:, 0], pq[:, 1], ref_feat, subpixel, temperature)
+    query_uv = torch.stack([pq[:, 0].float() + 0.5 + dx, pq[:, 1].float() + 0.5 + dy], 1)
+    ref_uv = pr.float() + 0.5
+    return DenseMatches(query_uv, ref_uv, pr, sc, len(coarse))
+
+
+def pool_coarse(fine: torch.Tensor, factor: int = 8, valid: torch.Tensor | None = None, min_valid_fraction: float = 0.5):
+    """Coarse map by factor×factor average pooling of a fine map, renormalised per cell.
+
+    fine [D, H, W] -> coarse [D, H//factor, W//factor]; with valid [H, W] bool, only valid pixels are averaged and
+    the second return value is the coarse validity [H//f, W//f] (valid fraction >= min_valid_fraction), else None.
+    Used for the rendered side (one render at the fine camera gives both levels) and, for consistency, the query.
+    """
+    d, h, w = fine.shape
+    hc, wc = h // factor, w // factor
+    f = fine[:, : hc * factor, : wc * factor].float()
+    if valid is None:
+        pooled = torch.nn.functional.avg_pool2d(f[None], factor)[0]
+        return _normalize(pooled, dim=0), None
+    v = valid[: hc * factor, : wc * factor].float()
+    num = torch.nn.functional.avg_pool2d((f * v)[None], factor)[0]
+    frac = torch.nn.functional.avg_pool2d(v[None, None], factor)[0, 0]
+    return _normalize(num, dim=0), frac >= min_valid_fraction

@@ -1,0 +1,264 @@
+"""Render a set of 3D Gaussians from a pinhole camera: RGB, N-channel features, expected depth, alpha,
+per-Gaussian visibility and (optionally) the sparse per-pixel blending weights.
+
+One entry point, ``render``; two backends with the same conventions (gsplat 1.5.3, METHOD.md §9):
+
+- ``"cpu"``: pure torch (``core.rasterizer_cpu``), differentiable with autograd, runs on the tensors' device.
+- ``"gsplat"``: ``gsplat.rasterization`` on CUDA (``core.rasterizer_gsplat``), imported lazily.
+- ``"auto"``: gsplat when ``torch.cuda.is_available()`` and ``import gsplat`` works, else cpu.
+
+Conventions: ``viewmat`` is world-to-camera (``T_cam_world``) in OpenCV axes (x right, y down, z forward);
+the camera is a ``PinholeCamera`` with its real principal point; the centre of pixel (u, v) is
+(u + 0.5, v + 0.5). Depth is the expected camera z of the Gaussian means, ``Σ w·z / Σ w``, and 0 where the
+accumulated alpha is 0. With frozen geometry, a rendered channel is linear in the per-Gaussian values:
+``out[p] = Σ_j w_pj f_j`` with the weights of ``BlendWeights`` (what feature fitting by least squares needs).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from .camera import PinholeCamera
+
+SH_C0 = 0.28209479177387814
+_BACKENDS = ("auto", "cpu", "torch", "gsplat")
+_MODES = ("classic", "antialiased")
+
+
+class RasterizerError(ValueError):
+    """Bad input to the rasterizer; the message names the offending tensor or argument."""
+
+
+@dataclass
+class BlendWeights:
+    """Sparse blending weights of one render: rendered channel at pixel p = Σ weight · value[gaussian].
+
+    pixel [P] int64 (v * width + u), gaussian [P] int64 (index into the rendered set), weight [P] float32 > 0.
+    Sorted by pixel, front to back within a pixel.
+    """
+
+    pixel: torch.Tensor
+    gaussian: torch.Tensor
+    weight: torch.Tensor
+    height: int
+    width: int
+
+    def __len__(self) -> int:
+        return int(self.pixel.shape[0])
+
+    def apply(self, values: torch.Tensor) -> torch.Tensor:
+        """values [N, D] per-Gaussian -> [H, W, D] blended map (Σ_j w_pj values_j), the render's linear map."""
+        out = torch.zeros((self.height * self.width, values.shape[1]), dtype=values.dtype, device=values.device)
+        out.index_add_(0, self.pixel, values[self.gaussian] * self.weight.to(values.dtype)[:, None])
+        return out.reshape(self.height, self.width, values.shape[1])
+
+
+@dataclass
+class RenderOutput:
+    """rgb [H, W, 3] | None; features [H, W, D] | None; depth [H, W] | None; alpha [H, W];
+    visible [N] bool | None (blending weight > 0 at some pixel); weights BlendWeights | None."""
+
+    rgb: torch.Tensor | None
+    features: torch.Tensor | None
+    depth: torch.Tensor | None
+    alpha: torch.Tensor
+    visible: torch.Tensor | None
+    weights: BlendWeights | None
+
+
+def gsplat_available() -> bool:
+    """True when the gsplat backend can run here (CUDA present and ``import gsplat`` works)."""
+    if not torch.cuda.is_available():
+        return False
+    try:
+        import gsplat  # noqa: F401
+    except Exception:  # ImportError, or a broken CUDA build raising at import
+        return False
+    return True
+
+
+def resolve_backend(backend: str) -> str:
+    if backend not in _BACKENDS:
+        raise RasterizerError(f"backend must be one of {_BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        return "gsplat" if gsplat_available() else "cpu"
+    if backend == "torch":
+        return "cpu"
+    return backend
+
+
+def _as_tensor(name: str, x: Any, device, dtype) -> torch.Tensor:
+    if isinstance(x, np.ndarray):
+        x = torch.from_numpy(np.ascontiguousarray(x))
+    elif not isinstance(x, torch.Tensor):
+        try:
+            x = torch.as_tensor(x)
+        except Exception as exc:
+            raise RasterizerError(f"{name} must be a tensor or array, got {type(x).__name__}") from exc
+    if not (x.is_floating_point()):
+        raise RasterizerError(f"{name} must be floating point, got dtype {x.dtype}")
+    if device is not None and x.device != device:
+        x = x.to(device)
+    if dtype is not None and x.dtype != dtype:
+        x = x.to(dtype)
+    return x
+
+
+def _check_shape(name: str, x: torch.Tensor, shape: tuple) -> None:
+    ok = x.dim() == len(shape) and all(s is None or s == d for s, d in zip(shape, x.shape))
+    if not ok:
+        want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
+        raise RasterizerError(f"{name} must have shape {want}, got {list(x.shape)}")
+
+
+def _check_finite(name: str, x: torch.Tensor) -> None:
+    if x.numel() and not bool(torch.isfinite(x).all()):
+        bad = int((~torch.isfinite(x)).sum())
+        raise RasterizerError(f"{name} contains {bad} NaN/inf values")
+
+
+def render(
+    means,
+    quats,
+    scales,
+    opacities,
+    *,
+    camera: PinholeCamera,
+    viewmat,
+    colors=None,
+    features=None,
+    depth: bool = True,
+    visibility: bool = False,
+    blend_weights: bool = False,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    eps2d: float = 0.3,
+    rasterize_mode: str = "classic",
+    background=None,
+    backend: str = "auto",
+) -> RenderOutput:
+    """Render Gaussians from one camera.
+
+    means [N, 3] world, quats [N, 4] (w, x, y, z; normalised inside), scales [N, 3] (activated, > 0),
+    opacities [N] (activated, in [0, 1]), colors [N, 3] | None, features [N, D] | None (float16 is upcast),
+    viewmat [4, 4] world-to-camera (torch or numpy). Everything is converted to the dtype and device of
+    ``means`` (float32 or float64).
+
+    Returns ``RenderOutput`` with rgb [H, W, 3] (+ (1 - alpha)·background when given), features [H, W, D],
+    depth [H, W] (expected camera z, 0 where alpha is 0), alpha [H, W], visible [N] bool and
+    ``BlendWeights`` as requested. Empty sets and sets entirely behind the camera give zero images.
+    Raises ``RasterizerError`` naming the bad input.
+    """
+    if not isinstance(camera, PinholeCamera):
+        raise RasterizerError(f"camera must be a PinholeCamera, got {type(camera).__name__}")
+    if rasterize_mode not in _MODES:
+        raise RasterizerError(f"rasterize_mode must be one of {_MODES}, got {rasterize_mode!r}")
+    if not (math.isfinite(near_plane) and near_plane > 0):
+        raise RasterizerError(f"near_plane must be finite and > 0, got {near_plane}")
+    if not (far_plane > near_plane):
+        raise RasterizerError(f"far_plane must be > near_plane, got far_plane={far_plane} near_plane={near_plane}")
+    if not (math.isfinite(eps2d) and eps2d >= 0):
+        raise RasterizerError(f"eps2d must be finite and >= 0, got {eps2d}")
+    backend = resolve_backend(backend)
+
+    means = _as_tensor("means", means, None, None)
+    if means.dtype not in (torch.float32, torch.float64):
+        means = means.float()
+    device, dtype = means.device, means.dtype
+    quats = _as_tensor("quats", quats, device, dtype)
+    scales = _as_tensor("scales", scales, device, dtype)
+    opacities = _as_tensor("opacities", opacities, device, dtype)
+    viewmat = _as_tensor("viewmat", viewmat, device, dtype)
+    _check_shape("means", means, (None, 3))
+    n = means.shape[0]
+    _check_shape("quats", quats, (n, 4))
+    _check_shape("scales", scales, (n, 3))
+    _check_shape("opacities", opacities, (n,))
+    _check_shape("viewmat", viewmat, (4, 4))
+    for name, x in (("means", means), ("quats", quats), ("scales", scales), ("opacities", opacities),
+                    ("viewmat", viewmat)):
+        _check_finite(name, x)
+    if n and bool((scales <= 0).any()):
+        raise RasterizerError(f"scales must be > 0 (activated), found {int((scales <= 0).sum())} entries <= 0")
+    if n and bool(((opacities < 0) | (opacities > 1)).any()):
+        raise RasterizerError("opacities must be activated values in [0, 1]")
+    if n and bool((quats.detach().norm(dim=-1) == 0).any()):
+        raise RasterizerError("quats contains zero-norm rows")
+    vm = viewmat.detach().double().cpu()
+    if not torch.allclose(vm[3], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)):
+        raise RasterizerError(f"viewmat bottom row must be [0, 0, 0, 1], got {vm[3].tolist()}")
+    if not torch.allclose(vm[:3, :3] @ vm[:3, :3].T, torch.eye(3, dtype=torch.float64), atol=1e-4):
+        raise RasterizerError("viewmat rotation block is not orthonormal")
+    if colors is not None:
+        colors = _as_tensor("colors", colors, device, dtype)
+        _check_shape("colors", colors, (n, 3))
+        _check_finite("colors", colors)
+    if features is not None:
+        features = _as_tensor("features", features, device, dtype)
+        _check_shape("features", features, (n, None))
+        _check_finite("features", features)
+    if background is not None:
+        if colors is None:
+            raise RasterizerError("background is only used with colors; colors is None")
+        background = _as_tensor("background", background, device, dtype).reshape(-1)
+        _check_shape("background", background, (3,))
+        _check_finite("background", background)
+
+    kwargs = dict(
+        camera=camera, viewmat=viewmat, colors=colors, features=features, depth=depth, visibility=visibility,
+        blend_weights=blend_weights, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
+        antialiased=rasterize_mode == "antialiased", background=background,
+    )
+    if backend == "gsplat":
+        from .rasterizer_gsplat import render_gsplat
+
+        return render_gsplat(means, quats, scales, opacities, **kwargs)
+    return _render_cpu(means, quats, scales, opacities, **kwargs)
+
+
+def _render_cpu(means, quats, scales, opacities, *, camera, viewmat, colors, features, depth, visibility,
+                blend_weights, near_plane, far_plane, eps2d, antialiased, background) -> RenderOutput:
+    from .rasterizer_cpu import render_torch
+
+    H, W = int(camera.height), int(camera.width)
+    blocks = [x for x in (colors, features) if x is not None]
+    channels = torch.cat(blocks, dim=1) if blocks else None
+    r = render_torch(
+        means, quats, scales, opacities, viewmat, channels,
+        fx=float(camera.fx), fy=float(camera.fy), cx=float(camera.cx), cy=float(camera.cy), width=W, height=H,
+        depth=depth, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, antialiased=antialiased,
+    )
+    alpha = r.alpha.reshape(H, W)
+    rgb = feats = None
+    if colors is not None:
+        rgb = r.channels[:, :3].reshape(H, W, 3)
+        if background is not None:
+            rgb = rgb + (1.0 - alpha)[..., None] * background
+    if features is not None:
+        off = 3 if colors is not None else 0
+        feats = r.channels[:, off:].reshape(H, W, features.shape[1])
+    depth_img = None
+    if depth:
+        # gsplat "ED": Σ w z / max(Σ w, 1e-10), which is 0 where nothing was blended.
+        depth_img = (r.depth_sum / torch.clamp(r.alpha, min=1e-10)).reshape(H, W)
+    visible = weights = None
+    if visibility or blend_weights:
+        with torch.no_grad():
+            pos = r.pair_weight.detach() > 0
+            if visibility:
+                visible = torch.zeros(means.shape[0], dtype=torch.bool, device=means.device)
+                visible[r.gauss_ids[r.pair_gauss[pos]]] = True
+            if blend_weights:
+                weights = BlendWeights(
+                    pixel=r.pair_pixel[pos],
+                    gaussian=r.gauss_ids[r.pair_gauss[pos]],
+                    weight=r.pair_weight.detach()[pos].float(),
+                    height=H,
+                    width=W,
+                )
+    return RenderOutput(rgb=rgb, features=feats, depth=depth_img, alpha=alpha, visible=visible, weights=weights)

@@ -1,0 +1,413 @@
+"""Pure-torch Gaussian rasterizer with gsplat 1.5 semantics (the CPU backend of ``core.rasterizer``).
+
+Runs wherever torch runs (CPU, or CUDA tensors) and is differentiable with autograd w.r.t. means, quats,
+scales, opacities, colours/features (and the viewmat). Callers use ``core.rasterizer.render``; this module
+does no input validation of its own.
+
+Semantics (gsplat 1.5.3 ``rasterization`` with ``packed=False``, METHOD.md §9):
+
+- Projection: camera-frame mean ``m_c = R m + t``; Gaussians with ``z < near_plane`` or ``z > far_plane`` are
+  culled. EWA: ``cov2d = J R Σ Rᵀ Jᵀ`` with the perspective Jacobian at the mean, whose x/z, y/z are clamped
+  to the frustum grown by 30 % of the half field of view on each side (gsplat's ``lim_x_pos = (W - cx)/fx +
+  0.3·tan_fovx``, ``lim_x_neg = cx/fx + 0.3·tan_fovx``; for a centred principal point this is the classic
+  1.3 × tan-fov clamp). ``cov2d += eps2d·I``; conic = inverse; "antialiased" multiplies the opacity by
+  ``sqrt(det(cov2d) / det(cov2d + eps2d·I))``.
+- Pixel (u, v) has its centre at (u + 0.5, v + 0.5). ``σ = ½(a dx² + c dy²) + b dx dy`` with conic (a, b, c),
+  ``α = min(0.999, o·exp(-σ))``; a pair with ``σ < 0`` or ``α < 1/255`` is skipped.
+- Front-to-back by camera z of the mean; the blending weight is ``w = α·T`` with T the transmittance before
+  the Gaussian. gsplat's early stop is exclusive: the first Gaussian whose contribution would bring T to
+  ``T·(1 - α) <= 1e-4`` is not blended, nor is anything behind it.
+- Footprint: gsplat 1.5 bounds each Gaussian by its opacity-aware box (``sqrt(2 ln(255·o))`` standard
+  deviations per axis, capped at 3.33), i.e. by the region where ``α >= 1/255``; every pixel outside that
+  region would be skipped by the α test anyway. So the set of contributing pairs is exactly
+  "every pixel centre where α >= 1/255", independent of tiling. (gsplat <= 1.4 used a square
+  ``ceil(3·sqrt(λ_max))`` radius instead, which cut off a little of the footprint of Gaussians with
+  opacity > 0.35 at some pixels; we follow 1.5.3, the version the CUDA backend targets.)
+
+Algorithm (vectorised, no per-pixel Python loop):
+
+1. Cull by z, project only the survivors (one packed gather), cull by the α >= 1/255 region against the
+   image, sort the survivors by depth once.
+2. Scanline pair generation: for every Gaussian and every pixel row its region touches, the exact pixel span
+   of the ellipse ``σ <= ln(255·o)`` (a quadratic in dx) is computed; pairs are expanded from those spans.
+   Pairs come out grouped by Gaussian in depth order, so one *stable* sort of the int32 pixel ids gives
+   pixel-major, front-to-back order (a single sort; no boolean compaction of pair arrays).
+3. σ along a span is a quadratic in the pixel offset, evaluated from three per-row coefficients.
+4. Transmittance: float64 cumulative sum of log(1 - α) over the pixel-major pair list, minus each pixel's
+   segment start; the early stop is a mask on the inclusive transmittance.
+5. Blending is a sparse CSR (pixels × Gaussians) times dense (Gaussians × channels) product; its backward
+   uses ``sampled_addmm`` for the weights and the transposed matrix, which the generation order already is
+   in CSR form, for the channels. Channels are rendered in chunks of at most 64.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import torch
+
+ALPHA_MIN = 1.0 / 255.0  # gsplat ALPHA_THRESHOLD
+ALPHA_MAX = 0.999
+T_MIN = 1e-4  # transmittance at which a pixel is done (exclusive)
+LOG_T_MIN = math.log(T_MIN)
+CHANNEL_CHUNK = 64
+# Pixel-span bounds are computed in floating point; widen them a hair and let the exact α test decide, so no
+# pair with α >= 1/255 is lost to rounding at the ellipse boundary.
+_SPAN_SLACK = 1e-3
+
+
+@dataclass
+class TorchRender:
+    """What the torch backend returns; ``core.rasterizer.render`` turns it into a ``RenderOutput``.
+
+    channels: [H*W, C] blended channels in the order given; alpha: [H*W]; depth_sum: [H*W] Σ w·z or None;
+    gauss_ids: [M] original index of each local (depth-sorted, in-view) Gaussian; pair_pixel: [P] int64,
+    pair_gauss: [P] int64 local ids, pair_weight: [P] (pixel-major, front-to-back; weights may be 0).
+    """
+
+    channels: torch.Tensor | None
+    alpha: torch.Tensor
+    depth_sum: torch.Tensor | None
+    gauss_ids: torch.Tensor
+    pair_pixel: torch.Tensor
+    pair_gauss: torch.Tensor
+    pair_weight: torch.Tensor
+
+
+def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
+    """quats: [N, 4] (w, x, y, z), any non-zero norm -> [N, 3, 3] rotation matrices (differentiable)."""
+    q = quats / quats.norm(dim=-1, keepdim=True)
+    w, x, y, z = q.unbind(-1)
+    R = torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    )
+    return R.reshape(q.shape[:-1] + (3, 3))
+
+
+@dataclass
+class Projection:
+    """In-view Gaussians after culling, sorted front to back (M of them).
+
+    ids [M] int64 original indices; means2d [M, 2] pixels; conics [M, 3] (a, b, c); opac [M] effective
+    opacity (compensated in antialiased mode); depths [M] camera z; cov_xx/cov_yy [M] blurred 2D variances
+    (detached, for the bounds); s_max [M] = ln(255·o) (detached), the σ level of the α = 1/255 contour.
+    """
+
+    ids: torch.Tensor
+    means2d: torch.Tensor
+    conics: torch.Tensor
+    opac: torch.Tensor
+    depths: torch.Tensor
+    cov_xx: torch.Tensor
+    cov_yy: torch.Tensor
+    s_max: torch.Tensor
+
+
+def project_gaussians(
+    means: torch.Tensor,  # [N, 3] world
+    quats: torch.Tensor,  # [N, 4] wxyz
+    scales: torch.Tensor,  # [N, 3] activated
+    opacities: torch.Tensor,  # [N] activated
+    viewmat: torch.Tensor,  # [4, 4] world-to-camera, OpenCV axes
+    fx: float, fy: float, cx: float, cy: float, width: int, height: int,
+    near_plane: float, far_plane: float, eps2d: float, antialiased: bool,
+) -> Projection:
+    R = viewmat[:3, :3]
+    t = viewmat[:3, 3]
+    # Cull on camera z before anything per-Gaussian is expensive: z needs one dot product per Gaussian.
+    z_all = means.detach() @ R[2].detach() + t[2].detach()
+    idx = torch.nonzero((z_all >= near_plane) & (z_all <= far_plane)).squeeze(1)
+    # One gather of a packed parameter tensor instead of four separate fancy-indexing passes.
+    packed = torch.cat([means, quats, scales, opacities[:, None]], dim=1).index_select(0, idx)
+    m, q, s, o = packed[:, 0:3], packed[:, 3:7], packed[:, 7:10], packed[:, 10]
+
+    mc = m @ R.T + t  # [M, 3]
+    Mw = quat_to_rotmat(q) * s[:, None, :]  # R_q diag(s): Σ_world = Mw Mwᵀ
+    Mc = torch.matmul(R, Mw)  # [M, 3, 3]: Σ_cam = Mc Mcᵀ
+    x, y, z = mc.unbind(-1)
+    rz = 1.0 / z
+    tan_fovx = 0.5 * width / fx
+    tan_fovy = 0.5 * height / fy
+    lim_x_pos = (width - cx) / fx + 0.3 * tan_fovx
+    lim_x_neg = cx / fx + 0.3 * tan_fovx
+    lim_y_pos = (height - cy) / fy + 0.3 * tan_fovy
+    lim_y_neg = cy / fy + 0.3 * tan_fovy
+    # The Jacobian is evaluated at the clamped direction so Gaussians far outside the view do not blow up.
+    tx = z * torch.clamp(x * rz, -lim_x_neg, lim_x_pos)
+    ty = z * torch.clamp(y * rz, -lim_y_neg, lim_y_pos)
+    rz2 = rz * rz
+    J0 = (fx * rz)[:, None] * Mc[:, 0, :] - (fx * tx * rz2)[:, None] * Mc[:, 2, :]  # row 0 of J·Mc  [M, 3]
+    J1 = (fy * rz)[:, None] * Mc[:, 1, :] - (fy * ty * rz2)[:, None] * Mc[:, 2, :]  # row 1 of J·Mc
+    cxx = (J0 * J0).sum(-1)
+    cxy = (J0 * J1).sum(-1)
+    cyy = (J1 * J1).sum(-1)
+    det_orig = cxx * cyy - cxy * cxy
+    cxx = cxx + eps2d
+    cyy = cyy + eps2d
+    det = cxx * cyy - cxy * cxy
+    means2d = torch.stack([fx * x * rz + cx, fy * y * rz + cy], dim=-1)
+
+    if antialiased:
+        comp = torch.sqrt(torch.clamp(det_orig / det, min=0.0))
+        o = o * comp
+
+    with torch.no_grad():
+        det_d = det.detach()
+        o_d = o.detach()
+        ok = (det_d > 0) & (o_d >= ALPHA_MIN)
+        s_max = torch.log(torch.clamp(o_d, min=ALPHA_MIN) * 255.0)
+        ex = torch.sqrt(2.0 * s_max * torch.clamp(cxx.detach(), min=0.0))
+        ey = torch.sqrt(2.0 * s_max * torch.clamp(cyy.detach(), min=0.0))
+        mx = means2d[:, 0].detach()
+        my = means2d[:, 1].detach()
+        # The α >= 1/255 region must contain at least one pixel centre (u + 0.5, v + 0.5) of the image.
+        u_lo = torch.ceil(mx - ex - 0.5 - _SPAN_SLACK).clamp(min=0)
+        u_hi = torch.floor(mx + ex - 0.5 + _SPAN_SLACK).clamp(max=width - 1)
+        v_lo = torch.ceil(my - ey - 0.5 - _SPAN_SLACK).clamp(min=0)
+        v_hi = torch.floor(my + ey - 0.5 + _SPAN_SLACK).clamp(max=height - 1)
+        ok &= (u_lo <= u_hi) & (v_lo <= v_hi)
+        ok &= torch.isfinite(mx) & torch.isfinite(my)
+        keep = torch.nonzero(ok).squeeze(1)
+        # Front to back; stable so equal depths keep input order (gsplat sorts its keys stably too).
+        keep = keep[torch.sort(z.detach()[keep], stable=True).indices]
+
+    inv_det = 1.0 / det
+    per_g = torch.stack([means2d[:, 0], means2d[:, 1], cyy * inv_det, -cxy * inv_det, cxx * inv_det, o, z], dim=1)
+    per_g = per_g.index_select(0, keep)
+    return Projection(
+        ids=idx[keep],
+        means2d=per_g[:, 0:2],
+        conics=per_g[:, 2:5],
+        opac=per_g[:, 5],
+        depths=per_g[:, 6],
+        cov_xx=cxx.detach()[keep],
+        cov_yy=cyy.detach()[keep],
+        s_max=s_max[keep],
+    )
+
+
+@dataclass
+class Pairs:
+    """Gaussian-pixel pairs in generation order: grouped by local Gaussian (front to back), row-major within
+    a Gaussian. Each pair lies in one "span row" (one Gaussian, one pixel row, a run of pixels).
+
+    row_g [R] int64 local Gaussian of each span row; row_v [R], row_u0 [R] int64 pixel row and first column;
+    pair_row [P] int32 span row of each pair; pair_j [P] int32 offset along the span; pair_pixel [P] int32
+    v*W + u; gauss_count [M] int64 pairs per Gaussian.
+    """
+
+    row_g: torch.Tensor
+    row_v: torch.Tensor
+    row_u0: torch.Tensor
+    pair_row: torch.Tensor
+    pair_j: torch.Tensor
+    pair_pixel: torch.Tensor
+    gauss_count: torch.Tensor
+
+
+@torch.no_grad()
+def generate_pairs(proj: Projection, width: int, height: int) -> Pairs:
+    device = proj.means2d.device
+    mx = proj.means2d[:, 0].detach()
+    my = proj.means2d[:, 1].detach()
+    a, b, c = proj.conics.detach().unbind(-1)
+    s = proj.s_max
+    ey = torch.sqrt(2.0 * s * proj.cov_yy)
+    v_lo = torch.ceil(my - ey - 0.5 - _SPAN_SLACK).clamp(min=0)
+    v_hi = torch.floor(my + ey - 0.5 + _SPAN_SLACK).clamp(max=height - 1)
+    n_rows = (v_hi - v_lo + 1).clamp(min=0).long()
+    M = mx.shape[0]
+    row_g = torch.repeat_interleave(torch.arange(M, device=device), n_rows)
+    row_start = torch.cumsum(n_rows, 0) - n_rows
+    row_v = (v_lo.long() - row_start).index_select(0, row_g) + torch.arange(row_g.shape[0], device=device)
+
+    # Span of the ellipse ½a dx² + b dy dx + ½c dy² <= s in this row: dx = (-b dy ± sqrt(disc)) / a with
+    # disc = 2 a s - (ac - b²) dy².
+    per_g = torch.stack([mx, my, a, b, c, s], dim=1).index_select(0, row_g)
+    mxg, myg, ag, bg, cg, sg = per_g.unbind(-1)
+    dy = row_v.to(mx.dtype) + 0.5 - myg
+    disc = torch.clamp(2.0 * ag * sg - (ag * cg - bg * bg) * dy * dy, min=0.0)
+    half = torch.sqrt(disc) / ag
+    centre = mxg - bg * dy / ag
+    u0 = torch.ceil(centre - half - 0.5 - _SPAN_SLACK).clamp(min=0)
+    u1 = torch.floor(centre + half - 0.5 + _SPAN_SLACK).clamp(max=width - 1)
+    n_pix = (u1 - u0 + 1).clamp(min=0).to(torch.int32)
+    row_u0 = u0.long()
+
+    R = row_g.shape[0]
+    # int32 at pair level: half the memory traffic of int64 in the gathers that follow.
+    pair_row = torch.repeat_interleave(torch.arange(R, device=device, dtype=torch.int32), n_pix)
+    P = pair_row.shape[0]
+    pair_start = (torch.cumsum(n_pix, 0, dtype=torch.int64) - n_pix).to(torch.int32)
+    # pixel = v*W + u0 + j and j = k - start(row) for the k-th pair: one gather of two per-row offsets.
+    row_off = torch.stack([(row_v * width + row_u0).to(torch.int32) - pair_start, -pair_start], dim=1)
+    off = row_off.index_select(0, pair_row)
+    k = torch.arange(P, device=device, dtype=torch.int32)
+    pair_pixel = off[:, 0] + k
+    pair_j = off[:, 1] + k
+    gauss_count = torch.zeros(M, dtype=torch.int64, device=device).index_add_(0, row_g, n_pix.long())
+    return Pairs(row_g, row_v, row_u0, pair_row, pair_j, pair_pixel, gauss_count)
+
+
+def pair_alphas(proj: Projection, pairs: Pairs) -> torch.Tensor:
+    """α [P] of every pair (generation order), 0 where gsplat would skip the pair; differentiable."""
+    g = torch.cat([proj.means2d, proj.conics, proj.opac[:, None]], dim=1).index_select(0, pairs.row_g)  # [R, 6]
+    mx, my, a, b, c, o = g.unbind(-1)
+    dtype = mx.dtype
+    dy = pairs.row_v.to(dtype) + 0.5 - my
+    d0 = pairs.row_u0.to(dtype) + 0.5 - mx
+    # σ(d0 + j) = s0 + s1 j + s2 j²: three per-row coefficients instead of five per-pair parameters.
+    s0 = 0.5 * (a * d0 * d0 + c * dy * dy) + b * d0 * dy
+    s1 = a * d0 + b * dy
+    s2 = 0.5 * a
+    coef = torch.stack([s0, s1, s2, o], dim=1).index_select(0, pairs.pair_row)  # [P, 4]
+    j = pairs.pair_j.to(dtype)
+    sigma = coef[:, 0] + j * (coef[:, 1] + j * coef[:, 2])
+    alpha = torch.clamp(coef[:, 3] * torch.exp(-sigma), max=ALPHA_MAX)
+    skip = (sigma < 0) | (alpha < ALPHA_MIN)
+    return alpha.masked_fill(skip, 0.0)
+
+
+class _Permute(torch.autograd.Function):
+    """y = x[perm] for a permutation perm [P]; the backward is a plain scatter instead of autograd's
+    accumulating index_put (perm is a bijection, nothing needs accumulating)."""
+
+    @staticmethod
+    def forward(ctx, x, perm):
+        ctx.save_for_backward(perm)
+        return x.index_select(0, perm)
+
+    @staticmethod
+    def backward(ctx, gy):
+        (perm,) = ctx.saved_tensors
+        gx = torch.empty_like(gy)
+        gx[perm] = gy
+        return gx, None
+
+
+class _SparseBlend(torch.autograd.Function):
+    """out = W @ F with W [n_pix, M] sparse, given as pixel-major CSR (crow, col, values [P]).
+
+    The transpose, needed by the backward, is the pair list in generation order (Gaussian-major, pixels
+    increasing): CSR (crow_t, col_t) whose k-th value is values[i] for perm[i] = k.
+    values [P], F [M, C] -> out [n_pix, C].
+    """
+
+    @staticmethod
+    def forward(ctx, values, F, crow, col, perm, crow_t, col_t, n_pix):
+        W = _csr(crow, col, values, (n_pix, F.shape[0]))
+        out = _chunked_mm(W, F, n_pix)
+        ctx.save_for_backward(values, F, crow, col, perm, crow_t, col_t)
+        ctx.n_pix = n_pix
+        return out
+
+    @staticmethod
+    def backward(ctx, g_out):
+        values, F, crow, col, perm, crow_t, col_t = ctx.saved_tensors
+        n_pix, M = ctx.n_pix, F.shape[0]
+        g_out = g_out.contiguous()
+        g_values = g_F = None
+        if ctx.needs_input_grad[0]:
+            # d out[p] / d W[p, k] = F[k]: the gradient is (g_out Fᵀ) sampled at W's sparsity pattern.
+            g_values = torch.zeros_like(values)
+            if values.shape[0] and F.shape[1]:
+                pattern = _csr(crow, col, torch.zeros_like(values), (n_pix, M))
+                for i in range(0, F.shape[1], CHANNEL_CHUNK):
+                    sampled = torch.sparse.sampled_addmm(
+                        pattern, g_out[:, i:i + CHANNEL_CHUNK].contiguous(),
+                        F[:, i:i + CHANNEL_CHUNK].T.contiguous(),
+                    )
+                    g_values = g_values + sampled.values()
+        if ctx.needs_input_grad[1]:
+            values_t = torch.empty_like(values)
+            values_t[perm] = values
+            g_F = _chunked_mm(_csr(crow_t, col_t, values_t, (M, n_pix)), g_out, M)
+        return g_values, g_F, None, None, None, None, None, None
+
+
+def _chunked_mm(W, F: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """W [n_rows, K] sparse CSR @ F [K, C] dense, CHANNEL_CHUNK columns at a time (bounds temporaries)."""
+    if F.shape[1] == 0 or F.shape[0] == 0:
+        return F.new_zeros((n_rows, F.shape[1]))
+    if F.shape[1] <= CHANNEL_CHUNK:
+        return W @ F.contiguous()
+    return torch.cat([W @ F[:, i:i + CHANNEL_CHUNK].contiguous() for i in range(0, F.shape[1], CHANNEL_CHUNK)], 1)
+
+
+def _csr(crow, col, values, size):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "sparse CSR support is in beta" and invariant-check notices
+        return torch.sparse_csr_tensor(crow, col, values, size=size, check_invariants=False)
+
+
+def render_torch(
+    means: torch.Tensor,  # [N, 3]
+    quats: torch.Tensor,  # [N, 4]
+    scales: torch.Tensor,  # [N, 3]
+    opacities: torch.Tensor,  # [N]
+    viewmat: torch.Tensor,  # [4, 4]
+    channels: torch.Tensor | None,  # [N, C] everything to blend (colours, features concatenated)
+    *,
+    fx: float, fy: float, cx: float, cy: float, width: int, height: int,
+    depth: bool, near_plane: float, far_plane: float, eps2d: float, antialiased: bool,
+) -> TorchRender:
+    device, dtype = means.device, means.dtype
+    n_pix = width * height
+    if n_pix >= 2**31:
+        raise ValueError(f"image of {width}x{height} pixels is too large for int32 pixel ids")
+    proj = project_gaussians(
+        means, quats, scales, opacities, viewmat, fx, fy, cx, cy, width, height,
+        near_plane, far_plane, eps2d, antialiased,
+    )
+    pairs = generate_pairs(proj, width, height)
+    if pairs.pair_row.shape[0] >= 2**31:
+        raise ValueError(f"{pairs.pair_row.shape[0]} Gaussian-pixel pairs exceed int32 indexing; render smaller")
+    alpha_gen = pair_alphas(proj, pairs)  # [P] generation order
+
+    with torch.no_grad():
+        # Pairs are generated front to back, so a stable sort by pixel gives pixel-major, front-to-back order.
+        pix_sorted, perm = torch.sort(pairs.pair_pixel, stable=True)
+        col = pairs.row_g.to(torch.int32).index_select(0, pairs.pair_row).index_select(0, perm)
+        counts = torch.bincount(pix_sorted, minlength=n_pix)
+        crow = torch.zeros(n_pix + 1, dtype=torch.int32, device=device)
+        torch.cumsum(counts, 0, out=crow[1:])
+        seg_start = crow.index_select(0, pix_sorted)  # index of each pixel's first pair
+        crow_t = torch.zeros(proj.ids.shape[0] + 1, dtype=torch.int32, device=device)
+        torch.cumsum(pairs.gauss_count, 0, out=crow_t[1:])
+
+    alpha = _Permute.apply(alpha_gen, perm)
+    # log T per pair as a running sum over the whole pixel-major list minus the sum before the pixel's first
+    # pair. The running sum reaches ~-1e6, so it is accumulated in float64; the per-pixel difference is small
+    # and goes back to the working dtype.
+    log1m = torch.log1p(-alpha)
+    cs = torch.cumsum(log1m, 0, dtype=torch.float64)
+    cs_before = torch.cat([cs.new_zeros(1), cs])
+    log_t_incl = (cs - cs_before.index_select(0, seg_start)).to(dtype)
+    alive = log_t_incl > LOG_T_MIN  # gsplat: blend only if T·(1 - α) > 1e-4, and stop at the first that isn't
+    weight = (alpha * torch.exp(log_t_incl - log1m)).masked_fill(~alive, 0.0)
+
+    blocks = []
+    if channels is not None:
+        blocks.append(channels.to(dtype).index_select(0, proj.ids))
+    blocks.append(torch.ones_like(proj.depths)[:, None])
+    if depth:
+        blocks.append(proj.depths[:, None])
+    F = torch.cat(blocks, dim=1)
+    out = _SparseBlend.apply(weight, F, crow, col, perm, crow_t, pairs.pair_pixel, n_pix)
+    n_ch = 0 if channels is None else channels.shape[1]
+    return TorchRender(
+        channels=out[:, :n_ch] if channels is not None else None,
+        alpha=out[:, n_ch],
+        depth_sum=out[:, n_ch + 1] if depth else None,
+        gauss_ids=proj.ids,
+        pair_pixel=pix_sorted.long(),
+        pair_gauss=col.long(),
+        pair_weight=weight,
+    )

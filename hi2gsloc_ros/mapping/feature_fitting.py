@@ -1,0 +1,327 @@
+"""Feature fitting: give every Gaussian of a frozen RGB 3DGS map a D-dim feature (METHOD.md §1, observation).
+
+With geometry and opacity frozen, the rendered feature at fine pixel p of view i is linear in the per-Gaussian
+features: F̂_ip = Σ_j w_ipj f_j, with w the alpha-blending weights the rasterizer reports (``BlendWeights``).
+So instead of Feature-3DGS's 30k gradient steps through the rasterizer we solve one sparse linear least-squares
+problem over all training views,
+
+    min_f  Σ_i Σ_p || Σ_j w_ipj f_j − y_ip ||²  +  λ ||f||²,
+
+on its normal equations (Σ_i A_iᵀA_i + λI) f = Σ_i A_iᵀ Y_i with Jacobi-preconditioned conjugate gradients,
+one CG per feature channel, all D channels advanced together.
+
+Choices, and why:
+- Target y_ip = α_ip · F_ip (``TARGET_ALPHA``), the view's L2-normalised fine 2D feature times the render's
+  accumulated alpha: the blend of a Gaussian that alone covers a pixel at weight w then asks f = F, not F / w,
+  so edge and thin Gaussians do not get inflated features that would dominate other pixels' blends. Where α = 1
+  it is exactly the problem above; the rendered map is L2-normalised per pixel before use anyway (STDLoc).
+  ``TARGET_PLAIN`` (y = F) is available. Pixels with α < ``min_alpha`` are left out (nothing to fit there).
+- The normal matrix Σ_i A_iᵀA_i (N x N, sparse: pairs of Gaussians that share a pixel) is accumulated view by
+  view, so each view's blend weights live only while that view is added: memory is bounded by the number of
+  overlapping Gaussian pairs of the map, not by views x pixels. ``max_normal_nnz`` caps it with a clear error;
+  ``pixel_stride`` subsamples pixels (every s-th row and column; the fine maps are bilinear upsamplings of 1/8
+  maps, so s = 2 loses little) when building is too slow.
+- λ is relative: λ = ``regularization`` · mean(diag) so the same setting works for any image size or view count.
+- Gaussians with no weight in any kept pixel are not constrained; they get the mean feature of their
+  ``fill_neighbours`` nearest fitted neighbours in 3D (or zero if nothing was fitted) and are flagged
+  (``FitResult.fitted`` is False for them).
+- Features are returned float16 (the map's storage format) and float32.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from scipy.spatial import cKDTree
+
+from ..core.camera import PinholeCamera
+
+log = logging.getLogger(__name__)
+
+TARGET_ALPHA = "alpha"
+TARGET_PLAIN = "plain"
+
+
+class FeatureFittingError(ValueError):
+    """Bad input to feature fitting or a problem too large for the configured budget; names what and why."""
+
+
+@dataclass
+class FeatureFitConfig:
+    regularization: float = 1e-4  # λ relative to the mean diagonal of AᵀA
+    max_iterations: int = 300  # CG iterations (per channel, all channels together)
+    tolerance: float = 1e-5  # stop when every channel's ||r|| / ||b|| is below this
+    min_alpha: float = 0.05  # pixels with less accumulated alpha are not fitted
+    target: str = TARGET_ALPHA  # "alpha" (y = α·F) or "plain" (y = F)
+    pixel_stride: int = 1  # fit on every s-th pixel row and column
+    max_normal_nnz: int = 150_000_000  # ~1.8 GB at 12 bytes per entry; exceeded -> FeatureFittingError
+    fill_neighbours: int = 4
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "FeatureFitConfig":
+        d = dict(d or {})
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise FeatureFittingError(f"unknown feature fitting option(s) {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass
+class FitResult:
+    features: np.ndarray  # [N, D] float16 (map storage)
+    features_f32: np.ndarray  # [N, D] float32 (the solution, before rounding)
+    fitted: np.ndarray  # [N] bool: constrained by at least one pixel (False = filled from neighbours / zero)
+    info: dict = field(default_factory=dict)  # iterations, residuals, timings, sizes
+
+
+class NormalEquations:
+    """Accumulates AᵀA [N, N] (scipy csr, float64) and AᵀY [N, D] (float64) view by view."""
+
+    def __init__(self, num_gaussians: int, dim: int, config: FeatureFitConfig | None = None) -> None:
+        self.n = int(num_gaussians)
+        self.dim = int(dim)
+        self.cfg = config or FeatureFitConfig()
+        if self.cfg.target not in (TARGET_ALPHA, TARGET_PLAIN):
+            raise FeatureFittingError(f"target must be {TARGET_ALPHA!r} or {TARGET_PLAIN!r}, got {self.cfg.target!r}")
+        if self.cfg.pixel_stride < 1:
+            raise FeatureFittingError(f"pixel_stride must be >= 1, got {self.cfg.pixel_stride}")
+        self.AtA = sp.csr_matrix((self.n, self.n), dtype=np.float64)
+        self.AtY = np.zeros((self.n, self.dim), np.float64)
+        self.YtY = 0.0  # Σ ||y||², for the relative objective
+        self.num_views = 0
+        self.num_pixels = 0
+        self.num_pairs = 0
+
+    def add_view(self, weights, target: torch.Tensor, alpha: torch.Tensor | None = None) -> int:
+        """weights: BlendWeights of the view's render at the fine grid (pixel [P], gaussian [P], weight [P],
+        height, width; gaussian indexes the N fitted Gaussians); target [D, H, W] the view's fine 2D features;
+        alpha [H, W] the render's accumulated alpha (needed for the "alpha" target and ``min_alpha``).
+        Returns the number of pixels used."""
+        H, W = int(weights.height), int(weights.width)
+        if target.ndim != 3 or target.shape[0] != self.dim or tuple(target.shape[1:]) != (H, W):
+            raise FeatureFittingError(f"target must be [{self.dim}, {H}, {W}] to match the render, got {tuple(target.shape)}")
+        pix = weights.pixel.detach().cpu().numpy().astype(np.int64)
+        gid = weights.gaussian.detach().cpu().numpy().astype(np.int64)
+        w = weights.weight.detach().cpu().numpy().astype(np.float64)
+        if gid.size and (gid.min() < 0 or gid.max() >= self.n):
+            raise FeatureFittingError(f"blend weights refer to Gaussian {int(gid.max())} but only {self.n} are fitted")
+        keep_pix = np.ones(H * W, bool)
+        s = self.cfg.pixel_stride
+        if s > 1:
+            grid = np.zeros((H, W), bool)
+            grid[s // 2 :: s, s // 2 :: s] = True
+            keep_pix &= grid.reshape(-1)
+        a = None
+        if alpha is not None:
+            a = alpha.detach().cpu().reshape(-1).double().numpy()
+            if a.shape[0] != H * W:
+                raise FeatureFittingError(f"alpha must be [{H}, {W}], got {tuple(alpha.shape)}")
+            keep_pix &= a >= self.cfg.min_alpha
+        elif self.cfg.target == TARGET_ALPHA:
+            raise FeatureFittingError("the 'alpha' target needs the render's alpha map")
+        # A view's pixels compressed to the kept ones: rows of A_i.
+        row_of = np.full(H * W, -1, np.int64)
+        kept = np.flatnonzero(keep_pix)
+        row_of[kept] = np.arange(kept.size)
+        sel = row_of[pix] >= 0
+        rows, gid, w = row_of[pix[sel]], gid[sel], w[sel]
+        self.num_views += 1
+        if kept.size == 0 or rows.size == 0:
+            return 0
+        A = sp.csr_matrix((w, (rows, gid)), shape=(kept.size, self.n))
+        Y = target.detach().cpu().reshape(self.dim, H * W)[:, kept].T.double().numpy()  # [P_kept, D]
+        if self.cfg.target == TARGET_ALPHA:
+            Y = Y * a[kept, None]
+        At = A.T.tocsr()
+        self.AtA = self.AtA + (At @ A)
+        self.AtY += At @ Y
+        self.YtY += float((Y * Y).sum())
+        self.num_pixels += int(kept.size)
+        self.num_pairs += int(rows.size)
+        if self.AtA.nnz > self.cfg.max_normal_nnz:
+            raise FeatureFittingError(
+                f"the normal matrix has {self.AtA.nnz} entries after {self.num_views} views, above max_normal_nnz="
+                f"{self.cfg.max_normal_nnz} (~{self.AtA.nnz * 12 / 1e9:.1f} GB); partition the map into more cells "
+                f"or raise the budget"
+            )
+        return int(kept.size)
+
+    def solve(self, means: np.ndarray | None = None, x0: np.ndarray | None = None) -> FitResult:
+        """Solve for f [N, D]. ``means`` [N, 3] (world) enables the neighbour fill of unconstrained Gaussians."""
+        t0 = time.perf_counter()
+        M = self.AtA.tocsr()
+        diag = M.diagonal()
+        fitted = diag > 0
+        if not fitted.any():
+            raise FeatureFittingError("no Gaussian received any blending weight in the kept pixels; nothing to fit")
+        lam = float(self.cfg.regularization) * float(diag[fitted].mean())
+        # Unconstrained rows are identity rows after + λI (their solution is 0); they are filled afterwards.
+        M = M + sp.diags(np.where(fitted, lam, 1.0), format="csr")
+        X, iters, rel = _block_pcg(M, self.AtY, self.cfg.max_iterations, self.cfg.tolerance, x0)
+        X[~fitted] = 0.0
+        n_filled = 0
+        if (~fitted).any() and means is not None:
+            X, n_filled = _fill_from_neighbours(np.asarray(means), X, fitted, self.cfg.fill_neighbours)
+        # Objective ||A f − y||² + λ||f||² relative to ||y||² (0 = perfect fit).
+        MX = self.AtA @ X
+        obj = float((X * MX).sum() - 2 * (X * self.AtY).sum() + self.YtY)
+        info = {
+            "num_gaussians": self.n,
+            "num_fitted": int(fitted.sum()),
+            "num_filled": int(n_filled),
+            "views": self.num_views,
+            "pixels": self.num_pixels,
+            "pairs": self.num_pairs,
+            "normal_nnz": int(self.AtA.nnz),
+            "lambda": lam,
+            "cg_iterations": iters,
+            "cg_relative_residual": rel,
+            "relative_objective": obj / max(self.YtY, 1e-30),
+            "solve_s": time.perf_counter() - t0,
+        }
+        Xf = X.astype(np.float32)
+        return FitResult(features=Xf.astype(np.float16), features_f32=Xf, fitted=fitted, info=info)
+
+
+def _block_pcg(M: sp.csr_matrix, B: np.ndarray, max_iter: int, tol: float, x0: np.ndarray | None):
+    """Jacobi-preconditioned CG on M X = B for every column of B [N, D] at once (M SPD).
+    Returns (X, iterations, max relative residual)."""
+    inv_d = 1.0 / M.diagonal()
+    X = np.zeros_like(B) if x0 is None else np.array(x0, dtype=np.float64)
+    R = B - M @ X
+    Z = R * inv_d[:, None]
+    P = Z.copy()
+    rz = (R * Z).sum(0)
+    bnorm = np.linalg.norm(B, axis=0)
+    bnorm[bnorm == 0] = 1.0
+    rel = float((np.linalg.norm(R, axis=0) / bnorm).max())
+    it = 0
+    while it < max_iter and rel > tol:
+        MP = M @ P
+        pmp = (P * MP).sum(0)
+        active = pmp > 0
+        alpha = np.where(active, rz / np.where(active, pmp, 1.0), 0.0)
+        X += P * alpha
+        R -= MP * alpha
+        it += 1
+        rel = float((np.linalg.norm(R, axis=0) / bnorm).max())
+        if rel <= tol:
+            break
+        Z = R * inv_d[:, None]
+        rz_new = (R * Z).sum(0)
+        beta = np.where(rz > 0, rz_new / np.where(rz > 0, rz, 1.0), 0.0)
+        P = Z + P * beta
+        rz = rz_new
+    return X, it, rel
+
+
+def _fill_from_neighbours(means: np.ndarray, X: np.ndarray, fitted: np.ndarray, k: int):
+    src = np.flatnonzero(fitted)
+    dst = np.flatnonzero(~fitted)
+    tree = cKDTree(means[src].astype(np.float64))
+    kk = min(max(int(k), 1), src.size)
+    _, nn = tree.query(means[dst].astype(np.float64), k=kk)
+    nn = nn.reshape(dst.size, kk)
+    X = X.copy()
+    for c0 in range(0, dst.size, 65536):  # bounded temporaries: [chunk, k, D]
+        sl = slice(c0, c0 + 65536)
+        X[dst[sl]] = X[src[nn[sl]]].mean(axis=1)
+    return X, int(dst.size)
+
+
+# --- convenience: fit from renders --------------------------------------------------------------------------
+@dataclass
+class FitView:
+    """One training view for fitting: camera_fine (the fine grid's pinhole), T_cam_world [4, 4],
+    fine_map [D, Hf, Wf] (L2-normalised fine 2D features)."""
+
+    camera_fine: PinholeCamera
+    T_cam_world: np.ndarray
+    fine_map: torch.Tensor
+
+
+def render_weights(cloud, camera: PinholeCamera, T_cam_world: np.ndarray, backend: str = "auto"):
+    """Blend weights + visibility + alpha of ``cloud`` (GaussianCloud) from one view: RenderOutput."""
+    from ..core.rasterizer import render
+
+    return render(
+        torch.from_numpy(cloud.means),
+        torch.from_numpy(cloud.quats),
+        torch.from_numpy(cloud.scales().astype(np.float32)),
+        torch.from_numpy(cloud.opacities().astype(np.float32)),
+        camera=camera,
+        viewmat=np.asarray(T_cam_world, np.float64),
+        depth=False,
+        visibility=True,
+        blend_weights=True,
+        backend=backend,
+    )
+
+
+def fit_features(
+    cloud,
+    views: Iterable[FitView],
+    config: FeatureFitConfig | None = None,
+    backend: str = "auto",
+    progress: bool = False,
+    num_views: int | None = None,
+) -> FitResult:
+    """Render blend weights for each view (one at a time) and fit features for ``cloud`` (a GaussianCloud).
+    The views' fine maps fix D. For pipelines that also need the visibility (C.R-A.S), use ``NormalEquations``
+    directly with the same renders, as ``mapping.build_map`` does."""
+    cfg = config or FeatureFitConfig()
+    ne = None
+    it = views
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(views, total=num_views, desc="fit features", unit="view")
+    t0 = time.perf_counter()
+    for v in it:
+        if ne is None:
+            ne = NormalEquations(len(cloud), int(v.fine_map.shape[0]), cfg)
+        out = render_weights(cloud, v.camera_fine, v.T_cam_world, backend)
+        ne.add_view(out.weights, v.fine_map, out.alpha)
+    if ne is None:
+        raise FeatureFittingError("no training view to fit features from")
+    t1 = time.perf_counter()
+    res = ne.solve(means=cloud.means)
+    res.info["accumulate_s"] = t1 - t0
+    return res
+
+
+def rendered_feature_cosine(weights, features: np.ndarray | torch.Tensor, target: torch.Tensor, alpha=None,
+                            min_alpha: float = 0.05) -> float:
+    """Mean per-pixel cosine between the rendered (Σ w f, then L2-normalised) and target [D, H, W] features, over
+    the pixels with alpha >= min_alpha (all rendered pixels when alpha is None)."""
+    f = torch.as_tensor(np.asarray(features, np.float32) if not isinstance(features, torch.Tensor) else features).float()
+    rendered = weights.apply(f.to(weights.weight.device)).cpu()  # [H, W, D]
+    tgt = target.detach().cpu().float().permute(1, 2, 0)
+    cos = torch.nn.functional.cosine_similarity(rendered, tgt, dim=-1, eps=1e-8)
+    if alpha is not None:
+        mask = alpha.detach().cpu() >= min_alpha
+    else:
+        mask = rendered.abs().sum(-1) > 0
+    if not bool(mask.any()):
+        return float("nan")
+    return float(cos[mask].mean())
+
+
+__all__ = [
+    "FeatureFitConfig",
+    "FeatureFittingError",
+    "FitResult",
+    "FitView",
+    "NormalEquations",
+    "TARGET_ALPHA",
+    "TARGET_PLAIN",
+    "fit_features",
+    "render_weights",
+    "rendered_feature_cosine",
+]

@@ -1,0 +1,379 @@
+"""The bridge logic: which localization results become MAVLink messages, when, and with which reset counter.
+No rclpy: the node feeds it plain values (stamps in ns, 4x4 poses, 6x6 covariances).
+
+Rules (each one is tested):
+- Only gate-valid poses are sent. A pose is paired with its validity record by stamp (they come on separate
+  topics in either order); it is sent when the record says "valid", dropped when it says unreliable/failed, and
+  after ``validity_timeout_s`` without a record it is dropped (``require_validity``) or sent with quality 0.
+- Each pose is sent at most once and never out of order: a stamp equal to or older than the last sent one is
+  dropped. Nothing is re-sent to keep the autopilot's fusion alive; with no new pose, nothing is sent.
+- A pose older than ``max_age_s`` (stamp vs. the bridge clock) is dropped, at arrival and again in the link
+  queue.
+- ``reset_counter`` (uint8, wraps) increments when the vehicle pose jumps more than ``jump_threshold_m`` /
+  ``jump_threshold_deg`` from the last sent one, or when invalid results came in between and the time since
+  the last sent pose exceeds ``invalid_gap_s`` (a relocalization). EKF2 then resets to the vision pose instead
+  of rejecting the jump.
+- With a geo origin, SET_GPS_GLOBAL_ORIGIN is sent once the autopilot is heard, every ``origin_period_s`` until
+  the autopilot reports the same origin in GPS_GLOBAL_ORIGIN or ``origin_max_sends`` were sent; again after the
+  autopilot reappears (it may have rebooted). Optionally every pose is also sent as GPS_INPUT.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..core.geometry import rotation_angle_deg
+from ..core.result import FAILED, STATUSES, UNRELIABLE, VALID
+from .frames import extrinsics_T_body_cam
+from .link import LinkConfig, LinkStatus, MavlinkLink
+from .messages import (
+    MESSAGE_TYPES,
+    PROFILES,
+    GeoOrigin,
+    MavlinkConfigError,
+    frame_ids,
+    gps_input_message,
+    make_vehicle_estimate,
+    odometry_message,
+    quality_from_confidence,
+    set_gps_global_origin_message,
+    vision_position_estimate_message,
+)
+
+# The slowest pose rate each autopilot fuses (ROS_MAVLINK.md): PX4 EKF2 wants samples < 200 ms apart,
+# ArduPilot EKF3 at least 4 Hz. Diagnostics warn below these.
+MIN_RATE_HZ = {"px4": 5.0, "ardupilot": 4.0}
+
+_MAX_PENDING_POSES = 64
+_MAX_VALIDITY_RECORDS = 256
+_RATE_WINDOW_S = 5.0
+
+__all__ = ["BridgeConfig", "BridgeStats", "MavlinkBridge", "MIN_RATE_HZ", "FAILED", "UNRELIABLE", "VALID"]
+
+
+@dataclass
+class BridgeConfig:
+    profile: str = "px4"  # "px4" | "ardupilot"
+    message: str = "odometry"  # "odometry" | "vision_position_estimate"
+    map_north_aligned: bool = False  # map x = east, y = north (PX4: LOCAL_NED instead of LOCAL_FRD)
+    extrinsics_preset: str = "nadir"  # "nadir" | "forward" | "custom"
+    extrinsics_xyz: tuple = (0.0, 0.0, 0.0)  # optical centre in the body frame (m)
+    extrinsics_quat_wxyz: tuple | None = None  # custom only: optical frame rotation in the body frame
+    jump_threshold_m: float = 3.0
+    jump_threshold_deg: float = 20.0
+    invalid_gap_s: float = 1.0
+    max_age_s: float = 0.5
+    validity_timeout_s: float = 0.3
+    require_validity: bool = True
+    min_position_variance: float = 1e-4  # m² (1 cm)
+    min_angle_variance: float = 1e-6  # rad² (0.06°)
+    fallback_position_std_m: float = 0.5  # used when the pose carries no covariance (all zero)
+    fallback_angle_std_deg: float = 3.0
+    geo_origin: GeoOrigin | None = None
+    gps_input: bool = False
+    origin_period_s: float = 2.0
+    origin_max_sends: int = 10
+
+    def validate(self) -> None:
+        if self.profile not in PROFILES:
+            raise MavlinkConfigError(f"profile must be one of {PROFILES}, got {self.profile!r}")
+        if self.message not in MESSAGE_TYPES:
+            raise MavlinkConfigError(f"message must be one of {MESSAGE_TYPES}, got {self.message!r}")
+        for name in ("jump_threshold_m", "jump_threshold_deg", "invalid_gap_s", "max_age_s", "validity_timeout_s",
+                     "min_position_variance", "min_angle_variance", "fallback_position_std_m",
+                     "fallback_angle_std_deg", "origin_period_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise MavlinkConfigError(f"{name} must be a positive number, got {v!r}")
+        if int(self.origin_max_sends) < 1:
+            raise MavlinkConfigError(f"origin_max_sends must be >= 1, got {self.origin_max_sends}")
+        if self.gps_input and self.geo_origin is None:
+            raise MavlinkConfigError("gps_input needs a geo origin (geo_origin parameters or a map_dir whose "
+                                     "map.yaml has frame.geo_origin)")
+
+    @property
+    def north_aligned(self) -> bool:
+        # A geo-referenced map is ENU by the map contract, hence north-aligned.
+        return bool(self.map_north_aligned or self.geo_origin is not None)
+
+
+@dataclass
+class BridgeStats:
+    """Snapshot for diagnostics; ``link`` is the link's own snapshot."""
+
+    link: LinkStatus
+    poses_received: int = 0
+    validity_received: int = 0
+    invalid_results: int = 0
+    poses_sent: int = 0  # handed to the link (ODOMETRY or VISION_POSITION_ESTIMATE)
+    gps_input_sent: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)  # reason -> count
+    reset_counter: int = 0
+    resets: int = 0
+    last_reset_reason: str = ""
+    last_sent_stamp_ns: int | None = None
+    last_quality: int | None = None
+    pose_rate_hz: float = 0.0  # sent poses per second over the last 5 s
+    origin_sends: int = 0
+    origin_acknowledged: bool = False
+    origin_note: str = ""
+    last_error: str = ""
+
+
+class MavlinkBridge:
+    """Owns a MavlinkLink; feed it ``on_pose`` / ``on_validity`` and call ``poll()`` periodically (~20 Hz)."""
+
+    def __init__(
+        self,
+        config: BridgeConfig,
+        link_config: LinkConfig,
+        clock_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
+        config.validate()
+        self.config = config
+        self._clock_ns = clock_ns
+        self._T_body_cam = extrinsics_T_body_cam(config.extrinsics_preset, config.extrinsics_xyz,
+                                                 config.extrinsics_quat_wxyz)
+        self._frame_id, self._child_frame_id = frame_ids(config.profile, config.north_aligned)
+        self._lock = threading.RLock()
+        self._pending: collections.OrderedDict[int, tuple] = collections.OrderedDict()
+        self._validity: collections.OrderedDict[int, tuple[str, float | None]] = collections.OrderedDict()
+        self._dropped: collections.Counter = collections.Counter()
+        self._counts: collections.Counter = collections.Counter()
+        self._last_sent_stamp: int | None = None
+        self._last_T_map_body: np.ndarray | None = None
+        self._reset_counter = 0
+        self._resets = 0
+        self._last_reset_reason = ""
+        self._last_quality: int | None = None
+        self._sent_times: collections.deque = collections.deque()
+        self._origin_epoch = 0
+        self._origin_sends = 0
+        self._origin_last_send: float | None = None
+        self._origin_acked = False
+        self._origin_note = ""
+        self._last_error = ""
+        self.link = MavlinkLink(link_config, clock_ns=clock_ns, on_message=self._on_link_message)
+
+    @property
+    def T_body_cam(self) -> np.ndarray:
+        return self._T_body_cam.copy()
+
+    @property
+    def frame_ids(self) -> tuple[int, int]:
+        return self._frame_id, self._child_frame_id
+
+    def start(self) -> None:
+        self.link.start()
+
+    def close(self) -> None:
+        self.link.close()
+
+    # ------------------------------------------------------------------ inputs
+    def on_pose(self, stamp_ns: int, T_map_cam: np.ndarray, covariance=None) -> str:
+        """A camera pose in the map (valid by the topic's contract, still paired with its validity record).
+
+        Returns what happened: "sent", "pending", or "dropped:<reason>".
+        """
+        stamp_ns = int(stamp_ns)
+        T = np.asarray(T_map_cam, dtype=np.float64)
+        with self._lock:
+            self._counts["poses_received"] += 1
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                return self._drop("bad_pose")
+            if self._last_sent_stamp is not None and stamp_ns <= self._last_sent_stamp:
+                return self._drop("duplicate" if stamp_ns == self._last_sent_stamp else "out_of_order")
+            if stamp_ns in self._pending:
+                return self._drop("duplicate")
+            if self._too_old(stamp_ns):
+                return self._drop("too_old")
+            record = self._validity.get(stamp_ns)
+            if record is not None:
+                status, confidence = record
+                if status != VALID:
+                    return self._drop("not_valid")
+                return self._emit(stamp_ns, T, covariance, confidence)
+            self._pending[stamp_ns] = (T, covariance, time.monotonic())
+            while len(self._pending) > _MAX_PENDING_POSES:
+                self._pending.popitem(last=False)
+                self._dropped["no_validity"] += 1
+            return "pending"
+
+    def on_validity(self, stamp_ns: int, status: str, confidence: float | None = None) -> str:
+        """The validity record of one image (every image has one, valid or not)."""
+        stamp_ns = int(stamp_ns)
+        if status not in STATUSES:
+            status = FAILED  # e.g. a STALE diagnostic level: anything unknown is not a usable pose
+        with self._lock:
+            self._counts["validity_received"] += 1
+            if status != VALID:
+                self._counts["invalid_results"] += 1
+            self._validity[stamp_ns] = (status, confidence)
+            while len(self._validity) > _MAX_VALIDITY_RECORDS:
+                self._validity.popitem(last=False)
+            pending = self._pending.pop(stamp_ns, None)
+            if pending is None:
+                return "recorded"
+            if status != VALID:
+                return self._drop("not_valid")
+            T, cov, _ = pending
+            if self._last_sent_stamp is not None and stamp_ns <= self._last_sent_stamp:
+                return self._drop("out_of_order")
+            if self._too_old(stamp_ns):
+                return self._drop("too_old")
+            return self._emit(stamp_ns, T, cov, confidence)
+
+    def poll(self) -> None:
+        """Expire poses that never got a validity record; send the geo origin when due."""
+        now = time.monotonic()
+        with self._lock:
+            for stamp in [s for s, (_, _, t) in self._pending.items() if now - t > self.config.validity_timeout_s]:
+                T, cov, _ = self._pending.pop(stamp)
+                if self.config.require_validity:
+                    self._drop("no_validity")
+                elif self._last_sent_stamp is not None and stamp <= self._last_sent_stamp:
+                    self._drop("out_of_order")
+                elif self._too_old(stamp):
+                    self._drop("too_old")
+                else:
+                    self._emit(stamp, T, cov, None)
+            self._poll_origin(now)
+
+    # ------------------------------------------------------------------ outputs
+    def stats(self) -> BridgeStats:
+        now = time.monotonic()
+        with self._lock:
+            while self._sent_times and now - self._sent_times[0] > _RATE_WINDOW_S:
+                self._sent_times.popleft()
+            return BridgeStats(
+                link=self.link.status(),
+                poses_received=self._counts["poses_received"],
+                validity_received=self._counts["validity_received"],
+                invalid_results=self._counts["invalid_results"],
+                poses_sent=self._counts["poses_sent"],
+                gps_input_sent=self._counts["gps_input_sent"],
+                dropped=dict(self._dropped),
+                reset_counter=self._reset_counter,
+                resets=self._resets,
+                last_reset_reason=self._last_reset_reason,
+                last_sent_stamp_ns=self._last_sent_stamp,
+                last_quality=self._last_quality,
+                pose_rate_hz=len(self._sent_times) / _RATE_WINDOW_S,
+                origin_sends=self._origin_sends,
+                origin_acknowledged=self._origin_acked,
+                origin_note=self._origin_note,
+                last_error=self._last_error,
+            )
+
+    # ------------------------------------------------------------------ internals
+    def _drop(self, reason: str) -> str:
+        self._dropped[reason] += 1
+        return f"dropped:{reason}"
+
+    def _too_old(self, stamp_ns: int) -> bool:
+        return (self._clock_ns() - stamp_ns) > self.config.max_age_s * 1e9
+
+    def _emit(self, stamp_ns: int, T_map_cam: np.ndarray, covariance, confidence: float | None) -> str:
+        cfg = self.config
+        try:
+            est = make_vehicle_estimate(
+                stamp_ns, T_map_cam, covariance, self._T_body_cam,
+                min_position_variance=cfg.min_position_variance,
+                min_angle_variance=cfg.min_angle_variance,
+                fallback_position_std_m=cfg.fallback_position_std_m,
+                fallback_angle_std_rad=math.radians(cfg.fallback_angle_std_deg),
+            )
+        except ValueError as e:  # e.g. a degenerate rotation
+            self._last_error = f"pose at stamp {stamp_ns} not convertible: {e}"
+            return self._drop("bad_pose")
+
+        reason = self._reset_reason(stamp_ns, est.T_map_body)
+        if reason:
+            self._reset_counter = (self._reset_counter + 1) % 256
+            self._resets += 1
+            self._last_reset_reason = reason
+
+        quality = quality_from_confidence(confidence)
+        if cfg.message == "odometry":
+            msg = odometry_message(est, frame_id=self._frame_id, child_frame_id=self._child_frame_id,
+                                   reset_counter=self._reset_counter, quality=quality)
+        else:
+            msg = vision_position_estimate_message(est, reset_counter=self._reset_counter)
+        # The link drops the message if it is still queued when the pose reaches max_age_s.
+        age_s = (self._clock_ns() - stamp_ns) / 1e9
+        expires_at = time.monotonic() + max(cfg.max_age_s - age_s, 0.0)
+        queued = self.link.send(msg, expires_at)
+        if queued and cfg.gps_input and cfg.geo_origin is not None:
+            if self.link.send(gps_input_message(est, cfg.geo_origin), expires_at):
+                self._counts["gps_input_sent"] += 1
+        # Bookkeeping even when the link is down: the pose is consumed and must never be sent later.
+        self._last_sent_stamp = stamp_ns
+        self._last_T_map_body = est.T_map_body
+        self._last_quality = quality
+        # Records older than this stamp can no longer matter (older poses are dropped as out of order).
+        for s in [s for s in self._validity if s < stamp_ns]:
+            del self._validity[s]
+        if not queued:
+            return self._drop("link_down")
+        self._counts["poses_sent"] += 1
+        self._sent_times.append(time.monotonic())
+        return "sent"
+
+    def _reset_reason(self, stamp_ns: int, T_map_body: np.ndarray) -> str:
+        if self._last_sent_stamp is None or self._last_T_map_body is None:
+            return ""
+        cfg = self.config
+        dist = float(np.linalg.norm(T_map_body[:3, 3] - self._last_T_map_body[:3, 3]))
+        angle = rotation_angle_deg(T_map_body[:3, :3], self._last_T_map_body[:3, :3])
+        if dist > cfg.jump_threshold_m or angle > cfg.jump_threshold_deg:
+            return f"jump of {dist:.2f} m / {angle:.1f} deg from the last sent pose"
+        gap_s = (stamp_ns - self._last_sent_stamp) / 1e9
+        if gap_s > cfg.invalid_gap_s:
+            n_invalid = sum(1 for s, (st, _) in self._validity.items()
+                            if st != VALID and self._last_sent_stamp < s < stamp_ns)
+            if n_invalid:
+                return f"relocalized after {gap_s:.2f} s with {n_invalid} invalid results"
+        return ""
+
+    def _poll_origin(self, now: float) -> None:
+        origin = self.config.geo_origin
+        if origin is None:
+            return
+        status = self.link.status()
+        if not status.autopilot_alive:
+            return
+        if status.autopilot_epoch != self._origin_epoch:
+            # A new (or rebooted) autopilot has no origin from us yet.
+            self._origin_epoch = status.autopilot_epoch
+            self._origin_sends, self._origin_acked, self._origin_last_send = 0, False, None
+        if self._origin_acked or self._origin_sends >= self.config.origin_max_sends:
+            return
+        if self._origin_last_send is not None and now - self._origin_last_send < self.config.origin_period_s:
+            return
+        msg = set_gps_global_origin_message(origin, status.autopilot_sysid or 0, self._clock_ns() // 1000)
+        if self.link.send(msg):
+            self._origin_sends += 1
+            self._origin_last_send = now
+            if self._origin_sends >= self.config.origin_max_sends and not self._origin_acked:
+                self._origin_note = (f"SET_GPS_GLOBAL_ORIGIN sent {self._origin_sends} times without a matching "
+                                     f"GPS_GLOBAL_ORIGIN reply; stopped")
+
+    def _on_link_message(self, msg) -> None:
+        """Runs on the link thread."""
+        if msg.get_type() != "GPS_GLOBAL_ORIGIN" or self.config.geo_origin is None:
+            return
+        o = self.config.geo_origin
+        with self._lock:
+            if abs(msg.latitude - o.lat_e7) <= 1 and abs(msg.longitude - o.lon_e7) <= 1 and abs(msg.altitude - o.alt_mm) <= 10:
+                self._origin_acked = True
+                self._origin_note = "autopilot reports our origin"
+            else:
+                self._origin_note = (f"autopilot reports a different origin: lat {msg.latitude / 1e7:.7f} "
+                                     f"lon {msg.longitude / 1e7:.7f} alt {msg.altitude / 1000:.2f} m")

@@ -1,0 +1,354 @@
+"""What the bridge sends: the vehicle estimate in NED/FRD and the MAVLink messages built from it. No rclpy.
+
+Messages are built as pymavlink MAVLink 2 message objects (``pymavlink.dialects.v20.common``) so that they can
+be queued and packed later by the link thread, which owns the sequence numbers.
+
+Semantics (documented in docs/MAVLINK.md):
+- ``time_usec`` is the image capture stamp, never the send time.
+- ``quality`` = round(1 + 99 · confidence) for a confidence in [0, 1] (1 = barely valid, 100 = certain);
+  0 ("unknown") when the localizer gave no confidence. −1 ("failed") is never sent: failed results are not
+  poses.
+- Velocities are NaN (unknown): a single-image localizer measures no velocity.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# The v20 dialect module is imported directly (not through mavutil) so message classes are MAVLink 2 whatever
+# MAVLINK20 says; ODOMETRY and GPS_INPUT extensions exist only there.
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from .frames import (  # noqa: E402
+    body_pose_from_camera,
+    camera_covariance_to_body,
+    covariance_enu_to_ned,
+    floor_variances,
+    pack_covariance_upper_triangle,
+    pose_enu_flu_to_ned_frd,
+    rotmat_to_euler_zyx,
+)
+from ..core.geometry import quat_to_rotmat  # noqa: E402
+
+PROFILES = ("px4", "ardupilot")
+MESSAGE_TYPES = ("odometry", "vision_position_estimate")
+
+MAV_FRAME_LOCAL_NED = mavlink2.MAV_FRAME_LOCAL_NED  # 1
+MAV_FRAME_BODY_FRD = mavlink2.MAV_FRAME_BODY_FRD  # 12
+MAV_FRAME_LOCAL_FRD = mavlink2.MAV_FRAME_LOCAL_FRD  # 20
+MAV_ESTIMATOR_TYPE_VISION = mavlink2.MAV_ESTIMATOR_TYPE_VISION  # 2
+
+# GPS_INPUT: we measure no velocity, so the autopilot must ignore the velocity fields and their accuracy.
+GPS_INPUT_IGNORE_FLAGS = (
+    mavlink2.GPS_INPUT_IGNORE_FLAG_VEL_HORIZ
+    | mavlink2.GPS_INPUT_IGNORE_FLAG_VEL_VERT
+    | mavlink2.GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY
+)
+GPS_FIX_TYPE_3D = 3
+# A constant, plausible satellite count: autopilots gate GPS health on it (ArduPilot wants >= 6 for a 3D fix).
+GPS_INPUT_SATELLITES_VISIBLE = 10
+# DOP = accuracy / UERE with the user-equivalent range error taken as 1 m, i.e. hdop numerically equals the
+# horizontal 1-sigma accuracy in metres.
+GPS_UERE_M = 1.0
+GPS_EPOCH_UNIX_S = 315964800  # 1980-01-06T00:00:00Z
+GPS_LEAP_SECONDS = 18  # GPS - UTC since 2017-01-01
+
+# WGS84
+WGS84_A = 6378137.0
+WGS84_E2 = 6.69437999014e-3
+
+
+class MavlinkConfigError(ValueError):
+    """A bad bridge setting (profile, message type, geo origin); the message names it."""
+
+
+def frame_ids(profile: str, map_north_aligned: bool) -> tuple[int, int]:
+    """(frame_id, child_frame_id) for ODOMETRY.
+
+    px4: LOCAL_NED when the map's x axis points east and y north (EKF2 may then fuse the vision heading as a
+    true heading), LOCAL_FRD otherwise (EKF2 estimates the yaw offset). ardupilot: LOCAL_FRD / BODY_FRD only,
+    anything else is dropped silently by ArduPilot.
+    """
+    if profile == "px4":
+        return (MAV_FRAME_LOCAL_NED if map_north_aligned else MAV_FRAME_LOCAL_FRD), MAV_FRAME_BODY_FRD
+    if profile == "ardupilot":
+        return MAV_FRAME_LOCAL_FRD, MAV_FRAME_BODY_FRD
+    raise MavlinkConfigError(f"unknown autopilot profile {profile!r}; expected one of {PROFILES}")
+
+
+def quality_from_confidence(confidence: float | None) -> int:
+    """Localizer confidence in [0, 1] -> MAVLink quality 1..100 (0 = unknown when confidence is missing)."""
+    if confidence is None or not math.isfinite(confidence):
+        return 0
+    c = min(max(float(confidence), 0.0), 1.0)
+    return int(math.floor(1 + 99 * c + 0.5))  # half up (Python round() is half-even)
+
+
+@dataclass
+class VehicleEstimate:
+    """One vehicle pose ready to send.
+
+    time_usec: image capture time (µs, on the stamp clock); position_ned [3] m; q_ned_frd [4] wxyz (FRD body →
+    NED); covariance_ned [6, 6] over (x, y, z, rot x, rot y, rot z) in NED axes, floored; T_map_body [4, 4] in
+    ENU/FLU (kept for jump detection and GPS_INPUT); covariance_map [6, 6] body covariance in the ENU map frame.
+    """
+
+    time_usec: int
+    position_ned: np.ndarray
+    q_ned_frd: np.ndarray
+    covariance_ned: np.ndarray
+    T_map_body: np.ndarray
+    covariance_map: np.ndarray
+
+    @property
+    def euler_ned(self) -> tuple[float, float, float]:
+        """(roll, pitch, yaw) radians of the FRD body in NED."""
+        return rotmat_to_euler_zyx(quat_to_rotmat(self.q_ned_frd))
+
+
+def sanitize_camera_covariance(cov, fallback_position_std_m: float, fallback_angle_std_rad: float) -> np.ndarray:
+    """The localizer's 6x6, or a diagonal fallback when it is missing, all zero (mavros-style "unknown"), of the
+    wrong shape, or not finite."""
+    fallback = np.diag([fallback_position_std_m**2] * 3 + [fallback_angle_std_rad**2] * 3)
+    if cov is None:
+        return fallback
+    C = np.asarray(cov, dtype=np.float64)
+    if C.size != 36 or not np.all(np.isfinite(C)) or not np.any(C):
+        return fallback
+    C = C.reshape(6, 6)
+    return 0.5 * (C + C.T)  # symmetrise: float32 round trips through messages leave tiny asymmetries
+
+
+def make_vehicle_estimate(
+    stamp_ns: int,
+    T_map_cam: np.ndarray,
+    cov_cam,
+    T_body_cam: np.ndarray,
+    *,
+    min_position_variance: float,
+    min_angle_variance: float,
+    fallback_position_std_m: float,
+    fallback_angle_std_rad: float,
+) -> VehicleEstimate:
+    """Camera pose + covariance (map ENU) -> vehicle pose in NED/FRD with a floored NED covariance."""
+    T_map_body = body_pose_from_camera(T_map_cam, T_body_cam)
+    C_cam = sanitize_camera_covariance(cov_cam, fallback_position_std_m, fallback_angle_std_rad)
+    C_body = camera_covariance_to_body(C_cam, T_map_cam, T_map_body)
+    C_ned = floor_variances(covariance_enu_to_ned(C_body), min_position_variance, min_angle_variance)
+    p_ned, q_ned = pose_enu_flu_to_ned_frd(T_map_body)
+    return VehicleEstimate(
+        time_usec=int(stamp_ns) // 1000,
+        position_ned=p_ned,
+        q_ned_frd=q_ned,
+        covariance_ned=C_ned,
+        T_map_body=T_map_body,
+        covariance_map=C_body,
+    )
+
+
+_NAN = float("nan")
+# MAVLink's "unknown covariance": NaN in the first element.
+_UNKNOWN_COVARIANCE = [_NAN] + [0.0] * 20
+
+
+def odometry_message(
+    est: VehicleEstimate,
+    *,
+    frame_id: int,
+    child_frame_id: int,
+    reset_counter: int,
+    quality: int,
+    estimator_type: int = MAV_ESTIMATOR_TYPE_VISION,
+) -> mavlink2.MAVLink_odometry_message:
+    """ODOMETRY (#331): pose in ``frame_id``, velocities unknown (NaN) in ``child_frame_id``."""
+    x, y, z = (float(v) for v in est.position_ned)
+    return mavlink2.MAVLink_odometry_message(
+        est.time_usec,
+        frame_id,
+        child_frame_id,
+        x,
+        y,
+        z,
+        [float(v) for v in est.q_ned_frd],
+        _NAN,
+        _NAN,
+        _NAN,
+        _NAN,
+        _NAN,
+        _NAN,
+        pack_covariance_upper_triangle(est.covariance_ned),
+        list(_UNKNOWN_COVARIANCE),
+        reset_counter & 0xFF,
+        estimator_type,
+        int(quality),
+    )
+
+
+def vision_position_estimate_message(est: VehicleEstimate, *, reset_counter: int) -> mavlink2.MAVLink_vision_position_estimate_message:
+    """VISION_POSITION_ESTIMATE (#102): NED position and Euler angles (PX4 always reads it as NED)."""
+    roll, pitch, yaw = est.euler_ned
+    x, y, z = (float(v) for v in est.position_ned)
+    return mavlink2.MAVLink_vision_position_estimate_message(
+        est.time_usec, x, y, z, roll, pitch, yaw, pack_covariance_upper_triangle(est.covariance_ned), reset_counter & 0xFF
+    )
+
+
+@dataclass(frozen=True)
+class GeoOrigin:
+    """Geodetic position of the map origin: latitude/longitude in degrees (WGS84), altitude in metres AMSL."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+    def __post_init__(self) -> None:
+        for name, v in (("lat_deg", self.lat_deg), ("lon_deg", self.lon_deg), ("alt_m", self.alt_m)):
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise MavlinkConfigError(f"geo origin {name} must be a finite number, got {v!r}")
+        if not -90.0 <= self.lat_deg <= 90.0:
+            raise MavlinkConfigError(f"geo origin latitude {self.lat_deg} is outside [-90, 90] degrees")
+        if not -180.0 <= self.lon_deg <= 180.0:
+            raise MavlinkConfigError(f"geo origin longitude {self.lon_deg} is outside [-180, 180] degrees")
+
+    @property
+    def lat_e7(self) -> int:
+        return int(round(self.lat_deg * 1e7))
+
+    @property
+    def lon_e7(self) -> int:
+        return int(round(self.lon_deg * 1e7))
+
+    @property
+    def alt_mm(self) -> int:
+        return int(round(self.alt_m * 1000.0))
+
+
+def enu_to_geodetic(origin: GeoOrigin, enu) -> tuple[float, float, float]:
+    """Local tangent plane: ENU offset (m) from ``origin`` -> (lat deg, lon deg, alt m AMSL).
+
+    Uses the WGS84 meridian and prime-vertical radii at the origin's latitude and height. The error grows with the square
+    of the distance (about 1 cm at 300 m, 0.1 m at 1 km from the origin), well below the localizer's accuracy for
+    maps of a few hundred metres; the altitude ignores the earth's curvature (d²/2R: 7 mm at 300 m).
+    """
+    e, n, u = (float(v) for v in np.asarray(enu, dtype=np.float64).reshape(3))
+    phi = math.radians(origin.lat_deg)
+    s2 = math.sin(phi) ** 2
+    r_meridian = WGS84_A * (1 - WGS84_E2) / (1 - WGS84_E2 * s2) ** 1.5
+    r_normal = WGS84_A / math.sqrt(1 - WGS84_E2 * s2)
+    # Radii at the origin's height: at 500 m AMSL ignoring it would cost 1.6 cm per 200 m.
+    lat = origin.lat_deg + math.degrees(n / (r_meridian + origin.alt_m))
+    lon = origin.lon_deg + math.degrees(e / ((r_normal + origin.alt_m) * math.cos(phi)))
+    return lat, lon, origin.alt_m + u
+
+
+def gps_week_and_ms(time_usec: int) -> tuple[int, int]:
+    """UNIX time (µs) -> (GPS week, ms of week). Stamps before the GPS epoch (e.g. a simulated clock starting at
+    0) give (0, 0): the autopilot then cannot take the time from it, which is harmless for positioning."""
+    gps_ms = (int(time_usec) // 1000) - (GPS_EPOCH_UNIX_S - GPS_LEAP_SECONDS) * 1000
+    if gps_ms < 0:
+        return 0, 0
+    week_ms = 604800 * 1000
+    return gps_ms // week_ms, gps_ms % week_ms
+
+
+def set_gps_global_origin_message(origin: GeoOrigin, target_system: int, time_usec: int = 0):
+    """SET_GPS_GLOBAL_ORIGIN (#48): the EKF origin (ArduPilot needs one before it uses external navigation)."""
+    return mavlink2.MAVLink_set_gps_global_origin_message(
+        int(target_system), origin.lat_e7, origin.lon_e7, origin.alt_mm, int(time_usec)
+    )
+
+
+def gps_input_message(est: VehicleEstimate, origin: GeoOrigin, *, satellites_visible: int = GPS_INPUT_SATELLITES_VISIBLE):
+    """GPS_INPUT (#232) for GNSS-denied flight: the vehicle position as a 3D fix.
+
+    horiz_accuracy = sqrt(σe² + σn²) (DRMS), vert_accuracy = σu, from the body position covariance; hdop/vdop =
+    accuracy / 1 m; velocities ignored (ignore_flags); yaw = heading in cdeg (36000 = north, 0 would mean "no
+    yaw").
+    """
+    lat, lon, alt = enu_to_geodetic(origin, est.T_map_body[:3, 3])
+    C = est.covariance_ned
+    horiz = math.sqrt(max(C[0, 0], 0.0) + max(C[1, 1], 0.0))
+    vert = math.sqrt(max(C[2, 2], 0.0))
+    week, week_ms = gps_week_and_ms(est.time_usec)
+    yaw_deg = math.degrees(est.euler_ned[2]) % 360.0
+    yaw_cd = int(round(yaw_deg * 100)) or 36000
+    if yaw_cd > 36000:
+        yaw_cd = 36000
+    return mavlink2.MAVLink_gps_input_message(
+        est.time_usec,
+        0,
+        GPS_INPUT_IGNORE_FLAGS,
+        week_ms,
+        week,
+        GPS_FIX_TYPE_3D,
+        int(round(lat * 1e7)),
+        int(round(lon * 1e7)),
+        float(alt),
+        horiz / GPS_UERE_M,
+        vert / GPS_UERE_M,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        horiz,
+        vert,
+        int(satellites_visible),
+        yaw_cd,
+    )
+
+
+def _origin_from_mapping(d) -> GeoOrigin | None:
+    if d is None:
+        return None
+    if isinstance(d, (list, tuple)) and len(d) == 3:
+        return GeoOrigin(float(d[0]), float(d[1]), float(d[2]))
+    if isinstance(d, dict):
+        def pick(*names):
+            for k in names:
+                if k in d and d[k] is not None:
+                    return float(d[k])
+            return None
+
+        lat = pick("lat", "latitude", "lat_deg")
+        lon = pick("lon", "longitude", "lon_deg", "lng")
+        alt = pick("alt", "altitude", "alt_m", "altitude_m")
+        if lat is None and lon is None:
+            return None
+        if lat is None or lon is None:
+            raise MavlinkConfigError(f"geo origin needs both latitude and longitude, got {d!r}")
+        return GeoOrigin(lat, lon, 0.0 if alt is None else alt)
+    raise MavlinkConfigError(f"geo origin must be a mapping lat/lon/alt or a [lat, lon, alt] list, got {d!r}")
+
+
+def read_geo_origin(map_dir: str | os.PathLike) -> GeoOrigin | None:
+    """The optional geo origin of a map directory's manifest (``map.yaml``), or None when it has none.
+
+    Looks at ``frame.geo_origin`` (DESIGN.md §4) and, for tolerance, a top-level ``geo_origin``; keys
+    lat/lon/alt (or latitude/longitude/altitude), or a [lat, lon, alt] list. Raises MavlinkConfigError naming
+    the file when it cannot be read.
+    """
+    import yaml
+
+    path = Path(map_dir) / "map.yaml"
+    try:
+        manifest = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise MavlinkConfigError(f"cannot read the map manifest {path}: {e}") from e
+    except yaml.YAMLError as e:
+        raise MavlinkConfigError(f"map manifest {path} is not valid YAML: {e}") from e
+    if not isinstance(manifest, dict):
+        raise MavlinkConfigError(f"map manifest {path} is not a mapping")
+    frame = manifest.get("frame")
+    candidate = frame.get("geo_origin") if isinstance(frame, dict) else None
+    if candidate is None:
+        candidate = manifest.get("geo_origin")
+    try:
+        return _origin_from_mapping(candidate)
+    except (TypeError, ValueError) as e:
+        raise MavlinkConfigError(f"bad geo_origin in {path}: {e}") from e

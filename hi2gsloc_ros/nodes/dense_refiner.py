@@ -1,0 +1,282 @@
+"""dense_refiner: initial (sparse) pose + its image -> refined, consistency-gated pose (lifecycle node).
+
+For every /hi2gsloc/initial_pose it publishes exactly one validity record on /hi2gsloc/validity (stamp = image
+stamp; level OK / WARN / ERROR for valid / unreliable / failed; message = reason), and the refined camera pose
+on /hi2gsloc/pose only when it is valid — the MAVLink bridge reads that topic, so an unreliable pose never
+reaches the autopilot.
+
+Where the sparse stage's output comes from:
+- in one process (``hi2gsloc-stack``) the sparse localizer leaves its SparseOutput (pose + dense features) in
+  the shared in-process handoff, keyed by image stamp; the refiner takes it and runs refine_dense directly, so
+  features are computed once;
+- across processes it pairs the initial pose with the image of the same stamp (a small bounded buffer of raw
+  image messages, ``image_buffer_size``; nearest stamp within ``pair_slop_s``), and recomputes the features
+  (Localizer.localize_sparse) before refining from the received initial pose.
+Optional TF map -> base_link (tf2_msgs/TFMessage on /tf) with camera -> base extrinsics parameters; needs the
+tf2_msgs Python package, which has no Jazzy wheel on PyPI: without it ``publish_tf`` logs that it is skipped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
+from sensor_msgs.msg import CameraInfo, Image
+
+from ..core.image_codec import ImageDecodeError, decode_image
+from ..core.result import FAILED, VALID, StageEstimate
+from .common import (POSE_QOS, SENSOR_QOS, VALIDITY_QOS, LatestOnlyWorker, Param, SharedResources, StampBuffer,
+                     ms_since, run_node_main, topic_params)
+from .conversions import (ERROR, OK, WARN, LEVEL_OF_STATUS, T_base_cam_from_params, T_cam_world_from_pose_msg,
+                          T_map_base, covariance_with_floor, ns_to_stamp, pose_with_covariance_msg, stamp_to_ns,
+                          transform_stamped, validity_from_result, validity_msg)
+from .localizer_base import LocalizingNode
+
+NODE_NAME = "dense_refiner"
+
+try:  # tf2_msgs is not on PyPI for Jazzy; a colcon install has it
+    from tf2_msgs.msg import TFMessage  # type: ignore
+except ImportError:  # pragma: no cover - depends on the environment
+    TFMessage = None
+
+
+def dense_refiner_params() -> list[Param]:
+    return [
+        Param("pair_slop_s", 0.001, "max |initial pose stamp - image stamp| when pairing across processes (the "
+                                    "sparse localizer copies the image stamp, so they are equal)", (0.0, 10.0)),
+        Param("image_buffer_size", 8, "raw images kept for pairing (oldest dropped); covers the sparse "
+                                      "stage's latency at the camera rate", (1, 1000)),
+        Param("position_sigma_floor_m", 0.01, "floor of every position standard deviation in the published "
+                                              "covariance (m)", (1e-6, 1e3)),
+        Param("rotation_sigma_floor_deg", 0.1, "floor of every rotation standard deviation (deg)", (1e-6, 180.0)),
+        Param("default_position_sigma_m", 0.5, "position standard deviation used when a result has no "
+                                               "covariance", (1e-6, 1e4)),
+        Param("default_rotation_sigma_deg", 1.0, "rotation standard deviation used when a result has no "
+                                                 "covariance", (1e-6, 180.0)),
+        Param("publish_tf", False, "publish map -> base_link on /tf (needs tf2_msgs)"),
+        Param("base_frame", "base_link", "child frame of the published TF"),
+        Param("camera_to_base_xyz", [0.0, 0.0, 0.0], "camera optical frame origin in base_link (m)"),
+        Param("camera_to_base_rpy", [-math.pi / 2, 0.0, -math.pi / 2],
+              "camera optical -> base_link rotation as fixed-axis roll, pitch, yaw (rad); default = forward "
+              "camera (REP-103)"),
+        *topic_params("image", "camera_info", "initial_pose", "pose", "validity", "diagnostics"),
+    ]
+
+
+@dataclass
+class _Job:
+    stamp_ns: int
+    frame_id: str
+    T_initial: np.ndarray
+    handoff: tuple | None  # (SparseOutput, frame_id) from the in-process handoff, or None
+    image_msg: Any  # raw sensor_msgs/Image when not handed off
+    t_received: float
+
+
+class DenseRefinerNode(LocalizingNode):
+    node_name = NODE_NAME
+
+    def __init__(self, shared: SharedResources | None = None, **kwargs: Any):
+        super().__init__(dense_refiner_params(), shared=shared, **kwargs)
+        self._subs: list = []
+        self._pubs: dict[str, Any] = {}
+        self._tf_pub = None
+        self._worker: LatestOnlyWorker | None = None
+        self._images: StampBuffer = StampBuffer(int(self.p["image_buffer_size"]))
+        self._T_base_cam = T_base_cam_from_params(self.p["camera_to_base_xyz"], self.p["camera_to_base_rpy"])
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if not self.acquire_localizer():
+            return TransitionCallbackReturn.FAILURE
+        t = lambda k: self.p[f"topics.{k}"]  # noqa: E731
+        self._pubs = {
+            "pose": self.create_lifecycle_publisher(PoseWithCovarianceStamped, t("pose"), POSE_QOS),
+            "validity": self.create_lifecycle_publisher(DiagnosticArray, t("validity"), VALIDITY_QOS),
+        }
+        if self.p["publish_tf"]:
+            if TFMessage is None:
+                self.get_logger().warning("publish_tf is true but tf2_msgs is not installed: TF map -> "
+                                          f"{self.p['base_frame']} is skipped")
+            else:
+                self._tf_pub = self.create_lifecycle_publisher(TFMessage, "/tf", POSE_QOS)
+        self._subs = [
+            self.create_subscription(PoseWithCovarianceStamped, t("initial_pose"), self._on_initial_pose, POSE_QOS),
+            self.create_subscription(Image, t("image"), self._on_image, SENSOR_QOS),
+            self.create_subscription(CameraInfo, t("camera_info"), self.on_camera_info, self.camera_info_qos()),
+        ]
+        self._worker = LatestOnlyWorker(f"{NODE_NAME}_worker", self._process, self._process_error)
+        self.state = "configured"
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self._worker is not None:
+            job = self._worker.take_pending()
+            if job is not None:
+                self._fail(job, "dropped: node deactivated before refining", "queue")
+        return super().on_deactivate(state)
+
+    def release(self) -> None:
+        self._active = False
+        if self._worker is not None:
+            self._worker.stop()
+            self._worker = None
+        for s in self._subs:
+            self.destroy_subscription(s)
+        self._subs = []
+        for p in list(self._pubs.values()) + ([self._tf_pub] if self._tf_pub is not None else []):
+            self.destroy_lifecycle_publisher(p)
+        self._pubs, self._tf_pub = {}, None
+        self._images.clear()
+        self.camera_infos.clear()
+        self._camera_cache.clear()
+        self.drop_localizer()
+
+    # ---------------------------------------------------------------------------------------------- input
+    def _on_image(self, msg: Image) -> None:
+        # Raw messages only: decoding waits until an initial pose asks for the image (most are never needed
+        # in the stack, where the handoff carries the decoded image).
+        if self._active:
+            self._images.put(stamp_to_ns(msg.header.stamp), msg)
+
+    def _on_initial_pose(self, msg: PoseWithCovarianceStamped) -> None:
+        if not self._active:
+            return
+        t_recv = time.perf_counter()
+        self.stats.count("initial_poses")
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        try:
+            T = T_cam_world_from_pose_msg(msg.pose.pose)
+        except ValueError as e:
+            self._fail_stamp(stamp_ns, msg.header.frame_id, f"bad initial pose: {e}", "input")
+            return
+        handoff = self.shared.handoff.take(stamp_ns) if self.shared is not None else None
+        image_msg = None
+        if handoff is None:
+            hit = self._images.pop_nearest(stamp_ns, int(self.p["pair_slop_s"] * 1e9))
+            if hit is None:
+                self._fail_stamp(stamp_ns, "", f"no image with stamp {stamp_ns} ns within {self.p['pair_slop_s']} s "
+                                               f"in the buffer of {self._images.capacity}", "pairing",
+                                 count="unpaired")
+                return
+            image_msg = hit[1]
+            self._images.pop_older_than(stamp_ns)  # older images can no longer be asked for
+        frame_id = image_msg.header.frame_id if image_msg is not None else handoff[1]
+        job = _Job(stamp_ns, frame_id, T, handoff, image_msg, t_recv)
+        dropped = self._worker.submit(job)
+        if dropped is not None:
+            self._fail(dropped, "dropped: a newer initial pose arrived while refining", "queue", level=WARN,
+                       count="dropped_stale")
+
+    # ------------------------------------------------------------------------------------------ processing
+    def _sparse_output(self, job: _Job):
+        """The SparseOutput to refine: from the handoff, or recomputed from the buffered image."""
+        if job.handoff is not None:
+            self.stats.count("handoff_hits")
+            return job.handoff[0]
+        msg = job.image_msg
+        try:
+            img = decode_image(msg.encoding, msg.width, msg.height, msg.step, msg.data, msg.is_bigendian)
+        except ImageDecodeError as e:
+            raise _InputError(f"bad image: {e}") from e
+        camera, why = self.camera_for(job.stamp_ns)
+        if camera is None:
+            raise _InputError(why)
+        if (int(camera.width), int(camera.height)) != (img.shape[1], img.shape[0]):
+            raise _InputError(f"image size {img.shape[1]}x{img.shape[0]} differs from camera info "
+                              f"{camera.width}x{camera.height}")
+        self.stats.count("recomputed_features")
+        from ..core.localizer import PosePrior
+
+        # Recompute the features; the sparse pose that comes with them is replaced by the received one so the
+        # refinement starts where the sparse localizer said (same result as in the stack, up to RANSAC).
+        prior = PosePrior(T_cam_world=job.T_initial, radius_m=50.0)
+        sparse = self.localizer.localize_sparse(img, camera, prior)
+        est = sparse.estimate
+        new_est = StageEstimate("sparse", job.T_initial.copy(), est.num_matches, est.num_inliers, "")
+        return dataclasses.replace(sparse, estimate=new_est)
+
+    def _process(self, job: _Job) -> None:
+        loc = self.localizer
+        if loc is None:
+            self._fail(job, "localizer released before refining", "queue")
+            return
+        queue_ms = ms_since(job.t_received)
+        t0 = time.perf_counter()
+        try:
+            sparse = self._sparse_output(job)
+        except _InputError as e:
+            self._fail(job, str(e), "input", count="rejected_images")
+            return
+        prep_ms = ms_since(t0)
+        t1 = time.perf_counter()
+        result = loc.refine_dense(sparse)
+        dense_ms = ms_since(t1)
+        self.stats.latency("queue", queue_ms)
+        self.stats.latency("prepare", prep_ms)
+        self.stats.latency("dense", dense_ms)
+        stamp = ns_to_stamp(job.stamp_ns)
+        extra = {"queue_refiner": queue_ms, "prepare_refiner": prep_ms, "dense_node": dense_ms}
+        self._publish("validity", validity_from_result(stamp, job.frame_id, f"{self.get_name()}: validity",
+                                                       result, extra))
+        self.stats.count(result.status)
+        self.stats.set_last(result.status, result.reason or result.status, LEVEL_OF_STATUS[result.status])
+        if result.status != VALID:
+            return
+        cov = covariance_with_floor(result.covariance, self.p["position_sigma_floor_m"],
+                                    math.radians(self.p["rotation_sigma_floor_deg"]),
+                                    self.p["default_position_sigma_m"],
+                                    math.radians(self.p["default_rotation_sigma_deg"]))
+        self._publish("pose", pose_with_covariance_msg(result.T_cam_world, cov, stamp, self.p["map_frame"]))
+        if self._tf_pub is not None:
+            tf = transform_stamped(T_map_base(result.T_cam_world, self._T_base_cam), stamp, self.p["map_frame"],
+                                   self.p["base_frame"])
+            self._publish_tf(TFMessage(transforms=[tf]))
+
+    def _process_error(self, job: _Job, e: BaseException) -> None:
+        self.get_logger().error(f"dense refinement failed on image {job.stamp_ns}: {type(e).__name__}: {e}")
+        self._fail(job, f"refiner error: {type(e).__name__}: {e}", "dense", count="errors")
+
+    # --------------------------------------------------------------------------------------------- output
+    def _publish(self, which: str, msg) -> None:
+        pub = self._pubs.get(which)
+        if pub is not None:
+            try:
+                pub.publish(msg)
+            except Exception as e:  # noqa: BLE001 - context shutting down during a late worker publish
+                self.get_logger().debug(f"{which} not published: {e}")
+
+    def _publish_tf(self, msg) -> None:
+        try:
+            self._tf_pub.publish(msg)
+        except Exception as e:  # noqa: BLE001
+            self.get_logger().debug(f"tf not published: {e}")
+
+    def _fail(self, job: _Job, reason: str, stage: str, *, level: bytes = ERROR, count: str = "failed") -> None:
+        self._fail_stamp(job.stamp_ns, job.frame_id, reason, stage, level=level, count=count)
+
+    def _fail_stamp(self, stamp_ns: int, frame_id: str, reason: str, stage: str, *, level: bytes = ERROR,
+                    count: str = "failed") -> None:
+        self.stats.count(count)
+        self.stats.set_last(FAILED, reason, level)
+        self._publish("validity", validity_msg(ns_to_stamp(stamp_ns), frame_id, f"{self.get_name()}: validity",
+                                               FAILED, reason, stage=stage))
+
+
+class _InputError(Exception):
+    pass
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node_main(lambda: DenseRefinerNode(), args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,267 @@
+"""sparse_localizer: camera image + camera info -> sparse (landmark PnP) camera pose (lifecycle node).
+
+Per image, in the subscription callback (cheap, never the localizer): decode and validate the image, pair it
+with a camera info (nearest stamp within ``camera_info_slop_s``; an unchanged calibration is reused), check the
+sizes agree. A bad image gets a "failed" validity record (/hi2gsloc/validity, stamped with the image stamp) and
+a WARN/ERROR on /diagnostics with the reason. A good one is handed to a worker thread with a one-slot queue:
+processing always takes the newest image; a replaced (stale) image is counted and gets a "failed" validity
+record with reason "dropped". The worker runs Localizer.localize_sparse and publishes
+/hi2gsloc/initial_pose (camera optical pose in ``map``, stamp = image stamp) and /hi2gsloc/sparse_status;
+when the sparse stage fails, the failed validity record is published here (the dense refiner never sees it),
+so every received image gets exactly one validity record from the two nodes together.
+
+Optional prior: /hi2gsloc/prior (PoseWithCovarianceStamped, camera or vehicle position in ``map``) or
+/hi2gsloc/prior_fix (NavSatFix, converted to ``map`` with the map's geo origin).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
+from sensor_msgs.msg import CameraInfo, Image, NavSatFix
+
+from ..core.image_codec import ImageDecodeError, decode_image
+from ..core.result import FAILED
+from .common import (POSE_QOS, SENSOR_QOS, VALIDITY_QOS, LatestOnlyWorker, Param, SharedResources, ms_since,
+                     run_node_main, topic_params)
+from .conversions import (ERROR, OK, WARN, covariance_with_floor, geo_origin_from_manifest, geodetic_to_enu,
+                          ns_to_stamp, pose_with_covariance_msg, sparse_status_msg, stamp_to_ns, validity_msg)
+from .localizer_base import LocalizingNode
+
+NODE_NAME = "sparse_localizer"
+
+
+def sparse_localizer_params() -> list[Param]:
+    return [
+        Param("use_prior", True, "use /hi2gsloc/prior or /hi2gsloc/prior_fix, when recent, to restrict the search"),
+        Param("prior_radius_m", 50.0, "minimum search radius around a prior position", (0.0, 1.0e5)),
+        Param("prior_max_age_s", 2.0, "a prior older than this (vs. the image stamp) is ignored", (0.0, 3600.0)),
+        Param("sparse_position_sigma_m", 1.0, "1-sigma position uncertainty reported with the sparse pose "
+                                              "(the sparse stage has no covariance of its own)", (1e-4, 1e4)),
+        Param("sparse_rotation_sigma_deg", 2.0, "1-sigma rotation uncertainty reported with the sparse pose",
+              (1e-4, 180.0)),
+        Param("position_sigma_floor_m", 0.01, "floor of every position standard deviation in the covariance",
+              (1e-6, 1e3)),
+        Param("rotation_sigma_floor_deg", 0.1, "floor of every rotation standard deviation in the covariance",
+              (1e-6, 180.0)),
+        *topic_params("image", "camera_info", "initial_pose", "sparse_status", "validity", "prior", "prior_fix",
+                      "diagnostics"),
+    ]
+
+
+@dataclass
+class _Job:
+    stamp_ns: int
+    frame_id: str
+    image: np.ndarray
+    camera: Any
+    prior: Any
+    t_received: float  # perf_counter at reception
+
+
+class SparseLocalizerNode(LocalizingNode):
+    node_name = NODE_NAME
+
+    def __init__(self, shared: SharedResources | None = None, **kwargs: Any):
+        super().__init__(sparse_localizer_params(), shared=shared, **kwargs)
+        self._subs: list = []
+        self._pubs: dict[str, Any] = {}
+        self._worker: LatestOnlyWorker | None = None
+        self._prior: tuple[Any, int] | None = None  # (PosePrior, stamp_ns)
+        self._prior_lock = threading.Lock()
+        self._geo_origin = None
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if not self.acquire_localizer():
+            return TransitionCallbackReturn.FAILURE
+        try:
+            self._geo_origin = geo_origin_from_manifest(self.map_store.manifest)
+        except Exception:  # noqa: BLE001 - a map without geo origin just cannot take NavSatFix priors
+            self._geo_origin = None
+        t = lambda k: self.p[f"topics.{k}"]  # noqa: E731
+        self._pubs = {
+            "initial_pose": self.create_lifecycle_publisher(PoseWithCovarianceStamped, t("initial_pose"), POSE_QOS),
+            "sparse_status": self.create_lifecycle_publisher(DiagnosticArray, t("sparse_status"), POSE_QOS),
+            "validity": self.create_lifecycle_publisher(DiagnosticArray, t("validity"), VALIDITY_QOS),
+        }
+        self._subs = [
+            self.create_subscription(Image, t("image"), self._on_image, SENSOR_QOS),
+            self.create_subscription(CameraInfo, t("camera_info"), self.on_camera_info, self.camera_info_qos()),
+            self.create_subscription(PoseWithCovarianceStamped, t("prior"), self._on_prior_pose, POSE_QOS),
+            self.create_subscription(NavSatFix, t("prior_fix"), self._on_prior_fix, SENSOR_QOS),
+        ]
+        self._worker = LatestOnlyWorker(f"{NODE_NAME}_worker", self._process, self._process_error)
+        self.state = "configured"
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self._worker is not None:
+            job = self._worker.take_pending()
+            if job is not None:
+                self._fail(job.stamp_ns, job.frame_id, "dropped: node deactivated before processing", "queue")
+        return super().on_deactivate(state)
+
+    def release(self) -> None:
+        self._active = False
+        if self._worker is not None:
+            self._worker.stop()
+            self._worker = None
+        for s in self._subs:
+            self.destroy_subscription(s)
+        self._subs = []
+        for p in self._pubs.values():
+            self.destroy_lifecycle_publisher(p)
+        self._pubs = {}
+        self.camera_infos.clear()
+        self._camera_cache.clear()
+        self.drop_localizer()
+
+    # ---------------------------------------------------------------------------------------------- input
+    def _on_image(self, msg: Image) -> None:
+        if not self._active:
+            return
+        t_recv = time.perf_counter()
+        self.stats.count("images")
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        frame_id = msg.header.frame_id
+        try:
+            img = decode_image(msg.encoding, msg.width, msg.height, msg.step, msg.data, msg.is_bigendian)
+        except ImageDecodeError as e:
+            self._fail(stamp_ns, frame_id, f"bad image: {e}", "input", count="rejected_images")
+            return
+        camera, why = self.camera_for(stamp_ns)
+        if camera is None:
+            self._fail(stamp_ns, frame_id, why, "input", count="rejected_images")
+            return
+        cw, ch = int(camera.width), int(camera.height)
+        if (cw, ch) != (img.shape[1], img.shape[0]):
+            self._fail(stamp_ns, frame_id, f"image size {img.shape[1]}x{img.shape[0]} differs from camera info "
+                                           f"{cw}x{ch}", "input", count="rejected_images")
+            return
+        self.stats.latency("decode", ms_since(t_recv))
+        job = _Job(stamp_ns, frame_id, img, camera, self._current_prior(stamp_ns), t_recv)
+        dropped = self._worker.submit(job)
+        if dropped is not None:
+            self._fail(dropped.stamp_ns, dropped.frame_id,
+                       "dropped: a newer image arrived while the localizer was busy", "queue", count="dropped_stale",
+                       level=WARN)
+
+    def _on_prior_pose(self, msg: PoseWithCovarianceStamped) -> None:
+        p = msg.pose.pose.position
+        pos = np.array([p.x, p.y, p.z])
+        if not np.all(np.isfinite(pos)):
+            self.stats.count("priors_rejected")
+            return
+        cov = np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)
+        sigma = math.sqrt(max(float(np.max(np.diag(cov)[:3])), 0.0)) if np.all(np.isfinite(cov)) else 0.0
+        self._set_prior(pos, 3.0 * sigma, stamp_to_ns(msg.header.stamp))
+
+    def _on_prior_fix(self, msg: NavSatFix) -> None:
+        if self._geo_origin is None:
+            self.stats.count("priors_rejected")
+            self.stats.set_last(self.stats.last_status, "NavSatFix prior ignored: the map has no geo origin", WARN)
+            return
+        if msg.status.status < 0 or not all(math.isfinite(v) for v in (msg.latitude, msg.longitude, msg.altitude)):
+            self.stats.count("priors_rejected")
+            return
+        pos = geodetic_to_enu(msg.latitude, msg.longitude, msg.altitude, *self._geo_origin)
+        cov = np.asarray(msg.position_covariance, dtype=np.float64)
+        sigma = math.sqrt(max(cov[0], cov[4], 0.0)) if np.all(np.isfinite(cov)) else 0.0
+        self._set_prior(pos, 3.0 * sigma, stamp_to_ns(msg.header.stamp))
+
+    def _set_prior(self, position: np.ndarray, radius_m: float, stamp_ns: int) -> None:
+        if not self.p["use_prior"]:
+            return
+        from ..core.localizer import PosePrior
+
+        radius = max(float(self.p["prior_radius_m"]), float(radius_m))
+        with self._prior_lock:
+            self._prior = (PosePrior(position=np.asarray(position, dtype=np.float64), radius_m=radius), stamp_ns)
+        self.stats.count("priors")
+
+    def _current_prior(self, image_stamp_ns: int):
+        with self._prior_lock:
+            if self._prior is None:
+                return None
+            prior, s = self._prior
+        if abs(image_stamp_ns - s) > self.p["prior_max_age_s"] * 1e9:
+            return None
+        return prior
+
+    # ------------------------------------------------------------------------------------------ processing
+    def _process(self, job: _Job) -> None:
+        loc = self.localizer
+        if loc is None:
+            self._fail(job.stamp_ns, job.frame_id, "localizer released before processing", "queue")
+            return
+        queue_ms = ms_since(job.t_received)
+        t0 = time.perf_counter()
+        sparse = loc.localize_sparse(job.image, job.camera, job.prior)
+        sparse_ms = ms_since(t0)
+        self.stats.latency("queue", queue_ms)
+        self.stats.latency("sparse", sparse_ms)
+        est = sparse.estimate
+        timings = {"queue": queue_ms, "sparse_node": sparse_ms}
+        timings.update(getattr(sparse, "timings_ms", None) or {})
+        stamp = ns_to_stamp(job.stamp_ns)
+        name = f"{self.get_name()}: sparse"
+        if est.T_cam_world is None:
+            reason = est.reason or "sparse stage produced no pose"
+            self._publish("sparse_status", sparse_status_msg(stamp, job.frame_id, name, False, reason,
+                                                             inliers=est.num_inliers, matches=est.num_matches,
+                                                             timings_ms=timings))
+            self._fail(job.stamp_ns, job.frame_id, reason, "sparse", count="sparse_failed",
+                       inliers=est.num_inliers, matches=est.num_matches, timings=timings)
+            return
+        if self.shared is not None:
+            # In one process the dense refiner takes the features from here instead of recomputing them.
+            self.shared.handoff.put(job.stamp_ns, sparse, job.frame_id)
+        cov = covariance_with_floor(None, self.p["position_sigma_floor_m"],
+                                    math.radians(self.p["rotation_sigma_floor_deg"]),
+                                    self.p["sparse_position_sigma_m"], math.radians(self.p["sparse_rotation_sigma_deg"]))
+        self._publish("initial_pose", pose_with_covariance_msg(est.T_cam_world, cov, stamp, self.p["map_frame"]))
+        self._publish("sparse_status", sparse_status_msg(stamp, job.frame_id, name, True, est.reason,
+                                                         inliers=est.num_inliers, matches=est.num_matches,
+                                                         timings_ms=timings))
+        self.stats.count("initial_poses")
+        self.stats.set_last("sparse pose", f"{est.num_inliers} inliers / {est.num_matches} matches", OK)
+
+    def _process_error(self, job: _Job, e: BaseException) -> None:
+        self.get_logger().error(f"localize_sparse failed on image {job.stamp_ns}: {type(e).__name__}: {e}")
+        self._fail(job.stamp_ns, job.frame_id, f"localizer error: {type(e).__name__}: {e}", "sparse",
+                   count="errors")
+
+    # --------------------------------------------------------------------------------------------- output
+    def _publish(self, which: str, msg) -> None:
+        pub = self._pubs.get(which)
+        if pub is not None:
+            try:
+                pub.publish(msg)
+            except Exception as e:  # noqa: BLE001 - context shutting down during a late worker publish
+                self.get_logger().debug(f"{which} not published: {e}")
+
+    def _fail(self, stamp_ns: int, frame_id: str, reason: str, stage: str, *, count: str = "failed",
+              level: bytes = ERROR, inliers: int = 0, matches: int = 0, timings: dict | None = None) -> None:
+        """A "failed" validity record for an image that will not reach the dense refiner."""
+        self.stats.count(count)
+        self.stats.set_last(FAILED, reason, level)
+        self._publish("validity", validity_msg(ns_to_stamp(stamp_ns), frame_id, f"{self.get_name()}: validity",
+                                               FAILED, reason, inliers=inliers, matches=matches,
+                                               timings_ms=timings, stage=stage))
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node_main(lambda: SparseLocalizerNode(), args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

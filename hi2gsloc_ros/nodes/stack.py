@@ -1,0 +1,182 @@
+"""hi2gsloc-stack: the whole node graph in one process (the onboard default).
+
+    hi2gsloc-stack --params config/hi2gsloc.yaml [--no-bridge] [--ros-args ...]
+
+map_server, sparse_localizer, dense_refiner (and mavlink_bridge, when its module is installed and enabled) run
+in one MultiThreadedExecutor and still talk over the same topics, so everything outside sees the same graph
+as with one process per node. What they share in memory: the MapStore (opened once by map_server), one
+Localizer (one feature extractor and detector), and the sparse -> dense handoff of features by image stamp.
+The stack configures and activates the lifecycle nodes itself, in dependency order; a failed configure
+(e.g. a bad map) ends the program with exit code 1 and the reason.
+
+The parameters file is the standard ROS one (``node_name: {ros__parameters: {...}}`` and ``/**``), given to every
+node with --params-file. Its optional ``hi2gsloc_stack`` section lists which nodes to run (``nodes: [...]``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+import rclpy
+import yaml
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+
+from .common import SharedResources
+from .dense_refiner import DenseRefinerNode
+from .map_server import MapServer
+from .sparse_localizer import SparseLocalizerNode
+
+DEFAULT_NODES = ("map_server", "sparse_localizer", "dense_refiner", "mavlink_bridge")
+STACK_SECTION = "hi2gsloc_stack"
+
+
+class StackError(RuntimeError):
+    pass
+
+
+def _bridge_class():
+    """The MAVLink bridge's node class, or None when its module is absent (it is developed separately)."""
+    try:
+        mod = importlib.import_module("hi2gsloc_ros.nodes.mavlink_bridge")
+    except ImportError:
+        return None
+    for name in ("MavlinkBridgeNode", "MavlinkBridge", "MAVLinkBridgeNode"):
+        cls = getattr(mod, name, None)
+        if cls is not None:
+            return cls
+    return None
+
+
+def stack_nodes_from_params(params_file: str | None) -> list[str]:
+    if not params_file:
+        return list(DEFAULT_NODES)
+    try:
+        doc = yaml.safe_load(Path(params_file).read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise StackError(f"cannot read parameters file {params_file}: {e}") from e
+    section = (doc.get(STACK_SECTION) or {}).get("ros__parameters") or {}
+    nodes = section.get("nodes", list(DEFAULT_NODES))
+    unknown = [n for n in nodes if n not in DEFAULT_NODES]
+    if unknown:
+        raise StackError(f"{params_file}: unknown nodes {unknown} in {STACK_SECTION}.nodes (known: {DEFAULT_NODES})")
+    return list(nodes)
+
+
+class Stack:
+    """The nodes of one process, their shared resources and an executor. Usable from tests:
+    ``Stack(params_file, context=ctx).start()`` ... ``.stop()``."""
+
+    def __init__(self, params_file: str | None = None, *, context=None, nodes: list[str] | None = None,
+                 parameter_overrides: dict[str, list] | None = None, num_threads: int = 4):
+        self.params_file = params_file
+        self.context = context
+        self.shared = SharedResources()
+        names = list(nodes) if nodes is not None else stack_nodes_from_params(params_file)
+        cli = ["--ros-args", "--params-file", str(params_file)] if params_file else None
+        overrides = parameter_overrides or {}
+        self.nodes: dict[str, Any] = {}
+        factories = {"map_server": MapServer, "sparse_localizer": SparseLocalizerNode,
+                     "dense_refiner": DenseRefinerNode}
+        bridge = _bridge_class()
+        self.skipped: dict[str, str] = {}
+        for n in names:
+            if n == "mavlink_bridge":
+                if bridge is None:
+                    self.skipped[n] = "hi2gsloc_ros.nodes.mavlink_bridge is not available"
+                    continue
+                factory = bridge
+            else:
+                factory = factories[n]
+            kw: dict[str, Any] = {"context": context, "cli_args": cli, "parameter_overrides": overrides.get(n, [])}
+            if n in factories:
+                kw["shared"] = self.shared
+            self.nodes[n] = factory(**kw)
+        self.executor = MultiThreadedExecutor(num_threads=num_threads, context=context)
+        for node in self.nodes.values():
+            self.executor.add_node(node)
+        self._thread: threading.Thread | None = None
+
+    def configure_and_activate(self) -> None:
+        """Configure then activate every lifecycle node in order (map first: the others share its MapStore)."""
+        for name, node in self.nodes.items():
+            if not isinstance(node, LifecycleNode):
+                continue
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                raise StackError(f"{name}: configure failed: {getattr(node, 'error', '') or 'see its log'}")
+        for name, node in self.nodes.items():
+            if isinstance(node, LifecycleNode) and node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+                raise StackError(f"{name}: activate failed")
+
+    def start(self) -> "Stack":
+        """Configure, activate and spin in a background thread (tests); ``stop`` ends it."""
+        self.configure_and_activate()
+        self._thread = threading.Thread(target=self._spin, name="hi2gsloc_stack", daemon=True)
+        self._thread.start()
+        return self
+
+    def _spin(self) -> None:
+        try:
+            self.executor.spin()
+        except ExternalShutdownException:
+            pass
+
+    def stop(self) -> None:
+        """Release every node's workers and resources, then destroy the nodes and the executor."""
+        for node in reversed(list(self.nodes.values())):
+            rel = getattr(node, "release", None)
+            if rel is not None:
+                rel()
+        self.executor.shutdown(timeout_sec=5.0)
+        if self._thread is not None:
+            self._thread.join(10.0)
+            self._thread = None
+        for node in self.nodes.values():
+            node.destroy_node()
+        self.nodes = {}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ros_args = []
+    if "--ros-args" in argv:
+        i = argv.index("--ros-args")
+        argv, ros_args = argv[:i], argv[i:]
+    ap = argparse.ArgumentParser(prog="hi2gsloc-stack", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--params", help="ROS parameters YAML for all nodes (e.g. config/hi2gsloc.yaml)")
+    ap.add_argument("--no-bridge", action="store_true", help="do not run the MAVLink bridge")
+    a = ap.parse_args(argv)
+    if a.params and not Path(a.params).is_file():
+        print(f"hi2gsloc-stack: error: parameters file {a.params} does not exist", file=sys.stderr)
+        return 2
+    rclpy.init(args=["hi2gsloc-stack", *ros_args])
+    stack = None
+    try:
+        nodes = stack_nodes_from_params(a.params)
+        if a.no_bridge:
+            nodes = [n for n in nodes if n != "mavlink_bridge"]
+        stack = Stack(a.params, nodes=nodes)
+        for n, why in stack.skipped.items():
+            print(f"hi2gsloc-stack: {n} not started: {why}", file=sys.stderr)
+        stack.configure_and_activate()
+        print(f"hi2gsloc-stack: running {', '.join(stack.nodes)} (Ctrl-C to stop)", file=sys.stderr)
+        stack.executor.spin()
+    except StackError as e:
+        print(f"hi2gsloc-stack: error: {e}", file=sys.stderr)
+        return 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if stack is not None:
+            stack.stop()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,130 @@
+"""A tiny feature-Gaussian map built in a few seconds, for the localizer and localize-CLI tests.
+
+Terrain 64 m x 64 m with up to ±3 m relief, one flat-ish Gaussian every 0.4 m coloured by multi-scale value
+noise plus a few saturated blocks (buildings). Training views: a 4 x 4 grid of slightly tilted cameras at 40 m,
+320 x 240 px, f = 260 px (GSD ≈ 0.15 m/px). Per-Gaussian features = the mean of the XFeat fine features sampled
+at the Gaussian's projection in every training view where it is visible (a cheap stand-in for the map builder's
+least-squares fit: with frozen geometry the rendered feature is a local average of the Gaussian features, which
+this reproduces for small Gaussians). Landmarks = 3000 random visible Gaussians. Written with the real
+MapWriter, read with the real MapStore. Query images are rendered from the same Gaussians (RGB).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hi2gsloc_ros.core.camera import PinholeCamera
+from hi2gsloc_ros.core.features import create_extractor, sample_features
+from hi2gsloc_ros.core.gaussians import GaussianCloud
+from hi2gsloc_ros.core.geometry import axis_angle_to_rotmat, look_at, make_pose
+from hi2gsloc_ros.core.map_store import Landmarks, MapWriter
+from hi2gsloc_ros.core.rasterizer import render
+from hi2gsloc_ros.synthetic.noise import fbm
+
+SIZE = 64.0
+SPACING = 0.4
+ALTITUDE = 40.0
+TRAIN_CAM = PinholeCamera(260.0, 260.0, 160.0, 120.0, 320, 240)
+FINE_LONG_EDGE = 320
+GSD = ALTITUDE / TRAIN_CAM.fx  # metres per fine pixel at nadir (the fine grid has the training camera's scale)
+
+
+def terrain_height(x, y):
+    return 3.0 * fbm(x, y, 40.0, 2, seed=5)
+
+
+def make_cloud(seed: int = 0) -> GaussianCloud:
+    xs = np.arange(-SIZE / 2, SIZE / 2, SPACING) + SPACING / 2
+    X, Y = np.meshgrid(xs, xs)
+    x, y = X.ravel(), Y.ravel()
+    n = x.size
+    z = terrain_height(x, y)
+    grey = 0.5 + 0.35 * fbm(x, y, 12.0, 4, seed=seed + 1)
+    rgb = np.stack([grey + 0.1 * fbm(x, y, 20.0, 2, seed=seed + 2), grey, grey - 0.1 * fbm(x, y, 20.0, 2, seed=seed + 3)], 1)
+    rng = np.random.default_rng(seed)
+    for _ in range(24):  # "buildings": saturated rectangles give distinctive texture
+        cx, cy = rng.uniform(-SIZE / 2, SIZE / 2, 2)
+        w, h = rng.uniform(2.0, 6.0, 2)
+        m = (np.abs(x - cx) < w / 2) & (np.abs(y - cy) < h / 2)
+        rgb[m] = rng.uniform(0.0, 1.0, 3)
+    rgb = np.clip(rgb, 0.02, 0.98)
+    sh = ((rgb - 0.5) / 0.28209479177387814)[:, None, :]
+    return GaussianCloud(
+        means=np.stack([x, y, z], 1),
+        quats=np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)),
+        log_scales=np.log(np.tile([0.6 * SPACING, 0.6 * SPACING, 0.05], (n, 1))),
+        opacity_logits=np.full(n, 3.0),
+        sh=sh,
+    )
+
+
+def view_pose(x, y, altitude, yaw_deg=0.0, tilt=(0.0, 0.0)):
+    """Nadir camera above (x, y) at altitude over the local terrain, rotated by yaw about the view axis and
+    tilted by (rx, ry) degrees about the camera's x / y axes."""
+    ground = float(terrain_height(np.array([x]), np.array([y]))[0])
+    yaw = math.radians(yaw_deg)
+    up = np.array([math.sin(yaw), math.cos(yaw), 0.0])
+    T = look_at(np.array([x, y, ground + altitude]), np.array([x, y, ground]), up=up)
+    R_tilt = axis_angle_to_rotmat(np.radians([tilt[0], tilt[1], 0.0]))
+    return make_pose(R_tilt @ T[:3, :3], R_tilt @ T[:3, 3])
+
+
+def render_rgb(cloud: GaussianCloud, camera: PinholeCamera, T: np.ndarray) -> np.ndarray:
+    out = render(
+        torch.from_numpy(cloud.means), torch.from_numpy(cloud.quats), torch.from_numpy(cloud.scales()),
+        torch.from_numpy(cloud.opacities()), camera=camera, viewmat=T.astype(np.float32),
+        colors=torch.from_numpy(cloud.colors()), depth=False, backend="cpu",
+    )
+    return (out.rgb.clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+
+
+@dataclass
+class TinyMap:
+    map_dir: Path
+    cloud: GaussianCloud  # with features
+    train_poses: list
+
+
+def build_tiny_map(out_dir: Path, seed: int = 0, num_landmarks: int = 3000) -> TinyMap:
+    torch.manual_seed(seed)
+    cloud = make_cloud(seed)
+    ext = create_extractor("xfeat", fine_long_edge=FINE_LONG_EDGE)
+    n = len(cloud)
+    acc = torch.zeros(n, ext.dim)
+    cnt = torch.zeros(n)
+    poses = []
+    rng = np.random.default_rng(seed + 10)
+    for gx in np.linspace(-20, 20, 4):
+        for gy in np.linspace(-20, 20, 4):
+            T = view_pose(gx, gy, ALTITUDE, rng.uniform(0, 360), rng.uniform(-5, 5, 2))
+            poses.append(T)
+            img = render_rgb(cloud, TRAIN_CAM, T)
+            f = ext.extract(img, TRAIN_CAM)
+            cf = f.camera_fine
+            Xc = cloud.means.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+            u = cf.fx * Xc[:, 0] / Xc[:, 2] + cf.cx
+            v = cf.fy * Xc[:, 1] / Xc[:, 2] + cf.cy
+            ok = (Xc[:, 2] > 0) & (u > 1) & (u < cf.width - 1) & (v > 1) & (v < cf.height - 1)
+            idx = np.flatnonzero(ok)
+            uv = torch.from_numpy(np.stack([u[idx], v[idx]], 1)).float()
+            acc[idx] += sample_features(f.fine, uv)
+            cnt[idx] += 1
+    seen = cnt > 0
+    feats = torch.randn(n, ext.dim)  # never-seen Gaussians (map border): random, they match nothing
+    feats[seen] = acc[seen] / cnt[seen, None]
+    feats = feats / feats.norm(dim=1, keepdim=True)
+    cloud.features = feats.numpy().astype(np.float16)
+
+    seen_idx = np.flatnonzero(seen.numpy())
+    lm_idx = np.sort(rng.choice(seen_idx, min(num_landmarks, len(seen_idx)), replace=False))
+    lms = Landmarks(cloud.means[lm_idx], cloud.features[lm_idx], lm_idx, np.zeros(len(lm_idx)), np.ones(len(lm_idx)))
+    with MapWriter(out_dir) as w:
+        w.add_cell(cloud, cloud.means.min(0), cloud.means.max(0))
+        w.set_landmarks(lms)
+        w.finalize(ext.info(TRAIN_CAM), [TRAIN_CAM], built_by={"tool": "test/core/tiny_scene.py"})
+    return TinyMap(Path(out_dir), cloud, poses)

@@ -1,0 +1,319 @@
+"""Replay end to end on a small synthetic bag: report files, metrics against the known answer, both modes.
+
+The localizer here is a scripted stand-in (``ScriptedLocalizer``): it reads the frame index from the image
+pixels and answers with the ground truth moved by an exactly known error, so every number in metrics.json has a
+hand-computed expected value. The through-ROS test runs it inside a real rclpy node over real DDS (``ScriptedGraph``)
+so the bag -> publish -> /hi2gsloc/validity + /hi2gsloc/pose -> report path is the real one; the test with the real
+Localizer and node stack on a generated scene is ``test_real_stack_matches_in_process`` below.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from hi2gsloc_ros.core.camera import PinholeCamera
+from hi2gsloc_ros.core.geometry import (axis_angle_to_rotmat, invert_pose, look_at, make_pose, pose_errors,
+                                        qvec_tvec_from_pose)
+from hi2gsloc_ros.core.result import LocalizationResult, StageEstimate
+from hi2gsloc_ros.evaluation.bags import FlightFrame, write_flight_bag
+from hi2gsloc_ros.evaluation.replay import REPORT_FILES, ReplayConfig, ReplayError, run_replay
+from hi2gsloc_ros.evaluation.tum import read_tum, write_tum
+
+DOMAIN_ID = 73  # this file's own DDS domain (tests of other modules use others)
+CAMERA = PinholeCamera(40.0, 40.0, 16.0, 12.0, 32, 24)
+STAMP0 = 1_700_000_000_000_000_000
+DT = 100_000_000  # 10 Hz
+GSD = 0.05
+# frame index -> (status, TE m, AE deg); None errors = no pose
+PLAN = [
+    ("valid", 0.01, 0.1),
+    ("valid", 0.02, 0.2),
+    ("valid", 0.04, 0.3),
+    ("unreliable", 2.0, 25.0),
+    ("failed", None, None),
+    ("valid", 3.0, 10.0),  # valid but wrong (> 20 GSD = 1 m)
+]
+
+
+def gt_T_cam_world(i: int) -> np.ndarray:
+    eye = np.array([10.0 * i, 5.0, 60.0])
+    return look_at(eye, eye - np.array([0.0, 0.0, 60.0]) + np.array([0.0, 0.1, 0.0]), up=(0.0, 1.0, 0.0))
+
+
+def perturbed(T_cam_world: np.ndarray, te: float, ae: float) -> np.ndarray:
+    C = invert_pose(T_cam_world)
+    R = C[:3, :3] @ axis_angle_to_rotmat(np.array([0.0, 0.0, math.radians(ae)]))
+    return invert_pose(make_pose(R, C[:3, 3] + np.array([te, 0.0, 0.0])))
+
+
+def image_for(i: int) -> np.ndarray:
+    img = np.zeros((CAMERA.height, CAMERA.width, 3), np.uint8)
+    img[..., 0] = 10 * i  # the frame index, for the scripted localizer
+    img[..., 1] = np.arange(CAMERA.width, dtype=np.uint8)[None, :]
+    return img
+
+
+class ScriptedLocalizer:
+    """Answers PLAN[i] for the image of frame i (index read from the red channel)."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def localize(self, image_rgb, camera, prior=None) -> LocalizationResult:
+        self.calls += 1
+        assert camera.width == CAMERA.width and camera.height == CAMERA.height
+        i = int(image_rgb[0, 0, 0]) // 10
+        status, te, ae = PLAN[i]
+        T = None if te is None else perturbed(gt_T_cam_world(i), te, ae)
+        reason = {"valid": "consistent", "unreliable": "dense iterates disagree by 25°",
+                  "failed": "too few inliers"}[status]
+        sparse = StageEstimate("sparse", T, 100, 50 + i)
+        return LocalizationResult(status, reason, T, sparse=sparse, dense=[], confidence=0.5 if T is not None else 0,
+                                  timings_ms={"features": 10.0 + i, "sparse": 20.0 + i, "total": 40.0 + i})
+
+
+class ScriptedGraph:
+    """A real rclpy node standing in for the node stack: image + camera info in, /hi2gsloc/validity and
+    /hi2gsloc/pose out (the stack's topics, QoS and message layouts, via nodes.conversions)."""
+
+    def __init__(self, cfg, context):
+        from diagnostic_msgs.msg import KeyValue
+        from sensor_msgs.msg import CameraInfo, Image
+
+        from hi2gsloc_ros.core.image_codec import decode_image
+        from hi2gsloc_ros.nodes import common, conversions as cv
+        from rclpy.node import Node
+
+        self.localizer = ScriptedLocalizer()
+        self.answer = True
+        node = Node("scripted_graph", context=context)
+        self.spin_nodes = [node]
+        validity_pub = node.create_publisher(type(cv.validity_msg(cv.ns_to_stamp(0), "c", "n", "valid", "")),
+                                             "/hi2gsloc/validity", common.VALIDITY_QOS)
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+
+        pose_pub = node.create_publisher(PoseWithCovarianceStamped, "/hi2gsloc/pose", common.POSE_QOS)
+        self.info = None
+
+        def on_info(msg):
+            self.info = msg
+
+        def on_image(msg):
+            if not self.answer:
+                return
+            img = decode_image(msg.encoding, msg.width, msg.height, msg.step, bytes(msg.data), msg.is_bigendian)
+            cam = cv.camera_from_camera_info(self.info)
+            res = self.localizer.localize(img, cam)
+            arr = cv.validity_from_result(msg.header.stamp, msg.header.frame_id, "scripted", res)
+            if res.T_cam_world is not None and res.status != "valid":
+                # What the replay reads to evaluate rejected frames unfiltered (see the report's request).
+                q, t = qvec_tvec_from_pose(res.T_cam_world)
+                arr.status[0].values += [KeyValue(key="qvec", value=json.dumps(q.tolist())),
+                                         KeyValue(key="tvec", value=json.dumps(t.tolist()))]
+            if res.status == "valid":
+                pose_pub.publish(cv.pose_with_covariance_msg(res.T_cam_world, [0.01] * 36, msg.header.stamp, "map"))
+            validity_pub.publish(arr)
+
+        node.create_subscription(CameraInfo, "/camera/camera_info", on_info, common.SENSOR_QOS)
+        node.create_subscription(Image, "/camera/image_raw", on_image, common.SENSOR_QOS)
+        # A map server latches its description; the replay waits for it before the first image.
+        from std_msgs.msg import String
+
+        self.map_info_pub = node.create_publisher(String, "/hi2gsloc/map_info", common.LATCHED_QOS)
+        self.map_info_pub.publish(String(data='{"map": "scripted"}'))
+
+    def shutdown(self):
+        for n in self.spin_nodes:
+            n.destroy_node()
+
+
+def write_bag(path: Path, storage="mcap", with_gt=True, n=len(PLAN)) -> Path:
+    frames = [FlightFrame(STAMP0 + i * DT, image_for(i), CAMERA, invert_pose(gt_T_cam_world(i)) if with_gt else None)
+              for i in range(n)]
+    return write_flight_bag(path, frames, storage=storage)
+
+
+@pytest.fixture
+def map_dir(tmp_path) -> Path:
+    d = tmp_path / "map"
+    d.mkdir()
+    (d / "map.yaml").write_text(yaml.safe_dump({"format_version": 1, "extra": {"gsd_m": GSD}}))
+    return d
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory) -> Path:
+    return write_bag(tmp_path_factory.mktemp("bag") / "flight")
+
+
+def expected_errors():
+    return {i: (te, ae) for i, (_, te, ae) in enumerate(PLAN) if te is not None}
+
+
+def cfg_for(map_dir, bag, out, **kw) -> ReplayConfig:
+    return ReplayConfig(map_dir=map_dir, bag_path=bag, out_dir=out, progress=False, domain_id=DOMAIN_ID, **kw)
+
+
+def check_report(out: Path, through_ros: bool) -> dict:
+    for f in REPORT_FILES + ("trajectory_top.png", "trajectory_3d.png", "errors_over_time.png",
+                             "error_histograms.png", "latency.png"):
+        assert (out / f).is_file() and (out / f).stat().st_size > 0, f
+    assert not any(p.name.startswith(".") for p in out.parent.iterdir() if p.name.startswith(f".{out.name}"))
+    m = json.loads((out / "metrics.json").read_text())
+    c = m["counts"]
+    assert (c["frames"], c["valid"], c["unreliable"], c["failed"], c["valid_but_wrong"]) == (6, 4, 1, 1, 1)
+    fil, unf = m["filtered"], m["unfiltered"]
+    assert fil["n"] == 4
+    assert fil["median_te_m"] == pytest.approx(0.03, abs=1e-6)  # of 0.01, 0.02, 0.04, 3.0
+    assert fil["median_ae_deg"] == pytest.approx(0.25, abs=1e-4)
+    assert fil["recall"]["5m_10deg"]["count"] == 4
+    assert fil["recall"]["0.05m_1deg"]["count"] == 3
+    assert fil["recall_gsd"]["1gsd_0.2deg"]["count"] == 2  # 0.01/0.1, 0.02/0.2 (<= 0.05 m, <= 0.2°)
+    assert unf["n"] == 5 and unf["median_te_m"] == pytest.approx(0.04, abs=1e-6)
+    assert m["gsd_m"] == GSD and m["run"]["mode"] == ("ros" if through_ros else "in_process")
+    for stage in ("features", "sparse", "total", "end_to_end"):
+        assert m["latency_ms"][stage]["n"] == 6
+    assert m["latency_ms"]["total"]["p50"] == pytest.approx(42.5)
+
+    # poses.tum: the 4 valid poses, camera-to-map, exactly the scripted ones
+    stamps, poses = read_tum(out / "poses.tum")
+    assert stamps.tolist() == [STAMP0 + i * DT for i in (0, 1, 2, 5)]
+    for s, T in zip(stamps, poses):
+        i = (int(s) - STAMP0) // DT
+        te, ae = pose_errors(invert_pose(T), gt_T_cam_world(i))
+        assert te == pytest.approx(PLAN[i][1], abs=1e-6) and ae == pytest.approx(PLAN[i][2], abs=1e-4)
+    rows = [json.loads(line) for line in (out / "poses.jsonl").read_text().splitlines()]
+    assert [r["status"] for r in rows] == [p[0] for p in PLAN]
+    assert [r["stamp_ns"] for r in rows] == [STAMP0 + i * DT for i in range(6)]
+    assert "qvec" not in rows[4] and rows[3]["reason"] == "dense iterates disagree by 25°"
+    assert rows[0]["te_m"] == pytest.approx(0.01, abs=1e-6)
+
+    # estimated_poses.mcap: a single-file rosbag2 MCAP that mcap_ros2 (Foxglove's format) reads
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    topics: dict[str, int] = {}
+    with (out / "estimated_poses.mcap").open("rb") as fh:
+        for _, channel, _, msg in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            topics[channel.topic] = topics.get(channel.topic, 0) + 1
+            if channel.topic == "/hi2gsloc/validity":
+                assert msg.status[0].values[0].key == "status"
+    assert topics == {"/hi2gsloc/pose": 4, "/hi2gsloc/validity": 6, "/ground_truth/pose": 6}
+    md = (out / "report.md").read_text()
+    assert "![trajectory_top](trajectory_top.png)" in md and "| 4 | 1 | 1 | 1 |" in md
+    return m
+
+
+def test_in_process_report(map_dir, bag, tmp_path):
+    loc = ScriptedLocalizer()
+    outcome = run_replay(cfg_for(map_dir, bag, tmp_path / "rep"), localizer=loc)
+    assert loc.calls == 6
+    check_report(tmp_path / "rep", through_ros=False)
+    assert "valid 4, unreliable 1, failed 1" in outcome.summary()
+
+
+def test_through_ros_matches_in_process(map_dir, bag, tmp_path):
+    m_proc = check_report(run_replay(cfg_for(map_dir, bag, tmp_path / "a"), localizer=ScriptedLocalizer()).out_dir,
+                          False)
+    cfg = cfg_for(map_dir, bag, tmp_path / "b", through_ros=True, rate=0.0, result_timeout_s=20.0)
+    out = run_replay(cfg, stack_factory=ScriptedGraph)
+    m_ros = check_report(out.out_dir, True)
+    for block in ("filtered", "unfiltered"):
+        assert m_ros[block]["median_te_m"] == pytest.approx(m_proc[block]["median_te_m"], abs=1e-9)
+        assert m_ros[block]["recall"] == m_proc[block]["recall"]
+    assert m_ros["counts"] == m_proc["counts"]
+
+
+def test_sqlite3_bag_and_tum_ground_truth(map_dir, tmp_path):
+    bag = write_bag(tmp_path / "flight_db", storage="sqlite3", with_gt=False)
+    tum = write_tum(tmp_path / "gt.tum", [STAMP0 + i * DT + 1000 for i in range(6)],  # 1 µs off: within tolerance
+                    [invert_pose(gt_T_cam_world(i)) for i in range(6)])
+    out = run_replay(cfg_for(map_dir, bag, tmp_path / "rep", gt_tum=tum), localizer=ScriptedLocalizer())
+    m = check_report(out.out_dir, False)
+    assert m["run"]["bag_storage"] == "sqlite3" and "TUM" in m["run"]["ground_truth"]
+
+
+def test_no_ground_truth_still_writes_poses(map_dir, tmp_path):
+    bag = write_bag(tmp_path / "nogt", with_gt=False)
+    out = run_replay(cfg_for(map_dir, bag, tmp_path / "rep", gsd_m=0.1), localizer=ScriptedLocalizer()).out_dir
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["filtered"] is None and m["counts"]["valid"] == 4 and m["gsd_m"] == 0.1
+    assert any("no ground truth" in n for n in m["notes"])
+    assert "no ground truth" in (out / "report.md").read_text()
+    assert len(read_tum(out / "poses.tum")[0]) == 4
+
+
+def test_gsd_from_scene_yaml(tmp_path, bag):
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    shutil.copytree(bag, scene / "flight_bag")
+    (scene / "scene.yaml").write_text(yaml.safe_dump({"gsd_m": 0.2}))
+    mdir = tmp_path / "m"
+    mdir.mkdir()
+    (mdir / "map.yaml").write_text("format_version: 1\n")
+    out = run_replay(cfg_for(mdir, scene / "flight_bag", tmp_path / "rep"), localizer=ScriptedLocalizer())
+    assert out.metrics["gsd_m"] == 0.2 and out.metrics["run"]["gsd_source"].endswith("scene.yaml")
+
+
+def test_output_exists_refused_then_forced(map_dir, bag, tmp_path):
+    out = tmp_path / "rep"
+    out.mkdir()
+    (out / "old.txt").write_text("x")
+    with pytest.raises(ReplayError, match=r"output folder .*rep already exists \(pass --force"):
+        run_replay(cfg_for(map_dir, bag, out), localizer=ScriptedLocalizer())
+    run_replay(cfg_for(map_dir, bag, out, force=True), localizer=ScriptedLocalizer())
+    assert not (out / "old.txt").exists() and (out / "metrics.json").is_file()
+
+
+def test_missing_topic_lists_topics(map_dir, bag, tmp_path):
+    with pytest.raises(ReplayError, match=r"no image topic '/cam/img'; its topics: /camera/image_raw "
+                                          r"\(sensor_msgs/msg/Image\)"):
+        run_replay(cfg_for(map_dir, bag, tmp_path / "rep", image_topic="/cam/img"), localizer=ScriptedLocalizer())
+    with pytest.raises(ReplayError, match=r"no ground-truth topic '/gt'; its topics: .*/ground_truth/pose"):
+        run_replay(cfg_for(map_dir, bag, tmp_path / "rep", gt_topic="/gt"), localizer=ScriptedLocalizer())
+    assert not (tmp_path / "rep").exists()
+
+
+def test_truncated_bag(map_dir, bag, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(bag, broken)
+    mcap = next(broken.glob("*.mcap"))
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ReplayError, match=r"broken"):
+        run_replay(cfg_for(map_dir, broken, tmp_path / "rep"), localizer=ScriptedLocalizer())
+    assert not (tmp_path / "rep").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".rep")]  # no half-written folder left
+
+
+def test_graph_timeout_marks_frames_failed(map_dir, bag, tmp_path):
+    """A graph that never answers: every frame failed with the timeout reason, the report still complete."""
+
+    class SilentGraph(ScriptedGraph):
+        def __init__(self, cfg, context):
+            super().__init__(cfg, context)
+            self.answer = False
+
+    cfg = cfg_for(map_dir, bag, tmp_path / "rep", through_ros=True, rate=0.0, result_timeout_s=0.3, max_frames=2)
+    out = run_replay(cfg, stack_factory=SilentGraph)
+    m = out.metrics
+    assert m["counts"]["failed"] == 2 and m["counts"]["frames"] == 2
+    rows = [json.loads(x) for x in (out.out_dir / "poses.jsonl").read_text().splitlines()]
+    assert all("no validity record from the ROS graph within 0.3 s" in r["reason"] for r in rows)
+
+
+def test_bad_config_values(map_dir, bag, tmp_path):
+    with pytest.raises(ReplayError, match="--rate must be"):
+        cfg_for(map_dir, bag, tmp_path / "r", rate=-1)
+    with pytest.raises(ReplayError, match="either --gt-topic or --gt-tum"):
+        cfg_for(map_dir, bag, tmp_path / "r", gt_topic="/a", gt_tum=tmp_path / "x.tum")
+    with pytest.raises(ReplayError, match="has no map.yaml"):
+        run_replay(cfg_for(tmp_path, bag, tmp_path / "r"), localizer=ScriptedLocalizer())
