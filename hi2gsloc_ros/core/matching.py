@@ -6,7 +6,8 @@
   followed by mutual nearest neighbours on P (Hi²-GSLoc), and plain mutual nearest neighbours on M (ablation).
   Both accept batched similarity matrices [..., N, M] (the fine stage matches many windows at once).
 - ``coarse_to_fine_matches``: coarse PMM between two 1/s feature maps, then for each coarse match PMM between the
-  s×s fine windows of the two cells, then sub-pixel refinement of the query-side position (Gauss-Newton feature alignment by default).
+  s×s fine window of the query cell and the reference cell's window grown by a margin, then sub-pixel
+  refinement of the query-side position (Gauss-Newton feature alignment by default).
 
 All inputs are torch tensors; descriptors are re-normalised here (cheap, and callers may pass float16 maps).
 Pixel coordinates follow the project convention: the centre of pixel (x, y) is (x + 0.5, y + 0.5).
@@ -182,14 +183,6 @@ class DenseMatches:
         return int(self.query_uv.shape[0])
 
 
-def _windows(fine: torch.Tensor, hc: int, wc: int, s: int) -> torch.Tensor:
-    """fine [D, Hf, Wf] (Hf >= s·hc, Wf >= s·wc) -> [hc·wc, s·s, D]; window c covers fine rows
-    s·(c // wc) .. +s and columns s·(c % wc) .. +s; window-local index = dy·s + dx."""
-    d = fine.shape[0]
-    f = fine[:, : hc * s, : wc * s].reshape(d, hc, s, wc, s)
-    return f.permute(1, 3, 2, 4, 0).reshape(hc * wc, s * s, d)
-
-
 def _bilinear(fine: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """fine [D, H, W] sampled at continuous pixel coordinates x, y [P] (centres at +0.5) -> [P, D].
     grid_sample with align_corners=False uses exactly this convention (-1 = left edge of the first pixel)."""
@@ -275,7 +268,8 @@ def coarse_to_fine_matches(
     ref_valid_fine: torch.Tensor | None = None,
     subpixel: str = "gauss_newton",
     max_matches: int | None = None,
-    window_chunk: int = 1024,
+    margin: int = 4,
+    window_chunk: int = 512,
 ) -> DenseMatches:
     """Coarse-to-fine dense matching (METHOD.md §5).
 
@@ -287,7 +281,10 @@ def coarse_to_fine_matches(
     subpixel: refinement of the query position ("gauss_newton", "quadratic", "softargmax", "none"; see
     _refine_subpixel).
     max_matches: keep at most this many fine matches, best score first (bounds the PnP cost).
-    window_chunk: coarse matches processed per block in the fine stage (memory: chunk × s⁴ floats).
+    margin: the reference window is the matched cell grown by this many fine pixels per side (s + 2·margin
+    square; 0 = STDLoc's plain s×s window). Must cover the residual misalignment after the coarse match (up
+    to half a cell): default 4 = s / 2.
+    window_chunk: coarse matches processed per block in the fine stage (memory: chunk × s² × (s + 2m)² floats).
     """
     if method not in MATCHERS:
         raise ValueError(f"unknown matcher {method!r}; expected one of {MATCHERS}")
@@ -304,6 +301,8 @@ def coarse_to_fine_matches(
             "fine/coarse size ratio must be the same integer on both sides and axes: query "
             f"{tuple(query_fine.shape[1:])}/{(hq, wq)}, ref {tuple(ref_fine.shape[1:])}/{(hr, wr)}"
         )
+    if margin < 0:
+        raise ValueError(f"margin must be >= 0, got {margin}")
     dev = query_fine.device
     empty = DenseMatches(
         torch.zeros(0, 2, device=dev), torch.zeros(0, 2, device=dev), torch.zeros(0, 2, dtype=torch.long, device=dev),
@@ -325,31 +324,43 @@ def coarse_to_fine_matches(
     cq = coarse.idx_a
     cr = rc_ids[coarse.idx_b]
 
-    # Fine: PMM between the s×s windows of each coarse pair, in chunks.
-    qwin = _windows(_normalize(query_fine, dim=0), hq, wq, s)  # [hq·wq, s², D]
-    rwin = _windows(_normalize(ref_fine, dim=0), hr, wr, s)
-    rvalid = None
-    if ref_valid_fine is not None:
-        rvalid = _windows(ref_valid_fine[None].float(), hr, wr, s)[..., 0] > 0.5  # [hr·wr, s²]
+    # Fine: PMM between the s×s query window of each coarse pair and the reference window of the matched cell
+    # grown by `margin` px on every side. Why grown: fine maps from a 1/8 network (XFeat) are smooth inside a
+    # cell, so when the true match of a query pixel lies outside an s×s reference window (the render is off by a
+    # few px, which is what refinement must correct) the in-window argmax sticks to the window border and the
+    # fine stage merely reproduces the coarse cell offset. With the margin the true match is inside the search
+    # window; mutual NN discards border pixels that are nobody's true match.
+    qn = _normalize(query_fine, dim=0).reshape(d, -1)  # [D, Hq·Wq]
+    rn = _normalize(ref_fine, dim=0).reshape(d, -1)
+    Wq_f, Hr_f, Wr_f = query_fine.shape[2], ref_fine.shape[1], ref_fine.shape[2]
+    side = s + 2 * margin
+    ar_s = torch.arange(s, device=dev)
+    ar_w = torch.arange(side, device=dev) - margin
+    q_ox, q_oy = ar_s.repeat(s), ar_s.repeat_interleave(s)  # window-local index i = dy·s + dx
+    r_ox, r_oy = ar_w.repeat(side), ar_w.repeat_interleave(side)  # index j = (dy + m)·side + (dx + m)
+    rvalid_flat = ref_valid_fine.reshape(-1) if ref_valid_fine is not None else None
     out_q, out_r, out_s = [], [], []
     for c0 in range(0, len(cq), window_chunk):
         bq, br = cq[c0 : c0 + window_chunk], cr[c0 : c0 + window_chunk]
-        sim = qwin[bq] @ rwin[br].transpose(1, 2)  # [B, s², s²]
-        if rvalid is not None:
-            sim = sim.masked_fill(~rvalid[br][:, None, :], _MASKED_SIM)
+        qx = (bq % wq)[:, None] * s + q_ox[None]  # [B, s²]
+        qy = (bq // wq)[:, None] * s + q_oy[None]
+        rx = (br % wr)[:, None] * s + r_ox[None]  # [B, side²]
+        ry = (br // wr)[:, None] * s + r_oy[None]
+        r_in = (rx >= 0) & (rx < Wr_f) & (ry >= 0) & (ry < Hr_f)
+        r_idx = ry.clamp(0, Hr_f - 1) * Wr_f + rx.clamp(0, Wr_f - 1)
+        if rvalid_flat is not None:
+            r_in &= rvalid_flat[r_idx]
+        fq = qn[:, qy * Wq_f + qx].permute(1, 2, 0)  # [B, s², D]
+        fr = rn[:, r_idx].permute(1, 0, 2)  # [B, D, side²]
+        sim = (fq @ fr).masked_fill(~r_in[:, None, :], _MASKED_SIM)  # [B, s², side²]
         fm = mutual_matches(sim, method, temperature, fine_threshold)
-        if rvalid is not None and len(fm):
-            ok = rvalid[br[fm.batch], fm.idx_b]
+        if len(fm):
+            ok = r_in[fm.batch, fm.idx_b]
             fm = Matches(fm.idx_a[ok], fm.idx_b[ok], fm.score[ok], fm.batch[ok])
         if len(fm) == 0:
             continue
-        cell_q, cell_r = bq[fm.batch], br[fm.batch]
-        xq = (cell_q % wq) * s + fm.idx_a % s
-        yq = (cell_q // wq) * s + fm.idx_a // s
-        xr = (cell_r % wr) * s + fm.idx_b % s
-        yr = (cell_r // wr) * s + fm.idx_b // s
-        out_q.append(torch.stack([xq, yq], 1))
-        out_r.append(torch.stack([xr, yr], 1))
+        out_q.append(torch.stack([qx[fm.batch, fm.idx_a], qy[fm.batch, fm.idx_a]], 1))
+        out_r.append(torch.stack([rx[fm.batch, fm.idx_b], ry[fm.batch, fm.idx_b]], 1))
         out_s.append(fm.score.float())
     if not out_q:
         return DenseMatches(empty.query_uv, empty.ref_uv, empty.ref_pix, empty.score, len(coarse))

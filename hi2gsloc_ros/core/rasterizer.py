@@ -252,13 +252,97 @@ def _render_cpu(means, quats, scales, opacities, *, camera, viewmat, colors, fea
             pos = r.pair_weight.detach() > 0
             if visibility:
                 visible = torch.zeros(means.shape[0], dtype=torch.bool, device=means.device)
-                visible[r.gauss_ids[r.pair_gauss[pos]]] = True
+                visible[r.gauss_ids[r.pair_gauss[pos].long()]] = True
             if blend_weights:
                 weights = BlendWeights(
-                    pixel=r.pair_pixel[pos],
-                    gaussian=r.gauss_ids[r.pair_gauss[pos]],
+                    pixel=r.pair_pixel[pos].long(),
+                    gaussian=r.gauss_ids[r.pair_gauss[pos].long()],
                     weight=r.pair_weight.detach()[pos].float(),
                     height=H,
                     width=W,
                 )
     return RenderOutput(rgb=rgb, features=feats, depth=depth_img, alpha=alpha, visible=visible, weights=weights)
+
+
+# Real spherical-harmonics basis constants of 3DGS / gsplat (degree 0..3), evaluated at the unit viewing
+# direction from the camera centre to the Gaussian.
+_SH_C1 = 0.4886025119029199
+_SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
+_SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
+          -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+
+
+def sh_to_rgb(sh: torch.Tensor, dirs: torch.Tensor | None, degree: int) -> torch.Tensor:
+    """sh [N, K, 3] coefficients, dirs [N, 3] viewing directions (camera -> Gaussian, any norm; unused for
+    degree 0), degree 0..3 with (degree+1)² <= K -> RGB [N, 3] = Σ basis·coeff + 0.5, clamped at 0 (3DGS)."""
+    if not 0 <= degree <= 3 or (degree + 1) ** 2 > sh.shape[1]:
+        raise RasterizerError(f"SH degree {degree} needs {(degree + 1) ** 2} coefficients, sh has {sh.shape[1]}")
+    rgb = SH_C0 * sh[:, 0]
+    if degree > 0:
+        d = dirs / dirs.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+        x, y, z = (d[:, i:i + 1] for i in range(3))
+        rgb = rgb - _SH_C1 * y * sh[:, 1] + _SH_C1 * z * sh[:, 2] - _SH_C1 * x * sh[:, 3]
+        if degree > 1:
+            xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
+            rgb = (rgb + _SH_C2[0] * xy * sh[:, 4] + _SH_C2[1] * yz * sh[:, 5]
+                   + _SH_C2[2] * (2 * zz - xx - yy) * sh[:, 6] + _SH_C2[3] * xz * sh[:, 7]
+                   + _SH_C2[4] * (xx - yy) * sh[:, 8])
+            if degree > 2:
+                rgb = (rgb + _SH_C3[0] * y * (3 * xx - yy) * sh[:, 9] + _SH_C3[1] * xy * z * sh[:, 10]
+                       + _SH_C3[2] * y * (4 * zz - xx - yy) * sh[:, 11]
+                       + _SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * sh[:, 12]
+                       + _SH_C3[4] * x * (4 * zz - xx - yy) * sh[:, 13] + _SH_C3[5] * z * (xx - yy) * sh[:, 14]
+                       + _SH_C3[6] * x * (xx - 3 * yy) * sh[:, 15])
+    return torch.clamp(rgb + 0.5, min=0.0)
+
+
+def render_cloud(
+    cloud,
+    camera: PinholeCamera,
+    T_cam_world,
+    *,
+    with_rgb: bool = True,
+    with_features: bool = True,
+    sh_degree: int | None = None,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype = torch.float32,
+    **kw,
+) -> RenderOutput:
+    """Render a GaussianCloud-like object (numpy attributes means [N,3], quats [N,4], log_scales [N,3],
+    opacity_logits [N], sh [N,K,3], features [N,D] | None) from ``T_cam_world`` [4, 4].
+
+    Colours come from the SH coefficients up to ``sh_degree`` (default: all the cloud has), view-dependent for
+    degree > 0; degree 0 is ``0.5 + C0·dc`` clamped at 0. ``kw`` goes to ``render`` (depth, visibility,
+    blend_weights, near_plane, far_plane, eps2d, rasterize_mode, background, backend).
+    """
+    for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
+        if not hasattr(cloud, name):
+            raise RasterizerError(f"cloud has no attribute {name!r}")
+
+    def t(name, x):
+        return _as_tensor(name, x, torch.device(device), dtype)
+
+    means = t("means", cloud.means)
+    logits = t("opacity_logits", cloud.opacity_logits)
+    log_scales = t("log_scales", cloud.log_scales)
+    _check_finite("log_scales", log_scales)
+    colors = None
+    if with_rgb:
+        sh = t("sh", cloud.sh)
+        if sh.dim() != 3 or sh.shape[2] != 3 or sh.shape[0] != means.shape[0]:
+            raise RasterizerError(f"sh must have shape [N, K, 3] with N={means.shape[0]}, got {list(sh.shape)}")
+        full = int(round(math.sqrt(sh.shape[1]))) - 1
+        degree = full if sh_degree is None else min(int(sh_degree), full)
+        dirs = None
+        if degree > 0:
+            T = np.asarray(T_cam_world, dtype=np.float64)
+            centre = -T[:3, :3].T @ T[:3, 3]
+            dirs = means - torch.as_tensor(centre, dtype=dtype, device=means.device)
+        colors = sh_to_rgb(sh, dirs, degree)
+    features = None
+    if with_features and getattr(cloud, "features", None) is not None:
+        features = t("features", np.asarray(cloud.features, dtype=np.float32))
+    return render(
+        means, t("quats", cloud.quats), torch.exp(log_scales), torch.sigmoid(logits),
+        camera=camera, viewmat=T_cam_world, colors=colors, features=features, **kw,
+    )

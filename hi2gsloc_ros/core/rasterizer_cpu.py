@@ -52,6 +52,8 @@ ALPHA_MIN = 1.0 / 255.0  # gsplat ALPHA_THRESHOLD
 ALPHA_MAX = 0.999
 T_MIN = 1e-4  # transmittance at which a pixel is done (exclusive)
 LOG_T_MIN = math.log(T_MIN)
+_LOG_ALPHA_MAX = math.log(ALPHA_MAX)
+_LOG_ALPHA_MIN = math.log(ALPHA_MIN)
 CHANNEL_CHUNK = 64
 # Pixel-span bounds are computed in floating point; widen them a hair and let the exact α test decide, so no
 # pair with α >= 1/255 is lost to rounding at the ellipse boundary.
@@ -63,8 +65,8 @@ class TorchRender:
     """What the torch backend returns; ``core.rasterizer.render`` turns it into a ``RenderOutput``.
 
     channels: [H*W, C] blended channels in the order given; alpha: [H*W]; depth_sum: [H*W] Σ w·z or None;
-    gauss_ids: [M] original index of each local (depth-sorted, in-view) Gaussian; pair_pixel: [P] int64,
-    pair_gauss: [P] int64 local ids, pair_weight: [P] (pixel-major, front-to-back; weights may be 0).
+    gauss_ids: [M] original index of each local (depth-sorted, in-view) Gaussian; pair_pixel: [P] int32,
+    pair_gauss: [P] int32 local ids, pair_weight: [P] (pixel-major, front-to-back; weights may be 0).
     """
 
     channels: torch.Tensor | None
@@ -200,7 +202,7 @@ class Pairs:
 
     row_g [R] int64 local Gaussian of each span row; row_v [R], row_u0 [R] int64 pixel row and first column;
     pair_row [P] int32 span row of each pair; pair_j [P] int32 offset along the span; pair_pixel [P] int32
-    v*W + u; gauss_count [M] int64 pairs per Gaussian.
+    v*W + u; gauss_count [M] int64 pairs per Gaussian; row_len [R] int64 pairs per span row.
     """
 
     row_g: torch.Tensor
@@ -210,6 +212,24 @@ class Pairs:
     pair_j: torch.Tensor
     pair_pixel: torch.Tensor
     gauss_count: torch.Tensor
+    row_len: torch.Tensor
+
+
+def _expand_rows(counts: torch.Tensor) -> torch.Tensor:
+    """counts [R] int32 -> [sum(counts)] int32 with row r repeated counts[r] times (= repeat_interleave of
+    arange(R)); a marker scatter plus a cumsum, which measured faster than repeat_interleave for many short
+    runs. Empty rows share their start with the next row, so markers are added, not set."""
+    R = counts.shape[0]
+    P = int(counts.sum())
+    if P == 0:
+        return torch.zeros(0, dtype=torch.int32, device=counts.device)
+    starts = (torch.cumsum(counts, 0, dtype=torch.int64) - counts)[1:]
+    marks = torch.zeros(P + 1, dtype=torch.int32, device=counts.device)
+    marks.index_add_(0, starts, torch.ones(R - 1, dtype=torch.int32, device=counts.device))
+    # Rows before the first non-empty one are skipped by starting the count at the first non-empty row.
+    first = int(torch.nonzero(counts > 0)[0, 0])
+    marks[0] = first
+    return torch.cumsum(marks[:P], 0, dtype=torch.int32)
 
 
 @torch.no_grad()
@@ -243,7 +263,7 @@ def generate_pairs(proj: Projection, width: int, height: int) -> Pairs:
 
     R = row_g.shape[0]
     # int32 at pair level: half the memory traffic of int64 in the gathers that follow.
-    pair_row = torch.repeat_interleave(torch.arange(R, device=device, dtype=torch.int32), n_pix)
+    pair_row = _expand_rows(n_pix)
     P = pair_row.shape[0]
     pair_start = (torch.cumsum(n_pix, 0, dtype=torch.int64) - n_pix).to(torch.int32)
     # pixel = v*W + u0 + j and j = k - start(row) for the k-th pair: one gather of two per-row offsets.
@@ -253,83 +273,132 @@ def generate_pairs(proj: Projection, width: int, height: int) -> Pairs:
     pair_pixel = off[:, 0] + k
     pair_j = off[:, 1] + k
     gauss_count = torch.zeros(M, dtype=torch.int64, device=device).index_add_(0, row_g, n_pix.long())
-    return Pairs(row_g, row_v, row_u0, pair_row, pair_j, pair_pixel, gauss_count)
+    return Pairs(row_g, row_v, row_u0, pair_row, pair_j, pair_pixel, gauss_count, n_pix.long())
 
 
-def pair_alphas(proj: Projection, pairs: Pairs) -> torch.Tensor:
-    """α [P] of every pair (generation order), 0 where gsplat would skip the pair; differentiable."""
+def row_coefficients(proj: Projection, pairs: Pairs) -> torch.Tensor:
+    """[R, 3] coefficients (c0, c1, c2) of log α along each span row: at the pair j pixels into the row,
+    log α = c0 + c1 j + c2 j² (= log o - σ). Differentiable w.r.t. the projection."""
     g = torch.cat([proj.means2d, proj.conics, proj.opac[:, None]], dim=1).index_select(0, pairs.row_g)  # [R, 6]
     mx, my, a, b, c, o = g.unbind(-1)
     dtype = mx.dtype
     dy = pairs.row_v.to(dtype) + 0.5 - my
     d0 = pairs.row_u0.to(dtype) + 0.5 - mx
-    # σ(d0 + j) = s0 + s1 j + s2 j²: three per-row coefficients instead of five per-pair parameters.
+    # σ(d0 + j) = ½a(d0 + j)² + b(d0 + j)dy + ½c dy²
     s0 = 0.5 * (a * d0 * d0 + c * dy * dy) + b * d0 * dy
     s1 = a * d0 + b * dy
     s2 = 0.5 * a
-    coef = torch.stack([s0, s1, s2, o], dim=1).index_select(0, pairs.pair_row)  # [P, 4]
-    j = pairs.pair_j.to(dtype)
-    sigma = coef[:, 0] + j * (coef[:, 1] + j * coef[:, 2])
-    alpha = torch.clamp(coef[:, 3] * torch.exp(-sigma), max=ALPHA_MAX)
-    skip = (sigma < 0) | (alpha < ALPHA_MIN)
-    return alpha.masked_fill(skip, 0.0)
+    return torch.stack([torch.log(o) - s0, -s1, -s2], dim=1)
 
 
-class _Permute(torch.autograd.Function):
-    """y = x[perm] for a permutation perm [P]; the backward is a plain scatter instead of autograd's
-    accumulating index_put (perm is a bijection, nothing needs accumulating)."""
+class _BlendPairs(torch.autograd.Function):
+    """All pair-level work in one autograd node: per-row log-α coefficients and per-Gaussian channels in,
+    blended channels and the pair weights out. The backward is analytic (as in gsplat), so autograd does not
+    keep a dozen pair-sized temporaries alive.
 
-    @staticmethod
-    def forward(ctx, x, perm):
-        ctx.save_for_backward(perm)
-        return x.index_select(0, perm)
+    Forward (pairs in generation order g, pixel-major order p = perm applied):
+      α_g = exp(min(c0 + c1 j + c2 j², log 0.999)), 0 where below log(1/255)   (the gsplat skip; σ >= 0 always
+      holds here since the conic is positive definite, so gsplat's σ < 0 guard never fires)
+      α_p = α_g[perm];  T_k = Π_{i<k, same pixel} (1 - α_i) via a float64 running sum of log(1 - α)
+      alive_k = T_k (1 - α_k) > 1e-4 (exclusive stop, final since T only decreases);  w_k = α_k T_k alive_k
+      out = W F with W the (pixel, Gaussian) CSR of w.
+    Backward, with g_k = dL/dw_k = <dL/dout[pixel_k], F[col_k]> (sampled_addmm):
+      dL/dα_k = alive_k (g_k T_k - S_k / (1 - α_k)),  S_k = Σ_{j > k, same pixel} g_j w_j
+      (the stop mask is piecewise constant and treated as such, like gsplat), then through exp and the
+      polynomial to the per-row coefficients by segment sums over each row's pairs.
 
-    @staticmethod
-    def backward(ctx, gy):
-        (perm,) = ctx.saved_tensors
-        gx = torch.empty_like(gy)
-        gx[perm] = gy
-        return gx, None
-
-
-class _SparseBlend(torch.autograd.Function):
-    """out = W @ F with W [n_pix, M] sparse, given as pixel-major CSR (crow, col, values [P]).
-
-    The transpose, needed by the backward, is the pair list in generation order (Gaussian-major, pixels
-    increasing): CSR (crow_t, col_t) whose k-th value is values[i] for perm[i] = k.
-    values [P], F [M, C] -> out [n_pix, C].
+    Inputs: coef [R, 3], F [M, C], pair_row [P] int32, pair_j [P] int32, row_len [R] int64, perm [P] int64,
+    pix [P] int32 (pixel-major, sorted), col [P] int32, crow [n_pix + 1] int32, crow_t [M + 1] int32,
+    col_t [P] int32 (pixel of each pair in generation order), n_pix.
+    Outputs: out [n_pix, C], w [P] (pixel-major; not differentiable).
     """
 
     @staticmethod
-    def forward(ctx, values, F, crow, col, perm, crow_t, col_t, n_pix):
-        W = _csr(crow, col, values, (n_pix, F.shape[0]))
-        out = _chunked_mm(W, F, n_pix)
-        ctx.save_for_backward(values, F, crow, col, perm, crow_t, col_t)
+    def forward(ctx, coef, F, pair_row, pair_j, row_len, perm, pix, col, crow, crow_t, col_t, n_pix):
+        dtype = coef.dtype
+        P = pair_row.shape[0]
+        c = coef.index_select(0, pair_row)  # [P, 3]
+        j = pair_j.to(dtype)
+        log_a = c[:, 2] * j
+        log_a.add_(c[:, 1]).mul_(j).add_(c[:, 0])
+        del c
+        skip = log_a < _LOG_ALPHA_MIN
+        unclamped = log_a < _LOG_ALPHA_MAX
+        alpha_g = log_a.clamp_(max=_LOG_ALPHA_MAX).exp_().masked_fill_(skip, 0.0)
+        # dα/dlog α: α where neither clamped nor skipped (skipped pairs have α = 0 already).
+        dalpha_g = alpha_g * unclamped
+        del skip, unclamped, log_a
+        alpha = alpha_g.index_select(0, perm)
+        del alpha_g
+        log1m = torch.log1p(-alpha)
+        cs = torch.cumsum(log1m, 0, dtype=torch.float64)
+        before = _before_segments(cs, crow, n_pix)  # [n_pix] running sum before each pixel's first pair
+        # log T after the pair: the running sum reaches ~-1e6 over the whole list, hence float64 until the
+        # per-pixel difference, which is small.
+        log_t = cs.sub_(before.index_select(0, pix)).to(dtype)
+        del cs, before
+        alive = log_t > LOG_T_MIN
+        T_alive = log_t.sub_(log1m).exp_().mul_(alive)  # T before the pair, 0 once the pixel is done
+        del log_t, log1m, alive
+        w = alpha * T_alive
+        out = _chunked_mm(_csr(crow, col, w, (n_pix, F.shape[0])), F, n_pix)
+        ctx.save_for_backward(F, pair_row, pair_j, row_len, perm, pix, col, crow, crow_t, col_t, alpha, T_alive,
+                              w, dalpha_g)
         ctx.n_pix = n_pix
-        return out
+        ctx.mark_non_differentiable(w)
+        return out, w
 
     @staticmethod
-    def backward(ctx, g_out):
-        values, F, crow, col, perm, crow_t, col_t = ctx.saved_tensors
+    def backward(ctx, g_out, _g_w):
+        F, pair_row, pair_j, row_len, perm, pix, col, crow, crow_t, col_t, alpha, T_alive, w, dalpha_g = \
+            ctx.saved_tensors
         n_pix, M = ctx.n_pix, F.shape[0]
+        dtype = alpha.dtype
         g_out = g_out.contiguous()
-        g_values = g_F = None
-        if ctx.needs_input_grad[0]:
-            # d out[p] / d W[p, k] = F[k]: the gradient is (g_out Fᵀ) sampled at W's sparsity pattern.
-            g_values = torch.zeros_like(values)
-            if values.shape[0] and F.shape[1]:
-                pattern = _csr(crow, col, torch.zeros_like(values), (n_pix, M))
-                for i in range(0, F.shape[1], CHANNEL_CHUNK):
-                    sampled = torch.sparse.sampled_addmm(
-                        pattern, g_out[:, i:i + CHANNEL_CHUNK].contiguous(),
-                        F[:, i:i + CHANNEL_CHUNK].T.contiguous(),
-                    )
-                    g_values = g_values + sampled.values()
+        g_coef = g_F = None
         if ctx.needs_input_grad[1]:
-            values_t = torch.empty_like(values)
-            values_t[perm] = values
-            g_F = _chunked_mm(_csr(crow_t, col_t, values_t, (M, n_pix)), g_out, M)
-        return g_values, g_F, None, None, None, None, None, None
+            w_t = torch.empty_like(w)
+            w_t[perm] = w  # transposed (Gaussian-major) matrix = generation order
+            g_F = _chunked_mm(_csr(crow_t, col_t, w_t, (M, n_pix)), g_out, M)
+        if ctx.needs_input_grad[0]:
+            g_w = torch.zeros_like(w)
+            if w.shape[0] and F.shape[1]:
+                pattern = _csr(crow, col, torch.zeros_like(w), (n_pix, M))
+                for i in range(0, F.shape[1], CHANNEL_CHUNK):
+                    g_w += torch.sparse.sampled_addmm(
+                        pattern, g_out[:, i:i + CHANNEL_CHUNK].contiguous(), F[:, i:i + CHANNEL_CHUNK].T.contiguous()
+                    ).values()
+            gw = g_w * w
+            csg = torch.cumsum(gw, 0, dtype=torch.float64)
+            total = _segment_totals(csg, crow, n_pix)  # [n_pix] running sum at each pixel's last pair
+            behind = total.index_select(0, pix).sub_(csg).to(dtype)  # S_k
+            del csg, total, gw
+            g_alpha = g_w.mul_(T_alive).sub_(behind.div_(1.0 - alpha).mul_(T_alive > 0))
+            del behind
+            g_log_a = torch.empty_like(g_alpha)
+            g_log_a[perm] = g_alpha
+            g_log_a.mul_(dalpha_g)
+            j = pair_j.to(dtype)
+            g_pairs = torch.stack([g_log_a, g_log_a * j, g_log_a * j * j], dim=1)  # [P, 3]
+            g_coef = torch.segment_reduce(g_pairs, "sum", lengths=row_len, axis=0)
+        return g_coef, g_F, None, None, None, None, None, None, None, None, None, None
+
+
+def _before_segments(cs: torch.Tensor, crow: torch.Tensor, n_pix: int) -> torch.Tensor:
+    """cs [P] inclusive running sum, crow [n_pix + 1] -> [n_pix] running sum before each pixel's first entry."""
+    if cs.shape[0] == 0:
+        return cs.new_zeros(n_pix)
+    first = crow[:-1].long()
+    return cs.index_select(0, (first - 1).clamp(min=0)).masked_fill_(first == 0, 0.0)
+
+
+def _segment_totals(cs: torch.Tensor, crow: torch.Tensor, n_pix: int) -> torch.Tensor:
+    """cs [P] inclusive running sum, crow [n_pix + 1] -> [n_pix] running sum at each pixel's last entry
+    (pixels without entries get the value before them, never used)."""
+    if cs.shape[0] == 0:
+        return cs.new_zeros(n_pix)
+    last = crow[1:].long() - 1
+    return cs.index_select(0, last.clamp(min=0)).masked_fill_(last < 0, 0.0)
 
 
 def _chunked_mm(W, F: torch.Tensor, n_rows: int) -> torch.Tensor:
@@ -369,7 +438,7 @@ def render_torch(
     pairs = generate_pairs(proj, width, height)
     if pairs.pair_row.shape[0] >= 2**31:
         raise ValueError(f"{pairs.pair_row.shape[0]} Gaussian-pixel pairs exceed int32 indexing; render smaller")
-    alpha_gen = pair_alphas(proj, pairs)  # [P] generation order
+    coef = row_coefficients(proj, pairs)  # [R, 3]
 
     with torch.no_grad():
         # Pairs are generated front to back, so a stable sort by pixel gives pixel-major, front-to-back order.
@@ -378,20 +447,8 @@ def render_torch(
         counts = torch.bincount(pix_sorted, minlength=n_pix)
         crow = torch.zeros(n_pix + 1, dtype=torch.int32, device=device)
         torch.cumsum(counts, 0, out=crow[1:])
-        seg_start = crow.index_select(0, pix_sorted)  # index of each pixel's first pair
         crow_t = torch.zeros(proj.ids.shape[0] + 1, dtype=torch.int32, device=device)
         torch.cumsum(pairs.gauss_count, 0, out=crow_t[1:])
-
-    alpha = _Permute.apply(alpha_gen, perm)
-    # log T per pair as a running sum over the whole pixel-major list minus the sum before the pixel's first
-    # pair. The running sum reaches ~-1e6, so it is accumulated in float64; the per-pixel difference is small
-    # and goes back to the working dtype.
-    log1m = torch.log1p(-alpha)
-    cs = torch.cumsum(log1m, 0, dtype=torch.float64)
-    cs_before = torch.cat([cs.new_zeros(1), cs])
-    log_t_incl = (cs - cs_before.index_select(0, seg_start)).to(dtype)
-    alive = log_t_incl > LOG_T_MIN  # gsplat: blend only if T·(1 - α) > 1e-4, and stop at the first that isn't
-    weight = (alpha * torch.exp(log_t_incl - log1m)).masked_fill(~alive, 0.0)
 
     blocks = []
     if channels is not None:
@@ -400,14 +457,15 @@ def render_torch(
     if depth:
         blocks.append(proj.depths[:, None])
     F = torch.cat(blocks, dim=1)
-    out = _SparseBlend.apply(weight, F, crow, col, perm, crow_t, pairs.pair_pixel, n_pix)
+    out, weight = _BlendPairs.apply(coef, F, pairs.pair_row, pairs.pair_j, pairs.row_len, perm, pix_sorted, col,
+                                    crow, crow_t, pairs.pair_pixel, n_pix)
     n_ch = 0 if channels is None else channels.shape[1]
     return TorchRender(
         channels=out[:, :n_ch] if channels is not None else None,
         alpha=out[:, n_ch],
         depth_sum=out[:, n_ch + 1] if depth else None,
         gauss_ids=proj.ids,
-        pair_pixel=pix_sorted.long(),
-        pair_gauss=col.long(),
+        pair_pixel=pix_sorted,
+        pair_gauss=col,
         pair_weight=weight,
     )

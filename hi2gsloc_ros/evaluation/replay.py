@@ -173,7 +173,9 @@ def find_gsd(cfg: ReplayConfig, manifest: dict) -> tuple[float | None, str]:
                 s = yaml.safe_load(y.read_text())
             except yaml.YAMLError:
                 continue
-            g = _gsd_from(s) or (_gsd_from(s.get("scene")) if isinstance(s, dict) else None)
+            # hi2gsloc-synth writes flight.gsd_m; accept it at the top level or under "scene" too
+            g = _gsd_from(s) or (_gsd_from(s.get("flight")) or _gsd_from(s.get("scene")) if isinstance(s, dict)
+                                 else None)
             if g is not None:
                 return g, str(y)
     return None, "unknown"

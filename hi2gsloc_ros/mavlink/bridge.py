@@ -30,7 +30,7 @@ from typing import Callable
 import numpy as np
 
 from ..core.geometry import rotation_angle_deg
-from ..core.result import FAILED, STATUSES, UNRELIABLE, VALID
+from ..core.result import FAILED, STATUSES, VALID
 from .frames import extrinsics_T_body_cam
 from .link import LinkConfig, LinkStatus, MavlinkLink
 from .messages import (
@@ -55,7 +55,7 @@ _MAX_PENDING_POSES = 64
 _MAX_VALIDITY_RECORDS = 256
 _RATE_WINDOW_S = 5.0
 
-__all__ = ["BridgeConfig", "BridgeStats", "MavlinkBridge", "MIN_RATE_HZ", "FAILED", "UNRELIABLE", "VALID"]
+__all__ = ["BridgeConfig", "BridgeStats", "MavlinkBridge", "MIN_RATE_HZ"]
 
 
 @dataclass

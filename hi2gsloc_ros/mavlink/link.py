@@ -156,6 +156,7 @@ class LinkStatus:
     queue_dropped: int = 0  # oldest entries pushed out of the full queue
     expired_dropped: int = 0  # waited past their expiry in the queue
     link_down_dropped: int = 0  # send() while the link was not open
+    no_peer_dropped: int = 0  # udpin: written before any peer had sent us a packet
     send_errors: int = 0
     reconnects: int = 0
     timesync_answered: int = 0
@@ -256,6 +257,10 @@ class MavlinkLink:
                 elif now - (self._opened_at or now) < timeout:
                     state = WAITING_FOR_AUTOPILOT
                     message = f"link open on {conn}, waiting for an autopilot heartbeat"
+                elif self._spec.kind == "udpin" and self._counts["received"] == 0:
+                    state = NO_AUTOPILOT
+                    message = (f"listening on {conn} for {timeout:g} s and nothing arrived: nothing can be sent "
+                               f"until the autopilot (or a router) sends to this port")
                 else:
                     state = NO_AUTOPILOT
                     message = (f"no autopilot heartbeat within {timeout:g} s on {conn}: is the autopilot running "
@@ -276,6 +281,7 @@ class MavlinkLink:
                 queue_dropped=self._counts["queue_dropped"],
                 expired_dropped=self._counts["expired_dropped"],
                 link_down_dropped=self._counts["link_down_dropped"],
+                no_peer_dropped=self._counts["no_peer_dropped"],
                 send_errors=self._counts["send_errors"],
                 reconnects=self._counts["reconnects"],
                 timesync_answered=self._counts["timesync_answered"],
@@ -404,6 +410,11 @@ class MavlinkLink:
     def _write(self, msg) -> None:
         """Pack and write one message on the I/O thread (the only writer, so sequence numbers stay ordered)."""
         conn = self._conn
+        if self._spec.kind == "udpin" and not getattr(conn, "clients", None):
+            # Listening and nobody has sent us anything yet: there is no address to send to.
+            with self._lock:
+                self._counts["no_peer_dropped"] += 1
+            return
         try:
             conn.mav.send(msg)
         except (OSError, ValueError) as e:

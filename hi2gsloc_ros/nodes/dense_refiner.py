@@ -18,7 +18,6 @@ tf2_msgs Python package, which has no Jazzy wheel on PyPI: without it ``publish_
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -31,7 +30,7 @@ from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import CameraInfo, Image
 
 from ..core.image_codec import ImageDecodeError, decode_image
-from ..core.result import FAILED, VALID, StageEstimate
+from ..core.result import FAILED, VALID
 from .common import (POSE_QOS, SENSOR_QOS, VALIDITY_QOS, LatestOnlyWorker, Param, SharedResources, StampBuffer,
                      ms_since, run_node_main, topic_params)
 from .conversions import (ERROR, OK, WARN, LEVEL_OF_STATUS, T_base_cam_from_params, T_cam_world_from_pose_msg,
@@ -193,15 +192,8 @@ class DenseRefinerNode(LocalizingNode):
             raise _InputError(f"image size {img.shape[1]}x{img.shape[0]} differs from camera info "
                               f"{camera.width}x{camera.height}")
         self.stats.count("recomputed_features")
-        from ..core.localizer import PosePrior
-
-        # Recompute the features; the sparse pose that comes with them is replaced by the received one so the
-        # refinement starts where the sparse localizer said (same result as in the stack, up to RANSAC).
-        prior = PosePrior(T_cam_world=job.T_initial, radius_m=50.0)
-        sparse = self.localizer.localize_sparse(img, camera, prior)
-        est = sparse.estimate
-        new_est = StageEstimate("sparse", job.T_initial.copy(), est.num_matches, est.num_inliers, "")
-        return dataclasses.replace(sparse, estimate=new_est)
+        # Across processes the features are recomputed here; the refinement starts from the received pose.
+        return self.localizer.sparse_output_from_pose(img, camera, job.T_initial)
 
     def _process(self, job: _Job) -> None:
         loc = self.localizer

@@ -94,7 +94,6 @@ def common_localizing_params() -> list[Param]:
                              "map_server's MapStore is shared)"),
         Param("memory_budget_mb", 0.0, "standalone only: resident cell memory budget in MiB (0 = unlimited)",
               (0.0, 1.0e6)),
-        Param("device", "cpu", "torch device for the localizer (cpu, cuda, cuda:0)"),
         Param("map_frame", "map", "frame id of published poses (the map's local ENU frame)"),
         Param("camera_info_slop_s", 0.05, "max |image stamp - camera info stamp| for pairing; an unchanged "
                                           "calibration is reused whatever its stamp", (0.0, 3600.0)),
@@ -134,7 +133,8 @@ class LocalizingNode(LifecycleNode):
         def make_localizer(store):
             from ..core.localizer import Localizer
 
-            return Localizer(store, localizer_config_from_params(self.p), device=self.p["device"])
+            # The torch device is the localizer.device parameter (LocalizerConfig.device).
+            return Localizer(store, localizer_config_from_params(self.p))
 
         try:
             if self.shared is not None:

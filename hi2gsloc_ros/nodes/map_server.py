@@ -35,7 +35,8 @@ def map_server_params() -> list[Param]:
         Param("map_dir", "", "map directory (DESIGN.md §4) to load at configure"),
         Param("memory_budget_mb", 0.0, "resident cell memory budget in MiB (0 = unlimited); LRU eviction",
               (0.0, 1.0e6)),
-        Param("paging_radius_m", 150.0, "cells within this radius of the current camera position are paged in",
+        Param("paging_radius_m", 150.0, "cells within this horizontal distance of the current camera position are "
+                                        "paged in",
               (0.0, 1.0e5)),
         Param("preload_all", False, "load every cell at activate (small maps) instead of paging on demand"),
         Param("map_frame", "map", "frame id of the map (local ENU, metres)"),
@@ -161,7 +162,12 @@ class MapServer(LifecycleNode):
         if position is None:
             wanted = list(store.cell_ids)
         else:
-            wanted = list(store.cells_near(position, float(self.p["paging_radius_m"])))
+            # An aerial camera is far above the cells' boxes: page by horizontal distance (z clamped into the
+            # map's height range), i.e. the cells under and around the vehicle.
+            bmin, bmax = store.bounds
+            p = np.array(position, dtype=np.float64)
+            p[2] = float(np.clip(p[2], bmin[2], bmax[2]))
+            wanted = list(store.cells_near(p, float(self.p["paging_radius_m"])))
         loaded = 0
         for cid in wanted:
             store.load_cell(cid)

@@ -28,13 +28,13 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from ..core.geometry import make_pose, quat_to_rotmat
 from ..core.result import FAILED, UNRELIABLE, VALID
 from ..mavlink import link as mavlink_link
 from ..mavlink.bridge import MIN_RATE_HZ, BridgeConfig, MavlinkBridge
 from ..mavlink.frames import ExtrinsicsError
 from ..mavlink.link import LinkConfig
 from ..mavlink.messages import GeoOrigin, MavlinkConfigError, read_geo_origin
+from .conversions import T_world_frame_from_pose_msg, stamp_to_ns
 
 NODE_NAME = "mavlink_bridge"
 POSE_TOPIC = "/hi2gsloc/pose"
@@ -124,10 +124,6 @@ _PARAM_TYPES = {
 }
 
 
-def _stamp_ns(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def _kv(key: str, value) -> KeyValue:
     if isinstance(value, float):
         value = f"{value:.6g}"
@@ -159,6 +155,11 @@ class MavlinkBridgeNode(LifecycleNode):
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._diag_timer = self.create_timer(float(self.get_parameter("diagnostics_period_s").value),
                                              self._publish_diagnostics)
+
+    @property
+    def error(self) -> str:
+        """Why the last configure failed (empty when it did not); the stack reports it."""
+        return self._config_error
 
     # ------------------------------------------------------------------ configuration
     def _p(self, name: str):
@@ -290,11 +291,9 @@ class MavlinkBridgeNode(LifecycleNode):
                 throttle_duration_sec=5.0)
             return
         try:
-            p, o = msg.pose.pose.position, msg.pose.pose.orientation
-            R = quat_to_rotmat(np.array([o.w, o.x, o.y, o.z]))
-            T = make_pose(R, [p.x, p.y, p.z])
+            T = T_world_frame_from_pose_msg(msg.pose.pose)  # camera-to-map
             cov = np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)
-            bridge.on_pose(_stamp_ns(msg.header.stamp), T, cov)
+            bridge.on_pose(stamp_to_ns(msg.header.stamp), T, cov)
         except Exception as e:  # noqa: BLE001 - one bad message must not stop the feed
             self._ignored["bad_message"] += 1
             self.get_logger().warn(f"pose message not usable: {e}", throttle_duration_sec=5.0)
@@ -315,7 +314,7 @@ class MavlinkBridgeNode(LifecycleNode):
                     confidence = None
         level = status.level if isinstance(status.level, bytes) else bytes([int(status.level)])
         try:
-            bridge.on_validity(_stamp_ns(msg.header.stamp), _LEVEL_TO_STATUS.get(level, FAILED), confidence)
+            bridge.on_validity(stamp_to_ns(msg.header.stamp), _LEVEL_TO_STATUS.get(level, FAILED), confidence)
         except Exception as e:  # noqa: BLE001
             self._ignored["bad_message"] += 1
             self.get_logger().warn(f"validity record not usable: {e}", throttle_duration_sec=5.0)
@@ -355,6 +354,7 @@ class MavlinkBridgeNode(LifecycleNode):
             _kv("queue_dropped", ls.queue_dropped),
             _kv("expired_dropped", ls.expired_dropped),
             _kv("link_down_dropped", ls.link_down_dropped),
+            _kv("no_peer_dropped", ls.no_peer_dropped),
             _kv("send_errors", ls.send_errors),
             _kv("reconnects", ls.reconnects),
             _kv("timesync_answered", ls.timesync_answered),
@@ -425,11 +425,15 @@ def main(args: list[str] | None = None) -> int:
         return 0
     rclpy.init(args=argv)
     node = None
+    rc = 0
     try:
         node = MavlinkBridgeNode()
         if node.get_parameter("autostart").value:
-            if node.trigger_configure() == TransitionCallbackReturn.SUCCESS:
-                node.trigger_activate()
+            # A bad parameter ends the program with the reason, like the stack does; link problems do not.
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                print(f"mavlink_bridge: {node.error}", file=sys.stderr)
+                return 1
+            node.trigger_activate()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -437,7 +441,7 @@ def main(args: list[str] | None = None) -> int:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return rc
 
 
 if __name__ == "__main__":

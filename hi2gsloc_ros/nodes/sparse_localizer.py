@@ -26,7 +26,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
-from sensor_msgs.msg import CameraInfo, Image, NavSatFix
+from sensor_msgs.msg import CameraInfo, Image, NavSatFix, NavSatStatus
 
 from ..core.image_codec import ImageDecodeError, decode_image
 from ..core.result import FAILED
@@ -170,12 +170,15 @@ class SparseLocalizerNode(LocalizingNode):
             self.stats.count("priors_rejected")
             self.stats.set_last(self.stats.last_status, "NavSatFix prior ignored: the map has no geo origin", WARN)
             return
-        if msg.status.status < 0 or not all(math.isfinite(v) for v in (msg.latitude, msg.longitude, msg.altitude)):
+        # STATUS_NO_FIX is refused; STATUS_UNKNOWN (the message default) is accepted, many drivers leave it.
+        if msg.status.status == NavSatStatus.STATUS_NO_FIX or not all(
+                math.isfinite(v) for v in (msg.latitude, msg.longitude, msg.altitude)):
             self.stats.count("priors_rejected")
             return
         pos = geodetic_to_enu(msg.latitude, msg.longitude, msg.altitude, *self._geo_origin)
         cov = np.asarray(msg.position_covariance, dtype=np.float64)
-        sigma = math.sqrt(max(cov[0], cov[4], 0.0)) if np.all(np.isfinite(cov)) else 0.0
+        known = msg.position_covariance_type != NavSatFix.COVARIANCE_TYPE_UNKNOWN and np.all(np.isfinite(cov))
+        sigma = math.sqrt(max(cov[0], cov[4], 0.0)) if known else 0.0
         self._set_prior(pos, 3.0 * sigma, stamp_to_ns(msg.header.stamp))
 
     def _set_prior(self, position: np.ndarray, radius_m: float, stamp_ns: int) -> None:

@@ -26,6 +26,7 @@ import rclpy
 import yaml
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from rclpy.parameter import Parameter
 
 from .common import SharedResources
 from .dense_refiner import DenseRefinerNode
@@ -68,18 +69,52 @@ def stack_nodes_from_params(params_file: str | None) -> list[str]:
     return list(nodes)
 
 
-class Stack:
-    """The nodes of one process, their shared resources and an executor. Usable from tests:
-    ``Stack(params_file, context=ctx).start()`` ... ``.stop()``."""
+def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        name = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, dict):
+            out.update(_flatten(v, name))
+        else:
+            out[name] = v
+    return out
 
-    def __init__(self, params_file: str | None = None, *, context=None, nodes: list[str] | None = None,
-                 parameter_overrides: dict[str, list] | None = None, num_threads: int = 4):
+
+def overrides_from_params(params: dict | None, node_name: str) -> list[Parameter]:
+    """Parameter overrides for ``node_name`` from a dict shaped like the YAML file: ``{"/**": {...},
+    "<node>": {...}}`` (each optionally wrapped in ``ros__parameters``); node-specific values win."""
+    merged: dict[str, Any] = {}
+    for key in ("/**", node_name):
+        sec = (params or {}).get(key) or {}
+        if not isinstance(sec, dict):
+            raise StackError(f"stack parameters: section {key!r} must be a mapping, got {sec!r}")
+        merged.update(_flatten(sec.get("ros__parameters", sec)))
+    return [Parameter(k, value=v) for k, v in merged.items()]
+
+
+class Stack:
+    """The nodes of one process, their shared resources and an executor. Usable from tests and the replay:
+    ``Stack(params_file, params={...}, context=ctx).start()`` ... ``.stop()``.
+
+    ``params`` (optional) is applied on top of ``params_file``: the same layout as the YAML
+    (``{"nodes": [...], "/**": {...}, "map_server": {...}, ...}``, nested dicts = dotted names). A key that is
+    not a declared parameter of its node is an error (a typo must not be ignored silently)."""
+
+    def __init__(self, params_file: str | None = None, *, params: dict | None = None, context=None,
+                 nodes: list[str] | None = None, num_threads: int = 4):
         self.params_file = params_file
         self.context = context
         self.shared = SharedResources()
-        names = list(nodes) if nodes is not None else stack_nodes_from_params(params_file)
+        if nodes is not None:
+            names = list(nodes)
+        elif params and "nodes" in params:
+            names = list(params["nodes"])
+        else:
+            names = stack_nodes_from_params(params_file)
+        unknown = [n for n in names if n not in DEFAULT_NODES]
+        if unknown:
+            raise StackError(f"unknown nodes {unknown} (known: {DEFAULT_NODES})")
         cli = ["--ros-args", "--params-file", str(params_file)] if params_file else None
-        overrides = parameter_overrides or {}
         self.nodes: dict[str, Any] = {}
         factories = {"map_server": MapServer, "sparse_localizer": SparseLocalizerNode,
                      "dense_refiner": DenseRefinerNode}
@@ -93,11 +128,22 @@ class Stack:
                 factory = bridge
             else:
                 factory = factories[n]
-            kw: dict[str, Any] = {"context": context, "cli_args": cli, "parameter_overrides": overrides.get(n, [])}
+            ov = overrides_from_params(params, n)
+            kw: dict[str, Any] = {"context": context, "cli_args": cli, "parameter_overrides": ov}
             if n in factories:
                 kw["shared"] = self.shared
-            self.nodes[n] = factory(**kw)
-        self.executor = MultiThreadedExecutor(num_threads=num_threads, context=context)
+            try:
+                node = factory(**kw)
+            except Exception as e:  # e.g. a value out of its declared range, a wrong type
+                self._destroy_nodes()
+                raise StackError(f"{n}: cannot create the node: {type(e).__name__}: {e}") from e
+            self.nodes[n] = node
+            explicit = overrides_from_params({k: v for k, v in (params or {}).items() if k == n}, n)
+            undeclared = [p.name for p in explicit if not node.has_parameter(p.name)]
+            if undeclared:
+                self._destroy_nodes()
+                raise StackError(f"{n}: unknown parameter(s) {undeclared}")
+        self.executor: MultiThreadedExecutor | None = MultiThreadedExecutor(num_threads=num_threads, context=context)
         for node in self.nodes.values():
             self.executor.add_node(node)
         self._thread: threading.Thread | None = None
@@ -127,17 +173,30 @@ class Stack:
             pass
 
     def stop(self) -> None:
-        """Release every node's workers and resources, then destroy the nodes and the executor."""
+        """Shut the lifecycle nodes down (their workers stop after the current item, resources are released),
+        stop the executor, destroy the nodes. Safe to call twice."""
         for node in reversed(list(self.nodes.values())):
+            if isinstance(node, LifecycleNode):
+                try:
+                    node.trigger_shutdown()
+                except Exception:  # noqa: BLE001 - already finalized, or the context is gone
+                    pass
             rel = getattr(node, "release", None)
             if rel is not None:
                 rel()
-        self.executor.shutdown(timeout_sec=5.0)
+        if self.executor is not None:
+            self.executor.shutdown(timeout_sec=5.0)
         if self._thread is not None:
             self._thread.join(10.0)
             self._thread = None
+        self._destroy_nodes()
+
+    def _destroy_nodes(self) -> None:
         for node in self.nodes.values():
-            node.destroy_node()
+            try:
+                node.destroy_node()
+            except Exception:  # noqa: BLE001
+                pass
         self.nodes = {}
 
 

@@ -254,23 +254,48 @@ def render_view(
     depth[~np.isfinite(depth)] = np.inf
     xyz = origin + np.where(np.isfinite(t_c), t_c, np.nan)[:, None] * dirs_c
 
+    # Sub-pixel rays: intersected with the tangent plane of the pixel-centre hit where the surface is planar
+    # across the pixel (exact on planes, sub-millimetre on the hills), and cast in full where it is not
+    # (building edges, horizon, misses), so supersampling costs texture look-ups rather than ray marches.
+    hit_c = np.isfinite(t_c)
+    P = np.where(hit_c[:, None], xyz, 0.0)
+    N = terrain.normal(P[:, 0], P[:, 1])
+    planar = hit_c & _planar_neighbourhood(xyz.reshape(h, w, 3), N.reshape(h, w, 3), tol=0.02).ravel()
     offsets = (np.arange(s) + 0.5) / s
     acc = np.zeros((h * w, 3), np.float64)
+    plane_d = np.einsum("ij,ij->i", P - origin, N)
     for oy in offsets:
         for ox in offsets:
             if s % 2 == 1 and ox == 0.5 and oy == 0.5:
                 t, dirs = t_c, dirs_c  # the centre sub-sample is the depth ray: reuse it
             else:
                 _, dirs, _ = pixel_rays(camera, T_cam_world, centres + np.array([ox - 0.5, oy - 0.5]))
-                okd = np.all(np.isfinite(dirs), axis=1)
-                t = np.full(len(dirs), np.inf)
-                t[okd] = cast_rays(terrain, origin, dirs[okd])
+                dn = np.einsum("ij,ij->i", dirs, N)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t = np.where(planar & (dn < -1e-6), plane_d / dn, np.nan)
+                full = ~(np.isfinite(t) & (t > 0)) & np.all(np.isfinite(dirs), axis=1)
+                t = np.where(np.isfinite(t) & (t > 0), t, np.inf)
+                if full.any():
+                    t[full] = cast_rays(terrain, origin, dirs[full])
             acc += _shade(texture, origin, dirs, t, detail)
     rgb = (acc / (s * s)).reshape(h, w, 3).astype(np.float32)
     if photometric is not None and not photometric.is_identity:
         rgb = photometric.apply(rgb, depth)
     img = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
     return RenderResult(img, depth, xyz.reshape(h, w, 3))
+
+
+def _planar_neighbourhood(xyz: np.ndarray, normals: np.ndarray, tol: float) -> np.ndarray:
+    """[H, W] True where the 4 neighbouring pixel-centre hits lie within ``tol`` metres of this pixel's tangent
+    plane (xyz [H, W, 3] with nan for misses, normals [H, W, 3])."""
+    pad = np.pad(xyz, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    h, w = xyz.shape[:2]
+    worst = np.zeros((h, w))
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        nb = pad[dy: dy + h, dx: dx + w]
+        dist = np.abs(np.einsum("hwc,hwc->hw", nb - xyz, normals))
+        worst = np.maximum(worst, np.where(np.isfinite(dist), dist, np.inf))
+    return worst <= tol
 
 
 def _shade(texture: Texture, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, detail: bool) -> np.ndarray:

@@ -129,28 +129,40 @@ def _read_image(path: str | Path) -> np.ndarray:
     return img
 
 
+def _no_data_mask(img: np.ndarray) -> np.ndarray:
+    """[H, W] True where an orthomosaic has no imagery: alpha < 50 %, or saturated white connected to the image
+    border (exporters often fill the outside with opaque white; white roofs inside the mosaic are kept)."""
+    import cv2
+
+    no_data = img[:, :, 3] < 0.5 if img.shape[2] == 4 else np.zeros(img.shape[:2], bool)
+    white = np.all(img[:, :, :3] >= 0.97, axis=2) | no_data
+    n, labels = cv2.connectedComponents(white.astype(np.uint8), connectivity=4)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    border = border[border > 0]
+    return no_data | np.isin(labels, border)
+
+
 def texture_from_image(path: str | Path, extent, seed: int = 0, detail_amplitude: float = 0.08) -> Texture:
     """An orthomosaic (PNG/JPEG, RGB or RGBA, 8 or 16 bit) stretched over extent = (x0, y0, x1, y1).
 
-    Transparent pixels (alpha < 50 %) become neutral ground with soft tonal noise, and are reported by
-    ``Texture.is_opaque`` so flights can be kept over the real imagery.
+    Pixels without imagery (transparent, or white fill around the mosaic, see _no_data_mask) become neutral ground
+    with soft tonal noise, and are reported by ``Texture.is_opaque`` so flights can be kept over the imagery.
     """
     img = _read_image(path)
     scale = 65535.0 if img.dtype == np.uint16 else 255.0
     img = img.astype(np.float32) / scale
     if img.ndim == 2:
         img = np.repeat(img[:, :, None], 3, axis=2)
-    alpha = img[:, :, 3] if img.shape[2] == 4 else None
-    rgb = img[:, :, 2::-1][:, :, :3] if img.shape[2] >= 3 else None  # BGR(A) -> RGB
-    rgb = np.ascontiguousarray(rgb)
+    rgb = np.ascontiguousarray(img[:, :, 2::-1][:, :, :3])  # BGR(A) -> RGB
+    no_data = _no_data_mask(img)
     opaque = None
-    if alpha is not None:
-        opaque = alpha >= 0.5
+    if no_data.any():
+        opaque = ~no_data
         x0, y0, x1, y1 = extent
         h, w = rgb.shape[:2]
         X, Y = np.meshgrid(np.linspace(x0, x1, w), np.linspace(y1, y0, h))
         fill = NEUTRAL_GROUND[None, None] * (1 + 0.08 * fbm(X, Y, 15.0, 3, seed + 7)[..., None])
-        rgb = rgb * alpha[..., None] + fill * (1 - alpha[..., None])
+        rgb = np.where(no_data[..., None], fill, rgb).astype(np.float32)
     return Texture(rgb, extent, detail_amplitude, opaque, seed, name=str(path))
 
 

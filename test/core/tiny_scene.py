@@ -101,7 +101,7 @@ def build_tiny_map(out_dir: Path, seed: int = 0, num_landmarks: int = 3000) -> T
     rng = np.random.default_rng(seed + 10)
     for gx in np.linspace(-20, 20, 4):
         for gy in np.linspace(-20, 20, 4):
-            T = view_pose(gx, gy, ALTITUDE, rng.uniform(0, 360), rng.uniform(-5, 5, 2))
+            T = view_pose(gx, gy, ALTITUDE, rng.uniform(-5, 5), rng.uniform(-5, 5, 2))
             poses.append(T)
             img = render_rgb(cloud, TRAIN_CAM, T)
             f = ext.extract(img, TRAIN_CAM)

@@ -227,7 +227,9 @@ def test_tcp_link_reconnects_after_the_peer_closes():
         c2, _ = server.accept()  # the link noticed the close and connected again
         c2.close()
         assert wait_for(lambda: link.status().reconnects >= 1)
-        assert "closed by the peer" in link.status().last_error
+        # A close with unread data arrives as a reset (RST) instead of EOF; both mean the peer went away.
+        err = link.status().last_error
+        assert "closed by the peer" in err or "reset by peer" in err, err
     finally:
         link.close()
         server.close()
@@ -259,3 +261,23 @@ def test_close_stops_the_thread_and_is_idempotent(autopilot):
 
 def test_pymavlink_is_mavlink2():
     assert mavutil.mavlink.WIRE_PROTOCOL_VERSION == "2.0"
+
+
+def test_udpin_replies_to_whoever_sent_and_reports_silence():
+    port = free_udp_port()
+    link = make_link(f"udpin:127.0.0.1:{port}", autopilot_timeout_s=0.3)
+    link.start()
+    ap = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1,
+                                    dialect="common")
+    try:
+        assert wait_for(lambda: link.status().state == link_mod.NO_AUTOPILOT)
+        assert "nothing arrived" in link.status().message
+        assert link.status().no_peer_dropped >= 1  # the heartbeat had nowhere to go
+        ap.mav.heartbeat_send(mavlink2.MAV_TYPE_FIXED_WING, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0)
+        assert wait_for(lambda: link.status().state == link_mod.CONNECTED)
+        assert link.status().autopilot_name == "ArduPilot"
+        hb = ap.recv_match(type="HEARTBEAT", blocking=True, timeout=2.0)
+        assert hb is not None and hb.get_srcComponent() == 197
+    finally:
+        ap.close()
+        link.close()

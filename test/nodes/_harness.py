@@ -181,6 +181,9 @@ class FakeLocalizer:
         self.delay_s = delay_s
         self.sparse_calls = 0
         self.dense_calls = 0
+        self.recomputed = 0
+        self.dense_delay_s = 0.0
+        self.no_covariance = False
         self.priors: list = []
         self._lock = threading.Lock()
 
@@ -197,14 +200,57 @@ class FakeLocalizer:
             est = StageEstimate("sparse", fake_pose(x), 300, 120)
         return FakeSparseOutput(est, {"kind": kind, "x": x}, camera)
 
+    def sparse_output_from_pose(self, image, camera, T_cam_world, name="sparse", num_matches=0, num_inliers=0):
+        with self._lock:
+            self.recomputed += 1
+        kind, x = int(image[0, 0, 0]), float(image[0, 1, 0])
+        est = StageEstimate(name, np.asarray(T_cam_world, float).copy(), num_matches, num_inliers)
+        return FakeSparseOutput(est, {"kind": kind, "x": x}, camera)
+
     def refine_dense(self, sparse):
         with self._lock:
             self.dense_calls += 1
+        if self.dense_delay_s:
+            time.sleep(self.dense_delay_s)
         kind = sparse.features["kind"]
         T = sparse.estimate.T_cam_world.copy()
         dense = [StageEstimate("dense_1", T, 900, 800)]
-        cov = np.diag([0.04, 0.04, 0.09, 1e-6, 1e-6, 1e-6])  # rotation below the floor on purpose
+        cov = None if self.no_covariance else np.diag([0.04, 0.04, 0.09, 1e-6, 1e-6, 1e-6])  # rot. below the floor
         if kind == 1:
             return LocalizationResult(UNRELIABLE, "dense iterates disagree by 3.1 m", T, sparse.estimate, dense,
                                       {"dense": 5.0}, 0.3, cov)
         return LocalizationResult(VALID, "", T, sparse.estimate, dense, {"dense": 5.0, "total": 6.0}, 0.9, cov)
+
+
+# ------------------------------------------------------------------------------------------------ tiny map
+CELL = 10.0
+
+
+def _grid_cloud(ix, iy, n=200, seed=0, dim=8):
+    from hi2gsloc_ros.core.gaussians import GaussianCloud
+
+    rng = np.random.default_rng(seed)
+    lo = np.array([ix * CELL, iy * CELL, 0.0])
+    return GaussianCloud(
+        means=lo + rng.uniform([0.5, 0.5, 0], [CELL - 0.5, CELL - 0.5, 1.0], size=(n, 3)),
+        quats=np.tile([1.0, 0, 0, 0], (n, 1)), log_scales=np.full((n, 3), -2.0), opacity_logits=np.zeros(n),
+        sh=rng.normal(size=(n, 1, 3)), features=rng.normal(size=(n, dim)).astype(np.float32))
+
+
+def write_grid_map(out, dim: int = 8):
+    """A real map directory (MapWriter) of 2 x 2 cells of 10 m with random Gaussians and 20 landmarks, with a
+    geo origin: for the map_server (it loads, pages and reports maps; it never localizes)."""
+    from hi2gsloc_ros.core.map_store import Landmarks, MapWriter
+
+    with MapWriter(out) as w:
+        for ix in range(2):
+            for iy in range(2):
+                w.add_cell(_grid_cloud(ix, iy, seed=ix * 2 + iy, dim=dim), [ix * CELL, iy * CELL, 0.0],
+                           [(ix + 1) * CELL, (iy + 1) * CELL, 1.0])
+        c0 = _grid_cloud(0, 0, seed=0, dim=dim)
+        w.set_landmarks(Landmarks(c0.means[:20], c0.features[:20], np.arange(20), np.zeros(20, int), np.ones(20)))
+        w.finalize({"name": "xfeat", "dim": dim, "input_width": 64, "input_height": 48},
+                   [PinholeCamera(50.0, 50.0, 32.0, 24.0, 64, 48)],
+                   frame={"geo_origin": {"latitude": 47.0, "longitude": 8.0, "altitude": 400.0}},
+                   built_by={"tool": "test/nodes/_harness.py"}, grid=[2, 2])
+    return out

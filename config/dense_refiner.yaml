@@ -1,0 +1,35 @@
+# dense_refiner parameters (docs/NODES.md). Standalone it opens its own MapStore from map_dir and recomputes the
+# query features; in hi2gsloc-stack it shares map_server's MapStore and takes the sparse localizer's features.
+#   dense_refiner --ros-args --params-file config/dense_refiner.yaml -p map_dir:=/path/to/map
+dense_refiner:
+  ros__parameters:
+    map_dir: ""                   # standalone only
+    memory_budget_mb: 0.0         # standalone only
+    map_frame: "map"
+    camera_info_slop_s: 0.05
+    camera_info_transient_local: false
+    pair_slop_s: 0.001            # initial pose <-> image stamp tolerance (they are equal by contract)
+    image_buffer_size: 8          # raw images kept for pairing
+    position_sigma_floor_m: 0.01  # floors of the published covariance's standard deviations
+    rotation_sigma_floor_deg: 0.1
+    default_position_sigma_m: 0.5 # used when a result carries no covariance
+    default_rotation_sigma_deg: 1.0
+    publish_tf: false             # map -> base_frame on /tf (needs tf2_msgs; skipped with a warning otherwise)
+    base_frame: "base_link"
+    camera_to_base_xyz: [0.0, 0.0, 0.0]
+    camera_to_base_rpy: [-1.5707963267948966, 0.0, -1.5707963267948966]  # forward camera (REP-103)
+    diagnostics_period_s: 1.0
+    autostart: true
+    topics:
+      image: "/camera/image_raw"
+      camera_info: "/camera/camera_info"
+      initial_pose: "/hi2gsloc/initial_pose"
+      pose: "/hi2gsloc/pose"
+      validity: "/hi2gsloc/validity"
+      diagnostics: "/diagnostics"
+    localizer:
+      device: "cpu"
+      num_dense_iterations: 3
+      gate_rotation_deg: 20.0
+      min_dense_inliers: 20
+      dense_ransac_threshold_px: 8.0

@@ -1,0 +1,299 @@
+"""`make demo`: the whole product on an embedded default, end to end, on a CPU.
+
+    python -m hi2gsloc_ros.cli.demo --out demo_out [--fresh]
+
+1. generate the default procedural aerial scene and flight (hi2gsloc_ros.synthetic, fixed seed): the map inputs
+   (COLMAP model, images, reference 3DGS PLY) and a rosbag2 flight with exact ground truth;
+2. build its feature Gaussian map (mapping.build_map);
+3. replay the flight through the real node graph (map_server, sparse_localizer, dense_refiner, mavlink_bridge in
+   one process, over DDS, /clock sim time) while the MAVLink bridge sends ODOMETRY over UDP to a pymavlink
+   listener on 127.0.0.1 standing in for the autopilot;
+4. print the accuracy / reliability / latency table and where the report is (demo_out/report/report.md).
+
+Steps 1 and 2 are reused when their outputs exist, are complete and were made with the same settings (a second
+`make demo` only replays); --fresh redoes everything. The sizes below are chosen so that the whole demo, map
+building included, finishes well within 20 minutes on a 2-core CPU (measured numbers in the README).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import sys
+import threading
+import time
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported anywhere: ODOMETRY is MAVLink 2 only
+
+SEED = 7
+STATE_FILE = "demo_state.json"
+
+
+class DemoError(RuntimeError):
+    pass
+
+
+def _say(msg: str) -> None:
+    print(f"[demo] {msg}", flush=True)
+
+
+class _Step:
+    """Prints what a step does, then how long it took."""
+
+    def __init__(self, number: int, total: int, what: str):
+        self.label = f"step {number}/{total}: {what}"
+
+    def __enter__(self):
+        _say(self.label + " ...")
+        self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        dt = time.perf_counter() - self.t0
+        _say(f"{self.label}: {'done' if exc_type is None else 'FAILED'} in {dt:.1f} s")
+        self.seconds = dt
+        return False
+
+
+# ------------------------------------------------------------------------------------------------ settings
+def _plain(obj):
+    if is_dataclass(obj):
+        return {k: _plain(v) for k, v in asdict(obj).items()}
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(_plain(obj), sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def scene_config():
+    """The embedded default scene and flight, sized for a 2-core CPU."""
+    from ..synthetic import SceneConfig
+
+    return SceneConfig(seed=SEED, **DEMO_SCENE)
+
+
+def build_config(scene_dir: Path, map_dir: Path):
+    from ..mapping.build_map import BuildConfig
+
+    return BuildConfig(colmap=scene_dir / "sparse" / "0", images=scene_dir / "images", out=map_dir,
+                       gaussians=scene_dir / "scene.ply", **DEMO_BUILD)
+
+
+# Overrides of the synthetic / build defaults for the demo (the rest keeps the library defaults).
+DEMO_SCENE: dict = {}
+DEMO_BUILD: dict = {}
+
+
+# ------------------------------------------------------------------------------------------------ state
+def _load_state(out: Path) -> dict:
+    p = out / STATE_FILE
+    try:
+        return json.loads(p.read_text()) if p.is_file() else {}
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def _save_state(out: Path, state: dict) -> None:
+    tmp = out / (STATE_FILE + ".tmp")
+    tmp.write_text(json.dumps(state, indent=2))
+    os.replace(tmp, out / STATE_FILE)
+
+
+def _scene_ok(scene_dir: Path) -> bool:
+    return ((scene_dir / "scene.yaml").is_file() and (scene_dir / "flight_bag" / "metadata.yaml").is_file()
+            and (scene_dir / "sparse" / "0").is_dir() and (scene_dir / "images").is_dir())
+
+
+def _map_ok(map_dir: Path) -> bool:
+    if not (map_dir / "map.yaml").is_file():
+        return False
+    try:
+        from ..core.map_store import MapStore
+
+        MapStore(map_dir)  # validates the manifest and every file's size
+        return True
+    except Exception:  # noqa: BLE001 - any problem means: rebuild
+        return False
+
+
+# ------------------------------------------------------------------------------------------------ MAVLink
+class MavlinkListener:
+    """A pymavlink endpoint on 127.0.0.1 standing in for the autopilot: counts what the bridge sends and answers
+    with an autopilot HEARTBEAT (PX4, quadrotor) once per second, like a flight controller on the link would."""
+
+    def __init__(self):
+        from pymavlink import mavutil
+
+        self.mavutil = mavutil
+        # Port 0: the OS picks a free port, no race with other programs.
+        self.conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", dialect="common", source_system=1,
+                                               source_component=1)
+        self.port = self.conn.port.getsockname()[1]
+        self.counts: dict[str, int] = {}
+        self.odometry: list[dict] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mavlink-listener", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        mav = self.mavutil.mavlink
+        last_hb = 0.0
+        while not self._stop.is_set():
+            msg = self.conn.recv_match(blocking=True, timeout=0.2)
+            if msg is not None and msg.get_type() != "BAD_DATA":
+                t = msg.get_type()
+                self.counts[t] = self.counts.get(t, 0) + 1
+                if t == "ODOMETRY":
+                    self.odometry.append({"time_usec": msg.time_usec, "xyz": (msg.x, msg.y, msg.z),
+                                          "frame_id": msg.frame_id, "quality": msg.quality,
+                                          "reset_counter": msg.reset_counter})
+            now = time.monotonic()
+            if now - last_hb > 1.0 and getattr(self.conn, "last_address", None):
+                self.conn.mav.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0,
+                                             mav.MAV_STATE_ACTIVE)
+                last_hb = now
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.conn.close()
+
+
+# ------------------------------------------------------------------------------------------------ steps
+def make_scene(out: Path, state: dict, fresh: bool) -> Path:
+    from ..synthetic import generate_scene
+
+    scene_dir = out / "scene"
+    cfg = scene_config()
+    key = _digest(cfg)
+    if not fresh and state.get("scene") == key and _scene_ok(scene_dir):
+        _say(f"  reusing {scene_dir} (same settings; --fresh to regenerate)")
+        return scene_dir
+    if scene_dir.exists():
+        shutil.rmtree(scene_dir)
+    state.pop("scene", None)
+    state.pop("map", None)  # a new scene invalidates the map
+    _save_state(out, state)
+    generate_scene(cfg, scene_dir)
+    if not _scene_ok(scene_dir):
+        raise DemoError(f"scene generation did not produce a complete scene in {scene_dir}")
+    state["scene"] = key
+    _save_state(out, state)
+    return scene_dir
+
+
+def make_map(out: Path, scene_dir: Path, state: dict, fresh: bool) -> Path:
+    from ..mapping.build_map import build_map
+
+    map_dir = out / "map"
+    cfg = build_config(scene_dir, map_dir)
+    key = _digest([cfg, state.get("scene")])
+    if not fresh and state.get("map") == key and _map_ok(map_dir):
+        _say(f"  reusing {map_dir} (same settings; --fresh to rebuild)")
+        return map_dir
+    if map_dir.exists():
+        shutil.rmtree(map_dir)
+    state.pop("map", None)
+    _save_state(out, state)
+    build_map(cfg)
+    if not _map_ok(map_dir):
+        raise DemoError(f"map building did not produce a valid map in {map_dir}")
+    state["map"] = key
+    _save_state(out, state)
+    return map_dir
+
+
+def replay(out: Path, scene_dir: Path, map_dir: Path, device: str, max_frames: int | None):
+    from ..evaluation.replay import ReplayConfig, run_replay
+
+    listener = MavlinkListener()
+    _say(f"  MAVLink: pymavlink listener (stand-in autopilot) on udp 127.0.0.1:{listener.port}")
+    bridge = {"connection": f"udpout:127.0.0.1:{listener.port}", "profile": "px4", "message": "odometry"}
+    cfg = ReplayConfig(
+        map_dir=map_dir, bag_path=scene_dir / "flight_bag", out_dir=out / "report", through_ros=True, rate=1.0,
+        force=True, device=device, max_frames=max_frames,
+        stack_params={"nodes": ["map_server", "sparse_localizer", "dense_refiner", "mavlink_bridge"],
+                      "mavlink_bridge": bridge},
+    )
+    try:
+        outcome = run_replay(cfg)
+        time.sleep(0.5)  # the last ODOMETRY may still be in flight on the loopback
+    finally:
+        listener.close()
+    return outcome, listener
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="hi2gsloc-demo", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out)")
+    ap.add_argument("--fresh", action="store_true", help="regenerate the scene and rebuild the map")
+    ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    ap.add_argument("--max-frames", type=int, default=None, help="replay only the first N images")
+    args = ap.parse_args(argv)
+    # Keep DDS on this machine (the Makefile sets the same); a demo must not talk to other robots' graphs.
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    t_all = time.perf_counter()
+    out: Path = args.out
+    if args.fresh and out.exists():
+        _say(f"--fresh: removing {out}")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    state = _load_state(out)
+    timings: dict[str, float] = {}
+    try:
+        with _Step(1, 3, "generate the procedural aerial scene and flight (seed %d)" % SEED) as s:
+            scene_dir = make_scene(out, state, args.fresh)
+        timings["scene"] = s.seconds
+        with _Step(2, 3, "build the feature Gaussian map") as s:
+            map_dir = make_map(out, scene_dir, state, args.fresh)
+        timings["map"] = s.seconds
+        with _Step(3, 3, "replay the flight through the node graph (DDS, /clock) with the MAVLink bridge") as s:
+            outcome, listener = replay(out, scene_dir, map_dir, args.device, args.max_frames)
+        timings["replay"] = s.seconds
+    except DemoError as e:
+        print(f"hi2gsloc-demo: error: {e}", file=sys.stderr)
+        return 1
+    except Exception as e:  # noqa: BLE001 - a demo ends with one clear line, the traceback is for developers
+        from ..evaluation.replay import ReplayError
+
+        if isinstance(e, ReplayError):
+            print(f"hi2gsloc-demo: error: {e}", file=sys.stderr)
+            return 1
+        raise
+    total = time.perf_counter() - t_all
+    m = outcome.metrics
+    n_valid = m["counts"]["valid"]
+    odo = listener.counts.get("ODOMETRY", 0)
+    print()
+    print("=" * 72)
+    print("hi2gsloc demo: results")
+    print("=" * 72)
+    print(outcome.summary())
+    print(f"MAVLink: {odo} ODOMETRY messages received by the listener for {n_valid} valid poses "
+          f"({listener.counts.get('HEARTBEAT', 0)} HEARTBEATs; all: {dict(sorted(listener.counts.items()))})")
+    print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()) + f", total {total:.1f} s")
+    print(f"report: {outcome.out_dir / 'report.md'}")
+    summary = {"timings_s": timings, "total_s": total, "mavlink_counts": listener.counts,
+               "odometry_received": odo, "valid_poses": n_valid, "report": str(outcome.out_dir / "report.md")}
+    (out / "demo_summary.json").write_text(json.dumps(summary, indent=2))
+    if n_valid and odo == 0:
+        print("hi2gsloc-demo: error: valid poses were produced but no ODOMETRY reached the listener",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

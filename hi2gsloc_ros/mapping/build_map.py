@@ -1,0 +1,541 @@
+"""Build a feature Gaussian map from an existing RGB 3DGS (Inria PLY) + its COLMAP model + the training images.
+
+Stages (each a module of its own; this file only chains them and writes the map directory, DESIGN.md §4):
+
+1. validate   every input before any long work (PLY readable, COLMAP model non-empty with supported cameras,
+              an image file for every registered image, output folder free unless ``force``)
+2. views      per training image: undistort to pinhole with its real K (``CameraModel.undistort_image``),
+              dense features (``core.features``), one render of the Gaussians at the fine grid for blend weights +
+              visibility (``core.rasterizer``), added to the least-squares normal equations and then dropped
+3. fit        solve for every Gaussian's feature (``mapping.feature_fitting``)
+4. partition  m x n cells over the ground plane (x, y of the ENU map frame) of the Gaussian means
+5. landmarks  C.R-A.S over the training views (``core.landmarks``)
+6. detector   L-G.D trained on the views' fine maps -> targets at the visible landmarks' projections
+7. evaluate   mean cosine of rendered vs. extracted fine features on a few training views (and held-out views)
+8. write      through ``MapWriter`` (temporary sibling folder, renamed at the end: never a half-written map)
+
+Memory: per view only a packed visibility bit-set (N/8 bytes) is kept across stages. The views' fine feature maps
+are cached in float16 up to ``feature_cache_bytes`` and re-extracted on demand beyond that.
+
+``build_map(BuildConfig(...))`` is what the CLI (``cli/build_map.py``), the demo and the tests call.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+import torch
+
+from .. import __version__
+from ..core.camera import CameraModelError, PinholeCamera
+from ..core.detector import DetectorTrainConfig, detect_keypoints, keypoint_recall, landmark_target, train_detector
+from ..core.features import EXTRACTORS, DenseFeatureExtractor, FeatureExtractorError, create_extractor
+from ..core.gaussians import GaussianCloud, GaussianFormatError, read_ply
+from ..core.landmarks import METHODS, LandmarkSamplingConfig, ViewForScoring, sample_landmarks
+from ..core.map_store import MapWriter
+from .feature_fitting import FeatureFitConfig, NormalEquations, render_weights, rendered_feature_cosine
+
+log = logging.getLogger(__name__)
+TOOL = "hi2gsloc-build-map"
+
+
+class BuildError(ValueError):
+    """An input of the map build is invalid (the message names it); raised before any long work starts."""
+
+
+@dataclass
+class BuildConfig:
+    """Everything a build needs. Paths are required; the rest has defaults (DESIGN.md §3 CLI options).
+
+    ``feature_fit`` / ``landmarks`` / ``detector`` are overrides merged into the stage configs' defaults
+    (``FeatureFitConfig``, ``LandmarkSamplingConfig``, ``DetectorTrainConfig``), hloc style.
+    """
+
+    colmap: Path
+    images: Path
+    out: Path
+    gaussians: Path | None = None
+    extractor: str = "xfeat"
+    fine_long_edge: int = 640
+    num_landmarks: int = 16384
+    landmark_sampling: str = "cras"
+    detector_iterations: int = 300
+    partition_grid: tuple[int, int] = (1, 1)
+    device: str = "cpu"
+    seed: int = 0
+    force: bool = False
+    geo_origin: tuple[float, float, float] | None = None  # latitude, longitude, altitude of the map origin
+    render_backend: str = "auto"
+    feature_fit: dict = field(default_factory=dict)
+    landmarks: dict = field(default_factory=dict)
+    detector: dict = field(default_factory=dict)
+    holdout_every: int = 0  # > 0: every k-th image (by name) is kept out of the build and only used to evaluate
+    eval_views: int = 3  # training views re-rendered to report the fit
+    feature_cache_bytes: int = 1 << 30
+    progress: bool = True
+    command: str | None = None  # the command line, recorded in built_by
+
+    def __post_init__(self) -> None:
+        for name in ("colmap", "images", "out"):
+            setattr(self, name, Path(getattr(self, name)))
+        if self.gaussians is not None:
+            self.gaussians = Path(self.gaussians)
+        self.partition_grid = tuple(int(g) for g in self.partition_grid)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BuildConfig":
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise BuildError(f"unknown build option(s) {sorted(unknown)}")
+        return cls(**d)
+
+
+# Detector defaults of a CPU build (DetectorTrainConfig keeps STDLoc's): positives are ~0.5 % of the pixels, and
+# with a few hundred steps unweighted BCE mostly learns "background everywhere" (see core.detector).
+BUILD_DETECTOR_DEFAULTS = {"pos_weight": 10.0, "lr": 2e-3, "lr_min": 1e-3, "grad_accum": 2, "crop": 192}
+
+
+@dataclass
+class BuildReport:
+    out: Path
+    timings_s: dict
+    feature_fit: dict
+    landmarks: dict
+    detector: dict
+    evaluation: dict
+    num_gaussians: int
+    num_views: int
+
+
+@dataclass
+class _View:
+    name: str
+    path: Path
+    camera_id: int
+    model: Any  # CameraModel
+    T_cam_world: np.ndarray
+
+
+# ------------------------------------------------------------------------------------------------------------
+# 1. validation
+# ------------------------------------------------------------------------------------------------------------
+def parse_grid(text: str) -> tuple[int, int]:
+    """'MxN' -> (M, N), both >= 1."""
+    try:
+        m, n = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise BuildError(f"--partition-grid must look like MxN (e.g. 2x2), got {text!r}") from None
+    if m < 1 or n < 1:
+        raise BuildError(f"--partition-grid needs M, N >= 1, got {text!r}")
+    return m, n
+
+
+def parse_geo_origin(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(v) for v in str(text).split(","))
+    except ValueError:
+        raise BuildError(f"--geo-origin must be lat,lon,alt, got {text!r}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and math.isfinite(alt)):
+        raise BuildError(f"--geo-origin out of range: {text!r}")
+    return lat, lon, alt
+
+
+def validate_inputs(cfg: BuildConfig):
+    """Check every input; returns (cloud, colmap model, views, holdout views). Raises BuildError."""
+    from .colmap import ColmapError, read_model
+
+    if cfg.gaussians is None:
+        raise BuildError("--gaussians is required: training the Gaussians from images is not implemented in this "
+                         "build tool yet; pass an Inria 3DGS PLY in the COLMAP model's frame")
+    if cfg.extractor not in EXTRACTORS:
+        raise BuildError(f"--extractor {cfg.extractor!r} is unknown; available: {sorted(EXTRACTORS)}")
+    if cfg.landmark_sampling not in METHODS:
+        raise BuildError(f"--landmark-sampling must be one of {METHODS}, got {cfg.landmark_sampling!r}")
+    if cfg.num_landmarks < 1:
+        raise BuildError(f"--num-landmarks must be >= 1, got {cfg.num_landmarks}")
+    if cfg.detector_iterations < 0:
+        raise BuildError(f"--detector-iterations must be >= 0, got {cfg.detector_iterations}")
+    if len(cfg.partition_grid) != 2 or min(cfg.partition_grid) < 1:
+        raise BuildError(f"--partition-grid needs two values >= 1, got {cfg.partition_grid}")
+    if cfg.fine_long_edge < 32:
+        raise BuildError(f"--fine-long-edge must be >= 32, got {cfg.fine_long_edge}")
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise BuildError(f"--device {cfg.device}: CUDA is not available on this machine")
+    if cfg.geo_origin is not None and len(cfg.geo_origin) != 3:
+        raise BuildError(f"geo_origin must be (lat, lon, alt), got {cfg.geo_origin}")
+    if cfg.out.exists() and (not cfg.out.is_dir() or any(cfg.out.iterdir())) and not cfg.force:
+        raise BuildError(f"--out {cfg.out}: exists and is not empty (use --force to replace it)")
+    for key, cls in (("feature_fit", FeatureFitConfig), ("landmarks", LandmarkSamplingConfig),
+                     ("detector", DetectorTrainConfig)):
+        unknown = set(getattr(cfg, key)) - {f.name for f in fields(cls)}
+        if unknown:
+            raise BuildError(f"unknown {key} option(s) {sorted(unknown)}")
+
+    if not cfg.gaussians.is_file():
+        raise BuildError(f"--gaussians {cfg.gaussians}: file not found")
+    try:
+        cloud = read_ply(cfg.gaussians)
+    except (GaussianFormatError, OSError, ValueError) as e:
+        raise BuildError(f"--gaussians {cfg.gaussians}: unreadable PLY ({_one_line(e)})") from e
+    if len(cloud) == 0:
+        raise BuildError(f"--gaussians {cfg.gaussians}: the PLY holds no Gaussians")
+
+    try:
+        model = read_model(cfg.colmap)
+    except (ColmapError, CameraModelError, OSError) as e:
+        raise BuildError(f"--colmap {cfg.colmap}: {_one_line(e)}") from e
+    if not model.images:
+        raise BuildError(f"--colmap {cfg.colmap}: empty COLMAP model (no registered images)")
+    if not cfg.images.is_dir():
+        raise BuildError(f"--images {cfg.images}: folder not found")
+    views, missing = [], []
+    for im in sorted(model.images.values(), key=lambda im: im.name):
+        path = cfg.images / im.name
+        if not path.is_file():
+            missing.append(im.name)
+            continue
+        views.append(_View(im.name, path, im.camera_id, model.cameras[im.camera_id], im.T_cam_world))
+    if missing:
+        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        raise BuildError(f"--images {cfg.images}: {len(missing)} of {len(model.images)} images of the COLMAP model "
+                         f"are missing: {', '.join(missing[:5])}{more}")
+    holdout: list[_View] = []
+    if cfg.holdout_every > 0:
+        holdout = [v for i, v in enumerate(views) if i % cfg.holdout_every == cfg.holdout_every - 1]
+        views = [v for i, v in enumerate(views) if i % cfg.holdout_every != cfg.holdout_every - 1]
+        if not views:
+            raise BuildError(f"holdout_every={cfg.holdout_every} leaves no training view")
+    return cloud, model, views, holdout
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
+
+
+# ------------------------------------------------------------------------------------------------------------
+# 2. per-view features
+# ------------------------------------------------------------------------------------------------------------
+def load_undistorted(view: _View) -> tuple[np.ndarray, PinholeCamera]:
+    """The view's image, RGB uint8 [H, W, 3], undistorted to its pinhole camera (same K)."""
+    bgr = cv2.imread(str(view.path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise BuildError(f"{view.path}: not a readable image")
+    if bgr.shape[:2] != (view.model.height, view.model.width):
+        raise BuildError(f"{view.path}: image is {bgr.shape[1]}x{bgr.shape[0]} but its COLMAP camera "
+                         f"{view.camera_id} is {view.model.width}x{view.model.height}")
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return view.model.undistort_image(rgb)
+
+
+class FineMapSource:
+    """Fine feature maps of the views by index: [D, Hf, Wf] float16, cached under a byte budget, re-extracted
+    (image read + undistort + extractor) beyond it. Usable as a lazy sequence by ``train_detector``."""
+
+    def __init__(self, views: list[_View], extractor: DenseFeatureExtractor, budget_bytes: int) -> None:
+        self.views = views
+        self.extractor = extractor
+        self.budget = int(budget_bytes)
+        self.cache: dict[int, torch.Tensor] = {}
+        self.cached_bytes = 0
+        self.cameras_fine: dict[int, PinholeCamera] = {}
+        self.re_extractions = 0
+
+    def __len__(self) -> int:
+        return len(self.views)
+
+    def extract(self, i: int):
+        img, cam = load_undistorted(self.views[i])
+        feats = self.extractor.extract(img, cam)
+        self.cameras_fine[i] = feats.camera_fine
+        return feats, cam
+
+    def offer(self, i: int, fine: torch.Tensor) -> None:
+        nbytes = fine.numel() * 2
+        if i not in self.cache and self.cached_bytes + nbytes <= self.budget:
+            self.cache[i] = fine.detach().to("cpu", torch.float16)
+            self.cached_bytes += nbytes
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        if i in self.cache:
+            return self.cache[i]
+        self.re_extractions += 1
+        return self.extract(i)[0].fine.to(torch.float16)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# 4. partition
+# ------------------------------------------------------------------------------------------------------------
+def partition_cells(means: np.ndarray, grid: tuple[int, int]) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+    """means [N, 3] -> (cell id per Gaussian [N] int64, per cell (bounds_min [3], bounds_max [3])).
+
+    m columns along x by equal Gaussian counts, then each column into n rows along y by equal counts
+    (VastGaussian-style balanced split: every cell holds ~N/(m·n) Gaussians, so one cell's memory is predictable
+    for the map store's paging; a regular grid would leave empty cells over sky or water). Cell id = i·n + j.
+    Bounds are the members' min/max (z included); a cell that ends up empty is not possible unless N < m·n,
+    which is refused.
+    """
+    m, n = grid
+    N = means.shape[0]
+    if N < m * n:
+        raise BuildError(f"--partition-grid {m}x{n} needs at least {m * n} Gaussians, the map has {N}")
+    cell = np.zeros(N, np.int64)
+    order_x = np.argsort(means[:, 0], kind="stable")
+    for i, col in enumerate(np.array_split(order_x, m)):
+        order_y = col[np.argsort(means[col, 1], kind="stable")]
+        for j, members in enumerate(np.array_split(order_y, n)):
+            cell[members] = i * n + j
+    bounds = []
+    for c in range(m * n):
+        pts = means[cell == c]
+        bounds.append((pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64)))
+    return cell, bounds
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the pipeline
+# ------------------------------------------------------------------------------------------------------------
+def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None) -> BuildReport:
+    """Run the whole build; returns a report (also recorded in the manifest's built_by / extra).
+    Raises BuildError for bad inputs (before long work), MapError / FeatureFittingError / ... for failures later;
+    in every failure case no map appears at ``cfg.out``."""
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+
+    def stage(name: str):
+        if on_stage is not None:
+            on_stage(name)
+        log.info("build-map: %s", name)
+        return time.perf_counter()
+
+    t = stage("validate")
+    cloud, model, views, holdout = validate_inputs(cfg)
+    try:
+        extractor = create_extractor(cfg.extractor, device=cfg.device, fine_long_edge=cfg.fine_long_edge)
+    except FeatureExtractorError as e:
+        raise BuildError(f"--extractor {cfg.extractor}: {e}") from e
+    fit_cfg = FeatureFitConfig.from_dict(cfg.feature_fit)
+    lm_cfg = LandmarkSamplingConfig.from_dict(
+        {"num_landmarks": cfg.num_landmarks, "method": cfg.landmark_sampling, "seed": cfg.seed, **cfg.landmarks}
+    )
+    det_cfg = DetectorTrainConfig(**{**BUILD_DETECTOR_DEFAULTS, "iterations": cfg.detector_iterations,
+                                     "seed": cfg.seed, **cfg.detector})
+    N = len(cloud)
+    timings["validate"] = time.perf_counter() - t
+    log.info("build-map: %d Gaussians, %d training views, %d held out", N, len(views), len(holdout))
+
+    # 2. views: features, blend weights, visibility; normal equations accumulate view by view.
+    t = stage("features+render")
+    source = FineMapSource(views, extractor, cfg.feature_cache_bytes)
+    ne = NormalEquations(N, extractor.dim, fit_cfg)
+    visible_bits: list[np.ndarray] = []
+    undistorted_cams: dict[int, PinholeCamera] = {}
+    t_feat = t_render = 0.0
+    for i in _bar(range(len(views)), cfg.progress, "features + blend weights", "view"):
+        t0 = time.perf_counter()
+        feats, cam = source.extract(i)
+        undistorted_cams.setdefault(views[i].camera_id, cam)
+        source.offer(i, feats.fine)
+        t1 = time.perf_counter()
+        out = render_weights(cloud, feats.camera_fine, views[i].T_cam_world, cfg.render_backend)
+        t2 = time.perf_counter()
+        ne.add_view(out.weights, feats.fine, out.alpha)
+        visible_bits.append(np.packbits(out.visible.cpu().numpy()))
+        del out, feats
+        t_feat += t1 - t0
+        t_render += t2 - t1
+    timings["features"] = t_feat
+    timings["render_weights"] = t_render
+    timings["accumulate"] = time.perf_counter() - t - t_feat - t_render
+
+    t = stage("fit")
+    fit = ne.solve(means=cloud.means)
+    timings["fit_solve"] = time.perf_counter() - t
+    log.info("build-map: fitted %d/%d Gaussians, CG %d iterations, relative objective %.4f",
+             fit.info["num_fitted"], N, fit.info["cg_iterations"], fit.info["relative_objective"])
+
+    t = stage("partition")
+    cell_of, bounds = partition_cells(cloud.means, cfg.partition_grid)
+    cell_row = np.zeros(N, np.int64)
+    members = []
+    for c in range(len(bounds)):
+        idx = np.flatnonzero(cell_of == c)
+        cell_row[idx] = np.arange(idx.size)
+        members.append(idx)
+    timings["partition"] = time.perf_counter() - t
+
+    def visible(i: int) -> np.ndarray:
+        return np.unpackbits(visible_bits[i], count=N).astype(bool)
+
+    t = stage("landmarks")
+    scoring_views = (
+        ViewForScoring(visible(i), source[i], source.cameras_fine[i], views[i].T_cam_world) for i in range(len(views))
+    )
+    landmarks, lm_info = sample_landmarks(
+        cloud.means, fit.features, scoring_views, lm_cfg, cell_ids=cell_of, cell_rows=cell_row,
+        progress=cfg.progress, num_views=len(views),
+    )
+    lm_index = lm_info.pop("indices")
+    timings["landmarks"] = time.perf_counter() - t
+
+    t = stage("detector")
+    targets, target_uv = [], []
+    for i in range(len(views)):
+        cf = source.cameras_fine[i]
+        uv = _project_visible(landmarks.positions, visible(i)[lm_index], cf, views[i].T_cam_world)
+        target_uv.append(uv)
+        targets.append(landmark_target(uv, cf.width, cf.height))
+    det = train_detector(source, targets, config=det_cfg, device=cfg.device, progress=cfg.progress)
+    det_info = _detector_report(det, source, target_uv, det_cfg)
+    timings["detector"] = time.perf_counter() - t
+
+    t = stage("evaluate")
+    evaluation = _evaluate_fit(cfg, cloud, fit.features, views, holdout, source, extractor, fit_cfg.min_alpha)
+    timings["evaluate"] = time.perf_counter() - t
+
+    t = stage("write")
+    fine_cams = {views[i].camera_id: source.cameras_fine[i] for i in range(len(views))}
+    cam_ids = sorted(undistorted_cams)
+    first_fine = fine_cams[cam_ids[0]]
+    extractor_info = {**extractor.info(), "input_width": int(first_fine.width), "input_height": int(first_fine.height)}
+    frame = {"name": "map", "convention": "ENU", "units": "m", "geo_origin": None}
+    if cfg.geo_origin is not None:
+        lat, lon, alt = (float(v) for v in cfg.geo_origin)
+        frame["geo_origin"] = {"latitude": lat, "longitude": lon, "altitude": alt}
+    feature_info = dict(fit.info)
+    built_by = {
+        "tool": TOOL,
+        "version": __version__,
+        "command": cfg.command or "hi2gsloc_ros.mapping.build_map.build_map()",
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "timings_s": {k: round(float(v), 3) for k, v in timings.items()},
+        "inputs": {"gaussians": str(cfg.gaussians), "colmap": str(cfg.colmap), "images": str(cfg.images)},
+        "settings": _plain_settings(cfg, fit_cfg, lm_cfg, det_cfg),
+    }
+    extra = {
+        "fine_cameras": [fine_cams[c].to_dict() for c in cam_ids],
+        "camera_ids": cam_ids,
+        "training_images": [v.name for v in views],
+        "heldout_images": [v.name for v in holdout],
+        "feature_fit": feature_info,
+        "landmarks": lm_info,
+        "evaluation": evaluation,
+    }
+    with MapWriter(cfg.out, overwrite=cfg.force) as writer:
+        for c in _bar(range(len(bounds)), cfg.progress, "write cells", "cell"):
+            sub = cloud.subset(members[c])
+            cell_cloud = GaussianCloud(sub.means, sub.quats, sub.log_scales, sub.opacity_logits, sub.sh,
+                                       features=fit.features[members[c]])
+            writer.add_cell(cell_cloud, *bounds[c])
+        writer.set_landmarks(landmarks)
+        writer.set_detector({k: v.detach().cpu() for k, v in det.detector.state_dict().items()}, det_info)
+        timings["write"] = time.perf_counter() - t
+        timings["total"] = time.perf_counter() - t_all
+        built_by["timings_s"] = {k: round(float(v), 3) for k, v in timings.items()}
+        out = writer.finalize(
+            extractor=extractor_info,
+            cameras=[undistorted_cams[c] for c in cam_ids],
+            frame=frame,
+            built_by=built_by,
+            extra=extra,
+            grid=list(cfg.partition_grid),
+        )
+    log.info("build-map: wrote %s in %.1f s", out, timings["total"])
+    return BuildReport(out, timings, feature_info, lm_info, det_info, evaluation, N, len(views))
+
+
+def _bar(it, enabled: bool, desc: str, unit: str):
+    if not enabled:
+        return it
+    from tqdm import tqdm
+
+    return tqdm(it, desc=desc, unit=unit)
+
+
+def _project_visible(positions: np.ndarray, vis: np.ndarray, cam: PinholeCamera, T: np.ndarray) -> np.ndarray:
+    """Landmarks positions [L, 3], vis [L] bool -> uv [M, 2] of the visible ones that project in front, in bounds."""
+    p = positions[vis].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    p = p[p[:, 2] > 1e-6]
+    uv = np.stack([cam.fx * p[:, 0] / p[:, 2] + cam.cx, cam.fy * p[:, 1] / p[:, 2] + cam.cy], 1)
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+    return uv[ok]
+
+
+def _detector_report(det, source: FineMapSource, target_uv: list[np.ndarray], det_cfg: DetectorTrainConfig,
+                     max_views: int = 5) -> dict:
+    """Loss history summary + recall of the visible landmarks' pixels (detected within 2 / 4 fine px, top 2048)."""
+    rec2, rec4, nk = [], [], []
+    for i in range(min(max_views, len(source))):
+        score = det.detector.score_map(source[i])
+        uv, _ = detect_keypoints(score, nms_radius=4, threshold=0.0, top_k=2048)
+        tgt = torch.from_numpy(target_uv[i]).float()
+        rec2.append(keypoint_recall(uv, tgt, 2.0))
+        rec4.append(keypoint_recall(uv, tgt, 4.0))
+        nk.append(len(uv))
+    losses = det.losses
+    k = max(1, min(10, len(losses)))
+    return {
+        "architecture": "STDLoc KpDetector (conv3x3 D-128-64-32-1, SiLU, sigmoid)",
+        "input": "fine feature map",
+        "dim": int(det.detector.dim),
+        "iterations": len(losses),
+        "loss_first": float(np.mean(losses[:k])) if losses else None,
+        "loss_last": float(np.mean(losses[-k:])) if losses else None,
+        "train_seconds": round(float(det.seconds), 3),
+        "train_recall_2px": float(np.mean(rec2)) if rec2 else None,
+        "train_recall_4px": float(np.mean(rec4)) if rec4 else None,
+        "mean_keypoints": float(np.mean(nk)) if nk else None,
+        "mean_targets": float(np.mean([len(u) for u in target_uv])),
+        "config": asdict(det_cfg),
+    }
+
+
+def _evaluate_fit(cfg, cloud, features, views, holdout, source, extractor, min_alpha) -> dict:
+    """Mean per-pixel cosine, rendered (normalised) vs extracted fine features, on a few training views and on
+    the held-out views."""
+    res: dict = {"train_views": [], "heldout_views": []}
+    idx = np.linspace(0, len(views) - 1, min(cfg.eval_views, len(views))).round().astype(int) if cfg.eval_views > 0 else []
+    for i in sorted(set(int(j) for j in idx)):
+        fine = source[i]
+        out = render_weights(cloud, source.cameras_fine[i], views[i].T_cam_world, cfg.render_backend)
+        res["train_views"].append(
+            {"name": views[i].name, "cosine": rendered_feature_cosine(out.weights, features, fine, out.alpha, min_alpha)}
+        )
+    for v in holdout:
+        img, cam = load_undistorted(v)
+        feats = extractor.extract(img, cam)
+        out = render_weights(cloud, feats.camera_fine, v.T_cam_world, cfg.render_backend)
+        res["heldout_views"].append(
+            {"name": v.name, "cosine": rendered_feature_cosine(out.weights, features, feats.fine, out.alpha, min_alpha)}
+        )
+    for key in ("train_views", "heldout_views"):
+        vals = [r["cosine"] for r in res[key] if np.isfinite(r["cosine"])]
+        res[f"mean_cosine_{key.split('_')[0]}"] = float(np.mean(vals)) if vals else None
+    return res
+
+
+def _plain_settings(cfg: BuildConfig, fit_cfg, lm_cfg, det_cfg) -> dict:
+    return {
+        "extractor": cfg.extractor,
+        "fine_long_edge": cfg.fine_long_edge,
+        "num_landmarks": cfg.num_landmarks,
+        "landmark_sampling": cfg.landmark_sampling,
+        "detector_iterations": cfg.detector_iterations,
+        "partition_grid": list(cfg.partition_grid),
+        "device": cfg.device,
+        "seed": cfg.seed,
+        "feature_fit": asdict(fit_cfg),
+        "landmarks": asdict(lm_cfg),
+        "detector": asdict(det_cfg),
+    }
+
+
+__all__ = ["BuildConfig", "BuildError", "BuildReport", "build_map", "parse_geo_origin", "parse_grid",
+           "partition_cells", "validate_inputs"]

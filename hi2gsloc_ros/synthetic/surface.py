@@ -1,0 +1,122 @@
+"""Flat Gaussians sampled on the true surface: the synthetic scene's 3DGS (what a perfectly trained map would be).
+
+Each Gaussian sits on the height field at a regular grid point, is a disc oriented to the surface normal (local
+axes: two tangents, then the normal), has a tangential standard deviation of ``scale_factor`` times the sampling
+spacing (0.6: neighbours overlap so alpha reaches ~1 everywhere) stretched by the slope so slopes stay covered,
+a tiny scale along the normal, the texture's colour averaged over its cell (SH degree 0) and a high opacity.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..core.gaussians import GaussianCloud, rgb_to_sh_dc
+from .terrain import HeightField
+from .texture import Texture
+
+
+def rotmats_to_quats(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices [N, 3, 3] -> unit quaternions [N, 4] (w, x, y, z), w >= 0 (vectorised Shepperd)."""
+    R = np.asarray(R, dtype=np.float64)
+    n = R.shape[0]
+    q = np.empty((n, 4))
+    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
+    cases = np.stack([tr, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], axis=1).argmax(axis=1)
+    for c in range(4):
+        m = cases == c
+        if not m.any():
+            continue
+        r = R[m]
+        if c == 0:
+            s = np.sqrt(tr[m] + 1.0) * 2
+            q[m] = np.stack([0.25 * s, (r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s,
+                             (r[:, 1, 0] - r[:, 0, 1]) / s], axis=1)
+        elif c == 1:
+            s = np.sqrt(1.0 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2]) * 2
+            q[m] = np.stack([(r[:, 2, 1] - r[:, 1, 2]) / s, 0.25 * s, (r[:, 0, 1] + r[:, 1, 0]) / s,
+                             (r[:, 0, 2] + r[:, 2, 0]) / s], axis=1)
+        elif c == 2:
+            s = np.sqrt(1.0 + r[:, 1, 1] - r[:, 0, 0] - r[:, 2, 2]) * 2
+            q[m] = np.stack([(r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 0, 1] + r[:, 1, 0]) / s, 0.25 * s,
+                             (r[:, 1, 2] + r[:, 2, 1]) / s], axis=1)
+        else:
+            s = np.sqrt(1.0 + r[:, 2, 2] - r[:, 0, 0] - r[:, 1, 1]) * 2
+            q[m] = np.stack([(r[:, 1, 0] - r[:, 0, 1]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s,
+                             (r[:, 1, 2] + r[:, 2, 1]) / s, 0.25 * s], axis=1)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return np.where(q[:, :1] < 0, -q, q)
+
+
+def surface_grid(extent, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cell-centred sample grid over extent (x0, y0, x1, y1) -> (x [N], y [N]), row-major from the south-west."""
+    if spacing <= 0:
+        raise ValueError(f"Gaussian spacing must be positive, got {spacing}")
+    x0, y0, x1, y1 = extent
+    nx = max(1, int(math.floor((x1 - x0) / spacing)))
+    ny = max(1, int(math.floor((y1 - y0) / spacing)))
+    # Centre the grid in the extent, so the uncovered border strip is the same on every side.
+    ox = x0 + 0.5 * ((x1 - x0) - nx * spacing) + 0.5 * spacing
+    oy = y0 + 0.5 * ((y1 - y0) - ny * spacing) + 0.5 * spacing
+    X, Y = np.meshgrid(ox + np.arange(nx) * spacing, oy + np.arange(ny) * spacing)
+    return X.ravel(), Y.ravel()
+
+
+def cell_colors(texture: Texture, x: np.ndarray, y: np.ndarray, spacing: float, samples: int) -> np.ndarray:
+    """Texture colour [N, 3] averaged over a samples x samples sub-grid of each spacing-sized cell (box filter,
+    the colour a disc of that size should carry); samples = 1 is the point value at (x, y)."""
+    if samples < 1:
+        raise ValueError(f"colour samples per axis must be >= 1, got {samples}")
+    acc = np.zeros((len(x), 3), np.float64)
+    offs = ((np.arange(samples) + 0.5) / samples - 0.5) * spacing
+    for oy in offs:
+        for ox in offs:
+            acc += texture.sample(x + ox, y + oy)
+    return (acc / samples**2).astype(np.float32)
+
+
+def sample_surface_gaussians(
+    terrain: HeightField,
+    texture: Texture,
+    extent,
+    spacing: float,
+    *,
+    opacity: float = 0.95,
+    scale_factor: float = 0.6,
+    normal_scale_ratio: float = 0.01,
+    color_samples: int = 2,
+) -> GaussianCloud:
+    """Flat Gaussians on the surface over ``extent`` every ``spacing`` metres (about area / spacing^2 of them)."""
+    if not 0 < opacity < 1:
+        raise ValueError(f"opacity must be in (0, 1), got {opacity}")
+    x, y = surface_grid(extent, spacing)
+    z = terrain.height(x, y)
+    hx, hy = terrain.gradient(x, y)
+    n = np.stack([-hx, -hy, np.ones_like(hx)], axis=1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    # Tangent 1: +x projected into the tangent plane (never degenerate: the normal is never horizontal on a
+    # height field); tangent 2 completes a right-handed frame with the normal as the local z axis.
+    ex = np.array([1.0, 0.0, 0.0])
+    t1 = ex - (n @ ex)[:, None] * n
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(n, t1)
+    R = np.stack([t1, t2, n], axis=2)  # columns = local axes in world
+    quats = rotmats_to_quats(R)
+    stretch1 = np.minimum(np.sqrt(1 + hx**2), 4.0)
+    stretch2 = np.minimum(np.sqrt(1 + hy**2), 4.0)
+    scales = np.stack([scale_factor * spacing * stretch1, scale_factor * spacing * stretch2,
+                       np.full_like(hx, normal_scale_ratio * spacing)], axis=1)
+    rgb = cell_colors(texture, x, y, spacing, color_samples)
+    return GaussianCloud(
+        means=np.stack([x, y, z], axis=1),
+        quats=quats,
+        log_scales=np.log(scales),
+        opacity_logits=np.full(len(x), math.log(opacity / (1 - opacity))),
+        sh=rgb_to_sh_dc(rgb)[:, None, :],
+    )
+
+
+def default_spacing(size_x: float, size_y: float, target_count: int = 150_000) -> float:
+    """Spacing (m) that puts about ``target_count`` Gaussians on the area."""
+    return math.sqrt(size_x * size_y / target_count)

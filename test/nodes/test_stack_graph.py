@@ -1,0 +1,188 @@
+"""The whole graph over real DDS with the real localizer: a tiny synthetic scene (generate_scene) built into a map
+(build_map), its rosbag2 flight bag played by a publisher node into the running one-process stack; a subscriber
+collects poses and validity records and they are checked against the bag's ground truth."""
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import String
+
+from hi2gsloc_ros.core.geometry import invert_pose, pose_errors
+from hi2gsloc_ros.nodes.common import LATCHED_QOS, POSE_QOS, SENSOR_QOS, VALIDITY_QOS
+from hi2gsloc_ros.nodes.conversions import (T_cam_world_from_pose_msg, ns_to_stamp, parse_validity,
+                                            stamp_to_ns)
+from hi2gsloc_ros.nodes.stack import Stack, StackError
+
+from ._harness import Graph
+
+DOMAIN = 64
+# Accuracy tolerance for the tiny 160 x 120 scene (GSD ~0.25 m/px at 40 m): the real pipeline is far better
+# than this on most frames; the bound catches wrong frames/conventions (errors of metres to kilometres).
+MAX_TE_M = 1.0
+MAX_AE_DEG = 2.0
+
+
+@pytest.fixture(scope="module")
+def scene_and_map(tmp_path_factory):
+    scene_mod = pytest.importorskip("hi2gsloc_ros.synthetic.scene", reason="synthetic scene generator missing")
+    build_mod = pytest.importorskip("hi2gsloc_ros.mapping.build_map", reason="map builder missing")
+    root = tmp_path_factory.mktemp("stack")
+    cfg = scene_mod.SceneConfig(seed=3, area=60.0, altitude=40.0, width=160, height=120, num_train=9, num_query=4,
+                                rate_hz=2.0, spacing=0.5, supersample=1, texture_resolution=0.25,
+                                terrain_resolution=0.5, hill_amplitude=3.0, progress=False)
+    info = scene_mod.generate_scene(cfg, root / "scene")
+    b = build_mod.BuildConfig(colmap=root / "scene/sparse/0", images=root / "scene/images", out=root / "map",
+                              gaussians=root / "scene/scene.ply", fine_long_edge=160, num_landmarks=2000,
+                              detector_iterations=30, eval_views=0, progress=False)
+    build_mod.build_map(b)
+    return info, root / "map", root / "scene" / "flight_bag"
+
+
+def _bag_messages(bag_dir: Path):
+    """(topic, rclpy message) in log order, deserialised from the bag's own CDR bytes (exact replay)."""
+    from rosbags.rosbag2 import Reader
+
+    types = {"/camera/image_raw": Image, "/camera/camera_info": CameraInfo}
+    out = []
+    with Reader(bag_dir) as r:
+        conns = [c for c in r.connections if c.topic in types]
+        for conn, _, raw in r.messages(connections=conns):
+            out.append((conn.topic, deserialize_message(bytes(raw), types[conn.topic])))
+    return out
+
+
+def _ground_truth(bag_dir: Path) -> dict[int, np.ndarray]:
+    from hi2gsloc_ros.evaluation.bags import open_bag
+
+    with open_bag(bag_dir) as bag:
+        return {p.stamp_ns: invert_pose(p.T_world_cam) for p in bag.poses("/ground_truth/pose")}
+
+
+@pytest.fixture
+def graph():
+    g = Graph(DOMAIN)
+    yield g
+    g.close()
+
+
+def test_flight_bag_through_the_stack(graph, scene_and_map):
+    info, map_dir, bag_dir = scene_and_map
+    msgs = _bag_messages(bag_dir)
+    gt = _ground_truth(bag_dir)
+    images = [m for t, m in msgs if t == "/camera/image_raw"]
+    assert len(images) == len(gt) >= 3
+
+    stack = Stack(None, context=graph.ctx, params={
+        "nodes": ["map_server", "sparse_localizer", "dense_refiner"],
+        "/**": {"map_dir": str(map_dir), "diagnostics_period_s": 0.5},
+    })
+    try:
+        t0 = time.perf_counter()
+        stack.start()
+        startup_s = time.perf_counter() - t0
+        nodes = stack.nodes
+        # one MapStore, one Localizer for both localizing nodes
+        assert nodes["sparse_localizer"].map_store is nodes["map_server"].store is nodes["dense_refiner"].map_store
+        assert nodes["sparse_localizer"].localizer is nodes["dense_refiner"].localizer
+
+        img_pub = graph.publisher(Image, "/camera/image_raw", SENSOR_QOS)
+        info_pub = graph.publisher(CameraInfo, "/camera/camera_info", SENSOR_QOS)
+        poses = graph.collect(PoseWithCovarianceStamped, "/hi2gsloc/pose", POSE_QOS)
+        initial = graph.collect(PoseWithCovarianceStamped, "/hi2gsloc/initial_pose", POSE_QOS)
+        validity = graph.collect(DiagnosticArray, "/hi2gsloc/validity", VALIDITY_QOS)
+        diag = graph.collect(DiagnosticArray, "/diagnostics", POSE_QOS)
+        map_info = graph.collect(String, "/hi2gsloc/map_info", LATCHED_QOS)
+        graph.wait_matched(img_pub, 2)  # sparse_localizer + dense_refiner
+        graph.wait_matched(info_pub, 2)
+        graph.wait_for(lambda: len(map_info) >= 1, what="latched map_info")
+        assert json.loads(map_info[0].data)["num_cells"] >= 1
+
+        # Play the bag in lockstep (next image once the previous one has its validity record), so every image
+        # is localized; the queue-drop policy is covered by the flood tests.
+        t_play = time.perf_counter()
+        n_img = 0
+        for topic, m in msgs:
+            if topic == "/camera/camera_info":
+                info_pub.publish(m)
+                continue
+            img_pub.publish(m)
+            n_img += 1
+            graph.wait_for(lambda: len(validity) >= n_img, timeout=30, what=f"validity for image {n_img}")
+        per_image_s = (time.perf_counter() - t_play) / n_img
+        time.sleep(0.3)
+
+        recs = [parse_validity(v) for v in graph.snapshot(validity)]
+        stamps = [stamp_to_ns(m.header.stamp) for m in images]
+        assert sorted(r["stamp_ns"] for r in recs) == sorted(stamps)  # one record per image, stamps preserved
+        valid_stamps = {r["stamp_ns"] for r in recs if r["status"] == "valid"}
+        got = graph.snapshot(poses)
+        assert {stamp_to_ns(p.header.stamp) for p in got} == valid_stamps  # only valid poses on /hi2gsloc/pose
+        assert len(got) == len(valid_stamps)
+        assert len(valid_stamps) >= len(images) - 1, recs
+        errs = []
+        for p in got:
+            assert p.header.frame_id == "map"
+            cov = np.diag(np.array(p.pose.covariance).reshape(6, 6))
+            assert np.all(cov > 0)
+            te, ae = pose_errors(T_cam_world_from_pose_msg(p.pose.pose), gt[stamp_to_ns(p.header.stamp)])
+            errs.append((te, ae))
+        errs = np.array(errs)
+        print(f"\nstack: startup {startup_s:.2f} s, {per_image_s:.2f} s/image, TE {errs[:, 0].round(3)} m, "
+              f"AE {errs[:, 1].round(3)} deg, timings {recs[-1]['timings_ms']}")
+        assert np.all(errs[:, 0] < MAX_TE_M) and np.all(errs[:, 1] < MAX_AE_DEG), errs
+        # the handoff carried the features: nothing was recomputed
+        assert nodes["dense_refiner"].stats.counts["handoff_hits"] == len(initial)
+        assert nodes["dense_refiner"].stats.counts.get("recomputed_features", 0) == 0
+        # /diagnostics: every node reports, named "<node>: <check>"
+        graph.wait_for(lambda: {s.name.split(":")[0] for a in graph.snapshot(diag) for s in a.status}
+                       >= {"map_server", "sparse_localizer", "dense_refiner"}, what="diagnostics of all nodes")
+        names = {s.name for a in graph.snapshot(diag) for s in a.status}
+        assert {"map_server: map", "sparse_localizer: processing", "dense_refiner: processing"} <= names
+
+        # An out-of-map view (featureless grey sky) and a corrupt image: failed records with reasons, no pose.
+        n_before = len(validity)
+        grey = Image(height=120, width=160, encoding="rgb8", step=480, data=bytes([128]) * (160 * 120 * 3))
+        grey.header.stamp = ns_to_stamp(stamps[-1] + 10**9)
+        grey.header.frame_id = "camera_optical"
+        img_pub.publish(grey)
+        graph.wait_for(lambda: len(validity) >= n_before + 1, timeout=30, what="record for the grey image")
+        bad = Image(height=120, width=160, encoding="rgb8", step=480, data=bytes(100))
+        bad.header.stamp = ns_to_stamp(stamps[-1] + 2 * 10**9)
+        img_pub.publish(bad)
+        graph.wait_for(lambda: len(validity) >= n_before + 2, timeout=10, what="record for the corrupt image")
+        r_grey, r_bad = sorted((parse_validity(v) for v in graph.snapshot(validity)[n_before:]),
+                               key=lambda r: r["stamp_ns"])
+        assert r_grey["status"] == "failed" and r_grey["reason"]
+        assert r_bad["status"] == "failed" and "data has 100 bytes" in r_bad["reason"]
+        time.sleep(0.3)
+        assert len(poses) == len(got)
+    finally:
+        stack.stop()
+
+
+def test_stack_with_bad_map_fails_with_the_reason(graph, tmp_path):
+    stack = Stack(None, context=graph.ctx, params={"nodes": ["map_server", "sparse_localizer", "dense_refiner"],
+                                                   "/**": {"map_dir": str(tmp_path / "missing")}})
+    try:
+        with pytest.raises(StackError, match=r"map_server: configure failed: cannot load map .*does not exist"):
+            stack.configure_and_activate()
+    finally:
+        stack.stop()
+
+
+def test_stack_rejects_unknown_parameters_and_nodes(graph):
+    with pytest.raises(StackError, match=r"sparse_localizer: unknown parameter\(s\) \['no_such_param'\]"):
+        Stack(None, context=graph.ctx, params={"nodes": ["sparse_localizer"],
+                                               "sparse_localizer": {"no_such_param": 1}})
+    with pytest.raises(StackError, match=r"unknown nodes \['camera_driver'\]"):
+        Stack(None, context=graph.ctx, params={"nodes": ["camera_driver"]})
+    with pytest.raises(StackError, match=r"dense_refiner: cannot create the node.*image_buffer_size"):
+        Stack(None, context=graph.ctx, params={"nodes": ["dense_refiner"],
+                                               "dense_refiner": {"image_buffer_size": 0}})
