@@ -33,7 +33,7 @@ setup(
         "mcap",
         "mcap-ros2-support",
     ],
-    extras_require={"cuda": ["gsplat>=1.5"]},
+    extras_require={"cuda": ["gsplat>=1.5"], "serial": ["pyserial"]},
     zip_safe=True,
     maintainer="hi2gsloc_ros maintainers",
     description="Hi2-GSLoc UAV relocalization against feature Gaussian Splatting maps, ROS 2 nodes and MAVLink feed",

@@ -45,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fy", type=float, default=None, help="default: fx")
     p.add_argument("--cx", type=float, default=None, help="principal point x (default width / 2)")
     p.add_argument("--cy", type=float, default=None, help="principal point y (default height / 2)")
-    p.add_argument("--distortion", type=_floats, default=(), help="OpenCV k1,k2[,p1,p2[,k3]] for all images")
+    p.add_argument("--distortion", type=_floats, default=(),
+                   help="OpenCV k1,k2[,p1,p2[,k3]] for all images (write --distortion=-0.1,0.02 when k1 < 0)")
     p.add_argument("--num-train", type=int, default=_D.num_train, help="training views (lawnmower flight)")
     p.add_argument("--num-query", type=int, default=_D.num_query, help="held-out query views (flight bag)")
     p.add_argument("--query-pattern", choices=("between_lines", "random"), default=_D.query_pattern)

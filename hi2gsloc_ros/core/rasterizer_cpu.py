@@ -266,12 +266,10 @@ def generate_pairs(proj: Projection, width: int, height: int) -> Pairs:
     pair_row = _expand_rows(n_pix)
     P = pair_row.shape[0]
     pair_start = (torch.cumsum(n_pix, 0, dtype=torch.int64) - n_pix).to(torch.int32)
-    # pixel = v*W + u0 + j and j = k - start(row) for the k-th pair: one gather of two per-row offsets.
-    row_off = torch.stack([(row_v * width + row_u0).to(torch.int32) - pair_start, -pair_start], dim=1)
-    off = row_off.index_select(0, pair_row)
+    # For the k-th pair: j = k - start(row) and pixel = v*W + u0 + j (1-D gathers: contiguous, streaming).
     k = torch.arange(P, device=device, dtype=torch.int32)
-    pair_pixel = off[:, 0] + k
-    pair_j = off[:, 1] + k
+    pair_pixel = ((row_v * width + row_u0).to(torch.int32) - pair_start).index_select(0, pair_row).add_(k)
+    pair_j = k.sub_(pair_start.index_select(0, pair_row))
     gauss_count = torch.zeros(M, dtype=torch.int64, device=device).index_add_(0, row_g, n_pix.long())
     return Pairs(row_g, row_v, row_u0, pair_row, pair_j, pair_pixel, gauss_count, n_pix.long())
 
@@ -317,17 +315,14 @@ class _BlendPairs(torch.autograd.Function):
     def forward(ctx, coef, F, pair_row, pair_j, row_len, perm, pix, col, crow, crow_t, col_t, n_pix):
         dtype = coef.dtype
         P = pair_row.shape[0]
-        c = coef.index_select(0, pair_row)  # [P, 3]
+        c = coef.T.contiguous().index_select(1, pair_row)  # [3, P]: rows stay contiguous for what follows
         j = pair_j.to(dtype)
-        log_a = c[:, 2] * j
-        log_a.add_(c[:, 1]).mul_(j).add_(c[:, 0])
+        log_a = c[2].mul_(j).add_(c[1]).mul_(j).add_(c[0])
         del c
         skip = log_a < _LOG_ALPHA_MIN
-        unclamped = log_a < _LOG_ALPHA_MAX
+        clamped = log_a > _LOG_ALPHA_MAX  # α = 0.999 there: no gradient through α (as in gsplat)
         alpha_g = log_a.clamp_(max=_LOG_ALPHA_MAX).exp_().masked_fill_(skip, 0.0)
-        # dα/dlog α: α where neither clamped nor skipped (skipped pairs have α = 0 already).
-        dalpha_g = alpha_g * unclamped
-        del skip, unclamped, log_a
+        del skip, log_a
         alpha = alpha_g.index_select(0, perm)
         del alpha_g
         log1m = torch.log1p(-alpha)
@@ -338,19 +333,19 @@ class _BlendPairs(torch.autograd.Function):
         log_t = cs.sub_(before.index_select(0, pix)).to(dtype)
         del cs, before
         alive = log_t > LOG_T_MIN
-        T_alive = log_t.sub_(log1m).exp_().mul_(alive)  # T before the pair, 0 once the pixel is done
+        T_alive = log_t.sub_(log1m).exp_().masked_fill_(~alive, 0.0)  # T before the pair; 0 once done
         del log_t, log1m, alive
         w = alpha * T_alive
         out = _chunked_mm(_csr(crow, col, w, (n_pix, F.shape[0])), F, n_pix)
         ctx.save_for_backward(F, pair_row, pair_j, row_len, perm, pix, col, crow, crow_t, col_t, alpha, T_alive,
-                              w, dalpha_g)
+                              w, clamped)
         ctx.n_pix = n_pix
         ctx.mark_non_differentiable(w)
         return out, w
 
     @staticmethod
     def backward(ctx, g_out, _g_w):
-        F, pair_row, pair_j, row_len, perm, pix, col, crow, crow_t, col_t, alpha, T_alive, w, dalpha_g = \
+        F, pair_row, pair_j, row_len, perm, pix, col, crow, crow_t, col_t, alpha, T_alive, w, clamped = \
             ctx.saved_tensors
         n_pix, M = ctx.n_pix, F.shape[0]
         dtype = alpha.dtype
@@ -373,11 +368,12 @@ class _BlendPairs(torch.autograd.Function):
             total = _segment_totals(csg, crow, n_pix)  # [n_pix] running sum at each pixel's last pair
             behind = total.index_select(0, pix).sub_(csg).to(dtype)  # S_k
             del csg, total, gw
-            g_alpha = g_w.mul_(T_alive).sub_(behind.div_(1.0 - alpha).mul_(T_alive > 0))
+            g_alpha = g_w.mul_(T_alive).sub_(behind.div_(1.0 - alpha).masked_fill_(T_alive == 0, 0.0))
             del behind
+            # dα/dlog α = α (skipped pairs have α = 0), except where α was clamped to 0.999.
             g_log_a = torch.empty_like(g_alpha)
-            g_log_a[perm] = g_alpha
-            g_log_a.mul_(dalpha_g)
+            g_log_a[perm] = g_alpha.mul_(alpha)
+            g_log_a.masked_fill_(clamped, 0.0)
             j = pair_j.to(dtype)
             g_pairs = torch.stack([g_log_a, g_log_a * j, g_log_a * j * j], dim=1)  # [P, 3]
             g_coef = torch.segment_reduce(g_pairs, "sum", lengths=row_len, axis=0)

@@ -99,8 +99,10 @@ class BuildConfig:
 
 
 # Detector defaults of a CPU build (DetectorTrainConfig keeps STDLoc's): positives are ~0.5 % of the pixels, and
-# with a few hundred steps unweighted BCE mostly learns "background everywhere" (see core.detector).
-BUILD_DETECTOR_DEFAULTS = {"pos_weight": 10.0, "lr": 2e-3, "lr_min": 1e-3, "grad_accum": 2, "crop": 192}
+# with a few hundred steps unweighted BCE mostly learns "background everywhere" (see core.detector). 64 px crops
+# (72 px with context) x 2 per step: 300 steps are ~3 M pixel evaluations, about a minute on two cores.
+BUILD_DETECTOR_DEFAULTS = {"pos_weight": 10.0, "lr": 2e-3, "lr_min": 1e-3, "grad_accum": 2, "crop": 64,
+                           "positive_fraction": 0.25}
 
 
 @dataclass

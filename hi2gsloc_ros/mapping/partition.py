@@ -174,13 +174,14 @@ def plan_partition(
     model: ColmapModel,
     grid: Sequence[int] = (2, 2),
     growth: float = 0.2,
-    visibility_threshold: float = 0.25,
+    visibility_threshold: float | None = 0.25,
     extent_quantile: float = 0.01,
 ) -> list[CellPlan]:
     """Plan an m×n progressive partition of ``model`` (grid = (m, n): m strips along x, n cells along y).
 
     growth: each side of a cell box is moved out by growth × the box's size on that axis. visibility_threshold:
-    minimum image fraction covered by the grown box for an outside camera to join. extent_quantile: the scene's
+    minimum image fraction covered by the grown box for an outside camera to join (None: no camera joins by
+    visibility). extent_quantile: the scene's
     finite extent and each cell's z range use the [q, 1 - q] quantiles of the SfM points (isolated SfM outliers
     far below or beside the scene would otherwise blow up the boxes). Returns m·n CellPlans, row-major.
     """
@@ -191,7 +192,8 @@ def plan_partition(
         raise PartitionError("cannot partition a COLMAP model without images")
     if not model.points3D:
         raise PartitionError("cannot partition a COLMAP model without 3D points")
-    if growth < 0 or not 0 <= visibility_threshold <= 1 or not 0 <= extent_quantile < 0.5:
+    vis_ok = visibility_threshold is None or 0 <= visibility_threshold <= 1
+    if growth < 0 or not vis_ok or not 0 <= extent_quantile < 0.5:
         raise PartitionError(f"need growth >= 0, 0 <= visibility_threshold <= 1, 0 <= extent_quantile < 0.5; got "
                              f"{growth}, {visibility_threshold}, {extent_quantile}")
     image_ids = np.array(list(model.images), dtype=np.int64)
@@ -232,7 +234,8 @@ def plan_partition(
 
             cams = set(image_ids[inside_grown(centres)].tolist())
             added = []
-            for iid in image_ids[~inside_grown(centres)].tolist():
+            outside = [] if visibility_threshold is None else image_ids[~inside_grown(centres)].tolist()
+            for iid in outside:
                 cam, T = _pinhole_and_pose(model, model.images[iid])
                 if box_coverage(cam, T, grown_min, grown_max) >= visibility_threshold:
                     added.append(iid)

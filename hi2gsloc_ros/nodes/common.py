@@ -192,7 +192,8 @@ class LatestOnlyWorker(Generic[T]):
 
     Subscription callbacks only ``submit``; a new item replaces a pending one, and ``submit`` returns the
     replaced (stale) item so the node can count the drop and publish its validity record. The handler's
-    exceptions are passed to ``on_error`` and never end the thread.
+    exceptions are passed to ``on_error`` and never end the thread. ``try_submit`` is ``submit`` that returns
+    (accepted, replaced) instead of raising once the worker is stopped (a callback racing with cleanup).
     """
 
     def __init__(self, name: str, handler: Callable[[T], None], on_error: Callable[[T, BaseException], None]):
@@ -214,6 +215,12 @@ class LatestOnlyWorker(Generic[T]):
             self._pending, self._has_pending = item, True
             self._cv.notify()
         return dropped
+
+    def try_submit(self, item: T) -> tuple[bool, T | None]:
+        try:
+            return True, self.submit(item)
+        except RuntimeError:
+            return False, None
 
     def take_pending(self) -> T | None:
         """Remove and return the pending item (e.g. on deactivate, to account for it)."""
@@ -431,12 +438,14 @@ def run_node_main(node_factory: Callable[[], Any], args: list[str] | None = None
     try:
         node = node_factory()
         if isinstance(node, LifecycleNode) and node.get_parameter("autostart").value:
+            # autostart asked for a working node: a failed transition ends the process (exit code 1, the
+            # reason logged), so a launch file's respawn or a shell user sees it at once.
             if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-                node.get_logger().error("configure failed; staying unconfigured (see /diagnostics)")
-                code = 1
-            elif node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
-                node.get_logger().error("activate failed")
-                code = 1
+                node.get_logger().fatal(f"configure failed: {getattr(node, 'error', '') or 'see the log above'}")
+                return 1
+            if node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+                node.get_logger().fatal("activate failed")
+                return 1
         executor = MultiThreadedExecutor(num_threads=4)
         executor.add_node(node)
         executor.spin()

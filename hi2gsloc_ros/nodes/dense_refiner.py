@@ -169,7 +169,10 @@ class DenseRefinerNode(LocalizingNode):
             self._images.pop_older_than(stamp_ns)  # older images can no longer be asked for
         frame_id = image_msg.header.frame_id if image_msg is not None else handoff[1]
         job = _Job(stamp_ns, frame_id, T, handoff, image_msg, t_recv)
-        dropped = self._worker.submit(job)
+        worker = self._worker  # local: cleanup may clear it while this callback runs
+        accepted, dropped = worker.try_submit(job) if worker is not None else (False, None)
+        if not accepted:
+            return  # shutting down
         if dropped is not None:
             self._fail(dropped, "dropped: a newer initial pose arrived while refining", "queue", level=WARN,
                        count="dropped_stale")

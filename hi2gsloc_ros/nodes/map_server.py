@@ -139,7 +139,8 @@ class MapServer(LifecycleNode):
 
     # --------------------------------------------------------------------------------------------- paging
     def _on_pose(self, msg: PoseWithCovarianceStamped) -> None:
-        if not self._active or self._worker is None:
+        worker = self._worker  # local: cleanup may clear it while this callback runs
+        if not self._active or worker is None:
             return
         p = msg.pose.pose.position
         pos = np.array([p.x, p.y, p.z], dtype=np.float64)
@@ -148,7 +149,8 @@ class MapServer(LifecycleNode):
             self.stats.set_last("pose ignored", f"non-finite position {pos.tolist()}", WARN)
             return
         self.stats.count("poses")
-        if self._worker.submit(pos) is not None:
+        accepted, replaced = worker.try_submit(pos)
+        if accepted and replaced is not None:
             self.stats.count("paging_requests_coalesced")
 
     def _page(self, position: np.ndarray | None) -> None:

@@ -149,7 +149,10 @@ class SparseLocalizerNode(LocalizingNode):
             return
         self.stats.latency("decode", ms_since(t_recv))
         job = _Job(stamp_ns, frame_id, img, camera, self._current_prior(stamp_ns), t_recv)
-        dropped = self._worker.submit(job)
+        worker = self._worker  # local: cleanup may clear it while this callback runs
+        accepted, dropped = worker.try_submit(job) if worker is not None else (False, None)
+        if not accepted:
+            return  # shutting down
         if dropped is not None:
             self._fail(dropped.stamp_ns, dropped.frame_id,
                        "dropped: a newer image arrived while the localizer was busy", "queue", count="dropped_stale",

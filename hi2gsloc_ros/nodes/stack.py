@@ -101,7 +101,7 @@ class Stack:
     not a declared parameter of its node is an error (a typo must not be ignored silently)."""
 
     def __init__(self, params_file: str | None = None, *, params: dict | None = None, context=None,
-                 nodes: list[str] | None = None, num_threads: int = 4):
+                 nodes: list[str] | None = None, num_threads: int = 4, params_file_in_context: bool = False):
         self.params_file = params_file
         self.context = context
         self.shared = SharedResources()
@@ -114,7 +114,9 @@ class Stack:
         unknown = [n for n in names if n not in DEFAULT_NODES]
         if unknown:
             raise StackError(f"unknown nodes {unknown} (known: {DEFAULT_NODES})")
-        cli = ["--ros-args", "--params-file", str(params_file)] if params_file else None
+        # params_file_in_context: main() passed the file to rclpy.init with the user's --ros-args, so that a
+        # command-line -p overrides the file (node-local --params-file would win over global -p).
+        cli = ["--ros-args", "--params-file", str(params_file)] if params_file and not params_file_in_context else None
         self.nodes: dict[str, Any] = {}
         factories = {"map_server": MapServer, "sparse_localizer": SparseLocalizerNode,
                      "dense_refiner": DenseRefinerNode}
@@ -213,13 +215,14 @@ def main(argv: list[str] | None = None) -> int:
     if a.params and not Path(a.params).is_file():
         print(f"hi2gsloc-stack: error: parameters file {a.params} does not exist", file=sys.stderr)
         return 2
-    rclpy.init(args=["hi2gsloc-stack", *ros_args])
+    file_args = ["--ros-args", "--params-file", a.params] if a.params else []
+    rclpy.init(args=["hi2gsloc-stack", *file_args, *ros_args])
     stack = None
     try:
         nodes = stack_nodes_from_params(a.params)
         if a.no_bridge:
             nodes = [n for n in nodes if n != "mavlink_bridge"]
-        stack = Stack(a.params, nodes=nodes)
+        stack = Stack(a.params, nodes=nodes, params_file_in_context=True)
         for n, why in stack.skipped.items():
             print(f"hi2gsloc-stack: {n} not started: {why}", file=sys.stderr)
         stack.configure_and_activate()

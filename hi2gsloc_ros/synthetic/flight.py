@@ -111,6 +111,17 @@ def _lawnmower_grid(camera, extent, n_views: int, altitude: float, tilt_deg: flo
     return region, per, lines, (rx1 - rx0) / max(per - 1, 1), (ry1 - ry0) / max(lines - 1, 1)
 
 
+def lawnmower_overlap(camera, extent, n_views: int, altitude: float, tilt_deg: float = 0.0,
+                      yaw_mode: str = "along_track") -> tuple[float, float]:
+    """(along-track, across-track) overlap fractions of consecutive views / neighbouring lines of the lawnmower
+    flight that ``lawnmower_views`` plans (1 - spacing / footprint; negative means gaps)."""
+    _, per, lines, sx, sy = _lawnmower_grid(camera, extent, n_views, altitude, tilt_deg, yaw_mode)
+    fp = footprint_offsets(camera, altitude, 0.0, tilt_deg)
+    along = 1 - sx / np.ptp(fp[:, 0]) if per > 1 else 0.0
+    across = 1 - sy / np.ptp(fp[:, 1]) if lines > 1 else 0.0
+    return float(along), float(across)
+
+
 def lawnmower_views(
     terrain: HeightField,
     camera,

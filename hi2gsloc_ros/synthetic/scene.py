@@ -34,7 +34,7 @@ from ..core.gaussians import write_ply
 from ..evaluation.bags import CAMERA_INFO_TOPIC, GT_TOPIC, IMAGE_TOPIC, PRIOR_TOPIC, FlightFrame, PriorPose
 from ..evaluation.bags import write_flight_bag
 from ..mapping.colmap import ColmapImage, ColmapModel, Point3D, read_model, write_model_text
-from .flight import FlightError, View, lawnmower_views, query_views
+from .flight import FlightError, View, lawnmower_overlap, lawnmower_views, query_views
 from .layout import generate_layout
 from .render import Photometric, render_view
 from .surface import default_spacing, sample_surface_gaussians
@@ -441,6 +441,9 @@ def _write_yaml(path: Path, info: SceneInfo, world: SceneWorld, config: SceneCon
                    "tilt_deg": config.tilt_deg,
                    "query_tilt_deg": config.tilt_deg if config.query_tilt_deg is None else config.query_tilt_deg,
                    "yaw_mode": config.yaw_mode, "query_pattern": config.query_pattern,
+                   "train_overlap_along_across": [round(v, 3) for v in lawnmower_overlap(
+                       info.camera, info.extent, config.num_train, config.altitude, config.tilt_deg,
+                       config.yaw_mode)],
                    "gsd_m": float(info.gsd_m)},
         "camera": {**info.camera.to_dict(), "pinhole": info.pinhole.to_dict()},
         "gaussians": {"count": int(info.num_gaussians), "spacing_m": float(info.spacing), "sh_degree": 0,

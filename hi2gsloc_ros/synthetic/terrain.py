@@ -130,7 +130,8 @@ def make_terrain(layout: SceneLayout, config: TerrainConfig | None = None) -> He
     heights = np.full((ny, nx), float(cfg.base_height))
     if cfg.hill_amplitude > 0:
         n = fbm(X, Y, cfg.hill_wavelength, cfg.octaves, layout.seed * 17 + 3, gain=0.45).astype(np.float64)
-        heights += 0.5 * cfg.hill_amplitude * n / max(1e-9, float(np.abs(n).max()))
+        # Rescaled so the peak-to-valley range over the area is exactly hill_amplitude, centred on base_height.
+        heights += cfg.hill_amplitude * ((n - n.min()) / max(1e-12, float(np.ptp(n))) - 0.5)
     if cfg.buildings:
         for b in layout.buildings:
             bx0, by0, bx1, by1 = b.bbox()
@@ -138,12 +139,17 @@ def make_terrain(layout: SceneLayout, config: TerrainConfig | None = None) -> He
             j0, j1 = max(0, int((by0 - y0) / cfg.resolution) - 1), min(ny, int((by1 - y0) / cfg.resolution) + 2)
             if i0 >= i1 or j0 >= j1:
                 continue
-            inside = b.contains(X[j0:j1, i0:i1], Y[j0:j1, i0:i1])
-            if not inside.any():
+            # Fractional coverage of each grid node's cell (4 x 4 sub-samples): walls become straight ramps one
+            # cell wide instead of a staircase, whose teeth a grazing ray could slip through between samples.
+            xw, yw = X[j0:j1, i0:i1], Y[j0:j1, i0:i1]
+            offs = (np.arange(4) + 0.5) / 4 - 0.5
+            cover = np.mean([b.contains(xw + ox * cfg.resolution, yw + oy * cfg.resolution)
+                             for oy in offs for ox in offs], axis=0)
+            if not cover.any():
                 continue
             block = heights[j0:j1, i0:i1]
-            roof = float(block[inside].max()) + b.height  # flat roof above the highest ground under it
-            heights[j0:j1, i0:i1] = np.where(inside, roof, block)
+            roof = float(block[cover > 0].max()) + b.height  # flat roof above the highest ground under it
+            heights[j0:j1, i0:i1] = block + cover * (roof - block)
     return HeightField(heights, x0, y0, cfg.resolution)
 
 

@@ -51,6 +51,8 @@ class Texture:
         self.opaque = opaque
         self.seed = int(seed)
         self.name = name
+        # Colour and detail amplitude side by side, so one bilinear gather serves both (memory-bound look-ups).
+        self._rgba = np.ascontiguousarray(np.concatenate([self.rgb, self.detail_amp[..., None]], axis=2))
 
     @property
     def resolution(self) -> float:
@@ -82,19 +84,22 @@ class Texture:
         fu, fv = self._pixel_coords(x, y)
         return self._bilinear(self.rgb, fu, fv)
 
+    def _noise(self, x, y) -> np.ndarray:
+        return sum(w * value_noise(x, y, wl, self.seed * 31 + 101 + k)
+                   for k, (wl, w) in enumerate(zip(DETAIL_WAVELENGTHS, DETAIL_WEIGHTS)))
+
     def detail(self, x, y) -> np.ndarray:
         """Fine-detail luminance factor [...] (about 1 +- detail_amp)."""
         fu, fv = self._pixel_coords(x, y)
-        amp = self._bilinear(self.detail_amp, fu, fv)
-        n = sum(w * value_noise(x, y, wl, self.seed * 31 + 101 + k)
-                for k, (wl, w) in enumerate(zip(DETAIL_WAVELENGTHS, DETAIL_WEIGHTS)))
-        return 1.0 + amp * n
+        return 1.0 + self._bilinear(self.detail_amp, fu, fv) * self._noise(x, y)
 
     def sample(self, x, y, detail: bool = True) -> np.ndarray:
         """Colour [..., 3] float32 in [0, 1] at world x, y (any shape)."""
-        rgb = self.base_color(x, y)
+        fu, fv = self._pixel_coords(x, y)
+        rgba = self._bilinear(self._rgba, fu, fv)
+        rgb = rgba[..., :3]
         if detail:
-            rgb = rgb * self.detail(x, y)[..., None]
+            rgb = rgb * (1.0 + rgba[..., 3] * self._noise(x, y))[..., None]
         return np.clip(rgb, 0.0, 1.0).astype(np.float32)
 
     def is_opaque(self, x, y) -> np.ndarray:

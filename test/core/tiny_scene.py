@@ -31,6 +31,7 @@ SPACING = 0.4
 ALTITUDE = 40.0
 TRAIN_CAM = PinholeCamera(260.0, 260.0, 160.0, 120.0, 320, 240)
 FINE_LONG_EDGE = 320
+BORDER_PX = 16  # XFeat features within ~2 cells of the image border are affected by zero padding: not used
 GSD = ALTITUDE / TRAIN_CAM.fx  # metres per fine pixel at nadir (the fine grid has the training camera's scale)
 
 
@@ -109,7 +110,8 @@ def build_tiny_map(out_dir: Path, seed: int = 0, num_landmarks: int = 3000) -> T
             Xc = cloud.means.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
             u = cf.fx * Xc[:, 0] / Xc[:, 2] + cf.cx
             v = cf.fy * Xc[:, 1] / Xc[:, 2] + cf.cy
-            ok = (Xc[:, 2] > 0) & (u > 1) & (u < cf.width - 1) & (v > 1) & (v < cf.height - 1)
+            b = BORDER_PX
+            ok = (Xc[:, 2] > 0) & (u > b) & (u < cf.width - b) & (v > b) & (v < cf.height - b)
             idx = np.flatnonzero(ok)
             uv = torch.from_numpy(np.stack([u[idx], v[idx]], 1)).float()
             acc[idx] += sample_features(f.fine, uv)

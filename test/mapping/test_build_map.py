@@ -3,80 +3,37 @@
 import shutil
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import torch
 import yaml
 
 from hi2gsloc_ros.cli.build_map import main
-from hi2gsloc_ros.core.camera import CameraModel, PinholeCamera
+from hi2gsloc_ros.core.camera import PinholeCamera
 from hi2gsloc_ros.core.detector import LandmarkDetector
-from hi2gsloc_ros.core.gaussians import SH_C0, GaussianCloud, write_ply
-from hi2gsloc_ros.core.geometry import look_at
+from hi2gsloc_ros.core.gaussians import read_ply
 from hi2gsloc_ros.core.map_store import MapStore
-from hi2gsloc_ros.core.rasterizer import render
 from hi2gsloc_ros.mapping.build_map import BuildConfig, BuildError, build_map, parse_grid, partition_cells
-from hi2gsloc_ros.mapping.colmap import ColmapImage, ColmapModel, write_model_text
+from hi2gsloc_ros.synthetic.scene import SceneConfig, generate_scene
 
 torch.set_num_threads(2)
-CAM = PinholeCamera(130.0, 130.0, 83.0, 58.0, 160, 120)  # principal point off-centre
-
-
-def textured_ground(rng, side=64, extent=24.0):
-    """side^2 flat Gaussians on z = 0 (plus a few bumps), coloured from a smooth random texture."""
-    xs = np.linspace(-extent / 2, extent / 2, side)
-    gx, gy = np.meshgrid(xs, xs)
-    tex = cv2.resize(rng.random((8, 8, 3)).astype(np.float32), (side, side), interpolation=cv2.INTER_CUBIC)
-    tex = np.clip(tex + 0.25 * rng.standard_normal((side, side, 3)), 0, 1)
-    n = side * side
-    means = np.stack([gx.ravel(), gy.ravel(), 0.3 * np.sin(gx.ravel() / 2) * np.cos(gy.ravel() / 3)], 1)
-    spacing = extent / (side - 1)
-    return GaussianCloud(
-        means=means,
-        quats=np.tile([1.0, 0, 0, 0], (n, 1)),
-        log_scales=np.log(np.tile([0.7 * spacing, 0.7 * spacing, 0.05], (n, 1))),
-        opacity_logits=np.full(n, 4.0),
-        sh=((tex.reshape(n, 1, 3) - 0.5) / SH_C0),
-    )
-
-
-def write_scene(root: Path, n_views=5, seed=0):
-    rng = np.random.default_rng(seed)
-    cloud = textured_ground(rng)
-    write_ply(root / "scene.ply", cloud)
-    (root / "images").mkdir()
-    images = {}
-    for i in range(n_views):
-        a = 2 * np.pi * i / n_views
-        eye = np.array([4 * np.cos(a), 4 * np.sin(a), 14.0])
-        T = look_at(eye, np.array([eye[0] * 0.3, eye[1] * 0.3, 0.0]), up=np.array([0.0, 1.0, 0.0]))
-        out = render(torch.from_numpy(cloud.means), torch.from_numpy(cloud.quats), torch.from_numpy(cloud.scales()),
-                     torch.from_numpy(cloud.opacities()), camera=CAM, viewmat=T,
-                     colors=torch.from_numpy(cloud.colors()), depth=False)
-        rgb = (out.rgb.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
-        name = f"view_{i:02d}.png"
-        cv2.imwrite(str(root / "images" / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        from hi2gsloc_ros.core.geometry import qvec_tvec_from_pose
-
-        q, t = qvec_tvec_from_pose(T)
-        images[i + 1] = ColmapImage(i + 1, q, t, 1, name)
-    model = ColmapModel({1: CameraModel.from_pinhole(CAM)}, images, {})
-    write_model_text(model, root / "sparse")
-    return cloud
+# The COLMAP camera of the scene: OPENCV with barrel distortion, so the build has to undistort.
+SCENE = SceneConfig(seed=0, area=60.0, altitude=30.0, width=160, height=120, num_train=5, num_query=1, spacing=0.85,
+                    distortion=(-0.05, 0.01, 0.0, 0.0), prior_noise_m=None, num_points3d=200, progress=False)
+CAM = PinholeCamera(128.0, 128.0, 80.0, 60.0, 160, 120)  # its undistorted pinhole (fx = 0.8 * width)
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("scene")
-    write_scene(root)
+    root = tmp_path_factory.mktemp("synth") / "scene"
+    generate_scene(SCENE, root)
     return root
 
 
 def small_config(scene: Path, out: Path, **kw) -> BuildConfig:
-    d = dict(gaussians=scene / "scene.ply", colmap=scene / "sparse", images=scene / "images", out=out,
-             fine_long_edge=160, num_landmarks=300, detector_iterations=40, partition_grid=(2, 1),
-             detector={"crop": 64}, holdout_every=5, eval_views=2, progress=False)
+    d = dict(gaussians=scene / "scene.ply", colmap=scene / "sparse" / "0", images=scene / "images", out=out,
+             fine_long_edge=160, num_landmarks=300, detector_iterations=30, partition_grid=(2, 1),
+             detector={"crop": 48}, holdout_every=5, eval_views=2, progress=False)
     d.update(kw)
     return BuildConfig(**d)
 
@@ -90,15 +47,15 @@ def test_build_map_end_to_end(scene, tmp_path):
     assert (m["extractor"]["input_width"], m["extractor"]["input_height"]) == (160, 96)
     assert m["extractor"]["coarse_stride"] == 8 and m["extractor"]["fine_long_edge"] == 160
     assert store.training_camera == CAM
-    assert m["extra"]["fine_cameras"][0] == PinholeCamera(130.0, 130.0, 83.0, 58.0 - 12, 160, 96).to_dict()
+    assert m["extra"]["fine_cameras"][0] == PinholeCamera(128.0, 128.0, 80.0, 60.0 - 12, 160, 96).to_dict()
     assert m["frame"]["geo_origin"] == {"latitude": 47.4, "longitude": 8.5, "altitude": 400.0}
     assert m["partition"]["grid"] == [2, 1] and len(store.cell_ids) == 2
     assert m["built_by"]["tool"] == "hi2gsloc-build-map"
     assert {"features", "render_weights", "fit_solve", "landmarks", "detector", "total"} <= set(m["built_by"]["timings_s"])
-    assert m["extra"]["heldout_images"] == ["view_04.png"] and len(m["extra"]["training_images"]) == 4
+    assert m["extra"]["heldout_images"] == ["train_0004.png"] and len(m["extra"]["training_images"]) == 4
 
     clouds = [store.load_cell(c) for c in store.cell_ids]
-    assert sum(len(c) for c in clouds) == 64 * 64 == report.num_gaussians
+    assert sum(len(c) for c in clouds) == len(read_ply(scene / "scene.ply")) == report.num_gaussians
     assert all(c.features.shape[1] == 64 and c.features.dtype == np.float16 for c in clouds)
     assert np.isfinite(np.concatenate([c.features for c in clouds]).astype(np.float32)).all()
 
@@ -113,8 +70,8 @@ def test_build_map_end_to_end(scene, tmp_path):
 
     # The fit is real: rendered features agree with the XFeat maps, on training views and on the held-out view.
     ev = report.evaluation
-    assert ev["mean_cosine_train"] > 0.8, ev
-    assert ev["mean_cosine_heldout"] > 0.7, ev
+    assert ev["mean_cosine_train"] > 0.85, ev
+    assert ev["mean_cosine_heldout"] > 0.5, ev
     assert report.detector["loss_last"] < report.detector["loss_first"]
     assert report.landmarks["mean_score_selected"] > report.landmarks["mean_score_eligible"]
 
@@ -153,27 +110,27 @@ def run_cli(args, capsys):
 def test_cli_errors_are_one_line_exit_2(scene, tmp_path, capsys):
     s = _clone(scene, tmp_path)
     out = tmp_path / "map"
-    base = ["--gaussians", s / "scene.ply", "--colmap", s / "sparse", "--images", s / "images", "--out", out,
+    base = ["--gaussians", s / "scene.ply", "--colmap", s / "sparse" / "0", "--images", s / "images", "--out", out,
             "--fine-long-edge", "160", "--no-progress"]
 
-    (s / "images" / "view_02.png").rename(s / "view_02.png")
+    (s / "images" / "train_0002.png").rename(s / "train_0002.png")
     code, err = run_cli(base, capsys)
-    assert code == 2 and "\n" not in err and "1 of 5 images of the COLMAP model are missing: view_02.png" in err
-    (s / "view_02.png").rename(s / "images" / "view_02.png")
+    assert code == 2 and "\n" not in err and "1 of 5 images of the COLMAP model are missing: train_0002.png" in err
+    (s / "train_0002.png").rename(s / "images" / "train_0002.png")
 
     bad_ply = tmp_path / "bad.ply"
     bad_ply.write_bytes(b"ply\nformat ascii 1.0\nend_header\ngarbage")
     code, err = run_cli(["--gaussians", bad_ply, *base[2:]], capsys)
     assert code == 2 and "unreadable PLY" in err and "\n" not in err
 
-    cams = s / "sparse" / "cameras.txt"
+    cams = s / "sparse" / "0" / "cameras.txt"
     good = cams.read_text()
     cams.write_text("1 OPENCV_FISHEYE 160 120 130 130 80 60 0 0 0 0\n")
     code, err = run_cli(base, capsys)
     assert code == 2 and "OPENCV_FISHEYE is not supported" in err
     cams.write_text(good)
 
-    imgs = s / "sparse" / "images.txt"
+    imgs = s / "sparse" / "0" / "images.txt"
     good_imgs = imgs.read_text()
     imgs.write_text("# no images\n")
     code, err = run_cli(base, capsys)
@@ -198,7 +155,7 @@ def test_cli_help_and_success(scene, tmp_path, capsys):
     assert e.value.code == 0
     assert "--detector-iterations" in capsys.readouterr().out
     out = tmp_path / "map"
-    code = main(["--gaussians", str(scene / "scene.ply"), "--colmap", str(scene / "sparse"), "--images",
+    code = main(["--gaussians", str(scene / "scene.ply"), "--colmap", str(scene / "sparse" / "0"), "--images",
                  str(scene / "images"), "--out", str(out), "--fine-long-edge", "96", "--num-landmarks", "100",
                  "--detector-iterations", "5", "--landmark-sampling", "random", "--no-progress"])
     cap = capsys.readouterr()

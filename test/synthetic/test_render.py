@@ -18,18 +18,24 @@ from hi2gsloc_ros.synthetic.texture import Texture, procedural_texture
 CAM = PinholeCamera(100.0, 100.0, 83.0, 57.5, 160, 120)  # principal point off the image centre on purpose
 
 
+@pytest.fixture(scope="module")
+def tex() -> Texture:
+    """One procedural texture for the module (100 m x 100 m at 0.25 m/px; mirrored beyond)."""
+    return procedural_texture(generate_layout(100, 100, 2), 0.25)
+
+
 def _marker_texture() -> Texture:
-    """Grey 100 m x 100 m ground at 0.1 m/px with a 2 m red square centred at (5, -3)."""
+    """Grey 100 m x 100 m ground at 0.1 m/px with a 1 m red square centred at (25, -15), far enough from the
+    image centre of the test views for lens distortion to move it by pixels."""
     rgb = np.full((1000, 1000, 3), 0.5, np.float32)
-    # Row 0 = north (y = 50), column 0 = west (x = -50); the square spans x 4..6, y -4..-2.
-    rgb[520:540, 540:560] = (1.0, 0.0, 0.0)
+    # Row 0 = north (y = 50), column 0 = west (x = -50); the square spans x 24.5..25.5, y -15.5..-14.5.
+    rgb[645:655, 745:755] = (1.0, 0.0, 0.0)
     return Texture(rgb, (-50, -50, 50, 50), detail_amp=0.0)
 
 
-def test_nadir_depth_over_flat_ground_equals_altitude() -> None:
+def test_nadir_depth_over_flat_ground_equals_altitude(tex) -> None:
     ground = 2.0
     terrain = flat_terrain(200, 200, height=ground)
-    tex = procedural_texture(generate_layout(200, 200, 3), 0.5)
     T = look_at(np.array([3.0, -7.0, ground + 73.25]), np.array([3.0, -7.0, ground]), up=(0, 1, 0))
     r = render_view(terrain, tex, CAM, T, supersample=2)
     assert r.rgb.shape == (120, 160, 3) and r.rgb.dtype == np.uint8
@@ -71,10 +77,11 @@ def test_rays_above_the_horizon_miss() -> None:
 
 
 def _red_centroid(img: np.ndarray) -> np.ndarray:
-    red = (img[..., 0] > 200) & (img[..., 1] < 60)
-    assert red.sum() > 10, "marker not visible"
-    v, u = np.nonzero(red)
-    return np.array([u.mean() + 0.5, v.mean() + 0.5])  # pixel centres
+    """Redness-weighted centroid (pixel-centre coordinates) of the anti-aliased marker."""
+    w = np.clip(img[..., 0].astype(float) - img[..., 1].astype(float), 0, None)
+    assert (w > 100).sum() >= 2, "marker not visible"
+    v, u = np.mgrid[0: img.shape[0], 0: img.shape[1]]
+    return np.array([(w * (u + 0.5)).sum() / w.sum(), (w * (v + 0.5)).sum() / w.sum()])
 
 
 @pytest.mark.parametrize("distorted", [False, True])
@@ -83,27 +90,26 @@ def test_known_texture_feature_appears_at_its_projection(distorted: bool) -> Non
     tex = _marker_texture()
     cam = CameraModel("OPENCV", 160, 120, [100.0, 100.0, 83.0, 57.5, -0.25, 0.05, 0.0, 0.0]) if distorted else CAM
     T = look_at(np.array([0.0, 0.0, 40.0]), np.array([0.0, 0.0, 0.0]), up=(0, 1, 0))
-    img = render_view(terrain, tex, cam, T, supersample=1, detail=False).rgb
-    pc = (T @ np.array([5.0, -3.0, 0.0, 1.0]))[:3]
-    expect = (cam.project(pc[None])[0] if distorted else (CAM.K @ pc)[:2] / pc[2])
-    # A 2 m square is 5 px across at 40 m; its centroid lands within a third of a pixel of the projection.
-    np.testing.assert_allclose(_red_centroid(img), expect, atol=0.35)
+    img = render_view(terrain, tex, cam, T, supersample=4, detail=False).rgb
+    pc = (T @ np.array([25.0, -15.0, 0.0, 1.0]))[:3]
+    pinhole_uv = (CAM.K @ pc)[:2] / pc[2]
+    expect = cam.project(pc[None])[0] if distorted else pinhole_uv
+    # The 1 m square is 2.5 px across at 40 m; its anti-aliased centroid is the projection to ~0.1 px.
+    np.testing.assert_allclose(_red_centroid(img), expect, atol=0.15)
     if distorted:  # and the distortion really moved it (k1 = -0.25 at this radius shifts it by pixels)
-        assert np.linalg.norm(expect - (CAM.K @ pc)[:2] / pc[2]) > 1.0
+        assert np.linalg.norm(expect - pinhole_uv) > 1.0
 
 
-def test_pixel_colour_equals_texture_at_the_hit() -> None:
+def test_pixel_colour_equals_texture_at_the_hit(tex) -> None:
     terrain = flat_terrain(200, 200, height=1.0)
-    tex = procedural_texture(generate_layout(200, 200, 1), 0.25)
     T = look_at(np.array([10.0, 20.0, 61.0]), np.array([12.0, 20.0, 1.0]))
     r = render_view(terrain, tex, CAM, T, supersample=1)
     expect = np.round(tex.sample(r.xyz[..., 0], r.xyz[..., 1]) * 255)
     np.testing.assert_array_equal(r.rgb, expect.astype(np.uint8))
 
 
-def test_supersampling_changes_pixels_not_geometry() -> None:
+def test_supersampling_changes_pixels_not_geometry(tex) -> None:
     terrain = flat_terrain(200, 200)
-    tex = procedural_texture(generate_layout(200, 200, 2), 0.2)
     T = look_at(np.array([0.0, 0.0, 50.0]), np.array([0.0, 0.0, 0.0]), up=(0, 1, 0))
     a = render_view(terrain, tex, CAM, T, supersample=1)
     b = render_view(terrain, tex, CAM, T, supersample=3)
@@ -113,9 +119,8 @@ def test_supersampling_changes_pixels_not_geometry() -> None:
     assert np.abs(np.diff(b.rgb.astype(float), axis=1)).mean() < np.abs(np.diff(a.rgb.astype(float), axis=1)).mean()
 
 
-def test_photometric_changes_alter_pixels_but_not_geometry() -> None:
+def test_photometric_changes_alter_pixels_but_not_geometry(tex) -> None:
     terrain = flat_terrain(200, 200)
-    tex = procedural_texture(generate_layout(200, 200, 2), 0.2)
     T = look_at(np.array([0.0, 0.0, 50.0]), np.array([0.0, 0.0, 0.0]), up=(1, 0, 0))
     base = render_view(terrain, tex, CAM, T)
     for ph in [Photometric(gain=1.3), Photometric(gamma=0.8), Photometric(haze=0.5), Photometric(blur_sigma=1.5),

@@ -1,0 +1,232 @@
+"""Benchmark of the CPU (pure torch) Gaussian rasterizer against DESIGN.md §6.
+
+Scene: random flat Gaussians on a ground plane seen by a nadir camera 100 m up (like an aerial map); their
+size is chosen so that about 20 Gaussians overlap a pixel at 640x480 (the 1M set is at the eps2d blur floor,
+~30). The same world is rendered at 320x240 (camera scaled), where the blur floor raises the overlap; the
+table reports the measured Gaussian-pixel pairs per pixel of each case.
+
+Modes: RGB + depth and 64-channel features + depth, forward only (no autograd) and forward + backward
+(loss = weighted sum of the outputs, gradients w.r.t. means, quats, scales, opacities and colours/features).
+Each case: one warm-up, then the median of ``--repeats`` timed runs (wall clock).
+
+    .venv/bin/python benchmarks/bench_rasterizer.py                 # full table -> benchmarks/results/rasterizer.md
+    .venv/bin/python benchmarks/bench_rasterizer.py --quick         # small smoke run, prints only
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from hi2gsloc_ros.core.camera import PinholeCamera  # noqa: E402
+from hi2gsloc_ros.core.rasterizer import render  # noqa: E402
+from hi2gsloc_ros.core.rasterizer_cpu import generate_pairs, project_gaussians  # noqa: E402
+
+ALTITUDE = 100.0
+OVERLAP = 20.0
+MODES = ("rgb_fwd", "feat_fwd", "rgb_bwd", "feat_bwd")
+MODE_TITLES = {
+    "rgb_fwd": "RGB+D fwd",
+    "feat_fwd": "64ch+D fwd",
+    "rgb_bwd": "RGB+D fwd+bwd",
+    "feat_bwd": "64ch+D fwd+bwd",
+}
+
+
+def nadir_scene(n: int, seed: int = 0):
+    """n flat Gaussians on z = 0 filling the view of a 640x480 nadir camera at ALTITUDE (float32).
+    Returns (camera 640x480, viewmat [4, 4], means, quats, scales, opacities, colors [n, 3], features [n, 64])."""
+    g = torch.Generator().manual_seed(seed)
+    width, height = 640, 480
+    f = 0.8 * width
+    cam = PinholeCamera(f, f, width / 2, height / 2, width, height)
+    ground_w = 1.1 * ALTITUDE * width / f
+    ground_h = 1.1 * ALTITUDE * height / f
+    # Footprint of one Gaussian (α >= 1/255 region) ≈ 2π ln(255 o) (σ_px² + eps2d) pixels, with o ≈ 0.6.
+    area_px = OVERLAP * width * height * 1.21 / n
+    sigma_px2 = max(area_px / (2 * math.pi * math.log(255 * 0.6)) - 0.3, 0.05)
+    sigma_world = math.sqrt(sigma_px2) * ALTITUDE / f
+    means = torch.stack(
+        [
+            (torch.rand(n, generator=g) - 0.5) * ground_w,
+            (torch.rand(n, generator=g) - 0.5) * ground_h,
+            0.02 * torch.randn(n, generator=g),
+        ],
+        dim=1,
+    )
+    angle = torch.rand(n, generator=g) * math.pi  # flat: rotated about the plane normal only
+    quats = torch.stack([torch.cos(angle / 2), torch.zeros(n), torch.zeros(n), torch.sin(angle / 2)], dim=1)
+    s = sigma_world * torch.exp(0.3 * torch.randn(n, 2, generator=g))
+    scales = torch.cat([s, 0.02 * s[:, :1]], dim=1)
+    opacities = 0.3 + 0.6 * torch.rand(n, generator=g)
+    colors = torch.rand(n, 3, generator=g)
+    features = torch.nn.functional.normalize(torch.randn(n, 64, generator=g), dim=1)
+    # Camera above the origin looking down: camera x = world x, camera y = -world y, camera z = -world z.
+    viewmat = torch.tensor([[1.0, 0, 0, 0], [0, -1.0, 0, 0], [0, 0, -1.0, ALTITUDE], [0, 0, 0, 1.0]])
+    return cam, viewmat, means, quats, scales, opacities, colors, features
+
+
+def pairs_per_pixel(scene, cam) -> float:
+    _, viewmat, means, quats, scales, opac, _, _ = scene
+    with torch.no_grad():
+        proj = project_gaussians(means, quats, scales, opac, viewmat, cam.fx, cam.fy, cam.cx, cam.cy, cam.width,
+                                 cam.height, 0.01, 1e10, 0.3, False)
+        pairs = generate_pairs(proj, cam.width, cam.height)
+    return pairs.pair_row.shape[0] / (cam.width * cam.height)
+
+
+def run_once(scene, cam, mode: str) -> float:
+    _, viewmat, means, quats, scales, opac, colors, feats = scene
+    t0 = time.perf_counter()
+    if mode.endswith("_fwd"):
+        with torch.no_grad():
+            if mode == "rgb_fwd":
+                render(means, quats, scales, opac, camera=cam, viewmat=viewmat, colors=colors, backend="cpu")
+            else:
+                render(means, quats, scales, opac, camera=cam, viewmat=viewmat, features=feats, backend="cpu")
+        return time.perf_counter() - t0
+    params = [x.clone().requires_grad_(True) for x in (means, quats, scales, opac)]
+    values = (colors if mode == "rgb_bwd" else feats).clone().requires_grad_(True)
+    t0 = time.perf_counter()
+    if mode == "rgb_bwd":
+        out = render(*params, camera=cam, viewmat=viewmat, colors=values, backend="cpu")
+        loss = out.rgb.sum() + 0.01 * out.depth.sum()
+    else:
+        out = render(*params, camera=cam, viewmat=viewmat, features=values, backend="cpu")
+        loss = out.features.sum() + 0.01 * out.depth.sum()
+    loss.backward()
+    return time.perf_counter() - t0
+
+
+def machine_description() -> list[str]:
+    lines = []
+    try:
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
+        for line in lscpu.splitlines():
+            key = line.split(":")[0].strip()
+            if key in ("Model name", "CPU(s)", "Thread(s) per core", "Core(s) per socket", "L2 cache", "L3 cache"):
+                lines.append(f"- lscpu {key}: {line.split(':', 1)[1].strip()}")
+    except OSError:
+        pass
+    lines.append(f"- nproc: {os.cpu_count()}; torch {torch.__version__}, torch.get_num_threads() = "
+                 f"{torch.get_num_threads()}; Python {platform.python_version()}")
+    return lines
+
+
+def load_average() -> str:
+    try:
+        return " / ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="10k/50k Gaussians, 1 repeat, no file written")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "rasterizer.md")
+    ap.add_argument("--skip", default="1000000:640:feat_bwd",
+                    help="comma-separated N:width:mode cases to skip (default: 1M 64-channel fwd+bwd at 640x480)")
+    args = ap.parse_args(argv)
+
+    counts = (10_000, 50_000) if args.quick else (50_000, 200_000, 1_000_000)
+    repeats = 1 if args.quick else args.repeats
+    skip = {s for s in args.skip.split(",") if s}
+    started = _dt.datetime.now(_dt.timezone.utc)
+    load_start = load_average()
+    rows = []
+    t_all = time.perf_counter()
+    for n in counts:
+        scene = nadir_scene(n)
+        for width, height in ((640, 480), (320, 240)):
+            cam = scene[0].scaled(width, height)
+            ppp = pairs_per_pixel(scene, cam)
+            times = {}
+            for mode in MODES:
+                if f"{n}:{width}:{mode}" in skip:
+                    times[mode] = None
+                    continue
+                run_once(scene, cam, mode)  # warm-up
+                samples = sorted(run_once(scene, cam, mode) for _ in range(repeats))
+                times[mode] = samples[len(samples) // 2]
+                print(f"{width}x{height} N={n:>8} pairs/px={ppp:5.1f} {MODE_TITLES[mode]:>15}: "
+                      f"{times[mode]:.3f} s  ({1 / times[mode]:.2f} renders/s)", flush=True)
+            rows.append((width, height, n, ppp, times))
+    total = time.perf_counter() - t_all
+    load_end = load_average()
+
+    def cell(t):
+        return "skipped" if t is None else f"{t:.3f} s ({1 / t:.1f}/s)"
+
+    table = ["| resolution | Gaussians | pairs/pixel | " + " | ".join(MODE_TITLES[m] for m in MODES) + " |",
+             "|---|---|---|" + "---|" * len(MODES)]
+    for width, height, n, ppp, times in rows:
+        table.append(f"| {width}x{height} | {n:,} | {ppp:.1f} | " + " | ".join(cell(times[m]) for m in MODES) + " |")
+    print("\n".join(table))
+    print(f"total {total:.0f} s; load average at start {load_start}, at end {load_end}")
+    if args.quick:
+        return 0
+
+    def find(width, n, mode):
+        for w, _, nn, _, times in rows:
+            if w == width and nn == n:
+                return times[mode]
+        return None
+
+    targets = [
+        ("640x480, 200k, RGB + depth, forward", 0.3, find(640, 200_000, "rgb_fwd")),
+        ("640x480, 200k, 64-channel features + depth, forward", 1.0, find(640, 200_000, "feat_fwd")),
+        ("320x240, 200k, 64-channel features + depth, forward (about a quarter of 1 s)", 0.25,
+         find(320, 200_000, "feat_fwd")),
+        ("320x240, 200k, RGB, forward + backward", 1.0, find(320, 200_000, "rgb_bwd")),
+    ]
+    cmd = "cd /work/main && .venv/bin/python benchmarks/bench_rasterizer.py" + (
+        "" if argv is None else " " + " ".join(argv))
+    md = [
+        "# CPU rasterizer benchmark",
+        "",
+        f"Recorded {started:%Y-%m-%d %H:%M} UTC with `{cmd}` (total {total:.0f} s).",
+        "",
+        "Machine:",
+        *machine_description(),
+        f"- load average (1/5/15 min) at start {load_start}, at end {load_end}: the 2 cores are shared with other "
+        "work, so these are wall-clock times under whatever contention there was.",
+        "",
+        "Scene: random flat Gaussians on a ground plane under a nadir camera 100 m up, sized for ~20 Gaussians "
+        "per pixel at 640x480 (the 1M set sits at the eps2d blur floor); the same world rendered at 320x240. "
+        "Median of "
+        f"{repeats} runs after one warm-up; forward runs without autograd, fwd+bwd backpropagates a sum of the "
+        "outputs to means, quats, scales, opacities and colours/features. `pairs/pixel` counts Gaussian-pixel "
+        "pairs with α >= 1/255 (the work the rasterizer does).",
+        "",
+        *table,
+        "",
+        "Against DESIGN.md §6:",
+        "",
+        "| target | limit | measured | met |",
+        "|---|---|---|---|",
+    ]
+    for name, limit, t in targets:
+        md.append(f"| {name} | {limit:.2f} s | {'n/a' if t is None else f'{t:.3f} s'} | "
+                  f"{'n/a' if t is None else ('yes' if t <= limit else 'no')} |")
+    md += ["", "Skipped: " + (", ".join(sorted(skip)) if skip else "nothing") + " (N:width:mode).", ""]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(md))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
