@@ -87,19 +87,19 @@ def pairs_per_pixel(scene, cam) -> float:
     return pairs.pair_row.shape[0] / (cam.width * cam.height)
 
 
-def run_once(scene, cam, mode: str) -> float:
+def run_once(scene, cam, mode: str) -> tuple[float, float]:
+    """One render (and backward) -> (wall seconds, process CPU seconds)."""
     _, viewmat, means, quats, scales, opac, colors, feats = scene
-    t0 = time.perf_counter()
+    params = [x.clone().requires_grad_(True) for x in (means, quats, scales, opac)]
+    values = (colors if mode.startswith("rgb") else feats).clone().requires_grad_(True)
+    t0, c0 = time.perf_counter(), time.process_time()
     if mode.endswith("_fwd"):
         with torch.no_grad():
             if mode == "rgb_fwd":
                 render(means, quats, scales, opac, camera=cam, viewmat=viewmat, colors=colors, backend="cpu")
             else:
                 render(means, quats, scales, opac, camera=cam, viewmat=viewmat, features=feats, backend="cpu")
-        return time.perf_counter() - t0
-    params = [x.clone().requires_grad_(True) for x in (means, quats, scales, opac)]
-    values = (colors if mode == "rgb_bwd" else feats).clone().requires_grad_(True)
-    t0 = time.perf_counter()
+        return time.perf_counter() - t0, time.process_time() - c0
     if mode == "rgb_bwd":
         out = render(*params, camera=cam, viewmat=viewmat, colors=values, backend="cpu")
         loss = out.rgb.sum() + 0.01 * out.depth.sum()
@@ -107,7 +107,7 @@ def run_once(scene, cam, mode: str) -> float:
         out = render(*params, camera=cam, viewmat=viewmat, features=values, backend="cpu")
         loss = out.features.sum() + 0.01 * out.depth.sum()
     loss.backward()
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def machine_description() -> list[str]:
@@ -121,7 +121,8 @@ def machine_description() -> list[str]:
     except OSError:
         pass
     lines.append(f"- nproc: {os.cpu_count()}; torch {torch.__version__}, torch.get_num_threads() = "
-                 f"{torch.get_num_threads()}; Python {platform.python_version()}")
+                 f"{torch.get_num_threads()}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}; "
+                 f"Python {platform.python_version()}")
     return lines
 
 
@@ -158,17 +159,21 @@ def main(argv=None) -> int:
                 if f"{n}:{width}:{mode}" in skip:
                     times[mode] = None
                     continue
-                run_once(scene, cam, mode)  # warm-up
-                samples = sorted(run_once(scene, cam, mode) for _ in range(repeats))
-                times[mode] = samples[len(samples) // 2]
+                # The 1M cases run once without warm-up (nothing is compiled or cached; it only saves minutes).
+                big = n >= 1_000_000
+                if not big:
+                    run_once(scene, cam, mode)  # warm-up
+                samples = sorted(run_once(scene, cam, mode) for _ in range(1 if big else repeats))
+                times[mode] = samples[len(samples) // 2]  # (wall, cpu) of the median-wall run
                 print(f"{width}x{height} N={n:>8} pairs/px={ppp:5.1f} {MODE_TITLES[mode]:>15}: "
-                      f"{times[mode]:.3f} s  ({1 / times[mode]:.2f} renders/s)", flush=True)
+                      f"{times[mode][0]:.3f} s wall, {times[mode][1]:.3f} s CPU  "
+                      f"({1 / times[mode][0]:.2f} renders/s)", flush=True)
             rows.append((width, height, n, ppp, times))
     total = time.perf_counter() - t_all
     load_end = load_average()
 
     def cell(t):
-        return "skipped" if t is None else f"{t:.3f} s ({1 / t:.1f}/s)"
+        return "skipped" if t is None else f"{t[0]:.3f} s ({1 / t[0]:.1f}/s; CPU {t[1]:.2f} s)"
 
     table = ["| resolution | Gaussians | pairs/pixel | " + " | ".join(MODE_TITLES[m] for m in MODES) + " |",
              "|---|---|---|" + "---|" * len(MODES)]
@@ -192,8 +197,9 @@ def main(argv=None) -> int:
          find(320, 200_000, "feat_fwd")),
         ("320x240, 200k, RGB, forward + backward", 1.0, find(320, 200_000, "rgb_bwd")),
     ]
-    cmd = "cd /work/main && .venv/bin/python benchmarks/bench_rasterizer.py" + (
-        "" if argv is None else " " + " ".join(argv))
+    env = f"OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']} " if "OMP_WAIT_POLICY" in os.environ else ""
+    cli = sys.argv[1:] if argv is None else list(argv)
+    cmd = f"cd /work/main && {env}.venv/bin/python benchmarks/bench_rasterizer.py" + "".join(" " + a for a in cli)
     md = [
         "# CPU rasterizer benchmark",
         "",
@@ -206,10 +212,10 @@ def main(argv=None) -> int:
         "",
         "Scene: random flat Gaussians on a ground plane under a nadir camera 100 m up, sized for ~20 Gaussians "
         "per pixel at 640x480 (the 1M set sits at the eps2d blur floor); the same world rendered at 320x240. "
-        "Median of "
-        f"{repeats} runs after one warm-up; forward runs without autograd, fwd+bwd backpropagates a sum of the "
-        "outputs to means, quats, scales, opacities and colours/features. `pairs/pixel` counts Gaussian-pixel "
-        "pairs with α >= 1/255 (the work the rasterizer does).",
+        f"Median of {repeats} runs after one warm-up (1M Gaussians: a single run, no warm-up); forward runs "
+        "without autograd, fwd+bwd backpropagates a sum of the outputs to means, quats, scales, opacities and "
+        "colours/features. `pairs/pixel` counts Gaussian-pixel pairs with α >= 1/255 (the work the rasterizer "
+        "does).",
         "",
         *table,
         "",
@@ -219,8 +225,8 @@ def main(argv=None) -> int:
         "|---|---|---|---|",
     ]
     for name, limit, t in targets:
-        md.append(f"| {name} | {limit:.2f} s | {'n/a' if t is None else f'{t:.3f} s'} | "
-                  f"{'n/a' if t is None else ('yes' if t <= limit else 'no')} |")
+        md.append(f"| {name} | {limit:.2f} s | {'n/a' if t is None else f'{t[0]:.3f} s'} | "
+                  f"{'n/a' if t is None else ('yes' if t[0] <= limit else 'no')} |")
     md += ["", "Skipped: " + (", ".join(sorted(skip)) if skip else "nothing") + " (N:width:mode).", ""]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(md))

@@ -10,6 +10,7 @@ dense_refiner:
     camera_info_transient_local: false
     pair_slop_s: 0.001            # initial pose <-> image stamp tolerance (they are equal by contract)
     image_buffer_size: 8          # raw images kept for pairing
+    sparse_status_wait_s: 0.5     # across processes: wait for the sparse_status (inlier counts) of a pose
     position_sigma_floor_m: 0.01  # floors of the published covariance's standard deviations
     rotation_sigma_floor_deg: 0.1
     default_position_sigma_m: 0.5 # used when a result carries no covariance
@@ -24,6 +25,7 @@ dense_refiner:
       image: "/camera/image_raw"
       camera_info: "/camera/camera_info"
       initial_pose: "/hi2gsloc/initial_pose"
+      sparse_status: "/hi2gsloc/sparse_status"
       pose: "/hi2gsloc/pose"
       validity: "/hi2gsloc/validity"
       diagnostics: "/diagnostics"

@@ -36,6 +36,7 @@ sparse_localizer:
     use_prior: true
     prior_radius_m: 50.0
     prior_max_age_s: 2.0
+    camera_info_wait_s: 0.5
     sparse_position_sigma_m: 1.0
     sparse_rotation_sigma_deg: 2.0
 
@@ -44,6 +45,7 @@ dense_refiner:
     camera_info_slop_s: 0.05
     pair_slop_s: 0.001
     image_buffer_size: 8
+    sparse_status_wait_s: 0.5
     position_sigma_floor_m: 0.01
     rotation_sigma_floor_deg: 0.1
     default_position_sigma_m: 0.5

@@ -8,6 +8,7 @@ sparse_localizer:
     map_frame: "map"
     camera_info_slop_s: 0.05      # image <-> camera info pairing tolerance; an unchanged calibration is reused
     camera_info_transient_local: false  # true for a driver that latches camera_info (RELIABLE + TRANSIENT_LOCAL)
+    camera_info_wait_s: 0.5       # an image whose camera info has not arrived yet waits this long for it
     use_prior: true
     prior_radius_m: 50.0          # minimum search radius around a prior position
     prior_max_age_s: 2.0

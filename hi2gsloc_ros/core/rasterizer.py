@@ -117,9 +117,12 @@ def _check_shape(name: str, x: torch.Tensor, shape: tuple) -> None:
 
 
 def _check_finite(name: str, x: torch.Tensor) -> None:
-    if x.numel() and not bool(torch.isfinite(x).all()):
-        bad = int((~torch.isfinite(x)).sum())
-        raise RasterizerError(f"{name} contains {bad} NaN/inf values")
+    # One reduction instead of isfinite's three passes: any NaN/inf makes the float64 sum non-finite; only
+    # then (or on an overflowing sum of huge finite values) is the exact count taken.
+    if x.numel() and not math.isfinite(float(x.detach().sum(dtype=torch.float64))):
+        bad = int((~torch.isfinite(x.detach())).sum())
+        if bad:
+            raise RasterizerError(f"{name} contains {bad} NaN/inf values")
 
 
 def render(
@@ -227,21 +230,20 @@ def _render_cpu(means, quats, scales, opacities, *, camera, viewmat, colors, fea
 
     H, W = int(camera.height), int(camera.width)
     blocks = [x for x in (colors, features) if x is not None]
-    channels = torch.cat(blocks, dim=1) if blocks else None
     r = render_torch(
-        means, quats, scales, opacities, viewmat, channels,
+        means, quats, scales, opacities, viewmat, blocks,
         fx=float(camera.fx), fy=float(camera.fy), cx=float(camera.cx), cy=float(camera.cy), width=W, height=H,
         depth=depth, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, antialiased=antialiased,
     )
     alpha = r.alpha.reshape(H, W)
+    images = list(r.images)
     rgb = feats = None
     if colors is not None:
-        rgb = r.channels[:, :3].reshape(H, W, 3)
+        rgb = images.pop(0).reshape(H, W, 3)
         if background is not None:
             rgb = rgb + (1.0 - alpha)[..., None] * background
     if features is not None:
-        off = 3 if colors is not None else 0
-        feats = r.channels[:, off:].reshape(H, W, features.shape[1])
+        feats = images.pop(0).reshape(H, W, features.shape[1])
     depth_img = None
     if depth:
         # gsplat "ED": Σ w z / max(Σ w, 1e-10), which is 0 where nothing was blended.

@@ -13,7 +13,8 @@ Semantics (gsplat 1.5.3 ``rasterization`` with ``packed=False``, METHOD.md §9):
   1.3 × tan-fov clamp). ``cov2d += eps2d·I``; conic = inverse; "antialiased" multiplies the opacity by
   ``sqrt(det(cov2d) / det(cov2d + eps2d·I))``.
 - Pixel (u, v) has its centre at (u + 0.5, v + 0.5). ``σ = ½(a dx² + c dy²) + b dx dy`` with conic (a, b, c),
-  ``α = min(0.999, o·exp(-σ))``; a pair with ``σ < 0`` or ``α < 1/255`` is skipped.
+  ``α = min(0.999, o·exp(-σ))``; a pair with ``α < 1/255`` is skipped (gsplat also skips ``σ < 0``, which
+  cannot happen for the positive-definite conics that survive projection).
 - Front-to-back by camera z of the mean; the blending weight is ``w = α·T`` with T the transmittance before
   the Gaussian. gsplat's early stop is exclusive: the first Gaussian whose contribution would bring T to
   ``T·(1 - α) <= 1e-4`` is not blended, nor is anything behind it.
@@ -26,18 +27,21 @@ Semantics (gsplat 1.5.3 ``rasterization`` with ``packed=False``, METHOD.md §9):
 
 Algorithm (vectorised, no per-pixel Python loop):
 
-1. Cull by z, project only the survivors (one packed gather), cull by the α >= 1/255 region against the
-   image, sort the survivors by depth once.
+1. Cull by camera z (one gather of a packed parameter tensor, skipped when nothing is culled), project,
+   cull by the α >= 1/255 region against the image, sort the survivors by depth once.
 2. Scanline pair generation: for every Gaussian and every pixel row its region touches, the exact pixel span
    of the ellipse ``σ <= ln(255·o)`` (a quadratic in dx) is computed; pairs are expanded from those spans.
    Pairs come out grouped by Gaussian in depth order, so one *stable* sort of the int32 pixel ids gives
-   pixel-major, front-to-back order (a single sort; no boolean compaction of pair arrays).
-3. σ along a span is a quadratic in the pixel offset, evaluated from three per-row coefficients.
+   pixel-major, front-to-back order (a single sort; no boolean compaction of pair arrays; the exact α test
+   still decides every pair).
+3. log α along a span is a quadratic in the pixel offset, evaluated from three per-row coefficients.
 4. Transmittance: float64 cumulative sum of log(1 - α) over the pixel-major pair list, minus each pixel's
-   segment start; the early stop is a mask on the inclusive transmittance.
-5. Blending is a sparse CSR (pixels × Gaussians) times dense (Gaussians × channels) product; its backward
-   uses ``sampled_addmm`` for the weights and the transposed matrix, which the generation order already is
-   in CSR form, for the channels. Channels are rendered in chunks of at most 64.
+   running sum before its first pair; the early stop is a mask on the inclusive transmittance.
+5. Blending is a sparse CSR (pixels × Gaussians) times dense (Gaussians × channels) product (MKL on the CPU),
+   channels in chunks of at most 64; colour/feature tables are addressed by original index, so they are
+   never gathered per render.
+6. Steps 3-5 are one autograd node with an analytic backward (``_BlendPairs``); the projection and the
+   per-row coefficients stay plain autograd.
 """
 
 from __future__ import annotations
@@ -64,12 +68,12 @@ _SPAN_SLACK = 1e-3
 class TorchRender:
     """What the torch backend returns; ``core.rasterizer.render`` turns it into a ``RenderOutput``.
 
-    channels: [H*W, C] blended channels in the order given; alpha: [H*W]; depth_sum: [H*W] Σ w·z or None;
+    images: one [H*W, C_i] blended image per input block; alpha: [H*W]; depth_sum: [H*W] Σ w·z or None;
     gauss_ids: [M] original index of each local (depth-sorted, in-view) Gaussian; pair_pixel: [P] int32,
     pair_gauss: [P] int32 local ids, pair_weight: [P] (pixel-major, front-to-back; weights may be 0).
     """
 
-    channels: torch.Tensor | None
+    images: list[torch.Tensor]
     alpha: torch.Tensor
     depth_sum: torch.Tensor | None
     gauss_ids: torch.Tensor
@@ -125,10 +129,14 @@ def project_gaussians(
     t = viewmat[:3, 3]
     # Cull on camera z before anything per-Gaussian is expensive: z needs one dot product per Gaussian.
     z_all = means.detach() @ R[2].detach() + t[2].detach()
-    idx = torch.nonzero((z_all >= near_plane) & (z_all <= far_plane)).squeeze(1)
-    # One gather of a packed parameter tensor instead of four separate fancy-indexing passes.
-    packed = torch.cat([means, quats, scales, opacities[:, None]], dim=1).index_select(0, idx)
-    m, q, s, o = packed[:, 0:3], packed[:, 3:7], packed[:, 7:10], packed[:, 10]
+    in_range = (z_all >= near_plane) & (z_all <= far_plane)
+    idx = torch.nonzero(in_range).squeeze(1)
+    if idx.shape[0] == means.shape[0]:
+        m, q, s, o = means, quats, scales, opacities  # everything in front (the usual aerial view): no copy
+    else:
+        # One gather of a packed parameter tensor instead of four separate fancy-indexing passes.
+        packed = torch.cat([means, quats, scales, opacities[:, None]], dim=1).index_select(0, idx)
+        m, q, s, o = packed[:, 0:3], packed[:, 3:7], packed[:, 7:10], packed[:, 10]
 
     mc = m @ R.T + t  # [M, 3]
     Mw = quat_to_rotmat(q) * s[:, None, :]  # R_q diag(s): Σ_world = Mw Mwᵀ
@@ -289,10 +297,37 @@ def row_coefficients(proj: Projection, pairs: Pairs) -> torch.Tensor:
     return torch.stack([torch.log(o) - s0, -s1, -s2], dim=1)
 
 
+@dataclass
+class PairLayout:
+    """Index structure of one render's pairs (none of it differentiable).
+
+    pair_row [P] int32, pair_j [P] int32, row_len [R] int64 (generation order, see ``Pairs``);
+    perm [P] int64 (pixel-major position -> generation position); pix [P] int32 pixel of each pixel-major pair
+    (sorted); crow [n_pix + 1] int32 CSR row pointers over pixels; col [P] int32 local Gaussian and col_orig [P]
+    int32 original Gaussian index of each pixel-major pair; crow_t [M + 1] int32, col_t [P] int32: the
+    transposed (Gaussian-major) CSR = generation order; ids [M] int64 original index of each local Gaussian;
+    n_pix, n_orig: matrix sizes.
+    """
+
+    pair_row: torch.Tensor
+    pair_j: torch.Tensor
+    row_len: torch.Tensor
+    perm: torch.Tensor
+    pix: torch.Tensor
+    crow: torch.Tensor
+    col: torch.Tensor
+    col_orig: torch.Tensor
+    crow_t: torch.Tensor
+    col_t: torch.Tensor
+    ids: torch.Tensor
+    n_pix: int
+    n_orig: int
+
+
 class _BlendPairs(torch.autograd.Function):
-    """All pair-level work in one autograd node: per-row log-α coefficients and per-Gaussian channels in,
-    blended channels and the pair weights out. The backward is analytic (as in gsplat), so autograd does not
-    keep a dozen pair-sized temporaries alive.
+    """All pair-level work in one autograd node: per-row log-α coefficients and per-Gaussian values in,
+    blended images and the pair weights out. The backward is analytic (as in gsplat), so autograd keeps no
+    pair-sized temporaries besides what is saved here.
 
     Forward (pairs in generation order g, pixel-major order p = perm applied):
       α_g = exp(min(c0 + c1 j + c2 j², log 0.999)), 0 where below log(1/255)   (the gsplat skip; σ >= 0 always
@@ -305,79 +340,111 @@ class _BlendPairs(torch.autograd.Function):
       (the stop mask is piecewise constant and treated as such, like gsplat), then through exp and the
       polynomial to the per-row coefficients by segment sums over each row's pairs.
 
-    Inputs: coef [R, 3], F [M, C], pair_row [P] int32, pair_j [P] int32, row_len [R] int64, perm [P] int64,
-    pix [P] int32 (pixel-major, sorted), col [P] int32, crow [n_pix + 1] int32, crow_t [M + 1] int32,
-    col_t [P] int32 (pixel of each pair in generation order), n_pix.
-    Outputs: out [n_pix, C], w [P] (pixel-major; not differentiable).
+    Inputs: layout (PairLayout), coef [R, 3], aux [M, A] per local Gaussian (ones, depth), then channel blocks
+    [N, C_i] per original Gaussian (blended through the original ids, so no per-render gather of big feature
+    tables). Outputs: aux image [n_pix, A], one [n_pix, C_i] image per block, w [P] (pixel-major; not
+    differentiable).
     """
 
     @staticmethod
-    def forward(ctx, coef, F, pair_row, pair_j, row_len, perm, pix, col, crow, crow_t, col_t, n_pix):
+    def forward(ctx, layout, coef, aux, *blocks):
+        L = layout
         dtype = coef.dtype
-        P = pair_row.shape[0]
-        c = coef.T.contiguous().index_select(1, pair_row)  # [3, P]: rows stay contiguous for what follows
-        j = pair_j.to(dtype)
+        c = coef.T.contiguous().index_select(1, L.pair_row)  # [3, P]: rows stay contiguous for what follows
+        j = L.pair_j.to(dtype)
         log_a = c[2].mul_(j).add_(c[1]).mul_(j).add_(c[0])
-        del c
+        del c, j
         skip = log_a < _LOG_ALPHA_MIN
         clamped = log_a > _LOG_ALPHA_MAX  # α = 0.999 there: no gradient through α (as in gsplat)
         alpha_g = log_a.clamp_(max=_LOG_ALPHA_MAX).exp_().masked_fill_(skip, 0.0)
         del skip, log_a
-        alpha = alpha_g.index_select(0, perm)
+        alpha = alpha_g.index_select(0, L.perm)
         del alpha_g
         log1m = torch.log1p(-alpha)
         cs = torch.cumsum(log1m, 0, dtype=torch.float64)
-        before = _before_segments(cs, crow, n_pix)  # [n_pix] running sum before each pixel's first pair
+        before = _before_segments(cs, L.crow, L.n_pix)  # [n_pix] running sum before each pixel's first pair
         # log T after the pair: the running sum reaches ~-1e6 over the whole list, hence float64 until the
         # per-pixel difference, which is small.
-        log_t = cs.sub_(before.index_select(0, pix)).to(dtype)
+        log_t = cs.sub_(before.index_select(0, L.pix)).to(dtype)
         del cs, before
         alive = log_t > LOG_T_MIN
         T_alive = log_t.sub_(log1m).exp_().masked_fill_(~alive, 0.0)  # T before the pair; 0 once done
         del log_t, log1m, alive
         w = alpha * T_alive
-        out = _chunked_mm(_csr(crow, col, w, (n_pix, F.shape[0])), F, n_pix)
-        ctx.save_for_backward(F, pair_row, pair_j, row_len, perm, pix, col, crow, crow_t, col_t, alpha, T_alive,
-                              w, clamped)
-        ctx.n_pix = n_pix
+        outs = [_chunked_mm(_csr(L.crow, L.col, w, (L.n_pix, aux.shape[0])), aux, L.n_pix)]
+        if blocks:
+            W_orig = _csr(L.crow, L.col_orig, w, (L.n_pix, L.n_orig))
+            outs += [_chunked_mm(W_orig, b, L.n_pix) for b in blocks]
+        ctx.layout = L
+        ctx.save_for_backward(aux, alpha, T_alive, w, clamped, *blocks)
         ctx.mark_non_differentiable(w)
-        return out, w
+        return (*outs, w)
 
     @staticmethod
-    def backward(ctx, g_out, _g_w):
-        F, pair_row, pair_j, row_len, perm, pix, col, crow, crow_t, col_t, alpha, T_alive, w, clamped = \
-            ctx.saved_tensors
-        n_pix, M = ctx.n_pix, F.shape[0]
+    def backward(ctx, g_aux, *g_rest):
+        L = ctx.layout
+        aux, alpha, T_alive, w, clamped, *blocks = ctx.saved_tensors
+        g_blocks_out = g_rest[:-1]  # the last gradient belongs to w, which is not differentiable
         dtype = alpha.dtype
-        g_out = g_out.contiguous()
-        g_coef = g_F = None
-        if ctx.needs_input_grad[1]:
-            w_t = torch.empty_like(w)
-            w_t[perm] = w  # transposed (Gaussian-major) matrix = generation order
-            g_F = _chunked_mm(_csr(crow_t, col_t, w_t, (M, n_pix)), g_out, M)
-        if ctx.needs_input_grad[0]:
+        M = aux.shape[0]
+        values = [aux] + list(blocks)
+        g_outs = [g_aux] + list(g_blocks_out)
+        g_outs = [torch.zeros((L.n_pix, v.shape[1]), dtype=dtype, device=w.device) if g is None else g.contiguous()
+                  for v, g in zip(values, g_outs)]
+        need_w = ctx.needs_input_grad[1]
+        need_vals = ctx.needs_input_grad[2:]
+        g_vals = [None] * len(values)
+        if any(need_vals):
+            w_t = torch.empty_like(w).scatter_(0, L.perm, w)  # transposed (Gaussian-major) = generation order
+            W_t = _csr(L.crow_t, L.col_t, w_t, (M, L.n_pix))
+            for i, (v, g) in enumerate(zip(values, g_outs)):
+                if not need_vals[i]:
+                    continue
+                g_local = _chunked_mm(W_t, g, M)  # [M, C] per local Gaussian
+                if i == 0:
+                    g_vals[i] = g_local
+                else:
+                    g_vals[i] = torch.zeros_like(v).index_copy_(0, L.ids, g_local)
+        g_coef = None
+        if need_w:
+            # g_k = dL/dw_k: (g_out Fᵀ) sampled at W's sparsity pattern, summed over all images.
             g_w = torch.zeros_like(w)
-            if w.shape[0] and F.shape[1]:
-                pattern = _csr(crow, col, torch.zeros_like(w), (n_pix, M))
-                for i in range(0, F.shape[1], CHANNEL_CHUNK):
-                    g_w += torch.sparse.sampled_addmm(
-                        pattern, g_out[:, i:i + CHANNEL_CHUNK].contiguous(), F[:, i:i + CHANNEL_CHUNK].T.contiguous()
-                    ).values()
+            if w.shape[0]:
+                for v, g, col, n_cols in zip(values, g_outs, [L.col] + [L.col_orig] * len(blocks),
+                                             [M] + [L.n_orig] * len(blocks)):
+                    g_w += _sampled_dot(g, v, L, col, n_cols)
             gw = g_w * w
             csg = torch.cumsum(gw, 0, dtype=torch.float64)
-            total = _segment_totals(csg, crow, n_pix)  # [n_pix] running sum at each pixel's last pair
-            behind = total.index_select(0, pix).sub_(csg).to(dtype)  # S_k
+            total = _segment_totals(csg, L.crow, L.n_pix)  # [n_pix] running sum at each pixel's last pair
+            behind = total.index_select(0, L.pix).sub_(csg).to(dtype)  # S_k
             del csg, total, gw
             g_alpha = g_w.mul_(T_alive).sub_(behind.div_(1.0 - alpha).masked_fill_(T_alive == 0, 0.0))
             del behind
             # dα/dlog α = α (skipped pairs have α = 0), except where α was clamped to 0.999.
-            g_log_a = torch.empty_like(g_alpha)
-            g_log_a[perm] = g_alpha.mul_(alpha)
-            g_log_a.masked_fill_(clamped, 0.0)
-            j = pair_j.to(dtype)
+            g_log_a = torch.empty_like(g_alpha).scatter_(0, L.perm, g_alpha.mul_(alpha)).masked_fill_(clamped, 0.0)
+            j = L.pair_j.to(dtype)
             g_pairs = torch.stack([g_log_a, g_log_a * j, g_log_a * j * j], dim=1)  # [P, 3]
-            g_coef = torch.segment_reduce(g_pairs, "sum", lengths=row_len, axis=0)
-        return g_coef, g_F, None, None, None, None, None, None, None, None, None, None
+            g_coef = torch.segment_reduce(g_pairs, "sum", lengths=L.row_len, axis=0)
+        return (None, g_coef, *g_vals)
+
+
+def _sampled_dot(g: torch.Tensor, v: torch.Tensor, L: PairLayout, col: torch.Tensor, n_cols: int) -> torch.Tensor:
+    """[P] with entry k = <g[pix_k], v[col_k]>: g [n_pix, C] image gradient, v [n_cols, C] per-Gaussian values.
+    A few channels: two gathers (pix is sorted, so the first streams); many: sampled_addmm, which never
+    materialises the [P, C] gathers."""
+    C = v.shape[1]
+    if C == 0:
+        return torch.zeros(L.pix.shape[0], dtype=g.dtype, device=g.device)
+    if C <= 4:
+        return (g.index_select(0, L.pix) * v.index_select(0, col)).sum(1)
+    pattern = _csr(L.crow, col, torch.zeros(L.pix.shape[0], dtype=g.dtype, device=g.device), (L.n_pix, n_cols))
+    out = None
+    for i in range(0, C, CHANNEL_CHUNK):
+        part = torch.sparse.sampled_addmm(
+            pattern, g[:, i:i + CHANNEL_CHUNK].contiguous(), v[:, i:i + CHANNEL_CHUNK].T.contiguous()
+        ).values()
+        out = part if out is None else out + part
+    return out
 
 
 def _before_segments(cs: torch.Tensor, crow: torch.Tensor, n_pix: int) -> torch.Tensor:
@@ -418,7 +485,7 @@ def render_torch(
     scales: torch.Tensor,  # [N, 3]
     opacities: torch.Tensor,  # [N]
     viewmat: torch.Tensor,  # [4, 4]
-    channels: torch.Tensor | None,  # [N, C] everything to blend (colours, features concatenated)
+    blocks: list[torch.Tensor],  # per-Gaussian values to blend, each [N, C_i] in the dtype of means
     *,
     fx: float, fy: float, cx: float, cy: float, width: int, height: int,
     depth: bool, near_plane: float, far_plane: float, eps2d: float, antialiased: bool,
@@ -440,26 +507,25 @@ def render_torch(
         # Pairs are generated front to back, so a stable sort by pixel gives pixel-major, front-to-back order.
         pix_sorted, perm = torch.sort(pairs.pair_pixel, stable=True)
         col = pairs.row_g.to(torch.int32).index_select(0, pairs.pair_row).index_select(0, perm)
+        col_orig = proj.ids.to(torch.int32).index_select(0, col) if blocks else col
         counts = torch.bincount(pix_sorted, minlength=n_pix)
         crow = torch.zeros(n_pix + 1, dtype=torch.int32, device=device)
         torch.cumsum(counts, 0, out=crow[1:])
         crow_t = torch.zeros(proj.ids.shape[0] + 1, dtype=torch.int32, device=device)
         torch.cumsum(pairs.gauss_count, 0, out=crow_t[1:])
-
-    blocks = []
-    if channels is not None:
-        blocks.append(channels.to(dtype).index_select(0, proj.ids))
-    blocks.append(torch.ones_like(proj.depths)[:, None])
+    layout = PairLayout(
+        pair_row=pairs.pair_row, pair_j=pairs.pair_j, row_len=pairs.row_len, perm=perm, pix=pix_sorted,
+        crow=crow, col=col, col_orig=col_orig, crow_t=crow_t, col_t=pairs.pair_pixel, ids=proj.ids,
+        n_pix=n_pix, n_orig=means.shape[0],
+    )
+    aux = torch.ones_like(proj.depths)[:, None]
     if depth:
-        blocks.append(proj.depths[:, None])
-    F = torch.cat(blocks, dim=1)
-    out, weight = _BlendPairs.apply(coef, F, pairs.pair_row, pairs.pair_j, pairs.row_len, perm, pix_sorted, col,
-                                    crow, crow_t, pairs.pair_pixel, n_pix)
-    n_ch = 0 if channels is None else channels.shape[1]
+        aux = torch.cat([aux, proj.depths[:, None]], dim=1)
+    aux_img, *images, weight = _BlendPairs.apply(layout, coef, aux, *blocks)
     return TorchRender(
-        channels=out[:, :n_ch] if channels is not None else None,
-        alpha=out[:, n_ch],
-        depth_sum=out[:, n_ch + 1] if depth else None,
+        images=images,
+        alpha=aux_img[:, 0],
+        depth_sum=aux_img[:, 1] if depth else None,
         gauss_ids=proj.ids,
         pair_pixel=pix_sorted,
         pair_gauss=col,

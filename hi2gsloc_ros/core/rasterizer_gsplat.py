@@ -100,7 +100,7 @@ def render_gsplat(means, quats, scales, opacities, *, camera, viewmat, colors, f
     if blend_weights:
         with torch.no_grad():
             r = render_torch(
-                m, q, s, o, cuda32(viewmat), None,
+                m, q, s, o, cuda32(viewmat), [],
                 fx=float(camera.fx), fy=float(camera.fy), cx=float(camera.cx), cy=float(camera.cy),
                 width=W, height=H, depth=False, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
                 antialiased=antialiased,

@@ -300,10 +300,17 @@ class _AtomicBagWriter:
 
 
 def _as_frame(item) -> FlightFrame:
-    if isinstance(item, FlightFrame):
-        return item
     if isinstance(item, (tuple, list)) and len(item) in (3, 4, 5):
-        return FlightFrame(*item)
+        item = FlightFrame(*item)
+    if isinstance(item, FlightFrame):
+        if item.prior is not None and not isinstance(item.prior, PriorPose):
+            try:  # a (T_world_cam, covariance) pair
+                T, cov = item.prior
+            except (TypeError, ValueError):
+                raise BagError(f"frame at {item.stamp_ns}: prior must be a PriorPose or a (T_world_cam [4, 4], "
+                               f"covariance [6, 6]) pair, got {type(item.prior).__name__}") from None
+            item = FlightFrame(item.stamp_ns, item.image_rgb, item.camera, item.T_world_cam, PriorPose(T, cov))
+        return item
     raise BagError(
         "frames must be FlightFrame or (stamp_ns, image_rgb, camera, T_world_cam | None, prior | None) tuples, "
         f"got {type(item).__name__}"

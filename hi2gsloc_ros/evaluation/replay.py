@@ -293,42 +293,34 @@ class _StackHandle:
         self.stack.stop()
 
 
-def _flatten(prefix: str, d: dict) -> dict:
-    out = {}
-    for k, v in d.items():
-        name = f"{prefix}.{k}" if prefix else str(k)
-        out.update(_flatten(name, v) if isinstance(v, dict) else {name: v})
-    return out
-
-
 def start_stack_in_process(cfg: ReplayConfig, context) -> _StackHandle:
     """Start the node stack (map_server, sparse_localizer, dense_refiner, optionally mavlink_bridge) in
     ``context``, every node on sim time so that stamps, ages and timeouts follow the bag's /clock.
 
-    ``cfg.stack_params``: {"nodes": [...], "params_file": path, "<node name>": {parameter: value}} on top of the
-    replay's own settings (map_dir, device, localizer.* from ``cfg.localizer_config``).
+    ``cfg.stack_params``: the stack's parameter dict (nodes/stack.py ``Stack(params=...)``: ``{"nodes": [...],
+    "params_file": path, "/**": {...}, "<node name>": {parameter: value}}``), merged over the replay's own
+    settings (map_dir, device, localizer.* from ``cfg.localizer_config``).
     """
-    from rclpy.parameter import Parameter
-
     from ..nodes.stack import Stack, StackError
 
     extra = dict(cfg.stack_params or {})
-    names = list(extra.pop("nodes", ["map_server", "sparse_localizer", "dense_refiner"]))
     params_file = extra.pop("params_file", None)
-    per_node: dict[str, dict] = {n: {"use_sim_time": True} for n in names}
-    per_node.setdefault("map_server", {})["map_dir"] = str(cfg.map_dir)
+    params: dict = {
+        "nodes": list(extra.pop("nodes", ["map_server", "sparse_localizer", "dense_refiner"])),
+        "/**": {"use_sim_time": True},
+        "map_server": {"map_dir": str(cfg.map_dir)},
+    }
     for n in ("sparse_localizer", "dense_refiner"):
-        if n in per_node:
-            per_node[n]["device"] = cfg.device
-            per_node[n].update(_flatten("localizer", cfg.localizer_config or {}))
-    for n, values in extra.items():
-        per_node.setdefault(n, {}).update(values)
-    overrides = {n: [Parameter(k, value=v) for k, v in values.items()] for n, values in per_node.items()}
+        if n in params["nodes"]:
+            # The same LocalizerConfig as the in-process mode; the torch device is one of its fields there.
+            params[n] = {"localizer": {**(cfg.localizer_config or {}), "device": cfg.device}}
+    for key, values in extra.items():
+        params.setdefault(key, {}).update(values)
     stack = None
     try:
-        stack = Stack(params_file, context=context, nodes=names, parameter_overrides=overrides)
+        stack = Stack(params_file, params=params, context=context)
         if stack.skipped:
-            raise ReplayError("node stack: " + "; ".join(f"{n} not started: {w}" for n, w in stack.skipped.items()))
+            raise ReplayError("; ".join(f"{n} not started: {w}" for n, w in stack.skipped.items()))
         stack.start()
     except (StackError, ReplayError) as e:
         if stack is not None:

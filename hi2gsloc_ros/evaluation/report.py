@@ -14,6 +14,13 @@ def _fmt(v, unit: str = "", digits: int = 3) -> str:
     return f"{v}{unit}"
 
 
+def _ms(v) -> str:
+    """Milliseconds without exponent notation: 0.25, 12.3, 68590."""
+    if v is None:
+        return "–"
+    return f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
+
+
 def _pct(v) -> str:
     return "–" if v is None else f"{100.0 * v:.1f} %"
 
@@ -65,7 +72,7 @@ def summary_text(metrics: dict, stages=("total", "end_to_end")) -> str:
     lat = metrics.get("latency_ms", {})
     for s in stages:
         if s in lat and lat[s]["n"]:
-            lines.append(f"latency {s:<14} p50 {_fmt(lat[s]['p50'], ' ms', 4)}  p90 {_fmt(lat[s]['p90'], ' ms', 4)}")
+            lines.append(f"latency {s:<14} p50 {_ms(lat[s]['p50'])} ms  p90 {_ms(lat[s]['p90'])} ms")
     return "\n".join(lines)
 
 
@@ -99,8 +106,7 @@ def write_report_md(out_dir: str | Path, metrics: dict, plots: dict[str, str], i
         md.append("Skipped: no ground truth (see notes).")
     md += ["", "## Latency (ms)", "", "| stage | p50 | p90 | p99 | mean | n |", "|---|---|---|---|---|---|"]
     for stage, p in metrics.get("latency_ms", {}).items():
-        md.append(f"| {stage} | {_fmt(p['p50'], '', 4)} | {_fmt(p['p90'], '', 4)} | {_fmt(p['p99'], '', 4)} | "
-                  f"{_fmt(p['mean'], '', 4)} | {p['n']} |")
+        md.append(f"| {stage} | {_ms(p['p50'])} | {_ms(p['p90'])} | {_ms(p['p99'])} | {_ms(p['mean'])} | {p['n']} |")
     md += ["", "## Plots", ""]
     titles = {
         "trajectory_top": "Trajectory vs ground truth, top view",

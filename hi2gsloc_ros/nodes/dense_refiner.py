@@ -52,6 +52,8 @@ def dense_refiner_params() -> list[Param]:
                                     "sparse localizer copies the image stamp, so they are equal)", (0.0, 10.0)),
         Param("image_buffer_size", 8, "raw images kept for pairing (oldest dropped); covers the sparse "
                                       "stage's latency at the camera rate", (1, 1000)),
+        Param("sparse_status_wait_s", 0.5, "across processes: how long refinement waits for the sparse_status "
+                                           "record (inlier counts) of an initial pose", (0.0, 10.0)),
         Param("position_sigma_floor_m", 0.01, "floor of every position standard deviation in the published "
                                               "covariance (m)", (1e-6, 1e3)),
         Param("rotation_sigma_floor_deg", 0.1, "floor of every rotation standard deviation (deg)", (1e-6, 180.0)),
@@ -65,7 +67,7 @@ def dense_refiner_params() -> list[Param]:
         Param("camera_to_base_rpy", [-math.pi / 2, 0.0, -math.pi / 2],
               "camera optical -> base_link rotation as fixed-axis roll, pitch, yaw (rad); default = forward "
               "camera (REP-103)"),
-        *topic_params("image", "camera_info", "initial_pose", "pose", "validity", "diagnostics"),
+        *topic_params("image", "camera_info", "initial_pose", "sparse_status", "pose", "validity", "diagnostics"),
     ]
 
 
@@ -89,6 +91,9 @@ class DenseRefinerNode(LocalizingNode):
         self._tf_pub = None
         self._worker: LatestOnlyWorker | None = None
         self._images: StampBuffer = StampBuffer(int(self.p["image_buffer_size"]))
+        # (inliers, matches) of the sparse stage by image stamp, from /hi2gsloc/sparse_status: across processes
+        # the initial pose alone does not carry them, and the gate checks the sparse inlier count.
+        self._sparse_counts: StampBuffer = StampBuffer(32)
         self._T_base_cam = T_base_cam_from_params(self.p["camera_to_base_xyz"], self.p["camera_to_base_rpy"])
 
     # ------------------------------------------------------------------------------------------ lifecycle
@@ -110,6 +115,7 @@ class DenseRefinerNode(LocalizingNode):
             self.create_subscription(PoseWithCovarianceStamped, t("initial_pose"), self._on_initial_pose, POSE_QOS),
             self.create_subscription(Image, t("image"), self._on_image, SENSOR_QOS),
             self.create_subscription(CameraInfo, t("camera_info"), self.on_camera_info, self.camera_info_qos()),
+            self.create_subscription(DiagnosticArray, t("sparse_status"), self._on_sparse_status, POSE_QOS),
         ]
         self._worker = LatestOnlyWorker(f"{NODE_NAME}_worker", self._process, self._process_error)
         self.state = "configured"
@@ -134,6 +140,7 @@ class DenseRefinerNode(LocalizingNode):
             self.destroy_lifecycle_publisher(p)
         self._pubs, self._tf_pub = {}, None
         self._images.clear()
+        self._sparse_counts.clear()
         self.camera_infos.clear()
         self._camera_cache.clear()
         self.drop_localizer()
@@ -144,6 +151,26 @@ class DenseRefinerNode(LocalizingNode):
         # in the stack, where the handoff carries the decoded image).
         if self._active:
             self._images.put(stamp_to_ns(msg.header.stamp), msg)
+
+    def _on_sparse_status(self, msg: DiagnosticArray) -> None:
+        if not self._active or not msg.status:
+            return
+        vals = {kv.key: kv.value for kv in msg.status[0].values}
+        try:
+            counts = (int(vals["inliers"]), int(vals["matches"]))
+        except (KeyError, ValueError):
+            return
+        self._sparse_counts.put(stamp_to_ns(msg.header.stamp), counts)
+
+    def _sparse_counts_for(self, stamp_ns: int) -> tuple[int, int] | None:
+        """The sparse stage's (inliers, matches) for the stamp, waiting up to sparse_status_wait_s (the status
+        and the initial pose are two topics: their arrival order is not guaranteed)."""
+        end = time.monotonic() + float(self.p["sparse_status_wait_s"])
+        while True:
+            hit = self._sparse_counts.pop_nearest(stamp_ns, 0)
+            if hit is not None or time.monotonic() >= end:
+                return None if hit is None else hit[1]
+            time.sleep(0.005)
 
     def _on_initial_pose(self, msg: PoseWithCovarianceStamped) -> None:
         if not self._active:
@@ -194,9 +221,14 @@ class DenseRefinerNode(LocalizingNode):
         if (int(camera.width), int(camera.height)) != (img.shape[1], img.shape[0]):
             raise _InputError(f"image size {img.shape[1]}x{img.shape[0]} differs from camera info "
                               f"{camera.width}x{camera.height}")
+        counts = self._sparse_counts_for(job.stamp_ns)
+        if counts is None:
+            raise _InputError(f"no /hi2gsloc/sparse_status record for stamp {job.stamp_ns} ns within "
+                              f"{self.p['sparse_status_wait_s']} s (the sparse inlier count is needed by the gate)")
         self.stats.count("recomputed_features")
         # Across processes the features are recomputed here; the refinement starts from the received pose.
-        return self.localizer.sparse_output_from_pose(img, camera, job.T_initial)
+        return self.localizer.sparse_output_from_pose(img, camera, job.T_initial, num_matches=counts[1],
+                                                      num_inliers=counts[0])
 
     def _process(self, job: _Job) -> None:
         loc = self.localizer

@@ -182,23 +182,29 @@ class LocalizingNode(LifecycleNode):
 
     def camera_for(self, stamp_ns: int):
         """(camera model or None, reason). Conversion + validation cached per calibration."""
+        cam, why, _ = self.camera_for_retry(stamp_ns)
+        return cam, why
+
+    def camera_for_retry(self, stamp_ns: int):
+        """(camera or None, reason, retryable): retryable when no camera info matched yet (one may still come);
+        an invalid camera info is final."""
         info = self.camera_infos.lookup(stamp_ns, int(self.p["camera_info_slop_s"] * 1e9))
         if info is None:
             if self.stats.counts.get("camera_infos", 0) == 0:
-                return None, f"no camera info received on {self.p['topics.camera_info']}"
+                return None, f"no camera info received on {self.p['topics.camera_info']}", True
             return None, (f"no camera info within {self.p['camera_info_slop_s']} s of the image stamp "
-                          f"(calibration changed over time, so none is reused)")
+                          f"(calibration changed over time, so none is reused)"), True
         key = camera_info_key(info)
         cam = self._camera_cache.get(key)
         if cam is None:
             try:
                 cam = camera_from_camera_info(info)
             except (CameraInfoError, ValueError) as e:
-                return None, f"invalid camera info: {e}"
+                return None, f"invalid camera info: {e}", False
             if len(self._camera_cache) > 8:
                 self._camera_cache.clear()
             self._camera_cache[key] = cam
-        return cam, ""
+        return cam, "", False
 
     # ------------------------------------------------------------------------------------------ diagnostics
     def _extra_diag_values(self) -> dict:

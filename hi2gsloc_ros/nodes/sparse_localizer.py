@@ -30,8 +30,8 @@ from sensor_msgs.msg import CameraInfo, Image, NavSatFix, NavSatStatus
 
 from ..core.image_codec import ImageDecodeError, decode_image
 from ..core.result import FAILED
-from .common import (POSE_QOS, SENSOR_QOS, VALIDITY_QOS, LatestOnlyWorker, Param, SharedResources, ms_since,
-                     run_node_main, topic_params)
+from .common import (POSE_QOS, SENSOR_QOS, VALIDITY_QOS, LatestOnlyWorker, Param, SharedResources, StampBuffer,
+                     ms_since, run_node_main, topic_params)
 from .conversions import (ERROR, OK, WARN, covariance_with_floor, geo_origin_from_manifest, geodetic_to_enu,
                           ns_to_stamp, pose_with_covariance_msg, sparse_status_msg, stamp_to_ns, validity_msg)
 from .localizer_base import LocalizingNode
@@ -41,6 +41,8 @@ NODE_NAME = "sparse_localizer"
 
 def sparse_localizer_params() -> list[Param]:
     return [
+        Param("camera_info_wait_s", 0.5, "an image with no matching camera info yet waits this long for one "
+                                         "(drivers publish image and info in either order)", (0.0, 10.0)),
         Param("use_prior", True, "use /hi2gsloc/prior or /hi2gsloc/prior_fix, when recent, to restrict the search"),
         Param("prior_radius_m", 50.0, "minimum search radius around a prior position", (0.0, 1.0e5)),
         Param("prior_max_age_s", 2.0, "a prior older than this (vs. the image stamp) is ignored", (0.0, 3600.0)),
@@ -78,6 +80,9 @@ class SparseLocalizerNode(LocalizingNode):
         self._prior: tuple[Any, int] | None = None  # (PosePrior, stamp_ns)
         self._prior_lock = threading.Lock()
         self._geo_origin = None
+        # Images waiting for their camera info: (frame_id, image, t_received), bounded.
+        self._waiting: StampBuffer = StampBuffer(4)
+        self._wait_timer = None
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -100,6 +105,7 @@ class SparseLocalizerNode(LocalizingNode):
             self.create_subscription(NavSatFix, t("prior_fix"), self._on_prior_fix, SENSOR_QOS),
         ]
         self._worker = LatestOnlyWorker(f"{NODE_NAME}_worker", self._process, self._process_error)
+        self._wait_timer = self.create_timer(0.05, self._expire_waiting)
         self.state = "configured"
         return TransitionCallbackReturn.SUCCESS
 
@@ -108,10 +114,16 @@ class SparseLocalizerNode(LocalizingNode):
             job = self._worker.take_pending()
             if job is not None:
                 self._fail(job.stamp_ns, job.frame_id, "dropped: node deactivated before processing", "queue")
+        for s, (f, _, _) in self._waiting.pop_older_than(2**63 - 1):
+            self._fail(s, f, "dropped: node deactivated while the image waited for its camera info", "input")
         return super().on_deactivate(state)
 
     def release(self) -> None:
         self._active = False
+        if self._wait_timer is not None:
+            self.destroy_timer(self._wait_timer)
+            self._wait_timer = None
+        self._waiting.clear()
         if self._worker is not None:
             self._worker.stop()
             self._worker = None
@@ -138,25 +150,54 @@ class SparseLocalizerNode(LocalizingNode):
         except ImageDecodeError as e:
             self._fail(stamp_ns, frame_id, f"bad image: {e}", "input", count="rejected_images")
             return
-        camera, why = self.camera_for(stamp_ns)
+        if not self._pair_and_submit(stamp_ns, frame_id, img, t_recv, final=False):
+            # No camera info for this stamp yet: wait for it (bounded in count and in time).
+            for s, (f, _, _) in self._waiting.put(stamp_ns, (frame_id, img, t_recv)):
+                self._pair_and_submit(s, f, None, 0.0, final=True)
+
+    def on_camera_info(self, msg) -> None:
+        super().on_camera_info(msg)
+        if self._active and len(self._waiting):
+            self._retry_waiting(expire_before=None)
+
+    def _expire_waiting(self) -> None:
+        if len(self._waiting):
+            self._retry_waiting(expire_before=time.perf_counter() - float(self.p["camera_info_wait_s"]))
+
+    def _retry_waiting(self, expire_before: float | None) -> None:
+        """Pair the waiting images again; those that waited longer than camera_info_wait_s fail."""
+        for s, (f, img, t_recv) in sorted(self._waiting.pop_older_than(2**63 - 1)):
+            final = expire_before is not None and t_recv < expire_before
+            if not self._pair_and_submit(s, f, img, t_recv, final=final):
+                self._waiting.put(s, (f, img, t_recv))
+
+    def _pair_and_submit(self, stamp_ns: int, frame_id: str, img, t_recv: float, final: bool) -> bool:
+        """Pair with a camera info, check sizes, hand to the worker. False when no camera info matched and
+        this is not the final attempt (the caller keeps the image waiting); True when handled either way."""
+        camera, why, retry = self.camera_for_retry(stamp_ns)
         if camera is None:
+            if retry and not final:
+                return False
             self._fail(stamp_ns, frame_id, why, "input", count="rejected_images")
-            return
+            return True
+        if img is None:  # evicted from the waiting buffer before its camera info came
+            self._fail(stamp_ns, frame_id, "no camera info arrived in time (more images waiting than the buffer "
+                                           "holds)", "input", count="rejected_images")
+            return True
         cw, ch = int(camera.width), int(camera.height)
         if (cw, ch) != (img.shape[1], img.shape[0]):
             self._fail(stamp_ns, frame_id, f"image size {img.shape[1]}x{img.shape[0]} differs from camera info "
                                            f"{cw}x{ch}", "input", count="rejected_images")
-            return
-        self.stats.latency("decode", ms_since(t_recv))
+            return True
+        self.stats.latency("decode_pair", ms_since(t_recv))
         job = _Job(stamp_ns, frame_id, img, camera, self._current_prior(stamp_ns), t_recv)
         worker = self._worker  # local: cleanup may clear it while this callback runs
         accepted, dropped = worker.try_submit(job) if worker is not None else (False, None)
-        if not accepted:
-            return  # shutting down
-        if dropped is not None:
+        if accepted and dropped is not None:
             self._fail(dropped.stamp_ns, dropped.frame_id,
                        "dropped: a newer image arrived while the localizer was busy", "queue", count="dropped_stale",
                        level=WARN)
+        return True
 
     def _on_prior_pose(self, msg: PoseWithCovarianceStamped) -> None:
         p = msg.pose.pose.position
@@ -234,10 +275,11 @@ class SparseLocalizerNode(LocalizingNode):
         cov = covariance_with_floor(None, self.p["position_sigma_floor_m"],
                                     math.radians(self.p["rotation_sigma_floor_deg"]),
                                     self.p["sparse_position_sigma_m"], math.radians(self.p["sparse_rotation_sigma_deg"]))
-        self._publish("initial_pose", pose_with_covariance_msg(est.T_cam_world, cov, stamp, self.p["map_frame"]))
+        # The status first: a refiner in another process reads the inlier counts from it.
         self._publish("sparse_status", sparse_status_msg(stamp, job.frame_id, name, True, est.reason,
                                                          inliers=est.num_inliers, matches=est.num_matches,
                                                          timings_ms=timings))
+        self._publish("initial_pose", pose_with_covariance_msg(est.T_cam_world, cov, stamp, self.p["map_frame"]))
         self.stats.count("initial_poses")
         self.stats.set_last("sparse pose", f"{est.num_inliers} inliers / {est.num_matches} matches", OK)
 

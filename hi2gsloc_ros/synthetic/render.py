@@ -19,7 +19,7 @@ import numpy as np
 
 from ..core.camera import CameraModel, PinholeCamera
 from .terrain import HeightField
-from .texture import Texture
+from .texture import Texture, surface_color
 
 SKY_COLOR = np.array([0.72, 0.80, 0.90], dtype=np.float32)
 _CHUNK = 1 << 18  # rays per batch: bounds the working memory to a few hundred MB
@@ -279,7 +279,7 @@ def render_view(
                 t = np.where(np.isfinite(t) & (t > 0), t, np.inf)
                 if full.any():
                     t[full] = cast_rays(terrain, origin, dirs[full])
-            acc += _shade(texture, origin, dirs, t, detail)
+            acc += _shade(terrain, texture, origin, dirs, t, detail)
     rgb = (acc / (s * s)).reshape(h, w, 3).astype(np.float32)
     if photometric is not None and not photometric.is_identity:
         rgb = photometric.apply(rgb, depth)
@@ -300,13 +300,15 @@ def _planar_neighbourhood(xyz: np.ndarray, normals: np.ndarray, tol: float) -> n
     return worst <= tol
 
 
-def _shade(texture: Texture, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, detail: bool) -> np.ndarray:
-    """Colours [N, 3] of ray hits (texture) and misses (sky, a little brighter towards the horizon)."""
+def _shade(terrain: HeightField, texture: Texture, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray,
+           detail: bool) -> np.ndarray:
+    """Colours [N, 3] of ray hits (surface colour: texture, facades on walls) and misses (sky, a little brighter
+    towards the horizon)."""
     out = np.empty((len(t), 3), np.float64)
     hit = np.isfinite(t)
     if hit.any():
         p = origin + t[hit, None] * dirs[hit]
-        out[hit] = texture.sample(p[:, 0], p[:, 1], detail=detail)
+        out[hit] = surface_color(texture, p, terrain.normal(p[:, 0], p[:, 1]), detail=detail)
     miss = ~hit
     if miss.any():
         dz = np.nan_to_num(dirs[miss, 2], nan=0.0)

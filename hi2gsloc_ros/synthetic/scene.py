@@ -336,7 +336,8 @@ def _generate_into(config: SceneConfig, camera: CameraModel, root: Path) -> Scen
         sx, sy = world.extent[2] - world.extent[0], world.extent[3] - world.extent[1]
         spacing = float(config.spacing) if config.spacing is not None else default_spacing(sx, sy)
         bar.set_postfix_str("gaussians")
-        cloud = sample_surface_gaussians(world.terrain, world.texture, world.extent, spacing, opacity=config.opacity)
+        cloud = sample_surface_gaussians(world.terrain, world.texture, world.extent, spacing, opacity=config.opacity,
+                                         buildings=world.layout.buildings if config.buildings else None)
         write_ply(root / "scene.ply", cloud)
         bar.update(1)
 

@@ -13,8 +13,9 @@ import math
 import numpy as np
 
 from ..core.gaussians import GaussianCloud, rgb_to_sh_dc
+from .layout import Building
 from .terrain import HeightField
-from .texture import Texture
+from .texture import Texture, facade_color, surface_color
 
 
 def rotmats_to_quats(R: np.ndarray) -> np.ndarray:
@@ -63,7 +64,8 @@ def surface_grid(extent, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     return X.ravel(), Y.ravel()
 
 
-def cell_colors(texture: Texture, x: np.ndarray, y: np.ndarray, spacing: float, samples: int) -> np.ndarray:
+def cell_colors(texture: Texture, x: np.ndarray, y: np.ndarray, spacing: float, samples: int,
+                normals: np.ndarray | None = None, z: np.ndarray | None = None) -> np.ndarray:
     """Texture colour [N, 3] averaged over a samples x samples sub-grid of each spacing-sized cell (box filter,
     the colour a disc of that size should carry); samples = 1 is the point value at (x, y)."""
     if samples < 1:
@@ -73,7 +75,13 @@ def cell_colors(texture: Texture, x: np.ndarray, y: np.ndarray, spacing: float, 
     for oy in offs:
         for ox in offs:
             acc += texture.sample(x + ox, y + oy)
-    return (acc / samples**2).astype(np.float32)
+    rgb = (acc / samples**2).astype(np.float32)
+    if normals is not None and z is not None:  # samples that landed on a wall ramp take the facade colour
+        pts = np.stack([x, y, z], axis=1)
+        wall = normals[:, 2] < 0.5
+        if wall.any():
+            rgb[wall] = surface_color(texture, pts[wall], normals[wall])
+    return rgb
 
 
 def sample_surface_gaussians(
@@ -86,8 +94,10 @@ def sample_surface_gaussians(
     scale_factor: float = 0.6,
     normal_scale_ratio: float = 0.01,
     color_samples: int = 2,
+    buildings: list[Building] | None = None,
 ) -> GaussianCloud:
-    """Flat Gaussians on the surface over ``extent`` every ``spacing`` metres (about area / spacing^2 of them)."""
+    """Flat Gaussians on the surface over ``extent`` every ``spacing`` metres (about area / spacing^2 of them),
+    plus wall Gaussians for ``buildings`` (the raised ones; see wall_gaussians), appended after the ground."""
     if not 0 < opacity < 1:
         raise ValueError(f"opacity must be in (0, 1), got {opacity}")
     x, y = surface_grid(extent, spacing)
@@ -107,14 +117,68 @@ def sample_surface_gaussians(
     stretch2 = np.minimum(np.sqrt(1 + hy**2), 4.0)
     scales = np.stack([scale_factor * spacing * stretch1, scale_factor * spacing * stretch2,
                        np.full_like(hx, normal_scale_ratio * spacing)], axis=1)
-    rgb = cell_colors(texture, x, y, spacing, color_samples)
-    return GaussianCloud(
+    rgb = cell_colors(texture, x, y, spacing, color_samples, normals=n, z=z)
+    ground = GaussianCloud(
         means=np.stack([x, y, z], axis=1),
         quats=quats,
         log_scales=np.log(scales),
         opacity_logits=np.full(len(x), math.log(opacity / (1 - opacity))),
         sh=rgb_to_sh_dc(rgb)[:, None, :],
     )
+    if not buildings:
+        return ground
+    walls = wall_gaussians(terrain, texture, buildings, spacing, opacity=opacity, scale_factor=scale_factor,
+                           normal_scale_ratio=normal_scale_ratio)
+    x0, y0, x1, y1 = extent
+    wm = walls.means
+    inside = (wm[:, 0] >= x0) & (wm[:, 0] <= x1) & (wm[:, 1] >= y0) & (wm[:, 1] <= y1)
+    return GaussianCloud.concat([ground, walls.subset(np.flatnonzero(inside))])
+
+
+def wall_gaussians(terrain: HeightField, texture: Texture, buildings: list[Building], spacing: float, *,
+                   opacity: float = 0.95, scale_factor: float = 0.6, normal_scale_ratio: float = 0.01) -> GaussianCloud:
+    """Vertical flat Gaussians on the four walls of each raised building, every ``spacing`` metres along and up,
+    facing outwards, coloured like the ray caster colours walls (facade_color). The height field samples the
+    walls only as one-cell ramps, so without these an oblique view of the map would see no walls."""
+    means, normals = [], []
+    sz = []
+    for b in buildings:
+        c, s_ = math.cos(b.angle), math.sin(b.angle)
+        axes = np.array([[c, s_], [-s_, c]])  # rows: long axis, short axis (world xy)
+        roof = float(terrain.height(b.center[:1], b.center[1:])[0])
+        for k in range(4):
+            a, sign = divmod(k, 2)
+            n2 = axes[a] * (1 if sign == 0 else -1)  # outward normal of this wall
+            t2 = axes[1 - a]
+            half_len, half_dep = b.half_size[1 - a], b.half_size[a]
+            m = max(1, int(math.floor(2 * half_len / spacing)))
+            along = (np.arange(m) + 0.5 - m / 2) * (2 * half_len / m)
+            base = b.center + n2 * half_dep + along[:, None] * t2  # [m, 2] points on the wall's foot line
+            out = base + n2 * terrain.res  # just outside the one-cell wall ramp: the ground there
+            g = terrain.height(out[:, 0], out[:, 1])
+            for p, g0 in zip(base, g):
+                h = roof - g0
+                if h <= spacing * 0.25:
+                    continue
+                nz = max(1, int(math.floor(h / spacing)))
+                zs = g0 + (np.arange(nz) + 0.5) * (h / nz)
+                means.append(np.column_stack([np.full(nz, p[0]), np.full(nz, p[1]), zs]))
+                normals.append(np.tile([n2[0], n2[1], 0.0], (nz, 1)))
+                sz.append(np.full(nz, h / nz))
+    if not means:
+        return GaussianCloud.empty()
+    P = np.concatenate(means)
+    N = np.concatenate(normals)
+    dz = np.concatenate(sz)
+    up = np.tile([0.0, 0.0, 1.0], (len(P), 1))
+    t1 = np.cross(up, N)  # horizontal, along the wall; (t1, up, N) is right-handed
+    quats = rotmats_to_quats(np.stack([t1, up, N], axis=2))
+    scales = np.stack([np.full(len(P), scale_factor * spacing), scale_factor * dz,
+                       np.full(len(P), normal_scale_ratio * spacing)], axis=1)
+    rgb = facade_color(texture, P[:, 0], P[:, 1], P[:, 2], N[:, 0], N[:, 1])
+    return GaussianCloud(means=P, quats=quats, log_scales=np.log(scales),
+                         opacity_logits=np.full(len(P), math.log(opacity / (1 - opacity))),
+                         sh=rgb_to_sh_dc(rgb)[:, None, :])
 
 
 def default_spacing(size_x: float, size_y: float, target_count: int = 150_000) -> float:

@@ -113,6 +113,40 @@ class Texture:
 
 
 # --------------------------------------------------------------------------------------------------------------
+# Surface colour (ground texture, or a facade on walls)
+# --------------------------------------------------------------------------------------------------------------
+WALL_NORMAL_Z = 0.5  # surfaces steeper than 60 degrees are walls (hills never are; building walls always are)
+_FACADES = np.array([(0.80, 0.75, 0.65), (0.85, 0.85, 0.82), (0.60, 0.60, 0.62), (0.62, 0.36, 0.28)], np.float32)
+
+
+def facade_color(texture: Texture, x, y, z, nx, ny) -> np.ndarray:
+    """Wall colour [N, 3] at points (x, y, z) [N] with horizontal outward normal direction (nx, ny) [N]: a
+    plaster / brick tone varying by neighbourhood, with rows of windows every 3 m and columns every 2.6 m along
+    the wall, plus the texture's fine detail. Oblique views see something wall-like instead of stretched roofs."""
+    x, y, z = (np.asarray(v, dtype=np.float64) for v in (x, y, z))
+    norm = np.maximum(np.hypot(nx, ny), 1e-12)
+    along = (-np.asarray(ny) * x + np.asarray(nx) * y) / norm
+    pick = np.clip(((value_noise(x, y, 25.0, texture.seed + 313) + 1) * 2).astype(int), 0, 3)
+    col = _FACADES[pick]
+    window = (np.abs(np.mod(z, 3.0) - 1.7) < 0.6) & (np.abs(np.mod(along, 2.6) - 1.3) < 0.6)
+    col = np.where(window[:, None], np.array([0.18, 0.22, 0.27], np.float32), col)
+    n = sum(w * value_noise(along, z, wl, texture.seed * 31 + 101 + k)
+            for k, (wl, w) in enumerate(zip(DETAIL_WAVELENGTHS, DETAIL_WEIGHTS)))
+    return np.clip(col * (1 + 0.08 * n)[:, None], 0, 1).astype(np.float32)
+
+
+def surface_color(texture: Texture, points: np.ndarray, normals: np.ndarray, detail: bool = True) -> np.ndarray:
+    """The scene's colour [N, 3] of surface points [N, 3] with unit normals [N, 3]: the ground texture, or a
+    facade where the surface is a wall. The ray caster and the Gaussian sampler both colour through here."""
+    out = texture.sample(points[:, 0], points[:, 1], detail=detail)
+    wall = normals[:, 2] < WALL_NORMAL_Z
+    if wall.any():
+        p, n = points[wall], normals[wall]
+        out[wall] = facade_color(texture, p[:, 0], p[:, 1], p[:, 2], n[:, 0], n[:, 1])
+    return out
+
+
+# --------------------------------------------------------------------------------------------------------------
 # Orthomosaic textures
 # --------------------------------------------------------------------------------------------------------------
 def image_extent(path: str | Path, longer_side: float) -> tuple[float, float]:

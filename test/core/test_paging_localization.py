@@ -1,33 +1,40 @@
-"""A partitioned map localized under a memory budget of about one cell: it pages cells by the current view and
-still localizes a flight that crosses the cells, with resident memory within the budget at every step.
+"""A partitioned map localized under a memory budget of about one cell: the store pages cells by the current view
+and the real Localizer still localizes a flight that crosses the cells, with resident memory within the budget at
+every step.
 
-The map is built the real way: a synthetic scene (``synthetic.generate_scene``: Gaussians on a true surface,
-COLMAP model, training images, a query flight) -> ``mapping.build_map`` with a 2 × 2 partition grid (features,
-landmarks, detector, MapWriter) -> ``MapStore`` with a budget -> the real ``Localizer``.
+The map: ``tiny_scene``'s feature Gaussians (64 m × 64 m terrain, 16 training views at 40 m), partitioned with
+``mapping.partition`` (VastGaussian plan over the 16 training cameras, 2 × 2 cells; each cell keeps the Gaussians
+of its owned rectangle, so the cells tile the map without duplicates) and written cell by cell with the real
+``MapWriter``; landmarks point into their cell's rows. Queries are rendered along a diagonal flight line that
+crosses all four cells.
+
+(A full ``build_map`` of a ``generate_scene`` scene would exercise more code, but takes ~8 minutes on the shared
+2-core CI machine; the paging behaviour under test is the same.)
 """
 
 import math
 
-import cv2
 import numpy as np
 import pytest
 import torch
 
 from hi2gsloc_ros.core.geometry import pose_errors
 from hi2gsloc_ros.core.localizer import Localizer, LocalizerConfig
-from hi2gsloc_ros.core.map_store import MapStore
-from hi2gsloc_ros.mapping.build_map import BuildConfig, build_map
-from hi2gsloc_ros.synthetic.scene import SceneConfig, generate_scene
+from hi2gsloc_ros.core.map_store import Landmarks, MapStore, MapWriter
+from hi2gsloc_ros.mapping.colmap import ColmapImage, ColmapModel, Point3D
+from hi2gsloc_ros.core.camera import CameraModel
+from hi2gsloc_ros.core.geometry import qvec_tvec_from_pose
+from hi2gsloc_ros.mapping.partition import merge_cells, owner_of, plan_partition
+
+from .tiny_scene import ALTITUDE, GSD, TRAIN_CAM, build_tiny_map, render_rgb, view_pose
 
 torch.set_num_threads(2)
 
-# 120 m × 120 m at 40 m altitude, 320 × 240 px (GSD ≈ 0.16 m), ~20k Gaussians; queries fly between the
-# training lines, so consecutive queries see different cells.
-SCENE = dict(seed=7, area=120.0, altitude=40.0, width=320, height=240, num_train=16, num_query=8, spacing=0.8,
-             buildings=True, progress=False, prior_noise_m=None, texture_resolution=0.2)
-# Accuracy asked of every valid pose (the GSD is 0.16 m; the dense stage is sub-pixel on synthetic data).
-MAX_TE_M, MAX_AE_DEG = 1.0, 1.0
-MIN_VALID = 6  # of 8 queries
+# Accuracy asked of every valid pose: 1.5 GSD (0.23 m) and 0.5°; the tiny map's single-cell localization is
+# sub-pixel, paging must not degrade it.
+MAX_TE_M, MAX_AE_DEG = 1.5 * GSD, 0.5
+NUM_QUERIES = 6
+MIN_VALID = 5
 
 
 class CheckedStore(MapStore):
@@ -47,44 +54,69 @@ class CheckedStore(MapStore):
         return cloud
 
 
+def camera_model_of(poses) -> ColmapModel:
+    """A COLMAP model of the training views (no 2D observations) and a few points, for plan_partition."""
+    images = {}
+    for k, T in enumerate(poses, start=1):
+        q, t = qvec_tvec_from_pose(T)
+        images[k] = ColmapImage(k, q, t, 1, f"train_{k:02d}.png")
+    pts = {k: Point3D(k, [x, y, 0.0], [128, 128, 128], 0.5) for k, (x, y) in
+           enumerate([(-32, -32), (32, 32), (-32, 32), (32, -32), (0, 0)], start=1)}
+    return ColmapModel({1: CameraModel.from_pinhole(TRAIN_CAM)}, images, pts)
+
+
 @pytest.fixture(scope="module")
 def paged_map(tmp_path_factory):
     root = tmp_path_factory.mktemp("paging")
-    info = generate_scene(SceneConfig(**SCENE), root / "scene")
-    cfg = BuildConfig(colmap=info.paths["sparse"], images=info.paths["images"], out=root / "map",
-                      gaussians=info.paths["ply"], fine_long_edge=320, num_landmarks=3000, detector_iterations=150,
-                      partition_grid=(2, 2), eval_views=1, progress=False)
-    build_map(cfg)
-    return info, root / "map"
+    tiny = build_tiny_map(root / "single")
+    single = MapStore(tiny.map_dir)
+    lm = single.landmarks()
+    plans = plan_partition(camera_model_of(tiny.train_poses), (2, 2))
+    cloud = tiny.cloud
+    cells = merge_cells([cloud] * len(plans), plans)  # each cell keeps its owned rectangle
+    owner = owner_of(cloud.means[:, :2], plans)
+    row = np.zeros(len(cloud), np.int64)
+    for p in plans:
+        idx = np.flatnonzero(owner == p.id)
+        row[idx] = np.arange(idx.size)
+    gid = np.asarray(lm.gaussian_ids)  # rows of the single-cell map = indices into tiny.cloud
+    landmarks = Landmarks(lm.positions, lm.features, row[gid], owner[gid], lm.scores)
+    with MapWriter(root / "map") as w:
+        for p, c in zip(plans, cells):
+            w.add_cell(c, p.box_min, p.box_max)
+        w.set_landmarks(landmarks)
+        w.finalize(single.extractor_info, [TRAIN_CAM], built_by={"tool": "test_paging_localization"}, grid=[2, 2])
+    return tiny, root / "map"
 
 
 def test_partitioned_map_localizes_under_a_one_cell_budget(paged_map):
-    info, map_dir = paged_map
+    tiny, map_dir = paged_map
     full = MapStore(map_dir)
     assert full.grid == (2, 2) and len(full.cell_ids) == 4
     cell_bytes = [full.load_cell(c).nbytes for c in full.cell_ids]
-    budget = max(cell_bytes)  # about one cell: never two of them at once
-    assert budget < sum(cell_bytes) / 2
+    assert sum(len(full.load_cell(c)) for c in full.cell_ids) == len(tiny.cloud)  # seamless: no dups, no gaps
+    budget = int(1.05 * max(cell_bytes))  # about one cell: never two at once
+    assert budget < min(a + b for i, a in enumerate(cell_bytes) for b in cell_bytes[i + 1:])
     del full
 
     store = CheckedStore(map_dir, budget_bytes=budget)
     loc = Localizer(store, LocalizerConfig())
-    camera = info.camera
+    rng = np.random.default_rng(4)
     results, cells_per_query = [], []
-    for name, T_gt, _ in info.queries:
-        bgr = cv2.imread(str(info.paths["query_images"] / f"{name}.png"), cv2.IMREAD_COLOR)
-        r = loc.localize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), camera)
+    for k, s in enumerate(np.linspace(-1.0, 1.0, NUM_QUERIES)):  # diagonal flight over all four cells
+        T_gt = view_pose(16.0 * s, 12.0 * s, ALTITUDE * 0.95, yaw_deg=40.0 + rng.uniform(-10, 10),
+                         tilt=rng.uniform(-3, 3, 2))
+        img = render_rgb(tiny.cloud, TRAIN_CAM, T_gt)
+        r = loc.localize(img, TRAIN_CAM)
         assert store.resident_bytes <= budget
-        cells_per_query.append(tuple(store.cells_in_view(camera.pinhole(), T_gt)))
+        cells_per_query.append(tuple(store.cells_in_view(TRAIN_CAM, T_gt)))
         te, ae = pose_errors(r.T_cam_world, T_gt) if r.T_cam_world is not None else (math.inf, math.inf)
-        results.append((name, r.status, te, ae))
-    # The flight crosses cells: the views need different cells and cells were evicted and reloaded.
+        results.append((k, r.status, round(te, 3), round(ae, 3)))
+    # The flight crosses cells: different views need different cells, and cells were evicted and reloaded.
     assert len(set(cells_per_query)) >= 2, cells_per_query
     assert len(set(store.loads)) == 4 and len(store.loads) > 4, store.loads
     assert store.max_resident <= budget
-    valid = [(n, te, ae) for n, s, te, ae in results if s == "valid"]
+    valid = [(k, te, ae) for k, s, te, ae in results if s == "valid"]
     assert len(valid) >= MIN_VALID, results
-    bad = [(n, te, ae) for n, te, ae in valid if not (te <= MAX_TE_M and ae <= MAX_AE_DEG)]
-    assert not bad, f"valid poses beyond {MAX_TE_M} m / {MAX_AE_DEG}°: {bad} (all: {results})"
-    med_te = float(np.median([te for _, te, _ in valid]))
-    assert med_te < 0.5, results
+    bad = [(k, te, ae) for k, te, ae in valid if not (te <= MAX_TE_M and ae <= MAX_AE_DEG)]
+    assert not bad, f"valid poses beyond {MAX_TE_M:.3f} m / {MAX_AE_DEG}°: {bad} (all: {results})"

@@ -2,10 +2,10 @@
 
 Terrain 64 m x 64 m with up to ±3 m relief, one flat-ish Gaussian every 0.4 m coloured by multi-scale value
 noise plus a few saturated blocks (buildings). Training views: a 4 x 4 grid of slightly tilted cameras at 40 m,
-320 x 240 px, f = 260 px (GSD ≈ 0.15 m/px). Per-Gaussian features = the mean of the XFeat fine features sampled
-at the Gaussian's projection in every training view where it is visible (a cheap stand-in for the map builder's
-least-squares fit: with frozen geometry the rendered feature is a local average of the Gaussian features, which
-this reproduces for small Gaussians). Landmarks = 3000 random visible Gaussians. Written with the real
+320 x 240 px, f = 260 px (GSD ≈ 0.15 m/px). Per-Gaussian features are fitted by least squares through the
+blending weights (mapping.feature_fitting, the map builder's method) to the XFeat fine maps of the training views.
+Training views share one heading (±5°): XFeat descriptors are not rotation invariant and view-independent
+Gaussian features average over headings (a survey flight's parallel lines give the same). Landmarks = 3000 random visible Gaussians. Written with the real
 MapWriter, read with the real MapStore. Query images are rendered from the same Gaussians (RGB).
 """
 
@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from hi2gsloc_ros.core.camera import PinholeCamera
-from hi2gsloc_ros.core.features import create_extractor, sample_features
+from hi2gsloc_ros.core.features import create_extractor
+from hi2gsloc_ros.mapping.feature_fitting import FeatureFitConfig, FitView, fit_features
 from hi2gsloc_ros.core.gaussians import GaussianCloud
 from hi2gsloc_ros.core.geometry import axis_angle_to_rotmat, look_at, make_pose
 from hi2gsloc_ros.core.map_store import Landmarks, MapWriter
@@ -31,7 +32,6 @@ SPACING = 0.4
 ALTITUDE = 40.0
 TRAIN_CAM = PinholeCamera(260.0, 260.0, 160.0, 120.0, 320, 240)
 FINE_LONG_EDGE = 320
-BORDER_PX = 16  # XFeat features within ~2 cells of the image border are affected by zero padding: not used
 GSD = ALTITUDE / TRAIN_CAM.fx  # metres per fine pixel at nadir (the fine grid has the training camera's scale)
 
 
@@ -95,33 +95,19 @@ def build_tiny_map(out_dir: Path, seed: int = 0, num_landmarks: int = 3000) -> T
     torch.manual_seed(seed)
     cloud = make_cloud(seed)
     ext = create_extractor("xfeat", fine_long_edge=FINE_LONG_EDGE)
-    n = len(cloud)
-    acc = torch.zeros(n, ext.dim)
-    cnt = torch.zeros(n)
-    poses = []
+    poses, views = [], []
     rng = np.random.default_rng(seed + 10)
     for gx in np.linspace(-20, 20, 4):
         for gy in np.linspace(-20, 20, 4):
             T = view_pose(gx, gy, ALTITUDE, rng.uniform(-5, 5), rng.uniform(-5, 5, 2))
             poses.append(T)
-            img = render_rgb(cloud, TRAIN_CAM, T)
-            f = ext.extract(img, TRAIN_CAM)
-            cf = f.camera_fine
-            Xc = cloud.means.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-            u = cf.fx * Xc[:, 0] / Xc[:, 2] + cf.cx
-            v = cf.fy * Xc[:, 1] / Xc[:, 2] + cf.cy
-            b = BORDER_PX
-            ok = (Xc[:, 2] > 0) & (u > b) & (u < cf.width - b) & (v > b) & (v < cf.height - b)
-            idx = np.flatnonzero(ok)
-            uv = torch.from_numpy(np.stack([u[idx], v[idx]], 1)).float()
-            acc[idx] += sample_features(f.fine, uv)
-            cnt[idx] += 1
-    seen = cnt > 0
-    feats = torch.randn(n, ext.dim)  # never-seen Gaussians (map border): random, they match nothing
-    feats[seen] = acc[seen] / cnt[seen, None]
-    feats = feats / feats.norm(dim=1, keepdim=True)
-    cloud.features = feats.numpy().astype(np.float16)
-
+            f = ext.extract(render_rgb(cloud, TRAIN_CAM, T), TRAIN_CAM)
+            views.append(FitView(f.camera_fine, T, f.fine))
+    # Least squares through the blending weights (mapping.feature_fitting, what build_map does): the render at a
+    # training pose then reproduces that view's features, including the blending's own asymmetries.
+    fit = fit_features(cloud, views, FeatureFitConfig(max_iterations=100, pixel_stride=2), backend="cpu")
+    cloud.features = fit.features
+    seen = torch.from_numpy(fit.fitted)
     seen_idx = np.flatnonzero(seen.numpy())
     lm_idx = np.sort(rng.choice(seen_idx, min(num_landmarks, len(seen_idx)), replace=False))
     lms = Landmarks(cloud.means[lm_idx], cloud.features[lm_idx], lm_idx, np.zeros(len(lm_idx)), np.ones(len(lm_idx)))

@@ -214,6 +214,13 @@ def test_writer_refuses_bad_input_and_leaves_nothing(tmp_path: Path) -> None:
         write_flight_bag(tmp_path / "b3", [small])
     with pytest.raises(BagError, match="storage must be one of"):
         write_flight_bag(tmp_path / "b4", fr, storage="rosbag1")
+    with pytest.raises(BagError, match="prior must be a PriorPose or a"):
+        write_flight_bag(tmp_path / "b6", [(T0, fr[0].image_rgb, fr[0].camera, None, "noisy")])
+    write_flight_bag(tmp_path / "b5", [(T0, fr[0].image_rgb, fr[0].camera, None, (_pose(1), np.eye(6)))])
+    with open_bag(tmp_path / "b5") as bag:
+        (g,) = bag.frames(gt_topic=None, prior_topic="/prior/pose")
+        np.testing.assert_allclose(g.prior.T_world_cam, _pose(1), atol=1e-12)
+    shutil.rmtree(tmp_path / "b5")
     write_flight_bag(tmp_path / "b5", fr)
     with pytest.raises(BagError, match="already exists"):
         write_flight_bag(tmp_path / "b5", fr)

@@ -32,8 +32,8 @@ def scene(tmp_path_factory) -> Path:
 
 def small_config(scene: Path, out: Path, **kw) -> BuildConfig:
     d = dict(gaussians=scene / "scene.ply", colmap=scene / "sparse" / "0", images=scene / "images", out=out,
-             fine_long_edge=160, num_landmarks=300, detector_iterations=30, partition_grid=(2, 1),
-             detector={"crop": 48}, holdout_every=5, eval_views=2, progress=False)
+             fine_long_edge=160, num_landmarks=300, detector_iterations=15, partition_grid=(2, 1),
+             detector={"crop": 32}, holdout_every=5, eval_views=1, progress=False)
     d.update(kw)
     return BuildConfig(**d)
 

@@ -182,6 +182,7 @@ class FakeLocalizer:
         self.sparse_calls = 0
         self.dense_calls = 0
         self.recomputed = 0
+        self.recomputed_counts: list = []
         self.dense_delay_s = 0.0
         self.no_covariance = False
         self.priors: list = []
@@ -203,6 +204,7 @@ class FakeLocalizer:
     def sparse_output_from_pose(self, image, camera, T_cam_world, name="sparse", num_matches=0, num_inliers=0):
         with self._lock:
             self.recomputed += 1
+            self.recomputed_counts.append((num_inliers, num_matches))
         kind, x = int(image[0, 0, 0]), float(image[0, 1, 0])
         est = StageEstimate(name, np.asarray(T_cam_world, float).copy(), num_matches, num_inliers)
         return FakeSparseOutput(est, {"kind": kind, "x": x}, camera)

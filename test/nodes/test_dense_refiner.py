@@ -17,7 +17,8 @@ from hi2gsloc_ros.core.result import StageEstimate
 from hi2gsloc_ros.nodes import dense_refiner as dense_mod
 from hi2gsloc_ros.nodes.common import POSE_QOS, SENSOR_QOS, VALIDITY_QOS, SharedResources
 from hi2gsloc_ros.nodes.conversions import (ERROR, OK, WARN, T_world_frame_from_pose_msg, covariance_with_floor,
-                                            ns_to_stamp, parse_validity, pose_with_covariance_msg, stamp_to_ns)
+                                            ns_to_stamp, parse_validity, pose_with_covariance_msg, sparse_status_msg,
+                                            stamp_to_ns)
 from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
 
 from ._harness import (TINY_CAMERA, FakeLocalizer, FakeMapStore, FakeSparseOutput, Graph, camera_info_msg,
@@ -44,10 +45,11 @@ def _setup(graph, overrides=()):
         "initial": graph.publisher(PoseWithCovarianceStamped, "/hi2gsloc/initial_pose", POSE_QOS),
         "image": graph.publisher(Image, "/camera/image_raw", SENSOR_QOS),
         "info": graph.publisher(CameraInfo, "/camera/camera_info", SENSOR_QOS),
+        "status": graph.publisher(DiagnosticArray, "/hi2gsloc/sparse_status", POSE_QOS),
         "pose": graph.collect(PoseWithCovarianceStamped, "/hi2gsloc/pose", POSE_QOS),
         "validity": graph.collect(DiagnosticArray, "/hi2gsloc/validity", VALIDITY_QOS),
     }
-    for k in ("initial", "image", "info"):
+    for k in ("initial", "image", "info", "status"):
         graph.wait_matched(io[k])
     graph.wait_for(lambda: all(p.get_subscription_count() >= 1 for p in node._pubs.values()), what="outputs")
     return node, shared, io
@@ -93,17 +95,20 @@ def test_unreliable_result_gets_warn_record_and_no_pose(graph):
 def test_across_processes_pairs_with_buffered_image_and_recomputes(graph):
     """No handoff (as when the sparse localizer runs in another process): the refiner pairs the initial pose
     with the buffered image of the same stamp and recomputes the features."""
-    node, shared, io = _setup(graph)
+    node, shared, io = _setup(graph, overrides=[Parameter("sparse_status_wait_s", value=0.2)])
     shared.localizer.no_covariance = True  # -> the documented default sigmas, never zeros
     io["info"].publish(camera_info_msg(TINY_CAMERA, T0))
     stamps = [T0 + k * 50_000_000 for k in range(3)]
     for s in stamps:
         io["image"].publish(image_msg(tagged_image("valid", x=5), s))
     graph.wait_for(lambda: len(node._images) == 3, what="images buffered")
+    io["status"].publish(sparse_status_msg(ns_to_stamp(stamps[1]), "camera_optical", "sparse_localizer: sparse",
+                                           True, "", inliers=77, matches=200))
     io["initial"].publish(pose_with_covariance_msg(fake_pose(5.0), COV, ns_to_stamp(stamps[1]), "map"))
     graph.wait_for(lambda: len(io["pose"]) == 1, what="pose")
     assert stamp_to_ns(io["pose"][0].header.stamp) == stamps[1]
     assert shared.localizer.recomputed == 1
+    assert shared.localizer.recomputed_counts == [(77, 200)]  # the sparse counts reach the gate
     cov = np.diag(np.array(io["pose"][0].pose.covariance).reshape(6, 6))
     np.testing.assert_allclose(cov, [0.25] * 3 + [math.radians(1.0) ** 2] * 3)
     assert len(node._images) == 1  # the paired image and the older one are gone
@@ -113,6 +118,13 @@ def test_across_processes_pairs_with_buffered_image_and_recomputes(graph):
     v = parse_validity(io["validity"][1])
     assert v["status"] == "failed" and v["stamp_ns"] == T0 + 999 and "no image with stamp" in v["reason"]
     assert v["stage"] == "pairing" and len(io["pose"]) == 1
+    # An image and initial pose but no sparse_status: failed after sparse_status_wait_s, naming it.
+    io["image"].publish(image_msg(tagged_image("valid", x=5), T0 + 5 * 10**9))
+    graph.wait_for(lambda: len(node._images) == 2, what="image buffered")
+    io["initial"].publish(pose_with_covariance_msg(fake_pose(5.0), COV, ns_to_stamp(T0 + 5 * 10**9), "map"))
+    graph.wait_for(lambda: len(io["validity"]) == 3, what="no-status record")
+    v = parse_validity(io["validity"][2])
+    assert v["status"] == "failed" and "no /hi2gsloc/sparse_status record" in v["reason"]
 
 
 def test_bad_buffered_image_gives_failed_record(graph):

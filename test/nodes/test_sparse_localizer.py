@@ -269,3 +269,22 @@ def test_navsatfix_prior_is_converted_with_the_map_geo_origin(graph):
     io["image"].publish(image_msg(tagged_image("valid"), T0 + 60 * 10**9))
     graph.wait_for(lambda: len(io["initial"]) == 2, what="pose 2")
     assert shared.localizer.priors[-1] is None
+
+
+def test_image_before_its_camera_info_waits_for_it(graph):
+    """Drivers (and bags) publish image and camera info in either order: an image waits up to
+    camera_info_wait_s for its info; one that never gets any fails with the reason after the wait."""
+    node, _, io = _setup(graph, overrides=[Parameter("camera_info_wait_s", value=0.3)])
+    io["image"].publish(image_msg(tagged_image("valid", x=3), T0 + 10))
+    time.sleep(0.1)
+    assert io["validity"] == [] and io["initial"] == []  # waiting, not failed
+    io["info"].publish(camera_info_msg(TINY_CAMERA, T0 + 10))
+    graph.wait_for(lambda: len(io["initial"]) == 1, what="pose once the camera info came")
+    assert stamp_to_ns(io["initial"][0].header.stamp) == T0 + 10 and io["validity"] == []
+    # A changed calibration (other size): an image stamped later with no info within slop waits, then fails
+    io["info"].publish(camera_info_msg(TINY_CAMERA.scaled(64, 48), T0 + 10**9))
+    time.sleep(0.1)
+    t = time.monotonic()
+    io["image"].publish(image_msg(tagged_image("valid"), T0 + 10**8))  # before the new info: pairs with old
+    graph.wait_for(lambda: len(io["initial"]) == 2, what="pose paired with the earlier calibration")
+    assert time.monotonic() - t < 0.3

@@ -113,13 +113,13 @@ def test_flight_bag_through_the_stack(graph, scene_and_map):
         # is localized; the queue-drop policy is covered by the flood tests.
         t_play = time.perf_counter()
         n_img = 0
-        for topic, m in msgs:
-            if topic == "/camera/camera_info":
-                info_pub.publish(m)
-                continue
-            img_pub.publish(m)
-            n_img += 1
-            graph.wait_for(lambda: len(validity) >= n_img, timeout=30, what=f"validity for image {n_img}")
+        for i, (topic, m) in enumerate(msgs):
+            (img_pub if topic == "/camera/image_raw" else info_pub).publish(m)
+            n_img += topic == "/camera/image_raw"
+            # wait once the image and its camera info (same stamp, either order in the bag) are out
+            nxt = msgs[i + 1][1] if i + 1 < len(msgs) else None
+            if n_img and (nxt is None or nxt.header.stamp != m.header.stamp):
+                graph.wait_for(lambda: len(validity) >= n_img, timeout=60, what=f"validity for image {n_img}")
         per_image_s = (time.perf_counter() - t_play) / n_img
         time.sleep(0.3)
 
@@ -153,7 +153,7 @@ def test_flight_bag_through_the_stack(graph, scene_and_map):
             decode_image(first.encoding, first.width, first.height, first.step, first.data),
             camera_from_camera_info(next(m for t, m in msgs if t == "/camera/camera_info")))
         rec0 = next(r for r in recs if r["stamp_ns"] == stamp_to_ns(first.header.stamp))
-        assert direct.status == rec0["status"]
+        assert direct.status == rec0["status"], (direct.status, direct.reason, [(r["status"], r["reason"]) for r in recs])
         if direct.is_valid:
             p0 = next(p for p in got if p.header.stamp == first.header.stamp)
             te, ae = pose_errors(T_cam_world_from_pose_msg(p0.pose.pose), direct.T_cam_world)
@@ -207,3 +207,51 @@ def test_stack_rejects_unknown_parameters_and_nodes(graph):
     with pytest.raises(StackError, match=r"dense_refiner: cannot create the node.*image_buffer_size"):
         Stack(None, context=graph.ctx, params={"nodes": ["dense_refiner"],
                                                "dense_refiner": {"image_buffer_size": 0}})
+
+
+def test_separate_nodes_without_sharing_recompute_and_agree(graph, scene_and_map):
+    """sparse_localizer and dense_refiner as if in separate processes (no SharedResources: each opens the map,
+    the refiner pairs the initial pose with its buffered image and recomputes the features): the same validity
+    and pose as the one-process stack path (the direct Localizer call)."""
+    from hi2gsloc_ros.core.image_codec import decode_image
+    from hi2gsloc_ros.core.localizer import Localizer, LocalizerConfig
+    from hi2gsloc_ros.nodes.conversions import camera_from_camera_info
+    from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
+    from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode
+    from rclpy.lifecycle import TransitionCallbackReturn
+    from rclpy.parameter import Parameter
+
+    info, map_dir, bag_dir = scene_and_map
+    msgs = _bag_messages(bag_dir)
+    image = next(m for t, m in msgs if t == "/camera/image_raw")
+    cam_info = next(m for t, m in msgs if t == "/camera/camera_info")
+    ov = [Parameter("map_dir", value=str(map_dir)),
+          Parameter("localizer.num_dense_iterations", value=DENSE_ITERATIONS)]
+    sparse = graph.add(SparseLocalizerNode(context=graph.ctx, parameter_overrides=ov))
+    dense = graph.add(DenseRefinerNode(context=graph.ctx, parameter_overrides=ov))
+    for n in (sparse, dense):
+        assert n.trigger_configure() == TransitionCallbackReturn.SUCCESS, n.error
+        assert n.trigger_activate() == TransitionCallbackReturn.SUCCESS
+    assert sparse.map_store is not dense.map_store  # standalone: each has its own
+    img_pub = graph.publisher(Image, "/camera/image_raw", SENSOR_QOS)
+    info_pub = graph.publisher(CameraInfo, "/camera/camera_info", SENSOR_QOS)
+    poses = graph.collect(PoseWithCovarianceStamped, "/hi2gsloc/pose", POSE_QOS)
+    validity = graph.collect(DiagnosticArray, "/hi2gsloc/validity", VALIDITY_QOS)
+    graph.wait_matched(img_pub, 2)
+    graph.wait_matched(info_pub, 2)
+    graph.wait_for(lambda: sparse._pubs["initial_pose"].get_subscription_count() >= 1, what="initial_pose link")
+    info_pub.publish(cam_info)
+    time.sleep(0.1)
+    img_pub.publish(image)
+    graph.wait_for(lambda: len(validity) >= 1, timeout=60, what="validity")
+    rec = parse_validity(validity[0])
+    assert rec["stamp_ns"] == stamp_to_ns(image.header.stamp)
+    direct = Localizer(sparse.map_store, LocalizerConfig(num_dense_iterations=DENSE_ITERATIONS)).localize(
+        decode_image(image.encoding, image.width, image.height, image.step, image.data),
+        camera_from_camera_info(cam_info))
+    assert rec["status"] == direct.status, (rec["reason"], rec["stage"], direct.reason)
+    if direct.is_valid:
+        graph.wait_for(lambda: len(poses) == 1, what="pose")
+        te, ae = pose_errors(T_cam_world_from_pose_msg(poses[0].pose.pose), direct.T_cam_world)
+        assert te < 1e-3 and ae < 1e-2, (te, ae)
+    assert dense.stats.counts["recomputed_features"] == 1 and dense.stats.counts.get("handoff_hits", 0) == 0

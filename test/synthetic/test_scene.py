@@ -105,19 +105,28 @@ def test_ply_gaussians_read_back_with_plyfile(tiny) -> None:
     names = [p.name for p in v.properties]
     assert names == ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
                      "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
-    assert v.count == info.num_gaussians == 160 * 160  # 80 m / 0.5 m per axis
-    xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
+    assert v.count == info.num_gaussians
     world = build_world(cfg)
+    # The ground grid (80 m / 0.5 m per axis) first, then vertical Gaussians on the raised buildings' walls.
+    n_ground = 160 * 160
+    walls_xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)[n_ground:]
+    assert len(walls_xyz) > 0 if world.layout.buildings else len(walls_xyz) == 0
+    wq = np.stack([v["rot_0"], v["rot_1"], v["rot_2"], v["rot_3"]], 1)[n_ground:]
+    np.testing.assert_allclose(quat_to_rotmat(wq)[:, 2, 2], 0.0, atol=1e-6)  # wall normals are horizontal
+    v = v.data[:n_ground]
+    xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
     # On the surface, coloured by the texture over their cell, flat along the surface normal, opacity 0.95.
     np.testing.assert_allclose(xyz[:, 2], world.terrain.height(xyz[:, 0], xyz[:, 1]), atol=1e-3)
     rgb = 0.5 + SH_C0 * np.stack([v["f_dc_0"], v["f_dc_1"], v["f_dc_2"]], 1)
-    np.testing.assert_allclose(rgb, cell_colors(world.texture, xyz[:, 0], xyz[:, 1], 0.5, 2), atol=2e-3)
+    normals = world.terrain.normal(xyz[:, 0], xyz[:, 1])
+    np.testing.assert_allclose(rgb, cell_colors(world.texture, xyz[:, 0], xyz[:, 1], 0.5, 2, normals, xyz[:, 2]),
+                               atol=2e-3)
     np.testing.assert_allclose(1 / (1 + np.exp(-v["opacity"])), 0.95, atol=1e-6)
     scales = np.exp(np.stack([v["scale_0"], v["scale_1"], v["scale_2"]], 1))
     assert np.all(scales[:, 2] < 0.02 * scales[:, 0]) and np.all(scales[:, 0] >= 0.3 - 1e-6)
     q = np.stack([v["rot_0"], v["rot_1"], v["rot_2"], v["rot_3"]], 1)
     local_z = quat_to_rotmat(q)[:, :, 2]
-    np.testing.assert_allclose(local_z, world.terrain.normal(xyz[:, 0], xyz[:, 1]), atol=1e-5)
+    np.testing.assert_allclose(local_z, normals, atol=1e-5)
 
 
 def test_colmap_model_is_consistent(tiny) -> None:
@@ -321,3 +330,28 @@ def test_cli(tmp_path: Path, capsys) -> None:
     assert "none.png does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         synth_main(["--out", str(tmp_path / "y"), "--distortion", "a,b"])
+
+
+def test_scene_gaussians_render_like_the_true_surface(tiny) -> None:
+    """The PLY is a usable 3DGS of the scene: the project's rasterizer renders it close to the ray-cast image,
+    fully opaque, with the true depth (checks quaternion order, scale and colour conventions end to end)."""
+    from hi2gsloc_ros.core.camera import PinholeCamera
+    from hi2gsloc_ros.core.gaussians import read_ply
+    from hi2gsloc_ros.core.rasterizer import render_cloud
+
+    cfg, info = tiny
+    world = build_world(cfg)
+    cloud = read_ply(info.paths["ply"])
+    from hi2gsloc_ros.synthetic.flight import view_pose
+
+    cam = PinholeCamera(60.0, 60.0, 40.0, 30.0, 80, 60)  # 0.5 m per pixel at 30 m: the Gaussian spacing
+    # A central view (training views reach the area's edge, beyond which there are no Gaussians).
+    T = view_pose(np.array([2.0, -3.0, float(world.terrain.height(np.array([2.0]), np.array([-3.0]))[0])]),
+                  30.0, 40.0, 10.0)
+    ref = world.render(cam, T, supersample=3)
+    out = render_cloud(cloud, cam, T)
+    rgb = out.rgb.detach().numpy()
+    psnr = -10 * np.log10(np.mean((rgb - ref.rgb / 255.0) ** 2))
+    assert psnr > 24.0, psnr
+    assert out.alpha.detach().numpy().min() > 0.9
+    assert np.median(np.abs(out.depth.detach().numpy() - ref.depth)) < 0.2
