@@ -45,6 +45,25 @@ MODE_TITLES = {
 }
 
 
+NOTES = """Notes:
+
+- Contention: the CPU column is the process CPU time of the run (both threads), which depends far less on
+  the other work on the machine than the wall time; on an otherwise idle machine expect a wall time of about
+  the CPU time divided by 1.5-2 (most passes run on both cores; the pixel sort does not).
+- OpenMP waiting: with torch's default (spinning) OpenMP wait policy and the cores taken by other processes,
+  every parallel region waits for a descheduled thread. Measured during this session (50k Gaussians, 640x480,
+  RGB + depth forward, load average ~10): default policy 6-10 s wall / 1.9-3.4 s CPU, `OMP_WAIT_POLICY=PASSIVE`
+  1.8-2.1 s wall / 0.73 s CPU, one thread 2.4-2.7 s wall / 0.75 s CPU. A node sharing its CPU should be
+  started with `OMP_WAIT_POLICY=PASSIVE` (it must be in the environment before torch is imported).
+- Where the forward time goes (torch profiler, 200k Gaussians, 640x480, RGB + depth, ~6.6 M pairs): the
+  stable int32 sort of the pair pixel ids and the two random gathers through its permutation about 40 %,
+  some 35 streaming passes over the pair arrays (span expansion, α polynomial, exp, log1p, float64 running
+  sum, masks) about 45 %, the CSR products about 5 %, projection and culling about 10 %. The pair count is set
+  by the semantics (every pixel with α >= 1/255), so the remaining factor to the §6 targets needs fused
+  pair-stage kernels (numba or a C++ extension, DESIGN.md §6), not more torch-level restructuring.
+"""
+
+
 def nadir_scene(n: int, seed: int = 0):
     """n flat Gaussians on z = 0 filling the view of a 640x480 nadir camera at ALTITUDE (float32).
     Returns (camera 640x480, viewmat [4, 4], means, quats, scales, opacities, colors [n, 3], features [n, 64])."""
@@ -227,7 +246,7 @@ def main(argv=None) -> int:
     for name, limit, t in targets:
         md.append(f"| {name} | {limit:.2f} s | {'n/a' if t is None else f'{t[0]:.3f} s'} | "
                   f"{'n/a' if t is None else ('yes' if t[0] <= limit else 'no')} |")
-    md += ["", "Skipped: " + (", ".join(sorted(skip)) if skip else "nothing") + " (N:width:mode).", ""]
+    md += ["", "Skipped: " + (", ".join(sorted(skip)) if skip else "nothing") + " (N:width:mode).", "", NOTES]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(md))
     print(f"wrote {args.out}")

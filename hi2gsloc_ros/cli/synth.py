@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--supersample", type=int, default=_D.supersample, help="rays per pixel per axis")
     p.add_argument("--rate-hz", type=float, default=_D.rate_hz, help="query frame rate in the bag")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default=_D.bag_storage, help="bag storage")
+    p.add_argument("--texture-resolution", type=float, default=_D.texture_resolution,
+                   help="metres per pixel of the baked procedural texture (finer for GSDs below ~5 cm; memory "
+                        "grows with (area / resolution)^2)")
     p.add_argument("--hill-amplitude", type=float, default=_D.hill_amplitude, help="hill height range (m)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -74,6 +77,7 @@ def config_from_args(a: argparse.Namespace) -> SceneConfig:
         query_pattern=a.query_pattern, yaw_mode=a.yaw_mode, photometric=a.photometric, buildings=a.buildings,
         spacing=a.spacing, prior_noise_m=None if a.no_prior else a.prior_noise_m, prior_noise_deg=a.prior_noise_deg,
         supersample=a.supersample, rate_hz=a.rate_hz, bag_storage=a.storage, hill_amplitude=a.hill_amplitude,
+        texture_resolution=a.texture_resolution,
         progress=not a.quiet,
     )
 
@@ -83,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = config_from_args(args)
         info = generate_scene(config, args.out, force=args.force)
-    except (ValueError, OSError, BagError) as e:  # SceneError, CameraModelError, TextureError, ... all name the bad input
+    except (ValueError, OSError, BagError) as e:  # SceneError, CameraModelError, TextureError, ...: all name the input
         print(f"hi2gsloc-synth: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -269,7 +269,9 @@ def generate_pairs(proj: Projection, width: int, height: int) -> Pairs:
     n_pix = (u1 - u0 + 1).clamp(min=0).to(torch.int32)
     row_u0 = u0.long()
 
-    R = row_g.shape[0]
+    total = int(n_pix.sum(dtype=torch.int64))
+    if total >= 2**31:
+        raise ValueError(f"{total} Gaussian-pixel pairs exceed int32 indexing; render at a lower resolution")
     # int32 at pair level: half the memory traffic of int64 in the gathers that follow.
     pair_row = _expand_rows(n_pix)
     P = pair_row.shape[0]
@@ -355,7 +357,8 @@ class _BlendPairs(torch.autograd.Function):
         log_a = c[2].mul_(j).add_(c[1]).mul_(j).add_(c[0])
         del c, j
         skip = log_a < _LOG_ALPHA_MIN
-        clamped = log_a > _LOG_ALPHA_MAX  # α = 0.999 there: no gradient through α (as in gsplat)
+        # α = 0.999 where clamped: no gradient through α there (as in gsplat). Only needed for a backward.
+        clamped = log_a > _LOG_ALPHA_MAX if ctx.needs_input_grad[1] else None
         alpha_g = log_a.clamp_(max=_LOG_ALPHA_MAX).exp_().masked_fill_(skip, 0.0)
         del skip, log_a
         alpha = alpha_g.index_select(0, L.perm)
@@ -421,7 +424,8 @@ class _BlendPairs(torch.autograd.Function):
             g_alpha = g_w.mul_(T_alive).sub_(behind.div_(1.0 - alpha).masked_fill_(T_alive == 0, 0.0))
             del behind
             # dα/dlog α = α (skipped pairs have α = 0), except where α was clamped to 0.999.
-            g_log_a = torch.empty_like(g_alpha).scatter_(0, L.perm, g_alpha.mul_(alpha)).masked_fill_(clamped, 0.0)
+            g_log_a = torch.empty_like(g_alpha).scatter_(0, L.perm, g_alpha.mul_(alpha))
+            g_log_a.masked_fill_(clamped, 0.0)
             j = L.pair_j.to(dtype)
             g_pairs = torch.stack([g_log_a, g_log_a * j, g_log_a * j * j], dim=1)  # [P, 3]
             g_coef = torch.segment_reduce(g_pairs, "sum", lengths=L.row_len, axis=0)
@@ -499,8 +503,6 @@ def render_torch(
         near_plane, far_plane, eps2d, antialiased,
     )
     pairs = generate_pairs(proj, width, height)
-    if pairs.pair_row.shape[0] >= 2**31:
-        raise ValueError(f"{pairs.pair_row.shape[0]} Gaussian-pixel pairs exceed int32 indexing; render smaller")
     coef = row_coefficients(proj, pairs)  # [R, 3]
 
     with torch.no_grad():

@@ -24,6 +24,11 @@ import torch
 GSPLAT_CHANNEL_CHUNK = 32
 
 
+def target_device(dev_in: torch.device) -> torch.device:
+    """Where gsplat runs: the inputs' CUDA device, or the default CUDA device for CPU inputs."""
+    return dev_in if dev_in.type == "cuda" else torch.device("cuda")
+
+
 def render_gsplat(means, quats, scales, opacities, *, camera, viewmat, colors, features, depth, visibility,
                   blend_weights, near_plane, far_plane, eps2d, antialiased, background):
     import gsplat  # lazily: the import compiles or loads CUDA kernels
@@ -32,7 +37,7 @@ def render_gsplat(means, quats, scales, opacities, *, camera, viewmat, colors, f
     from .rasterizer_cpu import render_torch
 
     dev_in = means.device
-    dev = dev_in if dev_in.type == "cuda" else torch.device("cuda")
+    dev = target_device(dev_in)
 
     def cuda32(x):
         return None if x is None else x.to(device=dev, dtype=torch.float32)

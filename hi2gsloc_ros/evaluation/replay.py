@@ -265,6 +265,10 @@ def _run_in_process(cfg: ReplayConfig, bag: FlightBag, gt_lookup: Callable, tota
                 raise ReplayError(f"bag {bag.path}: no camera info on {cfg.camera_info_topic} for the image at "
                                   f"{format_stamp_ns(fr.stamp_ns)}")
             camera = camera_model_from_info(fr.camera_info)
+            if not camera.is_distorted:
+                # What the nodes hand the localizer for an undistorted camera info (nodes.conversions), so both
+                # modes run exactly the same computation.
+                camera = camera.pinhole()
             t0 = time.perf_counter()
             res: LocalizationResult = localizer.localize(fr.image_rgb, camera)
             wall_ms = (time.perf_counter() - t0) * 1e3

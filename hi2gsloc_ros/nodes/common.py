@@ -21,7 +21,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 
-from .conversions import OK, WARN, camera_info_key, diagnostic_status, stamp_to_ns
+from .conversions import OK, camera_info_key, diagnostic_status, stamp_to_ns
 
 T = TypeVar("T")
 

@@ -11,7 +11,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 
 from .common import (CameraInfoCache, DiagnosticsReporter, LATCHED_QOS, SENSOR_QOS, Param, SharedResources,
                      StageStats, declare_params, stats_check)
-from .conversions import CameraInfoError, camera_from_camera_info, camera_info_key
+from .conversions import ERROR, OK, WARN, CameraInfoError, camera_from_camera_info, camera_info_key
 
 # Parameters whose values are lists of mixed or nested types cannot be ROS parameters; LocalizerConfig fields
 # of these kinds keep their defaults (and are listed in the startup log).
@@ -212,10 +212,10 @@ class LocalizingNode(LifecycleNode):
 
     def _map_check(self):
         if self.error:
-            return b"\x02", self.error, {"state": self.state}
+            return ERROR, self.error, {"state": self.state}
         if self.map_store is None:
-            return b"\x01", f"no map ({self.state})", {"state": self.state}
-        return b"\x00", "map available", {
+            return WARN, f"no map ({self.state})", {"state": self.state}
+        return OK, "map available", {
             "state": self.state, "shared_in_process": self.shared is not None,
             "resident_bytes": int(getattr(self.map_store, "resident_bytes", 0)),
         }

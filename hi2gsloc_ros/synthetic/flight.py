@@ -138,7 +138,8 @@ def lawnmower_views(
     """A serpentine lawnmower flight of ``n_views`` views over ``extent`` (x0, y0, x1, y1); lines run along x.
 
     Along- and across-track spacings follow the footprint's aspect (equal relative overlap); ``altitude_jitter``:
-    relative random altitude change per view. yaw_mode: along_track (0 or 180 degrees by line direction), fixed (0), random.
+    relative random altitude change per view. yaw_mode: along_track (0 or 180 degrees by line direction), fixed (0),
+    random.
     """
     if n_views < 1:
         raise FlightError(f"the number of views must be >= 1, got {n_views}")
@@ -158,9 +159,7 @@ def lawnmower_views(
     views = []
     for k, i in enumerate(keep):
         tx, ty = targets[i]
-        yaw = {"along_track": line_dir[i], "fixed": 0.0, "random": float(rng.uniform(0, 360))}[yaw_mode]
-        yaw += float(rng.normal(0, yaw_jitter_deg)) if yaw_jitter_deg > 0 else 0.0
-        alt = altitude * (1 + float(rng.uniform(-altitude_jitter, altitude_jitter))) if altitude_jitter > 0 else altitude
+        yaw, alt = _yaw_altitude(yaw_mode, line_dir[i], rng, yaw_jitter_deg, altitude, altitude_jitter)
         views.append(_make_view(terrain, f"{prefix}_{k:04d}", tx, ty, alt, yaw, tilt_deg))
     return views
 
@@ -197,11 +196,20 @@ def random_waypoint_views(
         f = (s - cum[i]) / max(lens[i], 1e-9)
         tx, ty = wps[i] + f * seg[i]
         heading = math.degrees(math.atan2(seg[i][1], seg[i][0]))
-        yaw = {"along_track": heading, "fixed": 0.0, "random": float(rng.uniform(0, 360))}[yaw_mode]
-        yaw += float(rng.normal(0, yaw_jitter_deg)) if yaw_jitter_deg > 0 else 0.0
-        alt = altitude * (1 + float(rng.uniform(-altitude_jitter, altitude_jitter))) if altitude_jitter > 0 else altitude
+        yaw, alt = _yaw_altitude(yaw_mode, heading, rng, yaw_jitter_deg, altitude, altitude_jitter)
         views.append(_make_view(terrain, f"{prefix}_{k:04d}", tx, ty, alt, yaw, tilt_deg))
     return views
+
+
+def _yaw_altitude(yaw_mode: str, track_yaw: float, rng: np.random.Generator, yaw_jitter_deg: float,
+                  altitude: float, altitude_jitter: float) -> tuple[float, float]:
+    """Yaw (degrees) by mode plus Gaussian jitter, and altitude with a uniform relative jitter."""
+    yaw = track_yaw if yaw_mode == "along_track" else 0.0 if yaw_mode == "fixed" else float(rng.uniform(0, 360))
+    if yaw_jitter_deg > 0:
+        yaw += float(rng.normal(0, yaw_jitter_deg))
+    if altitude_jitter > 0:
+        altitude *= 1 + float(rng.uniform(-altitude_jitter, altitude_jitter))
+    return yaw, altitude
 
 
 def _make_view(terrain: HeightField, name: str, tx: float, ty: float, altitude: float, yaw: float, tilt: float) -> View:
@@ -243,8 +251,7 @@ def query_views(
         for x in (xs if forward else xs[::-1]):
             if len(out) == n_query:
                 break
-            yaw = {"along_track": 0.0 if forward else 180.0, "fixed": 0.0, "random": float(rng.uniform(0, 360))}[yaw_mode]
-            yaw += float(rng.normal(0, yaw_jitter_deg)) if yaw_jitter_deg > 0 else 0.0
-            alt = altitude * (1 + float(rng.uniform(-altitude_jitter, altitude_jitter)))
+            yaw, alt = _yaw_altitude(yaw_mode, 0.0 if forward else 180.0, rng, yaw_jitter_deg, altitude,
+                                     altitude_jitter)
             out.append(_make_view(terrain, f"query_{len(out):04d}", float(x), float(y), alt, yaw, tilt_deg))
     return out

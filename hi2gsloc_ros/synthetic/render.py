@@ -53,7 +53,8 @@ class Photometric:
 
     @property
     def is_identity(self) -> bool:
-        return (self.gain, self.gamma, self.haze, self.vignette, self.blur_sigma, self.noise_sigma) == (1, 1, 0, 0, 0, 0)
+        values = (self.gain, self.gamma, self.haze, self.vignette, self.blur_sigma, self.noise_sigma)
+        return values == (1, 1, 0, 0, 0, 0)
 
     @classmethod
     def random(cls, rng: np.random.Generator, strength: float = 1.0) -> "Photometric":

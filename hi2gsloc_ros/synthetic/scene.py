@@ -3,7 +3,8 @@ flight (images, ground-truth poses, rosbag2) with exact ground truth.
 
 Output layout of ``generate_scene(config, out_dir)`` (and of ``hi2gsloc-synth``):
 
-    OUT/scene.ply                  Inria 3DGS PLY of flat Gaussians on the true surface (SH degree 0)
+    OUT/scene.ply                  Inria 3DGS PLY of flat Gaussians on the true surface (SH degree 0): the ground
+                                   grid first, then vertical ones on the walls of raised buildings
     OUT/sparse/0/{cameras,images,points3D}.txt   COLMAP text model of the training views (world-to-camera),
                                    points3D = surface samples seen by >= 2 views, with tracks and 2D points
     OUT/images/train_XXXX.png      training images (ray-cast renders of the true surface)
@@ -432,7 +433,8 @@ def _write_yaml(path: Path, info: SceneInfo, world: SceneWorld, config: SceneCon
         "texture": {"source": config.texture, "resolution_m": float(world.texture.resolution)},
         "area": {"size_x_m": float(info.extent[2] - info.extent[0]), "size_y_m": float(info.extent[3] - info.extent[1]),
                  "extent": [float(v) for v in info.extent]},
-        "frame": {"name": "map", "convention": "local ENU metres, z up; camera optical frame x right, y down, z forward"},
+        "frame": {"name": "map",
+                  "convention": "local ENU metres, z up; camera optical frame x right, y down, z forward"},
         "terrain": {"hill_amplitude_m": config.hill_amplitude, "hill_wavelength_m": config.hill_wavelength,
                     "resolution_m": config.terrain_resolution, "buildings": bool(config.buildings),
                     "height_min_m": world.terrain.hmin, "height_max_m": world.terrain.hmax},

@@ -154,7 +154,7 @@ def wall_gaussians(terrain: HeightField, texture: Texture, buildings: list[Build
             m = max(1, int(math.floor(2 * half_len / spacing)))
             along = (np.arange(m) + 0.5 - m / 2) * (2 * half_len / m)
             base = b.center + n2 * half_dep + along[:, None] * t2  # [m, 2] points on the wall's foot line
-            out = base + n2 * terrain.res  # just outside the one-cell wall ramp: the ground there
+            out = base + n2 * (2 * terrain.res)  # just outside the (at most ~1.5 cells wide) wall ramp: ground
             g = terrain.height(out[:, 0], out[:, 1])
             for p, g0 in zip(base, g):
                 h = roof - g0

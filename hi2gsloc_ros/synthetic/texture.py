@@ -22,10 +22,37 @@ from .terrain import _reflect
 NEUTRAL_GROUND = np.array([0.47, 0.44, 0.37], dtype=np.float32)  # fill for transparent orthomosaic pixels
 DETAIL_WAVELENGTHS = (0.04, 0.1, 0.25)  # m
 DETAIL_WEIGHTS = (0.35, 0.35, 0.3)
+# Speckles (pebbles, tufts, litter): (cell size m, blob radius range m, probability per cell).
+SPECKLE_SCALES = ((0.25, (0.02, 0.06), 0.35), (0.9, (0.06, 0.16), 0.3))
 
 
 class TextureError(ValueError):
     """A texture image is missing or unusable; the message names the file."""
+
+
+def _speckles(x, y, seed: int) -> np.ndarray:
+    """Sparse small blobs (pebbles, tufts of grass, litter) [...] in [-1.6, 1.4]: at most one per grid cell of each
+    scale, at a hashed position, radius and brightness. Noise alone has no distinctive points; these give a keypoint
+    detector corner-like structure at 1-5 cm per pixel, where the baked base image is only a smooth gradient."""
+    from .noise import _hash01
+
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    out = np.zeros(x.shape, np.float32)
+    for k, (cell, (r0, r1), prob) in enumerate(SPECKLE_SCALES):
+        ix = np.floor(x / cell).astype(np.int64)
+        iy = np.floor(y / cell).astype(np.int64)
+        s = seed * 97 + 7 * k + 1
+        present = _hash01(ix, iy, s) < prob
+        r = r0 + (r1 - r0) * _hash01(ix, iy, s + 1)
+        # Centres keep a radius' distance from the cell border, so a blob never needs the neighbouring cells.
+        cx = (ix + _hash01(ix, iy, s + 2) * (1 - 2 * r / cell)) * cell + r
+        cy = (iy + _hash01(ix, iy, s + 3) * (1 - 2 * r / cell)) * cell + r
+        bright = _hash01(ix, iy, s + 4) * 1.5 - 0.8
+        d = np.hypot(x - cx, y - cy) / r
+        blob = np.clip((1.0 - d) / 0.4, 0, 1)
+        out += np.where(present, bright * blob * blob * (3 - 2 * blob), 0).astype(np.float32)
+    return out
 
 
 class Texture:
@@ -85,8 +112,11 @@ class Texture:
         return self._bilinear(self.rgb, fu, fv)
 
     def _noise(self, x, y) -> np.ndarray:
-        return sum(w * value_noise(x, y, wl, self.seed * 31 + 101 + k)
-                   for k, (wl, w) in enumerate(zip(DETAIL_WAVELENGTHS, DETAIL_WEIGHTS)))
+        """Relative luminance detail [...] in about [-1, 1]: value noise plus speckles."""
+        n = sum(w * value_noise(x, y, wl, self.seed * 31 + 101 + k)
+                for k, (wl, w) in enumerate(zip(DETAIL_WAVELENGTHS, DETAIL_WEIGHTS)))
+        # Speckles at 2.5x the noise contrast: they must read as distinct blobs, not as more noise.
+        return n + 2.5 * _speckles(x, y, self.seed)
 
     def detail(self, x, y) -> np.ndarray:
         """Fine-detail luminance factor [...] (about 1 +- detail_amp)."""

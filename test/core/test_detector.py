@@ -20,7 +20,7 @@ from hi2gsloc_ros.core.detector import (
     train_detector,
 )
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # 2 threads on this oversubscribed box spin-wait: 10x slower
 
 
 def test_architecture_matches_stdloc():
@@ -72,7 +72,7 @@ def test_landmark_target_and_recall():
     assert keypoint_recall(torch.zeros(0, 2), torch.tensor([[1.0, 1.0]])) == 0.0
 
 
-def _scene_maps(rng: np.random.Generator, e: torch.Tensor, n_targets: int, hw=(64, 64)):
+def _scene_maps(rng: np.random.Generator, e: torch.Tensor, n_targets: int, hw=(48, 48)):
     """Smooth random background features with a landmark descriptor e written at n_targets pixels."""
     D = e.numel()
     bg = torch.from_numpy(rng.standard_normal((1, D, hw[0] // 8, hw[1] // 8)).astype(np.float32))
@@ -86,11 +86,12 @@ def _scene_maps(rng: np.random.Generator, e: torch.Tensor, n_targets: int, hw=(6
 
 def test_detector_learns_landmark_pixels(caplog):
     rng = np.random.default_rng(0)
-    e = F.normalize(torch.from_numpy(rng.standard_normal(32).astype(np.float32)), dim=0)
+    e = F.normalize(torch.from_numpy(rng.standard_normal(16).astype(np.float32)), dim=0)
     views = [_scene_maps(rng, e, 20) for _ in range(3)]
-    # Positives are 0.5 % of the pixels: pos_weight 10 and lr 2e-3 get past the "all background" prior in 100
-    # steps (with STDLoc's unweighted BCE at lr 1e-3 this toy needs ~500).
-    cfg = DetectorTrainConfig(iterations=100, lr=2e-3, lr_min=1e-3, pos_weight=10.0, crop=None, grad_accum=2, log_every=50)
+    # Positives are < 1 % of the pixels: pos_weight 10 and lr 3e-3 get past the "all background" prior in 80
+    # steps (with STDLoc's unweighted BCE at lr 1e-3 a toy like this needs ~500).
+    cfg = DetectorTrainConfig(iterations=80, lr=3e-3, lr_min=1.5e-3, pos_weight=10.0, crop=None, grad_accum=2,
+                              log_every=50)
     with caplog.at_level(logging.INFO, logger="hi2gsloc_ros.core.detector"):
         res = train_detector([v[0] for v in views], [v[1] for v in views], config=cfg)
     first, last = np.mean(res.losses[:5]), np.mean(res.losses[-5:])

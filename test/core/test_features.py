@@ -18,7 +18,7 @@ from hi2gsloc_ros.core.features import (
     xfeat_weights_path,
 )
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # 2 threads on this oversubscribed box spin-wait: 10x slower
 
 
 @pytest.fixture(scope="module")

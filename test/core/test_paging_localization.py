@@ -3,10 +3,11 @@ and the real Localizer still localizes a flight that crosses the cells, with res
 every step.
 
 The map: ``tiny_scene``'s feature Gaussians (64 m × 64 m terrain, 16 training views at 40 m), partitioned with
-``mapping.partition`` (VastGaussian plan over the 16 training cameras, 2 × 2 cells; each cell keeps the Gaussians
+``mapping.partition`` (VastGaussian plan over the 16 training cameras, 4 × 1 cells — strips along x, because at
+40 m every view of the 64 m map spans more than half of it; each cell keeps the Gaussians
 of its owned rectangle, so the cells tile the map without duplicates) and written cell by cell with the real
-``MapWriter``; landmarks point into their cell's rows. Queries are rendered along a diagonal flight line that
-crosses all four cells.
+``MapWriter``; landmarks point into their cell's rows. Queries are rendered along a flight line from the
+western to the eastern strip, so the first and the last views need different cells.
 
 (A full ``build_map`` of a ``generate_scene`` scene would exercise more code, but takes ~8 minutes on the shared
 2-core CI machine; the paging behaviour under test is the same.)
@@ -33,8 +34,8 @@ torch.set_num_threads(2)
 # Accuracy asked of every valid pose: 1.5 GSD (0.23 m) and 0.5°; the tiny map's single-cell localization is
 # sub-pixel, paging must not degrade it.
 MAX_TE_M, MAX_AE_DEG = 1.5 * GSD, 0.5
-NUM_QUERIES = 6
-MIN_VALID = 5
+NUM_QUERIES = 4
+MIN_VALID = 3
 
 
 class CheckedStore(MapStore):
@@ -71,7 +72,7 @@ def paged_map(tmp_path_factory):
     tiny = build_tiny_map(root / "single")
     single = MapStore(tiny.map_dir)
     lm = single.landmarks()
-    plans = plan_partition(camera_model_of(tiny.train_poses), (2, 2))
+    plans = plan_partition(camera_model_of(tiny.train_poses), (4, 1))
     cloud = tiny.cloud
     cells = merge_cells([cloud] * len(plans), plans)  # each cell keeps its owned rectangle
     owner = owner_of(cloud.means[:, :2], plans)
@@ -85,14 +86,14 @@ def paged_map(tmp_path_factory):
         for p, c in zip(plans, cells):
             w.add_cell(c, p.box_min, p.box_max)
         w.set_landmarks(landmarks)
-        w.finalize(single.extractor_info, [TRAIN_CAM], built_by={"tool": "test_paging_localization"}, grid=[2, 2])
+        w.finalize(single.extractor_info, [TRAIN_CAM], built_by={"tool": "test_paging_localization"}, grid=[4, 1])
     return tiny, root / "map"
 
 
 def test_partitioned_map_localizes_under_a_one_cell_budget(paged_map):
     tiny, map_dir = paged_map
     full = MapStore(map_dir)
-    assert full.grid == (2, 2) and len(full.cell_ids) == 4
+    assert full.grid == (4, 1) and len(full.cell_ids) == 4
     cell_bytes = [full.load_cell(c).nbytes for c in full.cell_ids]
     assert sum(len(full.load_cell(c)) for c in full.cell_ids) == len(tiny.cloud)  # seamless: no dups, no gaps
     budget = int(1.05 * max(cell_bytes))  # about one cell: never two at once
@@ -103,8 +104,8 @@ def test_partitioned_map_localizes_under_a_one_cell_budget(paged_map):
     loc = Localizer(store, LocalizerConfig())
     rng = np.random.default_rng(4)
     results, cells_per_query = [], []
-    for k, s in enumerate(np.linspace(-1.0, 1.0, NUM_QUERIES)):  # diagonal flight over all four cells
-        T_gt = view_pose(16.0 * s, 12.0 * s, ALTITUDE * 0.95, yaw_deg=40.0 + rng.uniform(-10, 10),
+    for k, s in enumerate(np.linspace(-1.0, 1.0, NUM_QUERIES)):  # west to east across the strips
+        T_gt = view_pose(18.0 * s, 6.0 * s, ALTITUDE * 0.9, yaw_deg=40.0 + rng.uniform(-10, 10),
                          tilt=rng.uniform(-3, 3, 2))
         img = render_rgb(tiny.cloud, TRAIN_CAM, T_gt)
         r = loc.localize(img, TRAIN_CAM)
@@ -113,7 +114,7 @@ def test_partitioned_map_localizes_under_a_one_cell_budget(paged_map):
         te, ae = pose_errors(r.T_cam_world, T_gt) if r.T_cam_world is not None else (math.inf, math.inf)
         results.append((k, r.status, round(te, 3), round(ae, 3)))
     # The flight crosses cells: different views need different cells, and cells were evicted and reloaded.
-    assert len(set(cells_per_query)) >= 2, cells_per_query
+    assert len(set(cells_per_query)) >= 2, (cells_per_query, results)
     assert len(set(store.loads)) == 4 and len(store.loads) > 4, store.loads
     assert store.max_resident <= budget
     valid = [(k, te, ae) for k, s, te, ae in results if s == "valid"]

@@ -1,7 +1,7 @@
 """A tiny feature-Gaussian map built in a few seconds, for the localizer and localize-CLI tests.
 
 Terrain 64 m x 64 m with up to ±3 m relief, one flat-ish Gaussian every 0.4 m coloured by multi-scale value
-noise plus a few saturated blocks (buildings). Training views: a 4 x 4 grid of slightly tilted cameras at 40 m,
+noise plus a few saturated blocks (buildings). Training views: a 3 x 3 grid of slightly tilted cameras at 40 m,
 320 x 240 px, f = 260 px (GSD ≈ 0.15 m/px). Per-Gaussian features are fitted by least squares through the
 blending weights (mapping.feature_fitting, the map builder's method) to the XFeat fine maps of the training views.
 Training views share one heading (±5°): XFeat descriptors are not rotation invariant and view-independent
@@ -91,14 +91,14 @@ class TinyMap:
     train_poses: list
 
 
-def build_tiny_map(out_dir: Path, seed: int = 0, num_landmarks: int = 3000) -> TinyMap:
+def build_tiny_map(out_dir: Path, seed: int = 0, num_landmarks: int = 3000, detector_state: dict | None = None) -> TinyMap:
     torch.manual_seed(seed)
     cloud = make_cloud(seed)
     ext = create_extractor("xfeat", fine_long_edge=FINE_LONG_EDGE)
     poses, views = [], []
     rng = np.random.default_rng(seed + 10)
-    for gx in np.linspace(-20, 20, 4):
-        for gy in np.linspace(-20, 20, 4):
+    for gx in np.linspace(-20, 20, 3):
+        for gy in np.linspace(-20, 20, 3):
             T = view_pose(gx, gy, ALTITUDE, rng.uniform(-5, 5), rng.uniform(-5, 5, 2))
             poses.append(T)
             f = ext.extract(render_rgb(cloud, TRAIN_CAM, T), TRAIN_CAM)
@@ -114,5 +114,7 @@ def build_tiny_map(out_dir: Path, seed: int = 0, num_landmarks: int = 3000) -> T
     with MapWriter(out_dir) as w:
         w.add_cell(cloud, cloud.means.min(0), cloud.means.max(0))
         w.set_landmarks(lms)
+        if detector_state is not None:
+            w.set_detector(detector_state, {"name": "lgd"})
         w.finalize(ext.info(TRAIN_CAM), [TRAIN_CAM], built_by={"tool": "test/core/tiny_scene.py"})
     return TinyMap(Path(out_dir), cloud, poses)

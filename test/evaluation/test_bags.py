@@ -28,7 +28,9 @@ def _frames(n: int = 4, camera=None, prior: bool = True) -> list[FlightFrame]:
     out = []
     for i in range(n):
         img = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
-        pr = PriorPose(_pose(i) @ make_pose(np.eye(3), [1.0, 0, 0]), np.diag([25.0] * 3 + [0.01] * 3)) if prior else None
+        pr = None
+        if prior:
+            pr = PriorPose(_pose(i) @ make_pose(np.eye(3), [1.0, 0, 0]), np.diag([25.0] * 3 + [0.01] * 3))
         out.append(FlightFrame(T0 + i * 500_000_000, img, cam, _pose(i), pr))
     return out
 
@@ -123,8 +125,9 @@ def test_ground_truth_from_odometry(tmp_path: Path) -> None:
         header=m["std_msgs/msg/Header"](stamp=m["builtin_interfaces/msg/Time"](sec=5, nanosec=7), frame_id="map"),
         child_frame_id="camera_optical",
         pose=m["geometry_msgs/msg/PoseWithCovariance"](
-            pose=m["geometry_msgs/msg/Pose"](position=m["geometry_msgs/msg/Point"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-                                             orientation=m["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0])),
+            pose=m["geometry_msgs/msg/Pose"](
+                position=m["geometry_msgs/msg/Point"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+                orientation=m["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0])),
             covariance=np.arange(36, dtype=np.float64)),
         twist=m["geometry_msgs/msg/TwistWithCovariance"](
             twist=m["geometry_msgs/msg/Twist"](linear=m["geometry_msgs/msg/Vector3"](x=0, y=0, z=0),

@@ -16,7 +16,7 @@ from hi2gsloc_ros.core.map_store import MapStore
 from hi2gsloc_ros.mapping.build_map import BuildConfig, BuildError, build_map, parse_grid, partition_cells
 from hi2gsloc_ros.synthetic.scene import SceneConfig, generate_scene
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # 2 threads on this oversubscribed box spin-wait: 10x slower
 # The COLMAP camera of the scene: OPENCV with barrel distortion, so the build has to undistort.
 SCENE = SceneConfig(seed=0, area=60.0, altitude=30.0, width=160, height=120, num_train=5, num_query=1, spacing=0.85,
                     distortion=(-0.05, 0.01, 0.0, 0.0), prior_noise_m=None, num_points3d=200, progress=False)

@@ -19,7 +19,7 @@ from hi2gsloc_ros.mapping.feature_fitting import (
     rendered_feature_cosine,
 )
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # 2 threads on this oversubscribed box spin-wait: 10x slower
 CAM = PinholeCamera(60.0, 60.0, 41.0, 29.0, 80, 60)  # off-centre principal point
 
 

@@ -19,7 +19,7 @@ from rclpy.qos import QoSProfile
 from hi2gsloc_ros.core.camera import PinholeCamera
 from hi2gsloc_ros.core.geometry import look_at
 from hi2gsloc_ros.core.image_codec import encode_image_rgb8
-from hi2gsloc_ros.core.result import FAILED, UNRELIABLE, VALID, LocalizationResult, StageEstimate
+from hi2gsloc_ros.core.result import UNRELIABLE, VALID, LocalizationResult, StageEstimate
 from hi2gsloc_ros.nodes.conversions import ns_to_stamp
 
 

@@ -7,10 +7,8 @@ import time
 import numpy as np
 import pytest
 from builtin_interfaces.msg import Time
-from sensor_msgs.msg import CameraInfo
 
-from hi2gsloc_ros.core.camera import PinholeCamera
-from hi2gsloc_ros.core.geometry import invert_pose, look_at
+from hi2gsloc_ros.core.geometry import look_at
 from hi2gsloc_ros.core.result import LocalizationResult, StageEstimate
 from hi2gsloc_ros.nodes.common import CameraInfoCache, LatestOnlyWorker, StampBuffer
 from hi2gsloc_ros.nodes.conversions import (ERROR, OK, WARN, CameraInfoError, T_base_cam_from_params,

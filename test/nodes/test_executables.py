@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -80,3 +79,35 @@ def test_standalone_node_with_bad_map_exits_1_with_the_reason(tmp_path):
     assert r.returncode == 1, r.stderr[-2000:]
     assert "configure failed" in r.stderr and "nowhere" in r.stderr and "does not exist" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_stack_cli_runs_the_graph_and_stops_on_sigint(tmp_path):
+    """hi2gsloc-stack with the shipped config and a real (tiny, 64-D features so the XFeat localizer accepts it)
+    map: all nodes come up in one process, map_info is latched, Ctrl-C exits 0 without a traceback."""
+    map_dir = write_grid_map(tmp_path / "map", dim=64)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hi2gsloc_ros.nodes.stack", "--params", "config/hi2gsloc.yaml", "--no-bridge",
+         "--ros-args", "-p", f"map_dir:={map_dir}"],
+        cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    g = Graph(DOMAIN)
+    try:
+        infos = g.collect(String, "/hi2gsloc/map_info", LATCHED_QOS)
+        g.wait_for(lambda: len(infos) >= 1 or proc.poll() is not None, timeout=60, what="map_info from the stack")
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        info = json.loads(infos[0].data)
+        assert info["shared_in_process"] is True and info["map_dir"] == str(map_dir)
+        g.wait_for(lambda: g.probe.count_subscribers("/camera/image_raw") >= 2, timeout=30,
+                   what="both localizing nodes subscribed")
+    finally:
+        g.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            out, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, err = proc.communicate()
+            pytest.fail(f"hi2gsloc-stack did not stop on SIGINT: {err[-2000:]}")
+    assert proc.returncode == 0, err[-3000:]
+    assert "running map_server, sparse_localizer, dense_refiner" in err
+    assert "Traceback" not in err, err[-3000:]

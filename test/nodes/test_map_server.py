@@ -16,7 +16,7 @@ from hi2gsloc_ros.nodes.common import LATCHED_QOS, POSE_QOS, SharedResources
 from hi2gsloc_ros.nodes.conversions import ERROR, OK
 from hi2gsloc_ros.nodes.map_server import MapServer
 
-from ._harness import CELL, Graph, write_grid_map
+from ._harness import Graph, write_grid_map
 
 DOMAIN = 63
 
@@ -124,7 +124,6 @@ def test_map_info_latched_paging_by_pose_and_budget(graph, map_dir):
 
 
 def test_budget_keeps_resident_memory_bounded(graph, map_dir):
-    probe = MapServer  # noqa: F841 - keep name for readability
     node = _node(graph, map_dir, paging_radius_m=2.0)
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
     one = node.store.load_cell(0).nbytes

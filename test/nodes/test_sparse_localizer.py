@@ -3,7 +3,6 @@ by real publishers/subscribers over DDS; the localizer itself is a deterministic
 so these tests check the node's plumbing: validation, pairing, queue policy, stamps, records."""
 
 import math
-import os
 import resource
 import time
 import tracemalloc

@@ -255,3 +255,40 @@ def test_separate_nodes_without_sharing_recompute_and_agree(graph, scene_and_map
         te, ae = pose_errors(T_cam_world_from_pose_msg(poses[0].pose.pose), direct.T_cam_world)
         assert te < 1e-3 and ae < 1e-2, (te, ae)
     assert dense.stats.counts["recomputed_features"] == 1 and dense.stats.counts.get("handoff_hits", 0) == 0
+
+
+def test_full_stack_includes_the_mavlink_bridge(graph, scene_and_map):
+    """All four nodes in one process: the MAVLink bridge (its own module) runs in the stack and talks to a
+    pymavlink endpoint on the loopback."""
+    from hi2gsloc_ros.nodes.stack import _bridge_class
+
+    if _bridge_class() is None:
+        pytest.skip("hi2gsloc_ros.nodes.mavlink_bridge is not available")
+    import socket
+
+    from pymavlink import mavutil
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)
+    _, map_dir, _ = scene_and_map
+    import threading
+
+    threads_before = {t.ident for t in threading.enumerate()}
+    stack = Stack(str(Path(__file__).resolve().parents[2] / "config" / "hi2gsloc.yaml"), context=graph.ctx,
+                  params={"/**": {"map_dir": str(map_dir)},
+                          "mavlink_bridge": {"connection": f"udpout:127.0.0.1:{port}"}})
+    try:
+        assert list(stack.nodes) == ["map_server", "sparse_localizer", "dense_refiner", "mavlink_bridge"]
+        stack.start()
+        hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
+        assert hb is not None and hb.get_srcComponent() == 197
+        assert stack.nodes["mavlink_bridge"]._state_machine.current_state[1] == "active"
+    finally:
+        stack.stop()
+        gcs.close()
+    time.sleep(0.5)
+    left = [t.name for t in threading.enumerate() if t.ident not in threads_before and t.is_alive()]
+    assert left == [], f"threads left running after Stack.stop(): {left}"

@@ -138,3 +138,50 @@ def test_rotmats_to_quats_all_branches() -> None:
     R = quat_to_rotmat(q)
     R = np.concatenate([R, np.diag([1.0, -1, -1])[None], np.diag([-1.0, 1, -1])[None], np.diag([-1.0, -1, 1])[None]])
     np.testing.assert_allclose(quat_to_rotmat(rotmats_to_quats(R)), R, atol=1e-12)
+
+
+def _one_building_layout():
+    from hi2gsloc_ros.synthetic.layout import Building, SceneLayout
+
+    lay = SceneLayout(60.0, 60.0, seed=1, zone_seeds=np.array([[0.0, 0.0]]), zone_types=["meadow"],
+                      zone_angles=np.zeros(1), zone_periods=np.ones(1),
+                      zone_colors=np.array([[[0.4, 0.5, 0.3], [0.5, 0.6, 0.3]]]))
+    lay.buildings = [Building(np.array([2.0, -1.0]), np.array([6.0, 4.0]), 0.3, 9.0, np.array([0.6, 0.3, 0.2]))]
+    return lay
+
+
+def test_walls_get_gaussians_and_facade_colour() -> None:
+    from hi2gsloc_ros.core.camera import PinholeCamera
+    from hi2gsloc_ros.synthetic.flight import view_pose
+    from hi2gsloc_ros.synthetic.render import render_view
+    from hi2gsloc_ros.synthetic.surface import wall_gaussians
+    from hi2gsloc_ros.synthetic.texture import facade_color
+
+    lay = _one_building_layout()
+    terrain = make_terrain(lay, TerrainConfig(hill_amplitude=0.0, buildings=True))
+    tex = procedural_texture(lay, 0.25)
+    b = lay.buildings[0]
+    assert terrain.height(b.center[:1], b.center[1:])[0] == pytest.approx(9.0)
+    walls = wall_gaussians(terrain, tex, lay.buildings, 0.5)
+    m = walls.means.astype(np.float64)
+    u, v = b.local(m[:, 0], m[:, 1])
+    on_edge = np.isclose(np.abs(u), 6.0, atol=1e-4) | np.isclose(np.abs(v), 4.0, atol=1e-4)
+    assert on_edge.all() and len(walls) == 2 * (24 + 16) * 18  # perimeter / 0.5 m x height / 0.5 m
+    assert m[:, 2].min() > 0 and m[:, 2].max() < 9.0
+    R = quat_to_rotmat(walls.quats)
+    n = R[:, :, 2]
+    np.testing.assert_allclose(n[:, 2], 0.0, atol=1e-6)
+    assert np.all(np.einsum("ij,ij->i", n[:, :2], m[:, :2] - b.center) > 0)  # outward
+    np.testing.assert_allclose(walls.colors(), facade_color(tex, m[:, 0], m[:, 1], m[:, 2], n[:, 0], n[:, 1]),
+                               atol=1e-5)
+    # The ray caster colours wall hits with the same facade function (windows, not stretched roof colour).
+    cam = PinholeCamera(100.0, 100.0, 80.0, 60.0, 160, 120)
+    T = view_pose(np.array([2.0, -1.0, 4.0]), 25.0, 90.0, 55.0)
+    r = render_view(terrain, tex, cam, T, supersample=1)
+    hit = r.xyz.reshape(-1, 3)
+    normals = terrain.normal(hit[:, 0], hit[:, 1])
+    wall_px = normals[:, 2] < 0.5
+    assert wall_px.sum() > 50
+    expect = facade_color(tex, hit[wall_px, 0], hit[wall_px, 1], hit[wall_px, 2], normals[wall_px, 0],
+                          normals[wall_px, 1])
+    np.testing.assert_array_equal(r.rgb.reshape(-1, 3)[wall_px], np.round(expect * 255).astype(np.uint8))

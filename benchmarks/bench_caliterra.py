@@ -1,0 +1,286 @@
+"""Caliterra real-flight benchmark: train a map from 50 images, localize the 10 held-out images, compare with SfM.
+
+Protocol (shared/data/README.md): images sorted by name, every 6th (index % 6 == 5) is a query. The held-out
+images are removed from the COLMAP model together with their 2D observations (``mapping.partition.
+subset_model``); points seen only by them disappear. From the remaining 50 images and their SfM points:
+
+1. train RGB Gaussians (``mapping.train_gaussians``) at reduced resolution (``--long-edge``, ``--iterations``),
+   checkpointed in the work folder (a re-run resumes), and report PSNR / SSIM of held-out renders;
+2. build the feature map (``mapping.build_map`` with ``--gaussians``: XFeat features, landmarks, detector);
+3. localize every query from its image alone (no prior) with the real ``Localizer``; compare the sparse stage,
+   each dense iteration and the final pose with the SfM pose of the full model;
+4. the SIFT baseline (``sift_baseline.py``) on the same split with the same metrics.
+
+The SfM poses agree with a full-resolution reconstruction to a median 0.18 m / 0.19°: errors below that are
+within the noise of the ground truth.
+
+Usage: .venv/bin/python benchmarks/bench_caliterra.py [--iterations 600] [--long-edge 256] [--work /tmp/cal]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from hi2gsloc_ros.core.gaussians import read_ply, write_ply  # noqa: E402
+from hi2gsloc_ros.core.geometry import pose_errors  # noqa: E402
+from hi2gsloc_ros.mapping.colmap import read_model, write_model_text  # noqa: E402
+from hi2gsloc_ros.mapping.partition import subset_model  # noqa: E402
+from hi2gsloc_ros.mapping.train_gaussians import TrainConfig, evaluate_views, init_from_points, train  # noqa: E402
+from hi2gsloc_ros.mapping.validation import check_images_present, check_ply_matches_model  # noqa: E402
+
+import sift_baseline  # noqa: E402
+
+THRESHOLDS = ((0.25, 0.5), (0.5, 1.0), (1.0, 2.0), (5.0, 10.0))
+GT_NOISE = "SfM ground truth is good to ~0.18 m / 0.19° (median vs. a full-resolution reconstruction): errors below that are noise."
+
+
+def split(model):
+    ids = sorted(model.images, key=lambda i: model.images[i].name)
+    queries = [iid for k, iid in enumerate(ids) if k % 6 == 5]
+    train_ids = [iid for iid in ids if iid not in queries]
+    return train_ids, queries
+
+
+def stats(errors, n_total):
+    """errors: list of (te, ae) or None per query -> median TE/AE over posed queries, recalls over all."""
+    posed = [e for e in errors if e is not None]
+    out = {"posed": len(posed), "total": n_total}
+    if posed:
+        te = np.array([e[0] for e in posed])
+        ae = np.array([e[1] for e in posed])
+        out["median_te_m"] = float(np.median(te))
+        out["median_ae_deg"] = float(np.median(ae))
+        out["max_te_m"] = float(te.max())
+        out["max_ae_deg"] = float(ae.max())
+        for t, a in THRESHOLDS:
+            out[f"recall_{t}m_{a}deg"] = float(np.sum((te <= t) & (ae <= a)) / n_total)
+    return out
+
+
+def fmt_row(name, s, time_s=None):
+    if not s.get("posed"):
+        cells = ["–"] * (2 + len(THRESHOLDS))
+    else:
+        cells = [f"{s['median_te_m']:.3f}", f"{s['median_ae_deg']:.3f}"]
+        cells += [f"{100 * s[f'recall_{t}m_{a}deg']:.0f} %" for t, a in THRESHOLDS]
+    posed = f"{s.get('posed', 0)}/{s['total']}"
+    t = "" if time_s is None else f"{time_s:.2f}"
+    return f"| {name} | {posed} | " + " | ".join(cells) + f" | {t} |"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", default=os.environ.get("HI2GSLOC_DATA", str(REPO.parent / "shared" / "data")))
+    ap.add_argument("--work", default="/tmp/caliterra_bench")
+    ap.add_argument("--iterations", type=int, default=600)
+    ap.add_argument("--long-edge", type=int, default=256)
+    ap.add_argument("--max-gaussians", type=int, default=80_000)
+    ap.add_argument("--fine-long-edge", type=int, default=640)
+    ap.add_argument("--num-landmarks", type=int, default=8192)
+    ap.add_argument("--detector-iterations", type=int, default=300)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--skip-localizer", action="store_true", help="SIFT baseline and training PSNR only")
+    ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "caliterra.md"))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    cv2.setNumThreads(args.threads)
+
+    root = Path(args.data) / "caliterra"
+    if not root.is_dir():
+        print(f"skip: {root} is absent (set HI2GSLOC_DATA)")
+        return 0
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    image_dir = root / "images"
+    model = read_model(root / "sparse" / "0")
+    check_images_present(model, image_dir)
+    train_ids, query_ids = split(model)
+    train_model = subset_model(model, train_ids)
+    sparse_train = work / "sparse_train"
+    write_model_text(train_model, sparse_train)
+    report = {"train_images": len(train_ids), "queries": [model.images[i].name for i in query_ids],
+              "train_points": len(train_model.points3D), "all_points": len(model.points3D)}
+    print(f"{len(train_ids)} training images, {len(query_ids)} queries; {len(train_model.points3D)} of "
+          f"{len(model.points3D)} SfM points remain", flush=True)
+
+    # 1. Gaussians -------------------------------------------------------------------------------------------
+    ply = work / f"gaussians_{args.iterations}_{args.long_edge}.ply"
+    tcfg = TrainConfig(iterations=args.iterations, long_edge=args.long_edge, max_gaussians=args.max_gaussians,
+                       densify_from=min(500, args.iterations // 6), densify_until=int(args.iterations * 0.7),
+                       densify_every=max(25, args.iterations // 15), opacity_reset_every=10 ** 9,
+                       checkpoint_every=100, checkpoint_dir=str(work / f"ckpt_{args.iterations}_{args.long_edge}"))
+    t0 = time.perf_counter()
+    if ply.is_file():
+        cloud = read_ply(ply)
+        train_info = json.loads((work / (ply.stem + ".json")).read_text())
+    else:
+        res = train(train_model, image_dir, tcfg)
+        cloud = res.cloud
+        write_ply(ply, cloud)
+        train_info = {"seconds": res.seconds, "train_psnr": res.train_psnr, "start_iteration": res.start_iteration,
+                      "num_gaussians": len(cloud), "extent": res.extent}
+        (work / (ply.stem + ".json")).write_text(json.dumps(train_info))
+    check_ply_matches_model(cloud, train_model)
+    init = init_from_points(train_model, 0, 0.1)
+    ev_init = evaluate_views(init, model, image_dir, query_ids, long_edge=args.long_edge, backend="auto")
+    ev = evaluate_views(cloud, model, image_dir, query_ids, long_edge=args.long_edge, backend="auto")
+    report["training"] = {**train_info, "config": {k: v for k, v in tcfg.to_dict().items() if k != "checkpoint_dir"},
+                          "heldout_psnr": ev["psnr"], "heldout_ssim": ev["ssim"],
+                          "heldout_psnr_init": ev_init["psnr"], "heldout_ssim_init": ev_init["ssim"]}
+    print(f"training: {train_info['seconds']:.0f} s, {len(cloud)} Gaussians, held-out PSNR {ev['psnr']:.2f} dB "
+          f"(SfM initialisation {ev_init['psnr']:.2f}), SSIM {ev['ssim']:.3f}", flush=True)
+
+    camera = model.cameras[model.images[query_ids[0]].camera_id]
+    queries = []
+    for iid in query_ids:
+        im = model.images[iid]
+        rgb = cv2.cvtColor(cv2.imread(str(image_dir / im.name), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        queries.append((im.name, rgb, im.T_cam_world, model.cameras[im.camera_id]))
+
+    # 2. SIFT baseline ----------------------------------------------------------------------------------------
+    scfg = sift_baseline.SiftConfig()
+    db = sift_baseline.build_database(train_model, image_dir, train_ids, scfg)
+    sift_err, sift_t, sift_rows = [], [], []
+    for name, rgb, T_gt, cam in queries:
+        r = sift_baseline.localize(rgb, cam, db, scfg)
+        e = None if r.T_cam_world is None else pose_errors(r.T_cam_world, T_gt)
+        sift_err.append(e)
+        sift_t.append(r.seconds)
+        sift_rows.append({"name": name, "te_m": None if e is None else e[0], "ae_deg": None if e is None else e[1],
+                          "inliers": r.num_inliers, "matches": r.num_matches, "seconds": r.seconds,
+                          "reason": r.reason})
+    report["sift"] = {"stats": stats(sift_err, len(queries)), "per_query": sift_rows, "db_size": db.size,
+                      "db_seconds": db.seconds, "median_time_s": float(np.median(sift_t))}
+    print("SIFT:", json.dumps(report["sift"]["stats"]), flush=True)
+
+    # 3. feature map + Localizer -------------------------------------------------------------------------------
+    if not args.skip_localizer:
+        from hi2gsloc_ros.core.localizer import Localizer, LocalizerConfig
+        from hi2gsloc_ros.core.map_store import MapStore
+        from hi2gsloc_ros.mapping.build_map import BuildConfig, build_map
+
+        map_dir = work / f"map_{args.iterations}_{args.long_edge}_{args.fine_long_edge}"
+        t0 = time.perf_counter()
+        if not (map_dir / "map.yaml").is_file():
+            build_map(BuildConfig(colmap=sparse_train, images=image_dir, out=map_dir, gaussians=ply,
+                                  fine_long_edge=args.fine_long_edge, num_landmarks=args.num_landmarks,
+                                  detector_iterations=args.detector_iterations, force=True, progress=True))
+            build_s = time.perf_counter() - t0
+        else:
+            build_s = float("nan")
+        size = sum(p.stat().st_size for p in map_dir.rglob("*") if p.is_file())
+        report["map"] = {"build_seconds": build_s, "bytes": size, "dir": str(map_dir)}
+        store = MapStore(map_dir)
+        loc = Localizer(store, LocalizerConfig())
+        stage_err: dict[str, list] = {}
+        status_counts = {"valid": 0, "unreliable": 0, "failed": 0}
+        rows, times = [], []
+        for name, rgb, T_gt, cam in queries:
+            t1 = time.perf_counter()
+            r = loc.localize(rgb, cam)
+            times.append(time.perf_counter() - t1)
+            status_counts[r.status] += 1
+            stages = [("sparse", r.sparse)] + [(s.name, s) for s in r.dense]
+            row = {"name": name, "status": r.status, "reason": r.reason, "seconds": times[-1],
+                   "timings_ms": r.timings_ms}
+            for sname, s in stages:
+                e = None if s is None or s.T_cam_world is None else pose_errors(s.T_cam_world, T_gt)
+                stage_err.setdefault(sname, []).append(e)
+                row[sname] = None if e is None else {"te_m": e[0], "ae_deg": e[1], "inliers": s.num_inliers}
+            e = None if r.T_cam_world is None else pose_errors(r.T_cam_world, T_gt)
+            stage_err.setdefault("final (any status)", []).append(e)
+            stage_err.setdefault("final (valid only)", []).append(e if r.status == "valid" else None)
+            row["final"] = None if e is None else {"te_m": e[0], "ae_deg": e[1]}
+            rows.append(row)
+            print(f"  {name}: {r.status} {'' if e is None else f'TE {e[0]:.3f} m AE {e[1]:.3f} deg'} "
+                  f"({times[-1]:.1f} s) {r.reason}", flush=True)
+        n = len(queries)
+        for sname in list(stage_err):
+            if len(stage_err[sname]) < n:  # a stage some queries never reached
+                stage_err[sname] += [None] * (n - len(stage_err[sname]))
+        report["hi2gsloc"] = {"stages": {k: stats(v, n) for k, v in stage_err.items()}, "status": status_counts,
+                              "per_query": rows, "median_time_s": float(np.median(times))}
+
+    write_markdown(Path(args.out), report, args)
+    (Path(args.out).with_suffix(".json")).write_text(json.dumps(report, indent=1, default=float))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _num(d, key):
+    return "–" if d is None else f"{d[key]:.3f}"
+
+
+def write_markdown(path: Path, rep: dict, args) -> None:
+    tr = rep["training"]
+    lines = [
+        "# Caliterra real-flight benchmark",
+        "",
+        f"- Date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; machine: {platform.node()} "
+        f"({os.cpu_count()} CPU cores, shared with other jobs; torch {torch.__version__}, {args.threads} threads, "
+        f"no GPU)",
+        f"- Command: `.venv/bin/python benchmarks/bench_caliterra.py --iterations {args.iterations} --long-edge "
+        f"{args.long_edge} --max-gaussians {args.max_gaussians} --fine-long-edge {args.fine_long_edge} "
+        f"--num-landmarks {args.num_landmarks} --detector-iterations {args.detector_iterations}"
+        f"{' --skip-localizer' if args.skip_localizer else ''}`",
+        f"- Split: {rep['train_images']} training images, {len(rep['queries'])} queries (every 6th by name: "
+        f"{', '.join(rep['queries'])}); held-out images and their observations removed from the COLMAP model "
+        f"({rep['train_points']} of {rep['all_points']} SfM points remain).",
+        f"- {GT_NOISE}",
+        "",
+        "## Map training",
+        "",
+        f"- {tr['config']['iterations']} iterations at long edge {tr['config']['long_edge']} px, max "
+        f"{tr['config']['max_gaussians']} Gaussians, SH degree {tr['config']['sh_degree']}; "
+        f"{tr['seconds']:.0f} s; {tr['num_gaussians']} Gaussians.",
+        f"- Held-out renders (10 query poses, long edge {tr['config']['long_edge']} px): PSNR {tr['heldout_psnr']:.2f} dB, "
+        f"SSIM {tr['heldout_ssim']:.3f} (SfM-point initialisation before training: {tr['heldout_psnr_init']:.2f} dB, "
+        f"{tr['heldout_ssim_init']:.3f}).",
+    ]
+    if "map" in rep:
+        m = rep["map"]
+        lines += [f"- Feature map build (XFeat, landmarks, detector): {m['build_seconds']:.0f} s; map size "
+                  f"{m['bytes'] / 1e6:.1f} MB."]
+    hdr = ("| method / stage | posed | median TE (m) | median AE (°) | "
+           + " | ".join(f"recall {t} m / {a}°" for t, a in THRESHOLDS) + " | time / query (s) |")
+    sep = "|" + "---|" * (5 + len(THRESHOLDS))
+    lines += ["", "## Localization of the 10 held-out images", "", hdr, sep]
+    if "hi2gsloc" in rep:
+        h = rep["hi2gsloc"]
+        for name, s in h["stages"].items():
+            lines.append(fmt_row(f"Hi²-GSLoc {name}", s, h["median_time_s"] if name.startswith("final") else None))
+    s = rep["sift"]
+    lines.append(fmt_row("SIFT + PnP baseline", s["stats"], s["median_time_s"]))
+    lines += ["", "Recall counts a query as a miss when it has no pose (for \"valid only\": when it is not valid)."]
+    if "hi2gsloc" in rep:
+        st = rep["hi2gsloc"]["status"]
+        lines += [f"Hi²-GSLoc status: {st['valid']} valid, {st['unreliable']} unreliable, {st['failed']} failed."]
+        lines += ["", "Per query (final pose):", "", "| query | status | TE (m) | AE (°) | sparse TE (m) | reason |",
+                  "|---|---|---|---|---|---|"]
+        for r in rep["hi2gsloc"]["per_query"]:
+            f, sp = r.get("final"), r.get("sparse")
+            lines.append(f"| {r['name']} | {r['status']} | {_num(f, 'te_m')} | {_num(f, 'ae_deg')} | "
+                         f"{_num(sp, 'te_m')} | {r['reason']} |")
+    else:
+        lines += ["", "Hi²-GSLoc rows not run (`--skip-localizer`)."]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
