@@ -91,9 +91,11 @@ def build_config(scene_dir: Path, map_dir: Path):
                        gaussians=scene_dir / "scene.ply", **DEMO_BUILD)
 
 
-# Overrides of the synthetic / build defaults for the demo (the rest keeps the library defaults).
-DEMO_SCENE: dict = {}
-DEMO_BUILD: dict = {}
+# Overrides of the synthetic / build defaults for the demo (the rest keeps the library defaults). Sized for a
+# 2-core CPU: 320 x 240 px at 100 m (GSD ~0.4 m), 16 survey views for the map, a 10-image query flight between
+# the survey lines, features at the image resolution (fine_long_edge 320: 4x fewer pixels than 640).
+DEMO_SCENE: dict = {"area": 200.0, "width": 320, "height": 240, "num_train": 16, "num_query": 10}
+DEMO_BUILD: dict = {"fine_long_edge": 320, "num_landmarks": 4096, "detector_iterations": 100, "seed": SEED}
 
 
 # ------------------------------------------------------------------------------------------------ state

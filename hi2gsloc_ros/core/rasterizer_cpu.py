@@ -428,7 +428,12 @@ class _BlendPairs(torch.autograd.Function):
             g_log_a.masked_fill_(clamped, 0.0)
             j = L.pair_j.to(dtype)
             g_pairs = torch.stack([g_log_a, g_log_a * j, g_log_a * j * j], dim=1)  # [P, 3]
-            g_coef = torch.segment_reduce(g_pairs, "sum", lengths=L.row_len, axis=0)
+            if L.row_len.shape[0] == 0:
+                g_coef = torch.zeros((0, 3), dtype=dtype, device=w.device)
+            elif g_pairs.shape[0] == 0:
+                g_coef = torch.zeros((L.row_len.shape[0], 3), dtype=dtype, device=w.device)
+            else:
+                g_coef = torch.segment_reduce(g_pairs, "sum", lengths=L.row_len, axis=0)
         return (None, g_coef, *g_vals)
 
 

@@ -62,6 +62,10 @@ class FeatureFitConfig:
     pixel_stride: int = 1  # fit on every s-th pixel row and column
     max_normal_nnz: int = 150_000_000  # ~1.8 GB at 12 bytes per entry; exceeded -> FeatureFittingError
     fill_neighbours: int = 4
+    # What λ pulls each feature towards: "zero" (plain ridge) or "splat", the blend-weighted mean of the target
+    # features over the pixels the Gaussian touches (Σ_p w_pj y_p / Σ_p w_pj): a Gaussian the views barely
+    # constrain then keeps the feature of what it covers instead of shrinking to nothing or oscillating.
+    prior: str = "splat"
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "FeatureFitConfig":
@@ -89,10 +93,13 @@ class NormalEquations:
         self.cfg = config or FeatureFitConfig()
         if self.cfg.target not in (TARGET_ALPHA, TARGET_PLAIN):
             raise FeatureFittingError(f"target must be {TARGET_ALPHA!r} or {TARGET_PLAIN!r}, got {self.cfg.target!r}")
+        if self.cfg.prior not in ("zero", "splat"):
+            raise FeatureFittingError(f"prior must be 'zero' or 'splat', got {self.cfg.prior!r}")
         if self.cfg.pixel_stride < 1:
             raise FeatureFittingError(f"pixel_stride must be >= 1, got {self.cfg.pixel_stride}")
         self.AtA = sp.csr_matrix((self.n, self.n), dtype=np.float64)
         self.AtY = np.zeros((self.n, self.dim), np.float64)
+        self.col_sum = np.zeros(self.n, np.float64)  # Σ_p w_pj: the splat prior's normaliser
         self.YtY = 0.0  # Σ ||y||², for the relative objective
         self.num_views = 0
         self.num_pixels = 0
@@ -135,12 +142,15 @@ class NormalEquations:
         if kept.size == 0 or rows.size == 0:
             return 0
         A = sp.csr_matrix((w, (rows, gid)), shape=(kept.size, self.n))
-        Y = target.detach().cpu().reshape(self.dim, H * W)[:, kept].T.double().numpy()  # [P_kept, D]
+        # Pixel-major copy of the kept pixels only ([P_kept, D]); gathering rows of the [H*W, D] view is one pass.
+        Y = target.detach().to("cpu", torch.float32).permute(1, 2, 0).reshape(H * W, self.dim)
+        Y = Y[torch.from_numpy(kept)].numpy().astype(np.float64)
         if self.cfg.target == TARGET_ALPHA:
             Y = Y * a[kept, None]
         At = A.T.tocsr()
         self.AtA = self.AtA + (At @ A)
         self.AtY += At @ Y
+        self.col_sum += np.bincount(gid, weights=w, minlength=self.n)
         self.YtY += float((Y * Y).sum())
         self.num_pixels += int(kept.size)
         self.num_pairs += int(rows.size)
@@ -161,16 +171,24 @@ class NormalEquations:
         if not fitted.any():
             raise FeatureFittingError("no Gaussian received any blending weight in the kept pixels; nothing to fit")
         lam = float(self.cfg.regularization) * float(diag[fitted].mean())
-        # Unconstrained rows are identity rows after + λI (their solution is 0); they are filled afterwards.
-        M = M + sp.diags(np.where(fitted, lam, 1.0), format="csr")
-        X, iters, rel = _block_pcg(M, self.AtY, self.cfg.max_iterations, self.cfg.tolerance, x0)
-        X[~fitted] = 0.0
+        # Unconstrained Gaussians decouple (their rows and columns of AᵀA are zero): solve on the fitted ones only,
+        # which in a sparsely covered map is often a fraction of N.
+        idx = np.flatnonzero(fitted)
+        Mff = M[idx][:, idx].tocsr()
+        Msub = Mff + sp.diags(np.full(idx.size, lam), format="csr")
+        x0_sub = None if x0 is None else np.asarray(x0, np.float64)[idx]
+        rhs = self.AtY[idx]
+        if self.cfg.prior == "splat":
+            rhs = rhs + lam * (self.AtY[idx] / self.col_sum[idx, None])
+        Xsub, iters, rel = _block_pcg(Msub.tocsr(), rhs, self.cfg.max_iterations, self.cfg.tolerance, x0_sub)
+        # Data term ||A f − y||² relative to ||y||² (0 = perfect fit); the filled rows do not enter it.
+        data = float(np.einsum("ij,ij->", Xsub, Mff @ Xsub) - 2 * np.einsum("ij,ij->", Xsub, self.AtY[idx]) + self.YtY)
+        X = np.zeros((self.n, self.dim), np.float64)
+        X[idx] = Xsub
+        del Mff, Msub, Xsub, rhs
         n_filled = 0
         if (~fitted).any() and means is not None:
             X, n_filled = _fill_from_neighbours(np.asarray(means), X, fitted, self.cfg.fill_neighbours)
-        # Objective ||A f − y||² + λ||f||² relative to ||y||² (0 = perfect fit).
-        MX = self.AtA @ X
-        obj = float((X * MX).sum() - 2 * (X * self.AtY).sum() + self.YtY)
         info = {
             "num_gaussians": self.n,
             "num_fitted": int(fitted.sum()),
@@ -182,7 +200,7 @@ class NormalEquations:
             "lambda": lam,
             "cg_iterations": iters,
             "cg_relative_residual": rel,
-            "relative_objective": obj / max(self.YtY, 1e-30),
+            "relative_objective": data / max(self.YtY, 1e-30),
             "solve_s": time.perf_counter() - t0,
         }
         Xf = X.astype(np.float32)
@@ -191,32 +209,40 @@ class NormalEquations:
 
 def _block_pcg(M: sp.csr_matrix, B: np.ndarray, max_iter: int, tol: float, x0: np.ndarray | None):
     """Jacobi-preconditioned CG on M X = B for every column of B [N, D] at once (M SPD).
-    Returns (X, iterations, max relative residual)."""
-    inv_d = 1.0 / M.diagonal()
+    Returns (X, iterations, max relative residual).
+
+    Every dense update is in place into preallocated [N, D] buffers and column dot products use einsum: with
+    N ~ 1e5..1e6 and D = 64 the temporaries of the naive expressions cost more than the sparse products.
+    """
+    inv_d = (1.0 / M.diagonal())[:, None]
     X = np.zeros_like(B) if x0 is None else np.array(x0, dtype=np.float64)
-    R = B - M @ X
-    Z = R * inv_d[:, None]
+    R = B - M @ X if x0 is not None else B.copy()
+    Z = R * inv_d
     P = Z.copy()
-    rz = (R * Z).sum(0)
-    bnorm = np.linalg.norm(B, axis=0)
+    tmp = np.empty_like(B)
+    rz = np.einsum("ij,ij->j", R, Z)
+    bnorm = np.sqrt(np.einsum("ij,ij->j", B, B))
     bnorm[bnorm == 0] = 1.0
-    rel = float((np.linalg.norm(R, axis=0) / bnorm).max())
+    rel = float((np.sqrt(np.einsum("ij,ij->j", R, R)) / bnorm).max())
     it = 0
     while it < max_iter and rel > tol:
         MP = M @ P
-        pmp = (P * MP).sum(0)
+        pmp = np.einsum("ij,ij->j", P, MP)
         active = pmp > 0
         alpha = np.where(active, rz / np.where(active, pmp, 1.0), 0.0)
-        X += P * alpha
-        R -= MP * alpha
+        np.multiply(P, alpha, out=tmp)
+        X += tmp
+        MP *= alpha
+        R -= MP
         it += 1
-        rel = float((np.linalg.norm(R, axis=0) / bnorm).max())
+        rel = float((np.sqrt(np.einsum("ij,ij->j", R, R)) / bnorm).max())
         if rel <= tol:
             break
-        Z = R * inv_d[:, None]
-        rz_new = (R * Z).sum(0)
+        np.multiply(R, inv_d, out=Z)
+        rz_new = np.einsum("ij,ij->j", R, Z)
         beta = np.where(rz > 0, rz_new / np.where(rz > 0, rz, 1.0), 0.0)
-        P = Z + P * beta
+        P *= beta
+        P += Z
         rz = rz_new
     return X, it, rel
 

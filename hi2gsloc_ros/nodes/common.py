@@ -434,9 +434,14 @@ def run_node_main(node_factory: Callable[[], Any], args: list[str] | None = None
 
     rclpy.init(args=args)
     node = None
-    code = 0
     try:
-        node = node_factory()
+        try:
+            node = node_factory()
+        except Exception as e:  # e.g. a parameter value outside its declared range, or of the wrong type
+            import sys
+
+            print(f"error: cannot create the node: {type(e).__name__}: {e}", file=sys.stderr)
+            return 2
         if isinstance(node, LifecycleNode) and node.get_parameter("autostart").value:
             # autostart asked for a working node: a failed transition ends the process (exit code 1, the
             # reason logged), so a launch file's respawn or a shell user sees it at once.
@@ -458,7 +463,7 @@ def run_node_main(node_factory: Callable[[], Any], args: list[str] | None = None
                 shutdown()
             node.destroy_node()
         rclpy.try_shutdown()
-    return code
+    return 0
 
 
 def ms_since(t0: float) -> float:

@@ -147,8 +147,8 @@ class DenseRefinerNode(LocalizingNode):
 
     # ---------------------------------------------------------------------------------------------- input
     def _on_image(self, msg: Image) -> None:
-        # Raw messages only: decoding waits until an initial pose asks for the image (most are never needed
-        # in the stack, where the handoff carries the decoded image).
+        # Raw messages only, bounded: decoding waits until an initial pose asks for the image (in the stack
+        # none is needed: the handoff carries the sparse stage's features).
         if self._active:
             self._images.put(stamp_to_ns(msg.header.stamp), msg)
 

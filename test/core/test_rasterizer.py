@@ -404,6 +404,20 @@ def test_gradients_reach_every_parameter_float32():
         assert float(gnorm[~vis].sum()) == 0.0, name  # and nothing else does
 
 
+@pytest.mark.parametrize("n, z", [(0, 4.0), (2, -4.0)])
+def test_backward_through_an_empty_render_gives_zero_gradients(n, z):
+    """A training view that sees nothing (empty set, or everything behind the camera) must not crash."""
+    means = torch.tensor([[0.0, 0.0, z], [0.3, 0.1, z]])[:n].requires_grad_(True)
+    params = [means, torch.tensor([[1.0, 0, 0, 0]] * n).reshape(n, 4).requires_grad_(True),
+              torch.full((n, 3), 0.1).requires_grad_(True), torch.full((n,), 0.5).requires_grad_(True),
+              torch.rand(n, 3).requires_grad_(True), torch.rand(n, 70).requires_grad_(True)]
+    out = render(*params[:4], camera=CAM, viewmat=torch.eye(4), colors=params[4], features=params[5],
+                 backend="cpu")
+    (out.rgb.sum() + out.features.sum() + out.depth.sum() + out.alpha.sum()).backward()
+    for p in params:
+        assert p.grad is not None and p.grad.shape == p.shape and float(p.grad.abs().sum()) == 0.0
+
+
 # ------------------------------------------------------------------------------------------ render_cloud
 def _cloud(n, degree, seed=0, with_features=True):
     rng = np.random.default_rng(seed)

@@ -111,3 +111,10 @@ def test_stack_cli_runs_the_graph_and_stops_on_sigint(tmp_path):
     assert proc.returncode == 0, err[-3000:]
     assert "running map_server, sparse_localizer, dense_refiner" in err
     assert "Traceback" not in err, err[-3000:]
+
+
+def test_out_of_range_parameter_is_a_one_line_error():
+    r = _run(["-m", "hi2gsloc_ros.nodes.dense_refiner", "--ros-args", "-p", "image_buffer_size:=0"])
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "error: cannot create the node" in r.stderr and "image_buffer_size" in r.stderr
+    assert "Traceback" not in r.stderr

@@ -252,7 +252,7 @@ def test_navsatfix_prior_is_converted_with_the_map_geo_origin(graph):
     fix = NavSatFix()
     fix.header.stamp = ns_to_stamp(T0)
     fix.latitude, fix.longitude, fix.altitude = 47.0 + 100.0 / 111_195.0, 8.0, 410.0  # ~100 m north, 10 m up
-    fix.position_covariance = [100.0, 0, 0, 0, 100.0, 0, 0, 0, 400.0]  # sigma 10 m -> radius 30 m > 20
+    fix.position_covariance = [100.0, 0.0, 0.0, 0.0, 100.0, 0.0, 0.0, 0.0, 400.0]  # sigma 10 m -> radius 30 m > 20
     fix.position_covariance_type = NavSatFix.COVARIANCE_TYPE_DIAGONAL_KNOWN
     fix_pub.publish(fix)
     io["info"].publish(camera_info_msg(TINY_CAMERA, T0))
