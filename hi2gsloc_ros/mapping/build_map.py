@@ -473,14 +473,20 @@ def _project_visible(positions: np.ndarray, vis: np.ndarray, cam: PinholeCamera,
 def _detector_report(det, source: FineMapSource, target_uv: list[np.ndarray], det_cfg: DetectorTrainConfig,
                      max_views: int = 5) -> dict:
     """Loss history summary + recall of the visible landmarks' pixels (detected within 2 / 4 fine px, top 2048)."""
-    rec2, rec4, nk = [], [], []
+    rec2, rec4, nk, base2 = [], [], [], []
+    gen = torch.Generator().manual_seed(0)
     for i in range(min(max_views, len(source))):
-        score = det.detector.score_map(source[i])
+        fine = source[i]
+        score = det.detector.score_map(fine)
         uv, _ = detect_keypoints(score, nms_radius=4, threshold=0.0, top_k=2048)
         tgt = torch.from_numpy(target_uv[i]).float()
         rec2.append(keypoint_recall(uv, tgt, 2.0))
         rec4.append(keypoint_recall(uv, tgt, 4.0))
         nk.append(len(uv))
+        # Chance level: as many uniformly random pixels as detections (what recall means depends on density).
+        H, W = fine.shape[1:]
+        rnd = torch.rand(len(uv), 2, generator=gen) * torch.tensor([float(W), float(H)])
+        base2.append(keypoint_recall(rnd, tgt, 2.0))
     losses = det.losses
     k = max(1, min(10, len(losses)))
     return {
@@ -493,6 +499,7 @@ def _detector_report(det, source: FineMapSource, target_uv: list[np.ndarray], de
         "train_seconds": round(float(det.seconds), 3),
         "train_recall_2px": float(np.mean(rec2)) if rec2 else None,
         "train_recall_4px": float(np.mean(rec4)) if rec4 else None,
+        "chance_recall_2px": float(np.mean(base2)) if base2 else None,
         "mean_keypoints": float(np.mean(nk)) if nk else None,
         "mean_targets": float(np.mean([len(u) for u in target_uv])),
         "config": asdict(det_cfg),

@@ -54,7 +54,10 @@ class FeatureFittingError(ValueError):
 
 @dataclass
 class FeatureFitConfig:
-    regularization: float = 1e-4  # λ relative to the mean diagonal of AᵀA
+    # λ relative to the mean diagonal of AᵀA. Measured on a 17.7k-Gaussian synthetic scene (12 training, 4 held-out
+    # views): held-out cosine 0.733-0.737 for any λ in 1e-4..1 with either prior, training 0.918; 1e-2 needs 20 CG
+    # iterations instead of 28. The held-out gap comes from XFeat's view dependence, not from the regulariser.
+    regularization: float = 1e-2
     max_iterations: int = 300  # CG iterations (per channel, all channels together)
     tolerance: float = 1e-5  # stop when every channel's ||r|| / ||b|| is below this
     min_alpha: float = 0.05  # pixels with less accumulated alpha are not fitted

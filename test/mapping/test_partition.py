@@ -1,4 +1,5 @@
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -210,3 +211,48 @@ def test_plan_errors():
         plan_partition(model, (0, 2))
     with pytest.raises(PartitionError, match="without images"):
         plan_partition(ColmapModel({1: CAM}, {}, model.points3D), (1, 1))
+
+
+# --- training cells in worker processes ------------------------------------------------------------------------
+def test_train_partitioned_in_worker_processes_and_merge(tmp_path):
+    from hi2gsloc_ros.core.gaussians import read_ply
+    from hi2gsloc_ros.mapping.partition import CellTrainConfig, train_partitioned
+    from hi2gsloc_ros.mapping.train_gaussians import TrainConfig
+
+    from .test_train_gaussians import write_training_scene
+
+    model = write_training_scene(tmp_path / "scene")
+    plans = plan_partition(model, (2, 1))
+    cfg = CellTrainConfig(sparse_dir=str(tmp_path / "scene" / "sparse"), image_dir=str(tmp_path / "scene" / "images"),
+                          out_dir=str(tmp_path / "cells"),
+                          train=TrainConfig(iterations=3, long_edge=32, densify_from=10 ** 6, progress=False),
+                          num_threads=1)
+    paths = train_partitioned(plans, cfg, max_workers=2, engine="process")
+    assert [Path(p).name for p in paths] == ["cell_000.ply", "cell_001.ply"]
+    clouds = [read_ply(p) for p in paths]
+    for p, c in zip(plans, clouds):
+        assert len(c) == len(p.point_ids)  # initialised from the cell's own points (no densification here)
+    merged = merge_cells(clouds, plans)
+    total = GaussianCloud.concat(merged)
+    assert np.all(np.isfinite(total.means)) and len(total) <= sum(len(c) for c in clouds)
+    for p, c in zip(plans, merged):
+        assert np.all(owner_of(c.means[:, :2], plans) == p.id)
+    # A finished cell is not trained again.
+    mtimes = [Path(p).stat().st_mtime_ns for p in paths]
+    assert train_partitioned(plans, cfg, max_workers=1, engine="serial") == paths
+    assert [Path(p).stat().st_mtime_ns for p in paths] == mtimes
+
+
+def test_train_partitioned_engine_errors(tmp_path):
+    from hi2gsloc_ros.mapping.partition import CellTrainConfig, train_partitioned
+
+    cfg = CellTrainConfig(sparse_dir=".", image_dir=".", out_dir=str(tmp_path))
+    with pytest.raises(PartitionError, match="engine must be one of"):
+        train_partitioned([], cfg, engine="dask")
+    with pytest.raises(PartitionError, match="max_workers must be >= 1"):
+        train_partitioned([], cfg, max_workers=0)
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        with pytest.raises(PartitionError, match="needs the ray package"):
+            train_partitioned([], cfg, engine="ray")

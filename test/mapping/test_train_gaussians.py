@@ -69,10 +69,21 @@ def write_training_scene(root: Path, n_views=6, seed=0, num_points=300):
         q, t = qvec_tvec_from_pose(T)
         images[i + 1] = ColmapImage(i + 1, q, t, 1, name)
     pick = rng.choice(len(gt), num_points, replace=False)
+    xyz = gt.means[pick] + rng.normal(0, 0.05, (num_points, 3))
+    # Observations: every point in every view whose image it projects into (consistent tracks and POINTS2D).
+    tracks = {k: [] for k in range(1, num_points + 1)}
+    for iid, im in images.items():
+        pc = xyz @ im.T_cam_world[:3, :3].T + im.T_cam_world[:3, 3]
+        uv = CAMERA.distort_points(pc[:, :2] / pc[:, 2:] * [CAMERA.fx, CAMERA.fy] + [CAMERA.cx, CAMERA.cy])
+        inside = np.flatnonzero((uv[:, 0] >= 0) & (uv[:, 0] < CAMERA.width) & (uv[:, 1] >= 0) & (uv[:, 1] < CAMERA.height))
+        images[iid] = ColmapImage(iid, im.qvec, im.tvec, 1, im.name, uv[inside], inside + 1)
+        for idx, j in enumerate(inside):
+            tracks[int(j) + 1].append((iid, idx))
     points = {}
-    for k, j in enumerate(pick, start=1):
-        rgb = np.clip(gt.colors()[j] * 0.5 + 0.25, 0, 1) * 255  # deliberately washed out: training must fix it
-        points[k] = Point3D(k, gt.means[j] + rng.normal(0, 0.05, 3), rgb.astype(np.uint8), 0.5, [1], [0])
+    for k in range(1, num_points + 1):
+        rgb = np.clip(gt.colors()[pick[k - 1]] * 0.5 + 0.25, 0, 1) * 255  # washed out: training must fix it
+        tr = np.array(tracks[k], dtype=np.int64).reshape(-1, 2)
+        points[k] = Point3D(k, xyz[k - 1], rgb.astype(np.uint8), 0.5, tr[:, 0], tr[:, 1])
     model = ColmapModel({1: CAMERA}, images, points)
     write_model_text(model, root / "sparse")
     return model
