@@ -92,9 +92,9 @@ def build_config(scene_dir: Path, map_dir: Path):
 
 
 # Overrides of the synthetic / build defaults for the demo (the rest keeps the library defaults). Sized for a
-# 2-core CPU: 320 x 240 px at 100 m (GSD ~0.4 m), 16 survey views for the map, a 10-image query flight between
+# 2-core CPU: 320 x 240 px at 100 m (GSD ~0.4 m), 16 survey views for the map, a 20-image query flight between
 # the survey lines, features at the image resolution (fine_long_edge 320: 4x fewer pixels than 640).
-DEMO_SCENE: dict = {"area": 200.0, "width": 320, "height": 240, "num_train": 16, "num_query": 10}
+DEMO_SCENE: dict = {"area": 200.0, "width": 320, "height": 240, "num_train": 16, "num_query": 20}
 DEMO_BUILD: dict = {"fine_long_edge": 320, "num_landmarks": 4096, "detector_iterations": 100, "seed": SEED}
 
 
@@ -217,24 +217,54 @@ def make_map(out: Path, scene_dir: Path, state: dict, fresh: bool) -> Path:
     return map_dir
 
 
+class _StackKeepingBridgeStats:
+    """The replay's in-process stack, reading the MAVLink bridge's counters (sent, dropped by reason) just before
+    the stack shuts down, so the demo can account for every valid pose."""
+
+    def __init__(self, cfg, context):
+        from ..evaluation.replay import start_stack_in_process
+
+        self.handle = start_stack_in_process(cfg, context)
+        self.bridge_stats = None
+
+    def shutdown(self) -> None:
+        node = self.handle.stack.nodes.get("mavlink_bridge")
+        bridge = getattr(node, "_bridge", None)
+        if bridge is not None:
+            try:
+                self.bridge_stats = bridge.stats()
+            except Exception:  # noqa: BLE001 - counters are informative only
+                pass
+        self.handle.shutdown()
+
+
 def replay(out: Path, scene_dir: Path, map_dir: Path, device: str, max_frames: int | None):
     from ..evaluation.replay import ReplayConfig, run_replay
 
     listener = MavlinkListener()
     _say(f"  MAVLink: pymavlink listener (stand-in autopilot) on udp 127.0.0.1:{listener.port}")
-    bridge = {"connection": f"udpout:127.0.0.1:{listener.port}", "profile": "px4", "message": "odometry"}
+    # The synthetic query flight covers ~21 m between images (2 Hz): above the bridge's default 3 m jump threshold
+    # every pose would count as a reset; 60 m still flags a real relocalization jump.
+    bridge = {"connection": f"udpout:127.0.0.1:{listener.port}", "profile": "px4", "message": "odometry",
+              "jump_threshold_m": 60.0}
     cfg = ReplayConfig(
         map_dir=map_dir, bag_path=scene_dir / "flight_bag", out_dir=out / "report", through_ros=True, rate=1.0,
         force=True, device=device, max_frames=max_frames,
         stack_params={"nodes": ["map_server", "sparse_localizer", "dense_refiner", "mavlink_bridge"],
                       "mavlink_bridge": bridge},
     )
+    stacks: list[_StackKeepingBridgeStats] = []
+
+    def factory(c, context):
+        stacks.append(_StackKeepingBridgeStats(c, context))
+        return stacks[-1]
+
     try:
-        outcome = run_replay(cfg)
+        outcome = run_replay(cfg, stack_factory=factory)
         time.sleep(0.5)  # the last ODOMETRY may still be in flight on the loopback
     finally:
         listener.close()
-    return outcome, listener
+    return outcome, listener, (stacks[0].bridge_stats if stacks else None)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -262,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
             map_dir = make_map(out, scene_dir, state, args.fresh)
         timings["map"] = s.seconds
         with _Step(3, 3, "replay the flight through the node graph (DDS, /clock) with the MAVLink bridge") as s:
-            outcome, listener = replay(out, scene_dir, map_dir, args.device, args.max_frames)
+            outcome, listener, bridge_stats = replay(out, scene_dir, map_dir, args.device, args.max_frames)
         timings["replay"] = s.seconds
     except DemoError as e:
         print(f"hi2gsloc-demo: error: {e}", file=sys.stderr)
@@ -285,6 +315,9 @@ def main(argv: list[str] | None = None) -> int:
     print(outcome.summary())
     print(f"MAVLink: {odo} ODOMETRY messages received by the listener for {n_valid} valid poses "
           f"({listener.counts.get('HEARTBEAT', 0)} HEARTBEATs; all: {dict(sorted(listener.counts.items()))})")
+    if bridge_stats is not None:
+        print(f"MAVLink bridge: {bridge_stats.poses_received} poses in, {bridge_stats.poses_sent} sent, dropped "
+              f"{dict(bridge_stats.dropped) or 'none'}, reset_counter {bridge_stats.reset_counter}")
     print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()) + f", total {total:.1f} s")
     print(f"report: {outcome.out_dir / 'report.md'}")
     summary = {"timings_s": timings, "total_s": total, "mavlink_counts": listener.counts,

@@ -58,7 +58,7 @@ class LandmarkDetector(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.logits(x))
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def score_map(self, features: torch.Tensor) -> torch.Tensor:
         """features [D, H, W] (any float dtype) -> scores [H, W] float32 in [0, 1]."""
         p = next(self.parameters())

@@ -188,7 +188,7 @@ class DenseFeatureExtractor(ABC):
             d.update(input_width=int(cf.width), input_height=int(cf.height))
         return d
 
-    @torch.inference_mode()
+    @torch.no_grad()  # not inference_mode: callers (detector training) may feed the maps into autograd graphs
     def extract(self, image_rgb: np.ndarray, camera: PinholeCamera) -> DenseFeatures:
         """image_rgb [H, W, 3] uint8 (or [H, W] grey) taken with the pinhole ``camera`` (size H x W) -> DenseFeatures."""
         validate_image(image_rgb, camera)

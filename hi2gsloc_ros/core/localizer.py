@@ -269,7 +269,7 @@ class Localizer:
         positions = np.asarray(lm.positions, dtype=np.float64)
         if positions.ndim != 2 or positions.shape[1] != 3 or len(positions) == 0:
             raise LocalizerError(f"map has no usable landmarks (positions shape {positions.shape})")
-        feats = torch.as_tensor(np.asarray(lm.features)).to(self.device, torch.float32)
+        feats = torch.as_tensor(np.array(lm.features, dtype=np.float32)).to(self.device)  # copy: the store shares read-only arrays
         if feats.ndim != 2 or feats.shape[0] != len(positions):
             raise LocalizerError(f"landmark features {tuple(feats.shape)} do not match {len(positions)} positions")
         if feats.shape[1] != self.extractor.dim:

@@ -1,11 +1,16 @@
 """Render a set of 3D Gaussians from a pinhole camera: RGB, N-channel features, expected depth, alpha,
 per-Gaussian visibility and (optionally) the sparse per-pixel blending weights.
 
-One entry point, ``render``; two backends with the same conventions (gsplat 1.5.3, METHOD.md §9):
+One entry point, ``render``; three backends with the same conventions (gsplat 1.5.3, METHOD.md §9):
 
-- ``"cpu"``: pure torch (``core.rasterizer_cpu``), differentiable with autograd, runs on the tensors' device.
+- ``"cpu"`` (alias ``"torch"``): pure torch (``core.rasterizer_cpu``), differentiable with autograd, runs on the
+  tensors' device.
+- ``"numba"``: forward-only compiled tile kernel on the CPU (``core.rasterizer_numba``), imported lazily; several
+  times faster than "cpu", no autograd (asking it for a gradient raises).
 - ``"gsplat"``: ``gsplat.rasterization`` on CUDA (``core.rasterizer_gsplat``), imported lazily.
-- ``"auto"``: gsplat when ``torch.cuda.is_available()`` and ``import gsplat`` works, else cpu.
+- ``"auto"``: gsplat when ``torch.cuda.is_available()`` and ``import gsplat`` works; else numba when no
+  gradient is needed (grad mode off, or no input requires grad), the inputs are on the CPU and numba imports;
+  else cpu.
 
 Conventions: ``viewmat`` is world-to-camera (``T_cam_world``) in OpenCV axes (x right, y down, z forward);
 the camera is a ``PinholeCamera`` with its real principal point; the centre of pixel (u, v) is
@@ -26,7 +31,7 @@ import torch
 from .camera import PinholeCamera
 
 SH_C0 = 0.28209479177387814
-_BACKENDS = ("auto", "cpu", "torch", "gsplat")
+_BACKENDS = ("auto", "cpu", "torch", "gsplat", "numba")
 _MODES = ("classic", "antialiased")
 
 
@@ -82,11 +87,33 @@ def gsplat_available() -> bool:
     return True
 
 
-def resolve_backend(backend: str) -> str:
+_NUMBA_OK: bool | None = None
+
+
+def numba_available() -> bool:
+    """True when the numba backend can run here (``core.rasterizer_numba`` imports, i.e. numba is installed).
+    Importing it does not compile anything; the kernels compile on first use, or load from numba's cache."""
+    global _NUMBA_OK
+    if _NUMBA_OK is None:
+        try:
+            from . import rasterizer_numba  # noqa: F401
+        except Exception:  # ImportError, or a numba / llvmlite build that does not fit this numpy
+            _NUMBA_OK = False
+        else:
+            _NUMBA_OK = True
+    return _NUMBA_OK
+
+
+def resolve_backend(backend: str, *, needs_grad: bool = True, device: torch.device | str | None = None) -> str:
+    """The backend ``render`` uses: "cpu", "gsplat" or "numba". ``needs_grad`` / ``device`` describe the render
+    (the defaults, "a gradient may be needed" and the CPU, make "auto" choose between gsplat and cpu only)."""
     if backend not in _BACKENDS:
         raise RasterizerError(f"backend must be one of {_BACKENDS}, got {backend!r}")
     if backend == "auto":
-        return "gsplat" if gsplat_available() else "cpu"
+        if gsplat_available():
+            return "gsplat"
+        on_cpu = device is None or torch.device(device).type == "cpu"
+        return "numba" if (not needs_grad and on_cpu and numba_available()) else "cpu"
     if backend == "torch":
         return "cpu"
     return backend
@@ -167,7 +194,7 @@ def render(
         raise RasterizerError(f"far_plane must be > near_plane, got far_plane={far_plane} near_plane={near_plane}")
     if not (math.isfinite(eps2d) and eps2d >= 0):
         raise RasterizerError(f"eps2d must be finite and >= 0, got {eps2d}")
-    backend = resolve_backend(backend)
+    resolve_backend(backend)  # validates the name; "auto" is decided below, once the inputs are known
 
     means = _as_tensor("means", means, None, None)
     if means.dtype not in (torch.float32, torch.float64):
@@ -212,6 +239,15 @@ def render(
         _check_shape("background", background, (3,))
         _check_finite("background", background)
 
+    inputs = [x for x in (means, quats, scales, opacities, viewmat, colors, features, background) if x is not None]
+    needs_grad = torch.is_grad_enabled() and any(x.requires_grad for x in inputs)
+    backend = resolve_backend(backend, needs_grad=needs_grad, device=device)
+    if backend == "numba":
+        if needs_grad:
+            raise RasterizerError("backend 'numba' is forward-only, but an input requires grad (use backend 'cpu' "
+                                  "or 'auto', or render under torch.no_grad())")
+        if not numba_available():
+            raise RasterizerError("backend 'numba' needs the numba package, which does not import here")
     kwargs = dict(
         camera=camera, viewmat=viewmat, colors=colors, features=features, depth=depth, visibility=visibility,
         blend_weights=blend_weights, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
@@ -221,6 +257,10 @@ def render(
         from .rasterizer_gsplat import render_gsplat
 
         return render_gsplat(means, quats, scales, opacities, **kwargs)
+    if backend == "numba":
+        from .rasterizer_numba import render_numba
+
+        return render_numba(means, quats, scales, opacities, **kwargs)
     return _render_cpu(means, quats, scales, opacities, **kwargs)
 
 

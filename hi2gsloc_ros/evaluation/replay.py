@@ -7,10 +7,19 @@ Two modes give the same numbers (within noise), which a test checks:
   replay collects ``/hi2gsloc/validity`` (one record per image) and ``/hi2gsloc/pose`` (valid poses).
 
 Through ROS, the replay runs lock-step by default: it publishes one image, then waits for that image's validity
-record (or ``result_timeout_s``) before the next. A real camera does not wait, but a 2-core CPU needs seconds per
-query, so publishing at the bag's rate would drop almost every frame in the sensor-data queues (depth 5, best
-effort) and measure the queue, not the localizer. ``rate`` still caps the pace (stamp gaps / rate of wall time
-between images); ``wait_for_results=False`` publishes at that pace regardless, to see what a real-time feed gets.
+record (or ``result_timeout_s``; a frame without one is reported failed with that reason) before the next. A real
+camera does not wait, but a 2-core CPU needs seconds per query, so publishing at the bag's rate would drop almost
+every frame in the nodes' newest-only queues and measure the queue, not the localizer. ``rate`` still caps the
+pace (stamp gaps / rate of wall time between images); ``wait_for_results=False`` publishes at that pace
+regardless, to see what a real-time feed gets. /clock carries each image's stamp just before the image, so every
+node on sim time (the stack is started with use_sim_time) sees the bag's time: pose ages, priors, the MAVLink
+bridge's time_usec. After each result the graph gets ``settle_s`` before the clock moves on (the bridge would
+otherwise see the frame's pose one frame interval old), and ``drain_s`` at the end.
+
+Both modes localize with the same camera: an undistorted CameraInfo becomes the PinholeCamera of its K (ROS
+principal point + 0.5, ``CameraModel.from_camera_info``), a distorted one the CameraModel. Through ROS, rejected
+frames carry a pose only when the graph puts ``qvec``/``tvec`` into their validity record (the stack publishes
+valid poses only); otherwise their errors are missing from the unfiltered metrics, which metrics.json notes.
 
 The report folder (written into a hidden temporary sibling and renamed at the end, so a folder that exists is a
 complete one): poses.tum, poses.jsonl, metrics.json, report.md, PNG plots, estimated_poses.mcap.
@@ -81,6 +90,11 @@ class ReplayConfig:
     wait_for_results: bool = True
     result_timeout_s: float = 120.0  # per image; a slow CPU needs seconds, a dead graph should not hang forever
     discovery_timeout_s: float = 30.0
+    # After each result (lock-step), let the rest of the graph (e.g. the MAVLink bridge) handle that frame before
+    # /clock jumps to the next stamp: otherwise a consumer that checks pose age against sim time sees the pose a
+    # whole frame interval old. At the end, give the graph drain_s before it is shut down.
+    settle_s: float = 0.2
+    drain_s: float = 1.0
     domain_id: int | None = None  # None: ROS_DOMAIN_ID of the environment
 
     def __post_init__(self) -> None:
@@ -351,6 +365,7 @@ class _GraphReplayer:
         self.context = rclpy.Context()
         domain = cfg.domain_id if cfg.domain_id is not None else int(os.environ.get("ROS_DOMAIN_ID", "0"))
         rclpy.init(context=self.context, domain_id=domain)
+        self.domain = domain
         self.stack = None
         self.executor = None
         self._thread = None
@@ -447,8 +462,7 @@ class _GraphReplayer:
         else:
             raise ReplayError(
                 f"no ROS node subscribes to {self.cfg.image_topic} and publishes {VALIDITY_TOPIC} within "
-                f"{self.cfg.discovery_timeout_s:g} s (is the stack running with ROS_DOMAIN_ID="
-                f"{os.environ.get('ROS_DOMAIN_ID', '0')}?)")
+                f"{self.cfg.discovery_timeout_s:g} s (is the stack running with ROS_DOMAIN_ID={self.domain}?)")
         if self.node.count_publishers(MAP_INFO_TOPIC) > 0:
             with self.cond:
                 self.cond.wait_for(lambda: self.map_info is not None, timeout=max(0.0, deadline - time.monotonic()))
@@ -537,12 +551,15 @@ def _run_through_ros(cfg: ReplayConfig, bag: FlightBag, gt_lookup: Callable, tot
             published[stamp] = g.publish_frame(stamp, image_msg, info_msg)
             order.append(stamp)
             if cfg.wait_for_results:
-                g.wait_result(stamp, cfg.result_timeout_s)
+                if g.wait_result(stamp, cfg.result_timeout_s) and cfg.settle_s > 0:
+                    time.sleep(cfg.settle_s)
             progress.update(_frame_from_graph(g, stamp, published[stamp], gt_lookup, cfg)[0])
         if not cfg.wait_for_results:  # give the graph the time to finish the tail of the flight
             deadline = time.monotonic() + cfg.result_timeout_s
             for s in order:
                 g.wait_result(s, max(0.0, deadline - time.monotonic()))
+        if cfg.drain_s > 0:
+            time.sleep(cfg.drain_s)
         with g.cond:  # freeze what arrived
             return [_frame_from_graph(g, s, published[s], gt_lookup, cfg) for s in order]
     except BagError as e:

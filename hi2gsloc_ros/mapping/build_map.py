@@ -209,6 +209,7 @@ def validate_inputs(cfg: BuildConfig):
         more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
         raise BuildError(f"--images {cfg.images}: {len(missing)} of {len(model.images)} images of the COLMAP model "
                          f"are missing: {', '.join(missing[:5])}{more}")
+    _check_image_headers(views)
     holdout: list[_View] = []
     if cfg.holdout_every > 0:
         holdout = [v for i, v in enumerate(views) if i % cfg.holdout_every == cfg.holdout_every - 1]
@@ -216,6 +217,27 @@ def validate_inputs(cfg: BuildConfig):
         if not views:
             raise BuildError(f"holdout_every={cfg.holdout_every} leaves no training view")
     return cloud, model, views, holdout
+
+
+def _check_image_headers(views: list[_View]) -> None:
+    """Every image readable and of its camera's size, from the file headers only (no decoding)."""
+    try:
+        from PIL import Image
+    except ImportError:  # Pillow comes with matplotlib; without it sizes are checked when each image is loaded
+        return
+    bad = []
+    for v in views:
+        try:
+            with Image.open(v.path) as im:
+                size = im.size
+        except (OSError, ValueError) as e:
+            bad.append(f"{v.name} (unreadable: {_one_line(e)})")
+            continue
+        if size != (v.model.width, v.model.height):
+            bad.append(f"{v.name} is {size[0]}x{size[1]}, its camera {v.camera_id} is {v.model.width}x{v.model.height}")
+    if bad:
+        more = f" and {len(bad) - 3} more" if len(bad) > 3 else ""
+        raise BuildError(f"images do not match the COLMAP model: {'; '.join(bad[:3])}{more}")
 
 
 def _one_line(e: BaseException) -> str:

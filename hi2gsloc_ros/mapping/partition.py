@@ -107,7 +107,8 @@ class CellPlan:
 # Planning
 # ------------------------------------------------------------------------------------------------------------
 def split_equal_counts(values: np.ndarray, parts: int) -> np.ndarray:
-    """Boundaries [parts + 1] that split ``values`` [K] into ``parts`` groups of equal count (±1).
+    """Boundaries [parts + 1] that split ``values`` [K] into ``parts`` groups of equal count (±1, or ± a group
+    of equal values).
 
     The first boundary is -inf, the last +inf; inner boundaries lie half-way between the neighbouring sorted
     values of two groups, so a value v belongs to group g when b[g] <= v < b[g + 1].
@@ -117,15 +118,22 @@ def split_equal_counts(values: np.ndarray, parts: int) -> np.ndarray:
         raise PartitionError(f"the number of parts must be >= 1, got {parts}")
     if values.size < parts:
         raise PartitionError(f"cannot split {values.size} cameras into {parts} groups along one axis")
-    cuts = np.round(np.arange(1, parts) * values.size / parts).astype(int)  # first index of each later group
+    # A cut can only fall between two different values; with ties (cameras on one flight line share x exactly
+    # in planned surveys) it moves to the nearest index where the value changes, so counts are equal up to the
+    # size of a tie group.
+    valid_cuts = np.flatnonzero(values[1:] > values[:-1]) + 1  # index c: values[c - 1] < values[c]
     bounds = np.empty(parts + 1)
     bounds[0], bounds[-1] = -np.inf, np.inf
-    for g, c in enumerate(cuts, start=1):
-        lo, hi = values[c - 1], values[c]
-        if lo == hi:
-            # Two cameras at the same coordinate on both sides of a cut: the groups could not be told apart.
-            raise PartitionError(f"cannot split cameras with equal counts: several share the coordinate {lo:.6g}")
-        bounds[g] = 0.5 * (lo + hi)
+    prev = 0
+    for g in range(1, parts):
+        ideal = g * values.size / parts
+        options = valid_cuts[(valid_cuts > prev) & (valid_cuts <= values.size - (parts - g))]
+        if options.size == 0:
+            raise PartitionError(f"cannot split {values.size} cameras into {parts} groups: too many share the "
+                                 f"same coordinate (distinct values: {np.unique(values).size})")
+        c = int(options[np.argmin(np.abs(options - ideal))])
+        bounds[g] = 0.5 * (values[c - 1] + values[c])
+        prev = c
     return bounds
 
 

@@ -1,8 +1,9 @@
 """Localizer end to end on a tiny synthetic feature-Gaussian map (test/core/tiny_scene.py; GSD ≈ 0.154 m/px).
 
 Measured on this scene (6 queries at 36–44 m, tilts ≤ 6°, /tmp measurement in the report): sparse median
-0.61 m / 0.82°, after 3 dense iterations 0.28 m / 0.35° (≈ 1.8 GSD). The bounds below leave margin for the
-4 queries used here. The floor of ~1–2 GSD comes from the features, not the solver: rendering at the ground-truth
+0.61 m / 0.82°, after 3 dense iterations 0.28 m / 0.35° (≈ 1.8 GSD). The test uses the same 6 queries; 2 of
+them end worse after dense refinement than after sparse (0.43 -> 0.66 m, 0.67 -> 0.98 m, sliding along the
+rotation/translation ambiguity of a near-nadir view), so the assertions are on medians. The floor of ~1–2 GSD comes from the features, not the solver: rendering at the ground-truth
 pose and matching gives 0.16–0.4 m already (1/8-resolution XFeat descriptors, see the report).
 """
 
@@ -70,7 +71,7 @@ def test_pose_prior_validation():
 def test_accuracy_and_dense_improves_on_sparse(tiny):
     tm, _, loc = tiny
     sparse_te, final_te, final_ae, sparse_ae = [], [], [], []
-    for T in _queries(4):
+    for T in _queries(6):
         r = loc.localize(render_rgb(tm.cloud, TRAIN_CAM, T), TRAIN_CAM)
         assert r.status == "valid", r.reason
         assert r.sparse is not None and r.sparse.T_cam_world is not None

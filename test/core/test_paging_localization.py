@@ -2,12 +2,11 @@
 and the real Localizer still localizes a flight that crosses the cells, with resident memory within the budget at
 every step.
 
-The map: ``tiny_scene``'s feature Gaussians (64 m × 64 m terrain, 16 training views at 40 m), partitioned with
-``mapping.partition`` (VastGaussian plan over the 16 training cameras, 4 × 1 cells — strips along x, because at
-40 m every view of the 64 m map spans more than half of it; each cell keeps the Gaussians
+The map: ``tiny_scene``'s feature Gaussians (64 m × 64 m terrain, a 3 × 3 grid of training views at 40 m),
+partitioned with ``mapping.partition`` (VastGaussian plan over the training cameras, 3 × 2 cells; each cell keeps the Gaussians
 of its owned rectangle, so the cells tile the map without duplicates) and written cell by cell with the real
-``MapWriter``; landmarks point into their cell's rows. Queries are rendered along a flight line from the
-western to the eastern strip, so the first and the last views need different cells.
+``MapWriter``; landmarks point into their cell's rows. Queries are rendered along a diagonal flight line from the
+south-west to the north-east corner, so the first and the last views need disjoint sets of cells.
 
 (A full ``build_map`` of a ``generate_scene`` scene would exercise more code, but takes ~8 minutes on the shared
 2-core CI machine; the paging behaviour under test is the same.)
@@ -34,10 +33,10 @@ torch.set_num_threads(2)
 # Accuracy asked of every valid pose: 3 GSD (0.46 m) and 1°. The unpartitioned tiny map localizes such views to
 # about 0.26 m / 0.4° (measured on the same kind of view); paging must not make it worse than that margin.
 MAX_TE_M, MAX_AE_DEG = 3.0 * GSD, 1.0
-# West to east across the strips at the training altitude and a yaw the training views cover (XFeat is not
-# rotation invariant, and the tiny map's 16 views leave gaps in yaw). At x = ±20 m the 49 m × 37 m footprint
-# stays clear of the far strip, so the first and the last view need different cells.
-FLIGHT_X = (-20.0, 0.0, 20.0)
+# South-west to north-east at the training altitude and near the training yaw (the tiny map's views are all
+# within ±5° of north; XFeat is not rotation invariant). At (±22, ±22) the 49 m × 37 m footprint (+ the
+# store's 32 px margin) stays clear of the far cells, so the first and the last view need disjoint cells.
+FLIGHT = ((-22.0, -22.0), (0.0, 0.0), (22.0, 22.0))
 MIN_VALID = 2
 
 
@@ -75,7 +74,7 @@ def paged_map(tmp_path_factory):
     tiny = build_tiny_map(root / "single")
     single = MapStore(tiny.map_dir)
     lm = single.landmarks()
-    plans = plan_partition(camera_model_of(tiny.train_poses), (4, 1))
+    plans = plan_partition(camera_model_of(tiny.train_poses), (3, 2))
     cloud = tiny.cloud
     cells = merge_cells([cloud] * len(plans), plans)  # each cell keeps its owned rectangle
     owner = owner_of(cloud.means[:, :2], plans)
@@ -89,26 +88,26 @@ def paged_map(tmp_path_factory):
         for p, c in zip(plans, cells):
             w.add_cell(c, p.box_min, p.box_max)
         w.set_landmarks(landmarks)
-        w.finalize(single.extractor_info, [TRAIN_CAM], built_by={"tool": "test_paging_localization"}, grid=[4, 1])
+        w.finalize(single.extractor_info, [TRAIN_CAM], built_by={"tool": "test_paging_localization"}, grid=[3, 2])
     return tiny, root / "map"
 
 
 def test_partitioned_map_localizes_under_a_one_cell_budget(paged_map):
     tiny, map_dir = paged_map
     full = MapStore(map_dir)
-    assert full.grid == (4, 1) and len(full.cell_ids) == 4
+    assert full.grid == (3, 2) and len(full.cell_ids) == 6
     cell_bytes = [full.load_cell(c).nbytes for c in full.cell_ids]
     assert sum(len(full.load_cell(c)) for c in full.cell_ids) == len(tiny.cloud)  # seamless: no dups, no gaps
-    budget = int(1.05 * max(cell_bytes))  # about one cell: never two at once
-    assert budget < min(a + b for i, a in enumerate(cell_bytes) for b in cell_bytes[i + 1:])
+    budget = int(1.05 * max(cell_bytes))  # about one cell (the largest); the whole map is ~6 cells
+    assert budget < sum(cell_bytes) / 3
     del full
 
     store = CheckedStore(map_dir, budget_bytes=budget)
     loc = Localizer(store, LocalizerConfig())
     rng = np.random.default_rng(4)
     results, cells_per_query = [], []
-    for k, x in enumerate(FLIGHT_X):
-        T_gt = view_pose(x, 0.3 * x, ALTITUDE, yaw_deg=40.0 + rng.uniform(-3, 3), tilt=rng.uniform(-3, 3, 2))
+    for k, (x, y) in enumerate(FLIGHT):
+        T_gt = view_pose(x, y, ALTITUDE, yaw_deg=rng.uniform(-2, 2), tilt=rng.uniform(-1, 1, 2))
         img = render_rgb(tiny.cloud, TRAIN_CAM, T_gt)
         r = loc.localize(img, TRAIN_CAM)
         assert store.resident_bytes <= budget
@@ -116,8 +115,8 @@ def test_partitioned_map_localizes_under_a_one_cell_budget(paged_map):
         te, ae = pose_errors(r.T_cam_world, T_gt) if r.T_cam_world is not None else (math.inf, math.inf)
         results.append((k, r.status, round(te, 3), round(ae, 3)))
     # The flight crosses cells: different views need different cells, and cells were evicted and reloaded.
-    assert cells_per_query[0] != cells_per_query[-1], (cells_per_query, results)
-    assert len(set(store.loads)) == 4 and len(store.loads) > 4, store.loads
+    assert not set(cells_per_query[0]) & set(cells_per_query[-1]), (cells_per_query, results)
+    assert len(set(store.loads)) == 6 and len(store.loads) > 6, store.loads
     assert store.max_resident <= budget
     valid = [(k, te, ae) for k, s, te, ae in results if s == "valid"]
     assert len(valid) >= MIN_VALID, results

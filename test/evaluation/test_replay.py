@@ -293,6 +293,42 @@ def test_truncated_bag(map_dir, bag, tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".rep")]  # no half-written folder left
 
 
+def test_external_graph(map_dir, bag, tmp_path):
+    """--external-graph: the replay starts no stack and talks to a graph already running in the domain (here a
+    ScriptedGraph in its own rclpy context and executor, as another process would be)."""
+    import threading
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
+    graph = ScriptedGraph(None, ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    for n in graph.spin_nodes:
+        ex.add_node(n)
+    t = threading.Thread(target=ex.spin, daemon=True)
+    t.start()
+    try:
+        cfg = cfg_for(map_dir, bag, tmp_path / "rep", through_ros=True, start_stack=False, rate=0.0,
+                      result_timeout_s=20.0)
+        check_report(run_replay(cfg).out_dir, True)
+        assert graph.localizer.calls == 6
+    finally:
+        ex.shutdown(timeout_sec=2.0)
+        graph.shutdown()
+        rclpy.try_shutdown(context=ctx)
+        t.join(timeout=5.0)
+
+
+def test_external_graph_absent(map_dir, bag, tmp_path):
+    cfg = cfg_for(map_dir, bag, tmp_path / "rep", through_ros=True, start_stack=False, discovery_timeout_s=1.0)
+    with pytest.raises(ReplayError, match=r"no ROS node subscribes to /camera/image_raw and publishes "
+                                          r"/hi2gsloc/validity within 1 s"):
+        run_replay(cfg)
+    assert not (tmp_path / "rep").exists()
+
+
 def test_graph_timeout_marks_frames_failed(map_dir, bag, tmp_path):
     """A graph that never answers: every frame failed with the timeout reason, the report still complete."""
 
@@ -376,7 +412,9 @@ def test_real_stack_matches_in_process(real_scene, tmp_path):
     ra, rb = _poses_by_stamp(a.out_dir), _poses_by_stamp(b.out_dir)
     assert ra.keys() == rb.keys()
     assert [ra[s]["status"] for s in sorted(ra)] == [rb[s]["status"] for s in sorted(rb)]
-    assert ma["counts"] == mb["counts"]
+    status_counts = ("frames", "valid", "unreliable", "failed", "with_ground_truth")
+    assert {k: ma["counts"][k] for k in status_counts} == {k: mb["counts"][k] for k in status_counts}
+    # (with_pose may differ: the stack publishes no pose for an unreliable frame, see the module docstring)
     diffs = [pose_errors(pose_from_qvec_tvec(np.array(ra[s]["qvec"]), np.array(ra[s]["tvec"])),
                          pose_from_qvec_tvec(np.array(rb[s]["qvec"]), np.array(rb[s]["tvec"])))
              for s in ra if ra[s]["status"] == "valid"]

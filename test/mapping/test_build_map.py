@@ -118,6 +118,17 @@ def test_cli_errors_are_one_line_exit_2(scene, tmp_path, capsys):
     assert code == 2 and "\n" not in err and "1 of 5 images of the COLMAP model are missing: train_0002.png" in err
     (s / "train_0002.png").rename(s / "images" / "train_0002.png")
 
+    good_png = (s / "images" / "train_0001.png").read_bytes()
+    (s / "images" / "train_0001.png").write_bytes(b"not a png")
+    code, err = run_cli(base, capsys)
+    assert code == 2 and "train_0001.png (unreadable" in err and "\n" not in err
+    import cv2
+
+    cv2.imwrite(str(s / "images" / "train_0001.png"), np.zeros((100, 160, 3), np.uint8))
+    code, err = run_cli(base, capsys)
+    assert code == 2 and "train_0001.png is 160x100, its camera 1 is 160x120" in err
+    (s / "images" / "train_0001.png").write_bytes(good_png)
+
     bad_ply = tmp_path / "bad.ply"
     bad_ply.write_bytes(b"ply\nformat ascii 1.0\nend_header\ngarbage")
     code, err = run_cli(["--gaussians", bad_ply, *base[2:]], capsys)

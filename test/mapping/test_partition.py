@@ -61,8 +61,11 @@ def test_split_equal_counts_midpoints_and_open_ends():
     np.testing.assert_allclose(b, [-np.inf, 2.5, 6.0, np.inf])  # sorted 1 2 | 3 5 | 7 9
     with pytest.raises(PartitionError, match="cannot split 2 cameras into 3"):
         split_equal_counts(np.array([1.0, 2.0]), 3)
-    with pytest.raises(PartitionError, match="share the coordinate"):
-        split_equal_counts(np.array([1.0, 2.0, 2.0, 3.0]), 2)
+    # Ties (a grid flight): the cut moves to the nearest change of value.
+    np.testing.assert_allclose(split_equal_counts(np.array([0.0, 0, 0, 1, 1, 1, 2, 2, 2]), 2), [-np.inf, 0.5, np.inf])
+    np.testing.assert_allclose(split_equal_counts(np.array([0.0, 0, 0, 1, 1, 1, 2, 2, 2]), 3), [-np.inf, 0.5, 1.5, np.inf])
+    with pytest.raises(PartitionError, match="too many share the same coordinate"):
+        split_equal_counts(np.array([1.0, 2.0, 2.0, 2.0]), 3)
 
 
 def test_plan_equal_counts_x_then_y():
