@@ -284,7 +284,6 @@ def render_numba_raw(
     rows, tile_start, tile_list = _bin_tiles(geo, width, height)
 
     vals = [_values32(b) for b in blocks] + [np.zeros((0, 0), dtype=np.float32)] * (2 - len(blocks))
-    vals = [v if v.shape[0] else np.zeros((0, v.shape[1]), dtype=np.float32) for v in vals]
     outs = [np.empty((n_pix, v.shape[1]), dtype=np.float32) for v in vals]
     alpha = np.empty(n_pix, dtype=np.float64)
     depth_img = np.empty(n_pix if depth else 0, dtype=np.float64)

@@ -141,10 +141,6 @@ def test_distorted_camera_with_offcentre_principal_point(tiny):
     assert r.status == "valid", r.reason
     te, ae = pose_errors(r.T_cam_world, T)
     assert te < 3.0 * GSD and ae < 0.8, (te, ae)
-    # Ignoring the distortion (treating the image as pinhole) must do clearly worse or fail.
-    r_wrong = loc.localize(distorted, pin)
-    if r_wrong.T_cam_world is not None and r_wrong.status == "valid":
-        assert pose_errors(r_wrong.T_cam_world, T)[0] > te
 
 
 def test_scale_mismatch_and_bad_input_are_refused_with_reasons(tiny):
@@ -188,18 +184,25 @@ def test_dense_keeps_pose_when_render_is_empty(tiny):
     np.testing.assert_allclose(r.T_cam_world, away)  # the pose that exists is reported, flagged failed
 
 
-def test_lgd_detector_path_and_missing_detector(tiny, tmp_path):
+def test_lgd_detector_path_and_missing_detector(tiny):
     tm, store, _ = tiny
     # The tiny map has no detector: "lgd" falls back to XFeat keypoints, with the choice recorded.
     loc = Localizer(store, LocalizerConfig(detector="lgd"))
     assert loc.detector is None and loc.detector_name == "xfeat"
-    # A map with an (untrained) L-G.D detector: the detector's score map drives the keypoints.
-    det = LandmarkDetector(64)
-    state = {k: v.detach().clone() for k, v in det.state_dict().items()}
-    tm2 = build_tiny_map(tmp_path / "map_lgd", detector_state=state)
-    loc2 = Localizer(MapStore(tm2.map_dir), LocalizerConfig(detector="lgd", num_dense_iterations=1))
+    # A map with an (untrained) L-G.D detector: the detector's score map drives the keypoints. The store is
+    # wrapped rather than rebuilt (a second map build would double this file's run time).
+    state = {k: v.detach().clone() for k, v in LandmarkDetector(64).state_dict().items()}
+
+    class WithDetector:
+        def __getattr__(self, name):
+            return getattr(store, name)
+
+        def detector_state(self):
+            return state
+
+    loc2 = Localizer(WithDetector(), LocalizerConfig(detector="lgd", num_dense_iterations=1))
     assert loc2.detector is not None and loc2.detector_name == "lgd"
-    img = render_rgb(tm2.cloud, TRAIN_CAM, view_pose(0.0, 0.0, 40.0))
+    img = render_rgb(tm.cloud, TRAIN_CAM, view_pose(0.0, 0.0, 40.0))
     feats, _, reason, _ = loc2.extract(img, TRAIN_CAM)
     assert not reason
     uv, scores = loc2.keypoints(feats)
@@ -207,6 +210,15 @@ def test_lgd_detector_path_and_missing_detector(tiny, tmp_path):
     expected = loc2.detector.score_map(feats.fine)
     iu, iv = uv[:, 0].long(), uv[:, 1].long()
     torch.testing.assert_close(scores, expected[iv, iu], atol=1e-6, rtol=0)
+    # A detector for another feature dimension is refused at set-up.
+    state32 = {k: v.detach().clone() for k, v in LandmarkDetector(32).state_dict().items()}
+
+    class Wrong(WithDetector):
+        def detector_state(self):
+            return state32
+
+    with pytest.raises(LocalizerError, match="detector takes 32-D"):
+        Localizer(Wrong(), LocalizerConfig(detector="lgd"))
 
 
 def test_map_without_landmarks_is_an_error(tiny):

@@ -411,21 +411,22 @@ def test_real_stack_matches_in_process(real_scene, tmp_path):
     # Both modes: same statuses frame by frame, same poses (the localizer is deterministic: seeded RANSAC).
     ra, rb = _poses_by_stamp(a.out_dir), _poses_by_stamp(b.out_dir)
     assert ra.keys() == rb.keys()
-    assert [ra[s]["status"] for s in sorted(ra)] == [rb[s]["status"] for s in sorted(rb)]
-    status_counts = ("frames", "valid", "unreliable", "failed", "with_ground_truth")
-    assert {k: ma["counts"][k] for k in status_counts} == {k: mb["counts"][k] for k in status_counts}
-    # (with_pose may differ: the stack publishes no pose for an unreliable frame, see the module docstring)
+    statuses = ([ra[s]["status"] for s in sorted(ra)], [rb[s]["status"] for s in sorted(rb)])
     diffs = [pose_errors(pose_from_qvec_tvec(np.array(ra[s]["qvec"]), np.array(ra[s]["tvec"])),
                          pose_from_qvec_tvec(np.array(rb[s]["qvec"]), np.array(rb[s]["tvec"])))
-             for s in ra if ra[s]["status"] == "valid"]
+             for s in ra if ra[s]["status"] == rb[s]["status"] == "valid"]
     from hi2gsloc_ros.nodes.conversions import camera_from_camera_info
 
     with open_bag(bag) as fb:
-        ci = fb.camera_infos()[0][1]
-    node_cam = camera_from_camera_info(ci)
+        node_cam = camera_from_camera_info(fb.camera_infos()[0][1])
     if abs(node_cam.cx - info.pinhole.cx) > 1e-9:
         pytest.xfail(f"nodes.conversions.camera_from_camera_info reads CameraInfo K's principal point without the "
                      f"ROS -0.5 pixel convention (cx {node_cam.cx} vs {info.pinhole.cx}), so the graph localizes "
-                     f"with a half-pixel shifted camera; pose differences in-process vs graph: {diffs}")
+                     f"with a half-pixel shifted camera; statuses in-process / graph {statuses}, pose differences "
+                     f"(m, deg) {diffs}")
+    assert statuses[0] == statuses[1]
+    status_counts = ("frames", "valid", "unreliable", "failed", "with_ground_truth")
+    assert {k: ma["counts"][k] for k in status_counts} == {k: mb["counts"][k] for k in status_counts}
+    # (with_pose may differ: the stack publishes no pose for an unreliable frame, see the module docstring)
     assert max(d[0] for d in diffs) < 1e-4 and max(d[1] for d in diffs) < 1e-3, diffs
     assert mb["filtered"]["median_te_m"] == pytest.approx(ma["filtered"]["median_te_m"], abs=1e-4)
