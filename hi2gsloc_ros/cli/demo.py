@@ -274,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     ap.add_argument("--max-frames", type=int, default=None, help="replay only the first N images")
     args = ap.parse_args(argv)
+    from ..evaluation.replay import ReplayError
+
     # Keep DDS on this machine (the Makefile sets the same); a demo must not talk to other robots' graphs.
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     t_all = time.perf_counter()
@@ -294,16 +296,10 @@ def main(argv: list[str] | None = None) -> int:
         with _Step(3, 3, "replay the flight through the node graph (DDS, /clock) with the MAVLink bridge") as s:
             outcome, listener, bridge_stats = replay(out, scene_dir, map_dir, args.device, args.max_frames)
         timings["replay"] = s.seconds
-    except DemoError as e:
+    except (DemoError, ReplayError) as e:
+        # Anything else is a bug in the embedded default and keeps its traceback.
         print(f"hi2gsloc-demo: error: {e}", file=sys.stderr)
         return 1
-    except Exception as e:  # noqa: BLE001 - a demo ends with one clear line, the traceback is for developers
-        from ..evaluation.replay import ReplayError
-
-        if isinstance(e, ReplayError):
-            print(f"hi2gsloc-demo: error: {e}", file=sys.stderr)
-            return 1
-        raise
     total = time.perf_counter() - t_all
     m = outcome.metrics
     n_valid = m["counts"]["valid"]

@@ -12,8 +12,10 @@ Pipeline for one query image (all poses ``T_cam_world``, world = map frame):
    (``MapStore.gaussians_for_view``, paged by cell) at ``camera_fine`` and the current pose; the rendered coarse
    map is the 8×8 average pool of the rendered fine map over pixels with enough opacity, renormalised (one
    render gives both levels, and pooling both sides with the same operator keeps them comparable — the query's
-   coarse map is pooled the same way by default, ``coarse_source="pool"``); coarse PMM, fine PMM in the 8×8
-   windows with sub-pixel refinement of the query position; rendered pixels lifted with the rendered depth
+   coarse map is pooled the same way by default, ``coarse_source="pool"``); coarse PMM; fine PMM between each matched
+   query cell's 8×8 window and the rendered cell's window grown by ``fine_margin_px`` (4 px: 1/8-resolution
+   features are smooth inside a cell, and an un-grown window pins matches to its border), then sub-pixel
+   refinement of the query position (Gauss-Newton feature alignment); rendered pixels lifted with the rendered depth
    (K⁻¹[u+0.5, v+0.5, 1]·z, then camera-to-world); PnP + RANSAC (8 px, 100–1000 iterations). An iteration whose
    render is empty or that finds too few matches/inliers keeps the previous pose and records why.
 5. Gate (``core.gate.consistency_gate``): rotation change between consecutive iterates > 20° → unreliable; too
@@ -91,6 +93,7 @@ class LocalizerConfig:
     coarse_threshold: float = 0.0  # min PMM probability (or min cosine for "mnn") of a coarse match
     fine_threshold: float = 0.0  # the same inside the fine windows
     subpixel: str = "gauss_newton"  # query-side sub-pixel refinement, see matching._refine_subpixel
+    fine_margin_px: int = 4  # rendered-side fine window = the matched 8×8 cell grown by this (see matching)
     coarse_source: str = "pool"  # query coarse map: "pool" (8×8 pool of the fine map, like the render) or "extractor"
     max_dense_matches: int = 8000  # best-scored fine matches kept for PnP (bounds RANSAC cost)
     min_render_alpha: float = 0.5  # rendered pixels with less accumulated opacity are not matched
@@ -132,7 +135,7 @@ class LocalizerConfig:
             if not getattr(self, name) > 0:
                 raise LocalizerError(f"LocalizerConfig.{name} must be > 0, got {getattr(self, name)!r}")
         non_negative = ("num_dense_iterations", "nms_radius", "keypoint_border_px", "prior_radius_m", "fine_long_edge",
-                        "gate_translation_m", "min_sparse_inliers", "min_dense_inliers", "min_dense_matches")
+                        "gate_translation_m", "min_sparse_inliers", "min_dense_inliers", "min_dense_matches", "fine_margin_px")
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise LocalizerError(f"LocalizerConfig.{name} must be >= 0, got {getattr(self, name)!r}")
@@ -444,7 +447,7 @@ class Localizer:
         lm_idx = m.idx_b.cpu().numpy()
         if subset is not None:
             lm_idx = subset[lm_idx]
-        p2 = uv[m.idx_a.cpu()].double().cpu().numpy()
+        p2 = uv[m.idx_a.to(uv.device)].double().cpu().numpy()
         p3 = self.landmark_positions[lm_idx]
         pnp = solve_pnp_ransac(
             p2, p3, cam, cfg.sparse_ransac_threshold_px, cfg.sparse_ransac_max_iterations,
@@ -523,6 +526,7 @@ class Localizer:
                 features.fine, rf, qc, rc, method=cfg.matcher, temperature=cfg.temperature,
                 coarse_threshold=cfg.coarse_threshold, fine_threshold=cfg.fine_threshold, ref_valid_coarse=rvc,
                 ref_valid_fine=valid, subpixel=cfg.subpixel, max_matches=cfg.max_dense_matches,
+                margin=cfg.fine_margin_px,
             )
             if query_valid is not None and len(dm):
                 qi = dm.query_uv.floor().long()

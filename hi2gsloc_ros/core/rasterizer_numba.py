@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from numba import njit, prange
 
-from .rasterizer_cpu import _SPAN_SLACK, ALPHA_MAX, ALPHA_MIN, T_MIN, project_gaussians
+from .rasterizer_cpu import _SPAN_SLACK, ALPHA_MAX, ALPHA_MIN, T_MIN
 
 TILE = 16  # gsplat's tile size
 # Tiles handed to a thread at a time: small enough to balance uneven tiles (sky vs. ground, a thread of ours
@@ -69,44 +69,142 @@ class NumbaRender:
     weight: np.ndarray | None
 
 
-@njit(cache=True, nogil=True)
-def _bin_tiles(geo, width, height):
-    """geo [M, 10] float64, one row per depth-sorted Gaussian: (mx, my, conic a, b, c, opacity, camera z,
-    s_max = ln(255·o), cov_xx, cov_yy) -> (rows [M, 2] int32 first/last pixel row of its α >= 1/255 box (empty
-    as (1, 0)), tile_start [n_tiles + 1] int64, tile_list [K] int32 local Gaussians, front to back within each
-    tile; tile t = ty * tiles_x + tx owns tile_list[tile_start[t]:tile_start[t + 1]])."""
-    M = geo.shape[0]
-    tiles_x = (width + TILE - 1) // TILE
-    tiles_y = (height + TILE - 1) // TILE
-    n_tiles = tiles_x * tiles_y
-    rows = np.empty((M, 2), dtype=np.int32)
-    box = np.empty((M, 4), dtype=np.int32)  # tile x0, x1, y0, y1 (empty when x0 > x1)
-    count = np.zeros(n_tiles + 1, dtype=np.int64)
-    for g in range(M):
-        mx = geo[g, 0]
-        my = geo[g, 1]
-        s = geo[g, 7]
-        # The α >= 1/255 region's box, exactly as project_gaussians / generate_pairs compute it.
-        ex = math.sqrt(2.0 * s * max(geo[g, 8], 0.0))
-        ey = math.sqrt(2.0 * s * max(geo[g, 9], 0.0))
+@njit(cache=True, parallel=True, nogil=True, error_model="numpy")
+def _project(means, quats, scales, opacities, viewmat, fx, fy, cx, cy, width, height, near_plane, far_plane,
+             eps2d, antialiased):
+    """Per-Gaussian projection and culling, ``rasterizer_cpu.project_gaussians`` rewritten per Gaussian in
+    float64 (same formulas, same order of the culling tests). means [N, 3], quats [N, 4] wxyz, scales [N, 3],
+    opacities [N] (float32 or float64), viewmat [4, 4] float64 ->
+
+    geo [N, 8] float64 (mx, my, conic a, b, c, effective opacity o, camera z, s_max = ln(255·o)), rows [N, 2]
+    int32 first/last pixel row and box [N, 4] int32 first/last tile column, first/last tile row of the
+    Gaussian's α >= 1/255 pixel box; culled Gaussians (z outside [near, far], det <= 0, o < 1/255, box outside
+    the image, non-finite mean) get the empty rows (1, 0) and tiles (1, 0, 1, 0)."""
+    N = means.shape[0]
+    geo = np.zeros((N, 8))
+    rows = np.empty((N, 2), dtype=np.int32)
+    box = np.empty((N, 4), dtype=np.int32)
+    tan_fovx = 0.5 * width / fx
+    tan_fovy = 0.5 * height / fy
+    lim_x_pos = (width - cx) / fx + 0.3 * tan_fovx
+    lim_x_neg = cx / fx + 0.3 * tan_fovx
+    lim_y_pos = (height - cy) / fy + 0.3 * tan_fovy
+    lim_y_neg = cy / fy + 0.3 * tan_fovy
+    V = viewmat
+    for i in prange(N):
+        rows[i, 0] = 1
+        rows[i, 1] = 0
+        box[i, 0] = 1
+        box[i, 1] = 0
+        box[i, 2] = 1
+        box[i, 3] = 0
+        px = np.float64(means[i, 0])
+        py = np.float64(means[i, 1])
+        pz = np.float64(means[i, 2])
+        z = V[2, 0] * px + V[2, 1] * py + V[2, 2] * pz + V[2, 3]
+        if not (z >= near_plane and z <= far_plane):
+            continue
+        x = V[0, 0] * px + V[0, 1] * py + V[0, 2] * pz + V[0, 3]
+        y = V[1, 0] * px + V[1, 1] * py + V[1, 2] * pz + V[1, 3]
+        qw = np.float64(quats[i, 0])
+        qx = np.float64(quats[i, 1])
+        qy = np.float64(quats[i, 2])
+        qz = np.float64(quats[i, 3])
+        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        qw /= qn
+        qx /= qn
+        qy /= qn
+        qz /= qn
+        # Mw = R(q) diag(s): Σ_world = Mw Mwᵀ; Mc = R_view Mw: Σ_cam = Mc Mcᵀ.
+        s0 = np.float64(scales[i, 0])
+        s1 = np.float64(scales[i, 1])
+        s2 = np.float64(scales[i, 2])
+        m00 = (1 - 2 * (qy * qy + qz * qz)) * s0
+        m01 = 2 * (qx * qy - qw * qz) * s1
+        m02 = 2 * (qx * qz + qw * qy) * s2
+        m10 = 2 * (qx * qy + qw * qz) * s0
+        m11 = (1 - 2 * (qx * qx + qz * qz)) * s1
+        m12 = 2 * (qy * qz - qw * qx) * s2
+        m20 = 2 * (qx * qz - qw * qy) * s0
+        m21 = 2 * (qy * qz + qw * qx) * s1
+        m22 = (1 - 2 * (qx * qx + qy * qy)) * s2
+        c00 = V[0, 0] * m00 + V[0, 1] * m10 + V[0, 2] * m20
+        c01 = V[0, 0] * m01 + V[0, 1] * m11 + V[0, 2] * m21
+        c02 = V[0, 0] * m02 + V[0, 1] * m12 + V[0, 2] * m22
+        c10 = V[1, 0] * m00 + V[1, 1] * m10 + V[1, 2] * m20
+        c11 = V[1, 0] * m01 + V[1, 1] * m11 + V[1, 2] * m21
+        c12 = V[1, 0] * m02 + V[1, 1] * m12 + V[1, 2] * m22
+        c20 = V[2, 0] * m00 + V[2, 1] * m10 + V[2, 2] * m20
+        c21 = V[2, 0] * m01 + V[2, 1] * m11 + V[2, 2] * m21
+        c22 = V[2, 0] * m02 + V[2, 1] * m12 + V[2, 2] * m22
+        rz = 1.0 / z
+        rz2 = rz * rz
+        # The Jacobian at the direction clamped to the frustum grown by 30 % of the half field of view.
+        tx = z * min(max(x * rz, -lim_x_neg), lim_x_pos)
+        ty = z * min(max(y * rz, -lim_y_neg), lim_y_pos)
+        ja = fx * rz
+        jb = fx * tx * rz2
+        jc = fy * rz
+        jd = fy * ty * rz2
+        j00 = ja * c00 - jb * c20
+        j01 = ja * c01 - jb * c21
+        j02 = ja * c02 - jb * c22
+        j10 = jc * c10 - jd * c20
+        j11 = jc * c11 - jd * c21
+        j12 = jc * c12 - jd * c22
+        cxx = j00 * j00 + j01 * j01 + j02 * j02
+        cxy = j00 * j10 + j01 * j11 + j02 * j12
+        cyy = j10 * j10 + j11 * j11 + j12 * j12
+        det_orig = cxx * cyy - cxy * cxy
+        cxx += eps2d
+        cyy += eps2d
+        det = cxx * cyy - cxy * cxy
+        mx = fx * x * rz + cx
+        my = fy * y * rz + cy
+        o = np.float64(opacities[i])
+        if antialiased:
+            o *= math.sqrt(max(det_orig / det, 0.0))
+        if not (det > 0.0 and o >= ALPHA_MIN):
+            continue
+        s_max = math.log(max(o, ALPHA_MIN) * 255.0)
+        ex = math.sqrt(2.0 * s_max * max(cxx, 0.0))
+        ey = math.sqrt(2.0 * s_max * max(cyy, 0.0))
+        # The α >= 1/255 region must contain at least one pixel centre (u + 0.5, v + 0.5) of the image.
         u_lo = max(np.ceil(mx - ex - 0.5 - _SPAN_SLACK), 0.0)
         u_hi = min(np.floor(mx + ex - 0.5 + _SPAN_SLACK), width - 1.0)
         v_lo = max(np.ceil(my - ey - 0.5 - _SPAN_SLACK), 0.0)
         v_hi = min(np.floor(my + ey - 0.5 + _SPAN_SLACK), height - 1.0)
-        if not (u_lo <= u_hi and v_lo <= v_hi):
-            rows[g, 0] = 1
-            rows[g, 1] = 0
-            box[g, 0] = 1
-            box[g, 1] = 0
-            box[g, 2] = 1
-            box[g, 3] = 0
+        if not (u_lo <= u_hi and v_lo <= v_hi and math.isfinite(mx) and math.isfinite(my)):
             continue
-        rows[g, 0] = np.int32(v_lo)
-        rows[g, 1] = np.int32(v_hi)
-        box[g, 0] = np.int32(u_lo) // TILE
-        box[g, 1] = np.int32(u_hi) // TILE
-        box[g, 2] = np.int32(v_lo) // TILE
-        box[g, 3] = np.int32(v_hi) // TILE
+        inv_det = 1.0 / det
+        geo[i, 0] = mx
+        geo[i, 1] = my
+        geo[i, 2] = cyy * inv_det
+        geo[i, 3] = -cxy * inv_det
+        geo[i, 4] = cxx * inv_det
+        geo[i, 5] = o
+        geo[i, 6] = z
+        geo[i, 7] = s_max
+        rows[i, 0] = np.int32(v_lo)
+        rows[i, 1] = np.int32(v_hi)
+        box[i, 0] = np.int32(u_lo) // TILE
+        box[i, 1] = np.int32(u_hi) // TILE
+        box[i, 2] = np.int32(v_lo) // TILE
+        box[i, 3] = np.int32(v_hi) // TILE
+    return geo, rows, box
+
+
+@njit(cache=True, nogil=True)
+def _bin_tiles(box, width, height):
+    """box [N, 4] int32 tile ranges from ``_project`` -> (tile_start [n_tiles + 1] int64, tile_list [K] int32
+    Gaussian indices; tile t = ty * tiles_x + tx owns tile_list[tile_start[t]:tile_start[t + 1]], in index
+    order). Count per tile, prefix sum, fill (gsplat's tile intersection without its global sort)."""
+    N = box.shape[0]
+    tiles_x = (width + TILE - 1) // TILE
+    tiles_y = (height + TILE - 1) // TILE
+    n_tiles = tiles_x * tiles_y
+    count = np.zeros(n_tiles + 1, dtype=np.int64)
+    for g in range(N):
         for ty in range(box[g, 2], box[g, 3] + 1):
             for tx in range(box[g, 0], box[g, 1] + 1):
                 count[ty * tiles_x + tx + 1] += 1
@@ -114,36 +212,68 @@ def _bin_tiles(geo, width, height):
         count[t + 1] += count[t]
     tile_list = np.empty(count[n_tiles], dtype=np.int32)
     cursor = count[:n_tiles].copy()
-    for g in range(M):  # depth order: each tile's list comes out front to back
+    for g in range(N):
         for ty in range(box[g, 2], box[g, 3] + 1):
             for tx in range(box[g, 0], box[g, 1] + 1):
                 t = ty * tiles_x + tx
                 tile_list[cursor[t]] = g
                 cursor[t] += 1
-    return rows, count, tile_list
+    return count, tile_list
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _blend_tiles(geo, rows, tile_start, tile_list, ids, width, height, vals_a, vals_b, out_a, out_b,
+def _sort_tiles(tile_start, tile_list, geo, rows):
+    """Sort every tile's list front to back by camera z (geo[:, 6]) in place, and gather the sorted entries'
+    parameters: -> ent [K, 8] float64 = geo[tile_list], ent_rows [K, 2] int32 = rows[tile_list].
+
+    The sort is stable and the lists come in index order, so equal depths keep index order: the order of one
+    global stable depth sort (what the torch backend and gsplat use) restricted to the tile. The gathered copy
+    lets the blending read its Gaussians sequentially instead of one random 64-byte row each (a cache miss per
+    tile entry once the set outgrows the cache: measured 2x on the blending at 1M Gaussians)."""
+    K = tile_list.shape[0]
+    ent = np.empty((K, 8))
+    ent_rows = np.empty((K, 2), dtype=np.int32)
+    for t in prange(tile_start.shape[0] - 1):
+        lo = tile_start[t]
+        hi = tile_start[t + 1]
+        if hi == lo:
+            continue
+        seg = tile_list[lo:hi].copy()
+        z = np.empty(hi - lo)
+        for e in range(hi - lo):
+            z[e] = geo[seg[e], 6]
+        order = np.argsort(z, kind="mergesort")
+        for e in range(hi - lo):
+            g = seg[order[e]]
+            tile_list[lo + e] = g
+            for j in range(8):
+                ent[lo + e, j] = geo[g, j]
+            ent_rows[lo + e, 0] = rows[g, 0]
+            ent_rows[lo + e, 1] = rows[g, 1]
+    return ent, ent_rows
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _blend_tiles(ent, ent_rows, tile_start, tile_list, width, height, vals_a, vals_b, out_a, out_b,
                  alpha_out, depth_out, visible, pix_count, pix_start, w_pixel, w_gauss, w_weight, emit):
     """Blend every tile (``prange``; see ``_blend_tile``)."""
     tiles_x = (width + TILE - 1) // TILE
     tiles_y = (height + TILE - 1) // TILE
     for t in prange(tiles_x * tiles_y):
-        _blend_tile(t, geo, rows, tile_start, tile_list, ids, width, height, vals_a, vals_b, out_a, out_b,
+        _blend_tile(t, ent, ent_rows, tile_start, tile_list, width, height, vals_a, vals_b, out_a, out_b,
                     alpha_out, depth_out, visible, pix_count, pix_start, w_pixel, w_gauss, w_weight, emit)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
-def _blend_tile(t, geo, rows, tile_start, tile_list, ids, width, height, vals_a, vals_b, out_a, out_b,
+def _blend_tile(t, ent, ent_rows, tile_start, tile_list, width, height, vals_a, vals_b, out_a, out_b,
                 alpha_out, depth_out, visible, pix_count, pix_start, w_pixel, w_gauss, w_weight, emit):
-    """Blend tile t (row-major over the 16×16 tile grid). geo/rows/tile_start/tile_list from ``_bin_tiles``;
-    ids [M] int64 original index of each local Gaussian; vals_a [N, Ca], vals_b [N, Cb] float32 values by
-    original index (Ca, Cb may be 0).
+    """Blend tile t (row-major over the 16×16 tile grid). tile_start / tile_list from ``_bin_tiles`` +
+    ``_sort_tiles``, ent / ent_rows the sorted entries' parameters from ``_sort_tiles``; vals_a [N, Ca], vals_b [N, Cb] float32 per-Gaussian values (Ca, Cb may be
+    0; N may be 0 when both are).
 
     emit False (the render pass): writes the tile's pixels of out_a [H*W, Ca], out_b [H*W, Cb] float32,
     alpha_out [H*W] (Σ w), depth_out [H*W] (Σ w z / max(Σ w, 1e-10); skipped when of size 0), pix_count [H*W]
-    int64 (blended pairs per pixel; skipped when of size 0), and visible [M] uint8 = 1 for each Gaussian with a
+    int64 (blended pairs per pixel; skipped when of size 0), and visible [N] uint8 = 1 for each Gaussian with a
     weight > 0 here (skipped when of size 0).
     emit True: writes the blended pairs of pixel p to w_pixel / w_gauss / w_weight [pix_start[p]:], front to
     back (pix_start [H*W] int64 from the render pass's pix_count); the other outputs are not touched."""
@@ -170,17 +300,16 @@ def _blend_tile(t, geo, rows, tile_start, tile_list, ids, width, height, vals_a,
         if n_done == n_px:
             break  # every pixel of the tile has stopped: nothing behind can blend
         g = tile_list[e]
-        mx = geo[g, 0]
-        my = geo[g, 1]
-        a = geo[g, 2]
-        b = geo[g, 3]
-        c = geo[g, 4]
-        o = geo[g, 5]
-        z = geo[g, 6]
-        s = geo[g, 7]
-        gid = ids[g]
+        mx = ent[e, 0]
+        my = ent[e, 1]
+        a = ent[e, 2]
+        b = ent[e, 3]
+        c = ent[e, 4]
+        o = ent[e, 5]
+        z = ent[e, 6]
+        s = ent[e, 7]
         blended = False
-        for v in range(max(rows[g, 0], y0), min(rows[g, 1], y1) + 1):
+        for v in range(max(ent_rows[e, 0], y0), min(ent_rows[e, 1], y1) + 1):
             dy = v + 0.5 - my
             # Span of ½a dx² + b dy dx + ½c dy² <= s in this row (generate_pairs' formula, same slack).
             disc = max(2.0 * a * s - (a * c - b * b) * dy * dy, 0.0)
@@ -214,13 +343,13 @@ def _blend_tile(t, geo, rows, tile_start, tile_list, ids, width, height, vals_a,
                     p = v * width + u
                     slot = pix_start[p] + cnt[k]
                     w_pixel[slot] = p
-                    w_gauss[slot] = gid
+                    w_gauss[slot] = g
                     w_weight[slot] = w
                 else:
                     for ch in range(Ca):
-                        acc_a[k, ch] += w * vals_a[gid, ch]
+                        acc_a[k, ch] += w * vals_a[g, ch]
                     for ch in range(Cb):
-                        acc_b[k, ch] += w * vals_b[gid, ch]
+                        acc_b[k, ch] += w * vals_b[g, ch]
                     wsum[k] += w
                     zsum[k] += w * z
                 cnt[k] += 1
@@ -247,10 +376,8 @@ def _blend_tile(t, geo, rows, tile_start, tile_list, ids, width, height, vals_a,
                 pix_count[p] = cnt[k]
 
 
-def _values32(x: torch.Tensor | None) -> np.ndarray:
-    """[N, C] tensor -> C-contiguous float32 numpy (no copy for contiguous float32 CPU tensors); None -> [0, 0]."""
-    if x is None:
-        return np.zeros((0, 0), dtype=np.float32)
+def _values32(x: torch.Tensor) -> np.ndarray:
+    """[N, C] tensor -> C-contiguous float32 numpy (no copy for contiguous float32 CPU tensors)."""
     return np.ascontiguousarray(x.detach().to(device="cpu", dtype=torch.float32).numpy())
 
 
@@ -270,50 +397,47 @@ def render_numba_raw(
     if len(blocks) > 2:
         raise ValueError("render_numba_raw blends at most two value blocks")
     n_pix = width * height
-    with torch.no_grad():
-        proj = project_gaussians(
-            means.detach(), quats.detach(), scales.detach(), opacities.detach(), viewmat.detach(),
-            fx, fy, cx, cy, width, height, near_plane, far_plane, eps2d, antialiased,
-        )
-        geo_t = torch.stack(
-            [proj.means2d[:, 0], proj.means2d[:, 1], proj.conics[:, 0], proj.conics[:, 1], proj.conics[:, 2],
-             proj.opac, proj.depths, proj.s_max, proj.cov_xx, proj.cov_yy], dim=1,
-        )
-    geo = np.ascontiguousarray(geo_t.to(torch.float64).numpy())
-    ids = np.ascontiguousarray(proj.ids.numpy().astype(np.int64, copy=False))
-    rows, tile_start, tile_list = _bin_tiles(geo, width, height)
+    N = means.shape[0]
 
-    vals = [_values32(b) for b in blocks] + [np.zeros((0, 0), dtype=np.float32)] * (2 - len(blocks))
+    def arr(x):
+        return np.ascontiguousarray(x.detach().cpu().numpy())
+
+    # One specialisation of _project per input dtype (float32 / float64); the viewmat is always float64.
+    geo, rows, box = _project(arr(means), arr(quats), arr(scales), arr(opacities),
+                              np.ascontiguousarray(viewmat.detach().cpu().numpy(), dtype=np.float64),
+                              float(fx), float(fy), float(cx), float(cy), int(width), int(height),
+                              float(near_plane), float(far_plane), float(eps2d), bool(antialiased))
+    tile_start, tile_list = _bin_tiles(box, int(width), int(height))
+
+    vals = [_values32(b) for b in blocks] + [np.zeros((N, 0), dtype=np.float32)] * (2 - len(blocks))
     outs = [np.empty((n_pix, v.shape[1]), dtype=np.float32) for v in vals]
     alpha = np.empty(n_pix, dtype=np.float64)
     depth_img = np.empty(n_pix if depth else 0, dtype=np.float64)
-    M = geo.shape[0]
-    vis_local = np.zeros(M if visibility else 0, dtype=np.uint8)
+    vis = np.zeros(N if visibility else 0, dtype=np.uint8)
     pix_count = np.zeros(n_pix if blend_weights else 0, dtype=np.int64)
     no_i64 = np.zeros(0, dtype=np.int64)
     no_f32 = np.zeros(0, dtype=np.float32)
+    pixel = gaussian = weight = None
     old_chunk = numba.get_parallel_chunksize()
-    numba.set_parallel_chunksize(_CHUNK_TILES)
+    numba.set_parallel_chunksize(_CHUNK_TILES)  # for the loops over tiles only (thread-local setting)
     try:
-        _blend_tiles(geo, rows, tile_start, tile_list, ids, width, height, vals[0], vals[1], outs[0], outs[1],
-                     alpha, depth_img, vis_local, pix_count, no_i64, no_i64, no_i64, no_f32, False)
-        pixel = gaussian = weight = None
+        ent, ent_rows = _sort_tiles(tile_start, tile_list, geo, rows)
+        del geo, rows
+        _blend_tiles(ent, ent_rows, tile_start, tile_list, int(width), int(height), vals[0], vals[1], outs[0], outs[1],
+                     alpha, depth_img, vis, pix_count, no_i64, no_i64, no_i64, no_f32, False)
         if blend_weights:
             pix_start = np.zeros(n_pix, dtype=np.int64)
             np.cumsum(pix_count[:-1], out=pix_start[1:])
-            P = int(pix_start[-1] + pix_count[-1]) if n_pix else 0
+            P = int(pix_start[-1] + pix_count[-1])
             pixel = np.empty(P, dtype=np.int64)
             gaussian = np.empty(P, dtype=np.int64)
             weight = np.empty(P, dtype=np.float32)
-            _blend_tiles(geo, rows, tile_start, tile_list, ids, width, height, vals[0][:, :0], vals[1][:, :0],
-                         outs[0][:0], outs[1][:0], alpha[:0], depth_img[:0], vis_local[:0], pix_count[:0],
-                         pix_start, pixel, gaussian, weight, True)
+            _blend_tiles(ent, ent_rows, tile_start, tile_list, int(width), int(height), vals[0][:, :0],
+                         vals[1][:, :0], outs[0][:0], outs[1][:0], alpha[:0], depth_img[:0], vis[:0],
+                         pix_count[:0], pix_start, pixel, gaussian, weight, True)
     finally:
         numba.set_parallel_chunksize(old_chunk)
-    visible = None
-    if visibility:
-        visible = np.zeros(means.shape[0], dtype=bool)
-        visible[ids[vis_local.view(bool)]] = True
+    visible = vis.view(bool) if visibility else None
     return NumbaRender(images=outs[:len(blocks)], alpha=alpha, depth=depth_img if depth else None,
                        visible=visible, pixel=pixel, gaussian=gaussian, weight=weight)
 

@@ -466,6 +466,17 @@ class _GraphReplayer:
         if self.node.count_publishers(MAP_INFO_TOPIC) > 0:
             with self.cond:
                 self.cond.wait_for(lambda: self.map_info is not None, timeout=max(0.0, deadline - time.monotonic()))
+        # Discovery is per endpoint: the first image subscription seen does not mean that every node's image and
+        # camera-info subscriptions are matched yet (the dense refiner pairs the raw image too). Wait until the
+        # subscriber counts have been stable for a moment.
+        last, stable_since = None, time.monotonic()
+        while time.monotonic() < deadline:
+            counts = (self.image_pub.get_subscription_count(), self.info_pub.get_subscription_count())
+            if counts != last:
+                last, stable_since = counts, time.monotonic()
+            elif time.monotonic() - stable_since >= 0.5:
+                break
+            time.sleep(0.05)
 
     def publish_frame(self, stamp_ns: int, image_msg, info_msg) -> float:
         from ..nodes.conversions import ns_to_stamp

@@ -18,7 +18,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Pose, PoseWithCovarianceStamped, TransformStamped
 
 from ..core.camera import PinholeCamera
-from ..core.geometry import invert_pose, make_pose, quat_to_rotmat, rotmat_to_quat
+from ..core.geometry import invert_pose, make_pose, quat_to_rotmat, qvec_tvec_from_pose, rotmat_to_quat
 from ..core.result import FAILED, UNRELIABLE, VALID, LocalizationResult
 
 OK = DiagnosticStatus.OK
@@ -165,7 +165,9 @@ def camera_from_camera_info(msg: Any):
     if not np.all(np.isfinite(d)):
         raise CameraInfoError(f"camera info distortion d has non-finite values: {d.tolist()}")
     if d.size == 0 or not np.any(d):
-        return PinholeCamera(float(fx), float(fy), float(cx), float(cy), w, h)
+        # ROS/OpenCV put pixel centres on integers, the project (COLMAP, gsplat) at +0.5: shift K's principal
+        # point exactly as CameraModel.from_camera_info does for distorted cameras.
+        return PinholeCamera(float(fx), float(fy), float(cx) + 0.5, float(cy) + 0.5, w, h)
     try:
         from ..core.camera import CameraModel  # the formats owner's distorted models
     except ImportError as e:  # pragma: no cover - only while core.camera lacks CameraModel
@@ -246,11 +248,13 @@ def _kv(key: str, value: Any) -> KeyValue:
 
 def validity_msg(stamp: Time, frame_id: str, name: str, status: str, reason: str, *, confidence: float = 0.0,
                  inliers: int = 0, matches: int = 0, timings_ms: Mapping[str, float] | None = None,
-                 stage: str = "") -> DiagnosticArray:
+                 stage: str = "", T_cam_world: np.ndarray | None = None) -> DiagnosticArray:
     """The per-image validity record of /hi2gsloc/validity (INTERFACES.md).
 
     header.stamp = image stamp; status[0].level OK/WARN/ERROR for valid/unreliable/failed; message = reason;
-    values: status, confidence, inliers, matches, timings_ms (JSON object), stage (which step decided).
+    values: status, confidence, inliers, matches, timings_ms (JSON object), stage (which step decided), and
+    qvec / tvec (JSON lists, COLMAP world-to-camera in `map`) whenever a pose exists, also for unreliable results,
+    so evaluation can score rejected frames; such a pose is never published on /hi2gsloc/pose.
     """
     if status not in LEVEL_OF_STATUS:
         raise ValueError(f"unknown status {status!r}")
@@ -270,6 +274,9 @@ def validity_msg(stamp: Time, frame_id: str, name: str, status: str, reason: str
         _kv("timings_ms", {k: round(float(v), 3) for k, v in (timings_ms or {}).items()}),
         _kv("stage", stage),
     ]
+    if T_cam_world is not None:
+        q, t = qvec_tvec_from_pose(T_cam_world)
+        st.values += [_kv("qvec", [float(v) for v in q]), _kv("tvec", [float(v) for v in t])]
     arr.status = [st]
     return arr
 
@@ -282,7 +289,8 @@ def validity_from_result(stamp: Time, frame_id: str, name: str, result: Localiza
     timings = dict(result.timings_ms)
     timings.update(extra_timings or {})
     return validity_msg(stamp, frame_id, name, result.status, result.reason, confidence=result.confidence,
-                        inliers=inliers, matches=matches, timings_ms=timings, stage="dense")
+                        inliers=inliers, matches=matches, timings_ms=timings, stage="dense",
+                        T_cam_world=result.T_cam_world)
 
 
 def parse_validity(msg: DiagnosticArray) -> dict:

@@ -180,3 +180,30 @@ def test_softargmax_option_moves_toward_the_shift():
     med = (dm.query_uv - dm.ref_uv).median(dim=0).values
     # Biased toward the integer pixel (documented), but on the right side of it.
     assert 0.0 < float(med[0]) <= 0.5
+
+
+def test_fine_margin_removes_the_window_border_bias():
+    # XFeat-like fine maps: a random 1/8 map bilinearly upsampled (features.upsample_features), nearly linear
+    # inside a cell. The query is the map shifted by 3 px, as when the render is 3 px off. Without a margin,
+    # every query pixel whose true match lies outside the 8×8 reference window is pinned to the window border,
+    # so the mean displacement underestimates the shift (measured 2.82 px); with the 4 px margin it is unbiased
+    # (measured 3.09 px).
+    from hi2gsloc_ros.core.features import upsample_features
+
+    g = torch.Generator().manual_seed(0)
+    f = upsample_features(torch.randn(1, 32, 10, 14, generator=g))[0]  # [32, 80, 112]
+    shift = 3
+    ref = f[:, :, 8:-8]
+    query = f[:, :, 8 - shift : f.shape[2] - 8 - shift]  # query(x) = ref(x - 3)
+    qc, _ = pool_coarse(query, 8)
+    rc, _ = pool_coarse(ref, 8)
+
+    def mean_dx(margin):
+        dm = coarse_to_fine_matches(query, ref, qc, rc, margin=margin, subpixel="none")
+        assert len(dm) > 1000
+        return float((dm.query_uv[:, 0] - dm.ref_uv[:, 0]).mean())
+
+    assert abs(mean_dx(4) - shift) < 0.15
+    assert mean_dx(0) < shift - 0.15
+    with pytest.raises(ValueError, match="margin"):
+        coarse_to_fine_matches(query, ref, qc, rc, margin=-1)

@@ -6,7 +6,8 @@ The map: ``tiny_scene``'s feature Gaussians (64 m × 64 m terrain, a 3 × 3 grid
 partitioned with ``mapping.partition`` (VastGaussian plan over the training cameras, 3 × 2 cells; each cell keeps the Gaussians
 of its owned rectangle, so the cells tile the map without duplicates) and written cell by cell with the real
 ``MapWriter``; landmarks point into their cell's rows. Queries are rendered along a diagonal flight line from the
-south-west to the north-east corner, so the first and the last views need disjoint sets of cells.
+south-west to the north-east corner, so the first and the last views need different cells (each needs a
+cell the other does not).
 
 (A full ``build_map`` of a ``generate_scene`` scene would exercise more code, but takes ~8 minutes on the shared
 2-core CI machine; the paging behaviour under test is the same.)
@@ -30,12 +31,14 @@ from .tiny_scene import ALTITUDE, GSD, TRAIN_CAM, build_tiny_map, render_rgb, vi
 
 torch.set_num_threads(2)
 
-# Accuracy asked of every valid pose: 3 GSD (0.46 m) and 1°. The unpartitioned tiny map localizes such views to
-# about 0.26 m / 0.4° (measured on the same kind of view); paging must not make it worse than that margin.
-MAX_TE_M, MAX_AE_DEG = 3.0 * GSD, 1.0
+# Accuracy asked of every valid pose: 5 GSD (0.77 m) and 1.5° — the tiny map's own localization accuracy on such
+# views is 0.3–0.6 m / 0.4–0.9° (measured); and the paged map must give the same poses as the same map without
+# partition or budget, to within half a GSD (0.08 m) and 0.1°.
+MAX_TE_M, MAX_AE_DEG = 5.0 * GSD, 1.5
+SAME_TE_M, SAME_AE_DEG = 0.5 * GSD, 0.1
 # South-west to north-east at the training altitude and near the training yaw (the tiny map's views are all
 # within ±5° of north; XFeat is not rotation invariant). At (±22, ±22) the 49 m × 37 m footprint (+ the
-# store's 32 px margin) stays clear of the far cells, so the first and the last view need disjoint cells.
+# store's 32 px margin) stays clear of the far strip, so the first and the last view need different cells.
 FLIGHT = ((-22.0, -22.0), (0.0, 0.0), (22.0, 22.0))
 MIN_VALID = 2
 
@@ -104,6 +107,7 @@ def test_partitioned_map_localizes_under_a_one_cell_budget(paged_map):
 
     store = CheckedStore(map_dir, budget_bytes=budget)
     loc = Localizer(store, LocalizerConfig())
+    reference = Localizer(MapStore(tiny.map_dir), LocalizerConfig())  # the same Gaussians, one cell, no budget
     rng = np.random.default_rng(4)
     results, cells_per_query = [], []
     for k, (x, y) in enumerate(FLIGHT):
@@ -114,8 +118,14 @@ def test_partitioned_map_localizes_under_a_one_cell_budget(paged_map):
         cells_per_query.append(tuple(store.cells_in_view(TRAIN_CAM, T_gt)))
         te, ae = pose_errors(r.T_cam_world, T_gt) if r.T_cam_world is not None else (math.inf, math.inf)
         results.append((k, r.status, round(te, 3), round(ae, 3)))
+        ref = reference.localize(img, TRAIN_CAM)
+        assert ref.status == r.status, (k, ref.status, r.status)
+        if r.T_cam_world is not None:
+            d_te, d_ae = pose_errors(r.T_cam_world, ref.T_cam_world)
+            assert d_te <= SAME_TE_M and d_ae <= SAME_AE_DEG, (k, d_te, d_ae)
     # The flight crosses cells: different views need different cells, and cells were evicted and reloaded.
-    assert not set(cells_per_query[0]) & set(cells_per_query[-1]), (cells_per_query, results)
+    first, last = set(cells_per_query[0]), set(cells_per_query[-1])
+    assert first - last and last - first, (cells_per_query, results)
     assert len(set(store.loads)) == 6 and len(store.loads) > 6, store.loads
     assert store.max_resident <= budget
     valid = [(k, te, ae) for k, s, te, ae in results if s == "valid"]

@@ -419,11 +419,8 @@ def test_real_stack_matches_in_process(real_scene, tmp_path):
 
     with open_bag(bag) as fb:
         node_cam = camera_from_camera_info(fb.camera_infos()[0][1])
-    if abs(node_cam.cx - info.pinhole.cx) > 1e-9:
-        pytest.xfail(f"nodes.conversions.camera_from_camera_info reads CameraInfo K's principal point without the "
-                     f"ROS -0.5 pixel convention (cx {node_cam.cx} vs {info.pinhole.cx}), so the graph localizes "
-                     f"with a half-pixel shifted camera; statuses in-process / graph {statuses}, pose differences "
-                     f"(m, deg) {diffs}")
+    # the node graph must read CameraInfo with the same pixel convention as the in-process path
+    assert node_cam.cx == pytest.approx(info.pinhole.cx, abs=1e-9) and node_cam.cy == pytest.approx(info.pinhole.cy, abs=1e-9)
     assert statuses[0] == statuses[1]
     status_counts = ("frames", "valid", "unreliable", "failed", "with_ground_truth")
     assert {k: ma["counts"][k] for k in status_counts} == {k: mb["counts"][k] for k in status_counts}

@@ -124,9 +124,11 @@ def camera_info_msg(cam: PinholeCamera, stamp_ns: int, frame_id: str = "camera_o
     m.width, m.height = int(cam.width), int(cam.height)
     m.distortion_model = "plumb_bob"
     m.d = [0.0] * 5
-    m.k = [float(v) for v in cam.K.reshape(-1)]
+    # ROS/OpenCV pixel centres are integers, the project's are at +0.5 (as in evaluation/bags.py)
+    cx, cy = cam.cx - 0.5, cam.cy - 0.5
+    m.k = [cam.fx, 0.0, cx, 0.0, cam.fy, cy, 0.0, 0.0, 1.0]
     m.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
-    m.p = [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    m.p = [cam.fx, 0.0, cx, 0.0, 0.0, cam.fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
     return m
 
 

@@ -1,0 +1,684 @@
+"""Localizer benchmark on synthetic aerial scenes with exact ground truth (issue "The Hi²-GSLoc localizer").
+
+Scene matrix: texture {procedural, aukerman orthomosaic, seneca orthomosaic} x altitude {80 m, 150 m} x camera
+{nadir, 30° oblique} = 12 scenes (``hi2gsloc_ros.synthetic.generate_scene``), each with its own map
+(``mapping.build_map``: XFeat features fitted to the scene's Gaussians, C.R-A.S landmarks, L-G.D detector) and
+held-out queries flown between the survey lines (ray-cast renders of the true surface with 2x2 supersampling, so
+never pixel-identical to a map render). Every odd-numbered query additionally gets a random photometric change
+(``synthetic.render.Photometric.random``: exposure, gamma, haze, vignetting, blur, noise), re-rendered with the
+same renderer the scene generator uses for its ``photometric`` option.
+
+Per scene and per stage (sparse, dense_1..n, final after the consistency gate): median TE (m and GSD, GSD =
+altitude / fx), median AE, recall at (5 GSD, 1°), (2 GSD, 0.5°), (1 GSD, 0.2°) and the paper's 500 cm/10°,
+200 cm/5°, 5 cm/5°, 2 cm/2°; counts valid / unreliable / failed / valid-but-wrong (> 20 GSD or > 5°); per-stage
+latency (median, p90) with wall and CPU (process) time. Ablations on the procedural / nadir / 80 m scene:
+random vs C.R-A.S landmarks, XFeat keypoints vs L-G.D, MNN vs PMM, 0–5 dense iterations (one run with 5
+iterations; the k-iteration result is its first k iterations plus the gate on them, which is exactly what a
+k-iteration run computes). A handful of 640x480 queries are timed against the same map with a 640 px fine grid.
+
+Stage semantics: "pose after stage s" is the last pose produced up to s (a dense iteration that gives up keeps the
+previous pose, as the localizer does); stage medians are over queries with such a pose, recalls are over all
+queries. "final" counts only results with status valid (unreliable and failed count as misses).
+
+Everything is cached under ``--work`` (default /tmp/hi2gsloc_bench): scenes, maps and per-query results; a rerun
+skips finished steps. Results go to benchmarks/results/localizer.{md,json} (rewritten after every step).
+
+Usage: .venv/bin/python benchmarks/bench_localizer.py [--queries 12] [--extend-to 50] [--deadline 08:55]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # do not spin on the shared 2 cores
+
+import argparse
+import datetime as dt
+import json
+import math
+import platform
+import shlex
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from hi2gsloc_ros.core.camera import PinholeCamera  # noqa: E402
+from hi2gsloc_ros.core.gate import consistency_gate  # noqa: E402
+from hi2gsloc_ros.core.geometry import pose_errors  # noqa: E402
+from hi2gsloc_ros.core.localizer import Localizer, LocalizerConfig  # noqa: E402
+from hi2gsloc_ros.core.map_store import MapStore  # noqa: E402
+from hi2gsloc_ros.core.result import FAILED, UNRELIABLE, VALID  # noqa: E402
+
+WIDTH, HEIGHT = 320, 240
+NUM_TRAIN = 16
+TARGET_GAUSSIANS = 200_000
+ALTITUDES = (80.0, 150.0)
+TILTS = (0.0, 30.0)
+AREA_PER_ALTITUDE = 2.5  # area side = 2.5 x altitude: the same survey overlap (16 views) at both altitudes
+SEED = 11
+BUILD = {"fine_long_edge": 320, "num_landmarks": 4096, "detector_iterations": 100}
+GSD_THRESHOLDS = ((5.0, 1.0), (2.0, 0.5), (1.0, 0.2))
+PAPER_THRESHOLDS = ((5.0, 10.0), (2.0, 5.0), (0.05, 5.0), (0.02, 2.0))  # metres, degrees
+WRONG_GSD, WRONG_DEG = 20.0, 5.0
+ABLATION_SCENE = "procedural_80m_nadir"
+T640_WIDTH, T640_HEIGHT = 640, 480
+
+
+def log(msg: str) -> None:
+    print(f"[bench {dt.datetime.now(dt.timezone.utc).strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def data_root() -> Path:
+    env = os.environ.get("HI2GSLOC_DATA")
+    return Path(env) if env else (REPO.parent / "shared" / "data")
+
+
+# ------------------------------------------------------------------------------------------------ scenes
+def scene_specs() -> list[dict]:
+    specs = []
+    ortho = data_root() / "orthomosaics"
+    for tex, path in (("procedural", "procedural"), ("aukerman", ortho / "aukerman.png"),
+                      ("seneca", ortho / "seneca.jpg")):
+        for alt in ALTITUDES:
+            for tilt in TILTS:
+                name = f"{tex}_{int(alt)}m_{'nadir' if tilt == 0 else f'tilt{int(tilt)}'}"
+                skip = None
+                if path != "procedural" and not Path(path).is_file():
+                    skip = f"orthomosaic {path} not found (set HI2GSLOC_DATA)"
+                specs.append({"name": name, "texture": str(path), "altitude": alt, "tilt": tilt, "skip": skip})
+    specs.sort(key=lambda s: s["name"] != ABLATION_SCENE)
+    return specs
+
+
+def scene_config(spec: dict, num_query: int):
+    from hi2gsloc_ros.synthetic.scene import SceneConfig
+    from hi2gsloc_ros.synthetic.texture import image_extent
+
+    area = AREA_PER_ALTITUDE * spec["altitude"]
+    if spec["texture"] == "procedural":
+        sx = sy = area
+    else:
+        sx, sy = image_extent(spec["texture"], area)
+    spacing = math.sqrt(sx * sy / TARGET_GAUSSIANS)
+    return SceneConfig(seed=SEED, texture=spec["texture"], area=area, altitude=spec["altitude"],
+                       tilt_deg=spec["tilt"], width=WIDTH, height=HEIGHT, num_train=NUM_TRAIN, num_query=num_query,
+                       spacing=spacing, prior_noise_m=None, progress=False)
+
+
+def get_scene(work: Path, spec: dict, num_query: int):
+    from hi2gsloc_ros.synthetic.scene import generate_scene, load_scene
+
+    d = work / "scenes" / f"{spec['name']}_q{num_query}"
+    if (d / "scene.yaml").is_file():
+        return load_scene(d), 0.0
+    t = time.perf_counter()
+    info = generate_scene(scene_config(spec, num_query), d, force=True)
+    return info, time.perf_counter() - t
+
+
+def get_map(work: Path, spec: dict, info, sampling: str = "cras") -> tuple[Path, float, dict]:
+    """Map of the scene's training views; reused across query counts when the training poses are identical."""
+    from hi2gsloc_ros.mapping.build_map import BuildConfig, build_map
+
+    d = work / "maps" / (spec["name"] + ("" if sampling == "cras" else f"_{sampling}"))
+    poses_file = d.parent / f"{d.name}.train_poses.npy"
+    train = np.stack([T for _, T in info.train])
+    if (d / "map.yaml").is_file() and poses_file.is_file():
+        old = np.load(poses_file)
+        if old.shape == train.shape and np.allclose(old, train, atol=1e-9):
+            return d, 0.0, {}
+        log(f"{d.name}: training poses changed, rebuilding the map")
+    d.parent.mkdir(parents=True, exist_ok=True)
+    t = time.perf_counter()
+    rep = build_map(BuildConfig(colmap=info.paths["sparse"], images=info.paths["images"], out=d,
+                                gaussians=info.paths["ply"], landmark_sampling=sampling, seed=SEED, force=True,
+                                progress=False, **BUILD))
+    np.save(poses_file, train)
+    return d, time.perf_counter() - t, {k: round(float(v), 2) for k, v in rep.timings_s.items()}
+
+
+def query_images(work: Path, spec: dict, info) -> list[tuple[str, np.ndarray, np.ndarray, bool]]:
+    """(name, image RGB, T_cam_world ground truth, photometric?) per query; odd indices photometric."""
+    from hi2gsloc_ros.synthetic.render import Photometric, render_view
+    from hi2gsloc_ros.synthetic.scene import build_world
+
+    photo_dir = work / "photometric" / info.out_dir.name
+    out, world = [], None
+    for k, (name, T, _stamp) in enumerate(info.queries):
+        photometric = k % 2 == 1
+        if photometric:
+            p = photo_dir / f"{name}.png"
+            if not p.is_file():
+                if world is None:
+                    world = build_world(info.config)
+                ph = Photometric.random(np.random.default_rng([SEED, k, 0xF07]))
+                r = render_view(world.terrain, world.texture, info.camera, T, supersample=info.config.supersample,
+                                photometric=ph)
+                photo_dir.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(p), r.rgb[:, :, ::-1])
+        else:
+            p = info.paths["query_images"] / f"{name}.png"
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)[:, :, ::-1].copy()
+        out.append((name, img, T, photometric))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ running
+def _err(T, T_gt):
+    if T is None:
+        return None
+    te, ae = pose_errors(T, T_gt)
+    return [te, ae]
+
+
+def record_from(result, T_gt, gsd, name, photometric, wall_ms, cpu_ms, num_dense=None, cfg=None):
+    """A JSON-able per-query record; with num_dense < len(result.dense) the result is truncated to its first
+    num_dense dense iterations and the gate re-applied (what a num_dense-iteration run computes)."""
+    dense = list(result.dense)
+    status, reason = result.status, result.reason
+    timings = dict(result.timings_ms)
+    if num_dense is not None and num_dense != len(dense):
+        dense = dense[:num_dense]
+        dec = consistency_gate(result.sparse, dense, max_rotation_deg=cfg.gate_rotation_deg,
+                               max_translation_m=cfg.gate_translation_m or None,
+                               min_sparse_inliers=cfg.min_sparse_inliers, min_dense_inliers=cfg.min_dense_inliers,
+                               dense_expected=num_dense > 0)
+        status, reason = dec.status, dec.reason
+        dropped = sum(timings.get(f"dense_{i + 1}", 0.0) for i in range(num_dense, len(result.dense)))
+        for i in range(num_dense, len(result.dense)):
+            timings.pop(f"dense_{i + 1}", None)
+        timings["dense"] = timings.get("dense", 0.0) - dropped
+        timings["total"] = timings.get("total", 0.0) - dropped
+        wall_ms, cpu_ms = wall_ms - dropped, None  # CPU time of the dropped iterations is not known separately
+    stages = {}
+    cur = result.sparse.T_cam_world if result.sparse is not None else None
+    stages["sparse"] = {"err": _err(cur, T_gt), "produced": cur is not None,
+                        "inliers": int(result.sparse.num_inliers) if result.sparse else 0,
+                        "matches": int(result.sparse.num_matches) if result.sparse else 0,
+                        "reason": result.sparse.reason if result.sparse else ""}
+    for d in dense:
+        if d.T_cam_world is not None and cur is not None:
+            cur = d.T_cam_world
+        stages[d.name] = {"err": _err(cur, T_gt), "produced": d.T_cam_world is not None,
+                          "inliers": int(d.num_inliers), "matches": int(d.num_matches), "reason": d.reason}
+    final_T = cur
+    return {"name": name, "photometric": photometric, "status": status, "reason": reason,
+            "final_err": _err(final_T, T_gt), "stages": stages, "timings_ms": timings, "wall_ms": wall_ms,
+            "cpu_ms": cpu_ms, "gsd_m": gsd}
+
+
+def run_queries(localizer, queries, camera, gsd, variants=None, warmup=True):
+    """Localize every query; -> {variant: [records]}. variants: {name: num_dense} to derive from one run."""
+    cfg = localizer.config
+    variants = variants or {"main": None}
+    out = {v: [] for v in variants}
+    if warmup and queries:  # first call pays one-off costs (numba / torch initialisation, page-in of the map)
+        localizer.localize(queries[0][1], camera)
+    for name, img, T_gt, photometric in queries:
+        w0, c0 = time.perf_counter(), time.process_time()
+        res = localizer.localize(img, camera)
+        wall_ms, cpu_ms = (time.perf_counter() - w0) * 1e3, (time.process_time() - c0) * 1e3
+        for v, nd in variants.items():
+            out[v].append(record_from(res, T_gt, gsd, name, photometric, wall_ms, cpu_ms, nd, cfg))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ metrics
+def _recalls(errs, n, gsd):
+    te = np.array([e[0] for e in errs]) if errs else np.zeros(0)
+    ae = np.array([e[1] for e in errs]) if errs else np.zeros(0)
+    r = {}
+    for tg, ta in GSD_THRESHOLDS:
+        r[f"{tg:g}gsd_{ta:g}deg"] = float(np.sum((te <= tg * gsd) & (ae <= ta)) / n) if n else None
+    for tm, ta in PAPER_THRESHOLDS:
+        r[f"{100 * tm:g}cm_{ta:g}deg"] = float(np.sum((te <= tm) & (ae <= ta)) / n) if n else None
+    return r
+
+
+def _stage_stats(errs, n, gsd):
+    s = {"posed": len(errs), "total": n}
+    if errs:
+        te = np.array([e[0] for e in errs])
+        ae = np.array([e[1] for e in errs])
+        s.update(median_te_m=float(np.median(te)), median_te_gsd=float(np.median(te) / gsd),
+                 median_ae_deg=float(np.median(ae)), p90_te_gsd=float(np.percentile(te, 90) / gsd),
+                 max_te_gsd=float(te.max() / gsd), max_ae_deg=float(ae.max()))
+    s["recall"] = _recalls(errs, n, gsd)
+    return s
+
+
+def _pct(vals, q):
+    vals = [v for v in vals if v is not None]
+    return float(np.percentile(vals, q)) if vals else None
+
+
+def summarize(records: list[dict]) -> dict:
+    n = len(records)
+    if not n:
+        return {"n": 0}
+    gsd = records[0]["gsd_m"]
+    stage_names = list(records[0]["stages"])
+    out = {"n": n, "gsd_m": gsd, "stages": {}}
+    for st in stage_names:
+        errs = [r["stages"][st]["err"] for r in records if r["stages"].get(st, {}).get("err") is not None]
+        out["stages"][st] = _stage_stats(errs, n, gsd)
+        if st != "sparse":
+            out["stages"][st]["gave_up"] = sum(1 for r in records if st in r["stages"]
+                                               and not r["stages"][st]["produced"])
+    valid = [r for r in records if r["status"] == VALID]
+    out["stages"]["final"] = _stage_stats([r["final_err"] for r in valid], n, gsd)
+    # final over all queries with any pose, ignoring the gate (what the gate filters)
+    out["stages"]["final_ungated"] = _stage_stats([r["final_err"] for r in records if r["final_err"]], n, gsd)
+    out["counts"] = {s: sum(r["status"] == s for r in records) for s in (VALID, UNRELIABLE, FAILED)}
+    wrong = [r for r in valid if r["final_err"][0] > WRONG_GSD * gsd or r["final_err"][1] > WRONG_DEG]
+    out["counts"]["valid_but_wrong"] = len(wrong)
+    out["counts"]["valid_but_wrong_names"] = [r["name"] for r in wrong]
+    bad_unrel = [r for r in records if r["status"] == UNRELIABLE and r["final_err"]
+                 and r["final_err"][0] <= 5 * gsd and r["final_err"][1] <= 1.0]
+    out["counts"]["unreliable_but_right"] = len(bad_unrel)
+    for sub, flag in (("clean", False), ("photometric", True)):
+        rs = [r for r in records if r["photometric"] == flag]
+        vs = [r["final_err"] for r in rs if r["status"] == VALID]
+        out[f"final_{sub}"] = _stage_stats(vs, len(rs), gsd) if rs else {"n": 0}
+    reasons: dict[str, int] = {}
+    for r in records:
+        if r["status"] != VALID:
+            key = r["reason"][:90]
+            reasons[key] = reasons.get(key, 0) + 1
+    out["non_valid_reasons"] = reasons
+    keys = sorted({k for r in records for k in r["timings_ms"]}, key=lambda k: (k != "features", k != "sparse", k))
+    lat = {k: {"median_ms": _pct([r["timings_ms"].get(k) for r in records], 50),
+               "p90_ms": _pct([r["timings_ms"].get(k) for r in records], 90)} for k in keys}
+    lat["wall"] = {"median_ms": _pct([r["wall_ms"] for r in records], 50), "p90_ms": _pct([r["wall_ms"] for r in records], 90)}
+    lat["cpu"] = {"median_ms": _pct([r["cpu_ms"] for r in records], 50), "p90_ms": _pct([r["cpu_ms"] for r in records], 90)}
+    out["latency"] = lat
+    sp, fi = out["stages"]["sparse"].get("median_te_m"), out["stages"]["final_ungated"].get("median_te_m")
+    out["dense_over_sparse_te"] = (fi / sp) if sp and fi is not None else None
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ report
+def f(v, fmt="{:.2f}", none="–"):
+    return none if v is None else fmt.format(v)
+
+
+def pc(v):
+    return "–" if v is None else f"{100 * v:.0f} %"
+
+
+def render_md(doc: dict) -> str:
+    L = []
+    m = doc["machine"]
+    L += ["# Localizer benchmark (synthetic aerial scenes)", "",
+          f"Recorded {doc['started_utc']} – {doc.get('updated_utc', '')} UTC with `{doc['command']}`.", "",
+          f"Machine: {m['cpu_model']}, nproc {m['nproc']}, torch {m['torch']} with {m['torch_threads']} threads, "
+          f"OMP_WAIT_POLICY={m['omp_wait_policy']}, Python {m['python']}. Load average (1/5/15 min) at start "
+          f"{m['load_start']}, now {m.get('load_now', '')}: the 2 cores are shared with other engineers' work, so "
+          f"wall times are under contention; CPU time (process_time, all threads of this process) is given beside "
+          f"them.", "",
+          "Sizes: " + doc["sizes"], "",
+          "Definitions: GSD = altitude / fx (nadir, image centre). TE = camera-centre distance, AE = rotation angle "
+          "of R_est R_gtᵀ. Stage medians over queries with a pose after that stage; recalls over all queries. "
+          "'final' = status valid only (unreliable / failed are misses); 'VBW' = valid but wrong (> 20 GSD or > 5°). "
+          "Odd-numbered queries carry a random photometric change.", ""]
+    if doc.get("skipped"):
+        L += ["Skipped: " + "; ".join(f"{k}: {v}" for k, v in doc["skipped"].items()), ""]
+
+    # Targets
+    L += ["## Targets", "", "| target | measured | met? |", "|---|---|---|"]
+    for t in doc.get("targets", []):
+        L.append(f"| {t['target']} | {t['measured']} | {t['met']} |")
+    L.append("")
+
+    # Main table
+    L += ["## Final pose (after the gate), per scene", "",
+          "| scene | GSD m | queries | valid / unrel / failed | VBW | med TE m | med TE GSD | med AE ° | "
+          "5GSD/1° | 2GSD/0.5° | 1GSD/0.2° | 500cm/10° | 200cm/5° | 5cm/5° | 2cm/2° | dense/sparse TE | "
+          "total ms p50 / p90 | CPU ms p50 |", "|" + "---|" * 18]
+    for key, run in doc["runs"].items():
+        if run.get("variant") != "main":
+            continue
+        s = run["summary"]
+        if not s.get("n"):
+            continue
+        fs, c, lat = s["stages"]["final"], s["counts"], s["latency"]
+        r = fs["recall"]
+        L.append(f"| {run['scene']} | {s['gsd_m']:.3f} | {s['n']} | {c['valid']} / {c['unreliable']} / {c['failed']} | "
+                 f"{c['valid_but_wrong']} | {f(fs.get('median_te_m'), '{:.3f}')} | {f(fs.get('median_te_gsd'))} | "
+                 f"{f(fs.get('median_ae_deg'), '{:.3f}')} | {pc(r['5gsd_1deg'])} | {pc(r['2gsd_0.5deg'])} | "
+                 f"{pc(r['1gsd_0.2deg'])} | {pc(r['500cm_10deg'])} | {pc(r['200cm_5deg'])} | {pc(r['5cm_5deg'])} | "
+                 f"{pc(r['2cm_2deg'])} | {f(s['dense_over_sparse_te'])} | {f(lat['total']['median_ms'], '{:.0f}')} / "
+                 f"{f(lat['total']['p90_ms'], '{:.0f}')} | {f(lat['cpu']['median_ms'], '{:.0f}')} |")
+    L.append("")
+
+    # Per stage
+    L += ["## Per stage", "",
+          "| scene | stage | posed | gave up | med TE m | med TE GSD | med AE ° | 5GSD/1° | 2GSD/0.5° | 1GSD/0.2° | "
+          "500cm/10° | 200cm/5° | 5cm/5° | 2cm/2° | ms p50 / p90 |", "|" + "---|" * 15]
+    for key, run in doc["runs"].items():
+        if run.get("variant") != "main" or not run["summary"].get("n"):
+            continue
+        s = run["summary"]
+        for st, ss in s["stages"].items():
+            r = ss["recall"]
+            lat = s["latency"].get(st if st not in ("final", "final_ungated") else "total", {})
+            L.append(f"| {run['scene']} | {st} | {ss['posed']}/{ss['total']} | {ss.get('gave_up', '')} | "
+                     f"{f(ss.get('median_te_m'), '{:.3f}')} | {f(ss.get('median_te_gsd'))} | "
+                     f"{f(ss.get('median_ae_deg'), '{:.3f}')} | {pc(r['5gsd_1deg'])} | {pc(r['2gsd_0.5deg'])} | "
+                     f"{pc(r['1gsd_0.2deg'])} | {pc(r['500cm_10deg'])} | {pc(r['200cm_5deg'])} | {pc(r['5cm_5deg'])} | "
+                     f"{pc(r['2cm_2deg'])} | {f(lat.get('median_ms'), '{:.0f}')} / {f(lat.get('p90_ms'), '{:.0f}')} |")
+    L += ["", "(final_ungated: the last pose of every query with one, before the gate's verdict; 'ms' of the final "
+          "rows is the end-to-end total.)", ""]
+
+    # Latency
+    L += ["## Latency per stage (ms, median / p90)", ""]
+    keys = ["features", "sparse", "dense_1", "dense_2", "dense_3", "gate", "total", "wall", "cpu"]
+    L += ["| scene | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
+    for key, run in doc["runs"].items():
+        if run.get("variant") != "main" or not run["summary"].get("n"):
+            continue
+        lat = run["summary"]["latency"]
+        L.append(f"| {run['scene']} | " + " | ".join(
+            f"{f(lat.get(k, {}).get('median_ms'), '{:.0f}')} / {f(lat.get(k, {}).get('p90_ms'), '{:.0f}')}" for k in keys) + " |")
+    L += ["", "(wall = wall-clock of the whole localize() call, cpu = process CPU time of it, both threads.)", ""]
+
+    # Photometric split
+    L += ["## Clean vs photometric queries (final, valid only)", "",
+          "| scene | clean n | clean med TE GSD | clean 5GSD/1° | photo n | photo med TE GSD | photo 5GSD/1° |",
+          "|---|---|---|---|---|---|---|"]
+    for key, run in doc["runs"].items():
+        if run.get("variant") != "main" or not run["summary"].get("n"):
+            continue
+        s = run["summary"]
+        a, b = s["final_clean"], s["final_photometric"]
+        L.append(f"| {run['scene']} | {a.get('total', 0)} | {f(a.get('median_te_gsd'))} | "
+                 f"{pc(a.get('recall', {}).get('5gsd_1deg'))} | {b.get('total', 0)} | {f(b.get('median_te_gsd'))} | "
+                 f"{pc(b.get('recall', {}).get('5gsd_1deg'))} |")
+    L.append("")
+
+    # Ablations
+    abl = [(k, r) for k, r in doc["runs"].items() if r.get("variant") != "main" and r["scene"] == ABLATION_SCENE]
+    if abl:
+        L += [f"## Ablations ({ABLATION_SCENE})", "",
+              "| variant | queries | valid / unrel / failed | VBW | sparse med TE GSD | sparse 5GSD/1° | final med TE GSD | "
+              "final med AE ° | final 5GSD/1° | final 1GSD/0.2° | total ms p50 |", "|" + "---|" * 11]
+        order = ["cras_lgd_pmm_dense3", "landmarks_random", "detector_xfeat", "matcher_mnn"] + \
+                [f"dense_iterations_{k}" for k in range(6)]
+        main = doc["runs"].get(f"{ABLATION_SCENE}::main")
+        rows = ([("cras_lgd_pmm_dense3 (main)", main)] if main else []) + \
+               [(k.split("::")[1], r) for k, r in sorted(abl, key=lambda kr: order.index(kr[1]["variant"])
+                                                          if kr[1]["variant"] in order else 99)]
+        for label, run in rows:
+            s = run["summary"]
+            if not s.get("n"):
+                continue
+            c, sp, fs = s["counts"], s["stages"]["sparse"], s["stages"]["final"]
+            L.append(f"| {label} | {s['n']} | {c['valid']} / {c['unreliable']} / {c['failed']} | {c['valid_but_wrong']} | "
+                     f"{f(sp.get('median_te_gsd'))} | {pc(sp['recall']['5gsd_1deg'])} | {f(fs.get('median_te_gsd'))} | "
+                     f"{f(fs.get('median_ae_deg'), '{:.3f}')} | {pc(fs['recall']['5gsd_1deg'])} | "
+                     f"{pc(fs['recall']['1gsd_0.2deg'])} | {f(s['latency']['total']['median_ms'], '{:.0f}')} |")
+        L += ["", "dense_iterations_k rows come from one 5-iteration run (the first k iterations + the gate on them); "
+              "their latency drops the later iterations' time.", ""]
+
+    t6 = doc.get("timing_640")
+    if t6:
+        L += ["## 640x480 end-to-end timing", "", t6["note"], "",
+              "| queries | Gaussians in map | features | sparse | dense (3 it.) | total p50 / p90 | wall p50 | CPU p50 | "
+              "final med TE GSD(640) | valid |", "|" + "---|" * 10]
+        lat = t6["summary"]["latency"]
+        s = t6["summary"]
+        L.append(f"| {s['n']} | {t6['num_gaussians']} | {f(lat['features']['median_ms'], '{:.0f}')} | "
+                 f"{f(lat['sparse']['median_ms'], '{:.0f}')} | {f(lat['dense']['median_ms'], '{:.0f}')} | "
+                 f"{f(lat['total']['median_ms'], '{:.0f}')} / {f(lat['total']['p90_ms'], '{:.0f}')} | "
+                 f"{f(lat['wall']['median_ms'], '{:.0f}')} | {f(lat['cpu']['median_ms'], '{:.0f}')} | "
+                 f"{f(s['stages']['final'].get('median_te_gsd'))} | {s['counts']['valid']} |")
+        L.append("")
+
+    L += ["## Build and generation times (s, wall)", "", "| item | s |", "|---|---|"]
+    for k, v in doc.get("build_times", {}).items():
+        L.append(f"| {k} | {v} |")
+    L += ["", f"Benchmark wall time so far: {doc.get('elapsed_s', 0):.0f} s.", ""]
+    if doc.get("errors"):
+        L += ["## Errors", ""] + [f"- {k}: {v}" for k, v in doc["errors"].items()] + [""]
+    return "\n".join(L)
+
+
+def targets(doc: dict) -> list[dict]:
+    mains = [r for r in doc["runs"].values() if r.get("variant") == "main" and r["summary"].get("n")]
+    out = []
+    if not mains:
+        return out
+
+    def per(fn):
+        return ", ".join(f"{r['scene']} {fn(r['summary'])}" for r in mains)
+
+    def allok(pred):
+        ok = [pred(r["summary"]) for r in mains]
+        return f"{sum(ok)}/{len(ok)} scenes" + (" — met" if all(ok) else " — NOT met")
+
+    te = lambda s: s["stages"]["final"].get("median_te_gsd")  # noqa: E731
+    ae = lambda s: s["stages"]["final"].get("median_ae_deg")  # noqa: E731
+    out.append({"target": "final median TE ≤ 0.5 GSD", "measured": per(lambda s: f(te(s))),
+                "met": allok(lambda s: te(s) is not None and te(s) <= 0.5)})
+    out.append({"target": "final median AE ≤ 0.05°", "measured": per(lambda s: f(ae(s), "{:.3f}")),
+                "met": allok(lambda s: ae(s) is not None and ae(s) <= 0.05)})
+    rec = lambda s: s["stages"]["final"]["recall"]["5gsd_1deg"]  # noqa: E731
+    out.append({"target": "recall (5 GSD, 1°) ≥ 98 %", "measured": per(lambda s: pc(rec(s))),
+                "met": allok(lambda s: rec(s) >= 0.98)})
+    vbw = lambda s: s["counts"]["valid_but_wrong"]  # noqa: E731
+    out.append({"target": "zero valid-but-wrong", "measured": per(lambda s: str(vbw(s))),
+                "met": allok(lambda s: vbw(s) == 0)})
+    ratio = lambda s: s["dense_over_sparse_te"]  # noqa: E731
+    out.append({"target": "dense halves the sparse median TE (ratio ≤ 0.5)", "measured": per(lambda s: f(ratio(s))),
+                "met": allok(lambda s: ratio(s) is not None and ratio(s) <= 0.5)})
+    t6 = doc.get("timing_640")
+    if t6:
+        tot = t6["summary"]["latency"]["total"]["median_ms"]
+        cpu = t6["summary"]["latency"]["cpu"]["median_ms"]
+        out.append({"target": "end-to-end ≤ 1 s per 640×480 query (~200k Gaussians)",
+                    "measured": f"median {tot:.0f} ms wall (CPU {cpu:.0f} ms), {t6['num_gaussians']} Gaussians, "
+                                f"{t6['summary']['n']} queries",
+                    "met": "met" if tot <= 1000 else "NOT met"})
+    t3 = [r["summary"]["latency"]["total"]["median_ms"] for r in mains]
+    out.append({"target": "(info) end-to-end at 320×240", "measured": f"median of scene medians {np.median(t3):.0f} ms",
+                "met": "–"})
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ main
+def machine_info() -> dict:
+    try:
+        model = [ln.split(":", 1)[1].strip() for ln in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()
+                 if ln.startswith("Model name")][0]
+    except Exception:  # noqa: BLE001
+        model = platform.processor() or "unknown"
+    return {"cpu_model": model, "nproc": os.cpu_count(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+            "python": platform.python_version(), "load_start": " / ".join(f"{v:.2f}" for v in os.getloadavg())}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--work", type=Path, default=Path("/tmp/hi2gsloc_bench"))
+    ap.add_argument("--queries", type=int, default=12, help="queries per scene in the first pass over all 12 scenes")
+    ap.add_argument("--extend-to", type=int, default=50, help="then re-run scenes with this many queries while time is left")
+    ap.add_argument("--ablation-queries", type=int, default=20)
+    ap.add_argument("--timing-640", type=int, default=5, help="640x480 queries to time (0: skip)")
+    ap.add_argument("--deadline", default=None, help="UTC HH:MM after which no new step starts")
+    ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
+    ap.add_argument("--no-ablations", action="store_true")
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "localizer")
+    a = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    now = dt.datetime.now(dt.timezone.utc)
+    deadline = None
+    if a.deadline:
+        hh, mm = (int(v) for v in a.deadline.split(":"))
+        deadline = now.replace(hour=hh, minute=mm, second=0, microsecond=0)
+        if deadline < now:
+            deadline += dt.timedelta(days=1)
+
+    def time_left() -> bool:
+        return deadline is None or dt.datetime.now(dt.timezone.utc) < deadline
+
+    a.work.mkdir(parents=True, exist_ok=True)
+    runs_dir = a.work / "runs"
+    runs_dir.mkdir(exist_ok=True)
+    doc = {"started_utc": now.strftime("%Y-%m-%d %H:%M"),
+           "command": "cd /work/main && " + " ".join(shlex.quote(x) for x in [".venv/bin/python", "benchmarks/bench_localizer.py", *(argv if argv is not None else sys.argv[1:])]),
+           "machine": machine_info(),
+           "sizes": (f"images {WIDTH}x{HEIGHT} (fx = 0.8·W = {0.8 * WIDTH:g} px, centred principal point), fine grid 320 px "
+                     f"(the map's), {NUM_TRAIN} training views per map (lawnmower), area side {AREA_PER_ALTITUDE:g}× altitude "
+                     f"(200 m at 80 m, 375 m at 150 m; orthomosaics: longer side), ~{TARGET_GAUSSIANS // 1000}k Gaussians per "
+                     f"scene, {BUILD['num_landmarks']} C.R-A.S landmarks, L-G.D {BUILD['detector_iterations']} iterations, "
+                     f"seed {SEED}; queries between the survey lines at the survey altitude/tilt (±5 % altitude, ±8° yaw jitter), "
+                     f"2×2 supersampled ray casts; odd-numbered queries photometric. Localizer: LocalizerConfig() defaults "
+                     f"(3 dense iterations, PMM, L-G.D, gate 20°), no pose prior."),
+           "runs": {}, "build_times": {}, "skipped": {}, "errors": {}}
+    out_json, out_md = a.out.with_suffix(".json"), a.out.with_suffix(".md")
+
+    def save():
+        doc["updated_utc"] = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
+        doc["machine"]["load_now"] = " / ".join(f"{v:.2f}" for v in os.getloadavg())
+        doc["elapsed_s"] = time.perf_counter() - t_start
+        doc["targets"] = targets(doc)
+        out_json.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out_json.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(doc, indent=1, default=float))
+        os.replace(tmp, out_json)
+        out_md.write_text(render_md(doc))
+
+    specs = scene_specs()
+    if a.scenes:
+        want = set(a.scenes.split(","))
+        specs = [s for s in specs if s["name"] in want]
+
+    def do_run(spec, nq, variant, loc_cfg=None, sampling="cras", variants=None):
+        """Localize scene spec's nq queries with a config; cached per (scene, nq, variant)."""
+        cache = runs_dir / f"{spec['name']}__{variant}__q{nq}.json"
+        if cache.is_file():
+            recs = json.loads(cache.read_text())
+        else:
+            info, t_gen = get_scene(a.work, spec, nq)
+            if t_gen:
+                doc["build_times"][f"scene {spec['name']} q{nq}"] = round(t_gen, 1)
+                log(f"generated {spec['name']} q{nq} in {t_gen:.0f} s ({info.num_gaussians} Gaussians)")
+            map_dir, t_map, mt = get_map(a.work, spec, info, sampling)
+            if t_map:
+                doc["build_times"][f"map {map_dir.name}"] = round(t_map, 1)
+                doc["build_times"][f"map {map_dir.name} stages"] = mt
+                log(f"built map {map_dir.name} in {t_map:.0f} s")
+            qs = query_images(a.work, spec, info)
+            store = MapStore(map_dir)
+            loc = Localizer(store, loc_cfg or LocalizerConfig())
+            t = time.perf_counter()
+            recs = run_queries(loc, qs, info.pinhole, info.gsd_m, variants)
+            log(f"localized {spec['name']} q{nq} [{variant}] in {time.perf_counter() - t:.0f} s")
+            cache.write_text(json.dumps(recs))
+        for v, rs in recs.items():
+            key_variant = variant if v == "main" else v
+            doc["runs"][f"{spec['name']}::{key_variant}"] = {"scene": spec["name"], "variant": key_variant,
+                                                             "queries": nq, "summary": summarize(rs), "records": rs}
+        save()
+
+    def guarded(label, fn, *args, **kw):
+        try:
+            fn(*args, **kw)
+        except Exception as e:  # noqa: BLE001 - record and go on with the next scene
+            doc["errors"][label] = f"{type(e).__name__}: {e}"
+            log(f"ERROR {label}: {type(e).__name__}: {e}")
+            traceback.print_exc()
+            save()
+
+    for s in specs:
+        if s["skip"]:
+            doc["skipped"][s["name"]] = s["skip"]
+    live = [s for s in specs if not s["skip"]]
+
+    # 1. the ablation scene first (main run with 5 dense iterations -> k = 0..5 derived), then its ablations
+    abl = next((s for s in live if s["name"] == ABLATION_SCENE), None)
+    if abl is not None and not a.no_ablations:
+        nq = a.ablation_queries
+        variants = {"main": 3, **{f"dense_iterations_{k}": k for k in range(6)}}
+        guarded(f"{ABLATION_SCENE} main+dense", do_run, abl, nq, "main", LocalizerConfig(num_dense_iterations=5),
+                variants=variants)
+        if time_left():
+            guarded("detector_xfeat", do_run, abl, nq, "detector_xfeat", LocalizerConfig(detector="xfeat"))
+        if time_left():
+            guarded("matcher_mnn", do_run, abl, nq, "matcher_mnn", LocalizerConfig(matcher="mnn"))
+        if time_left():
+            guarded("landmarks_random", do_run, abl, nq, "landmarks_random", LocalizerConfig(), sampling="random")
+    if a.timing_640 and abl is not None and time_left():
+        guarded("timing_640", timing_640, a, abl, doc, save)
+
+    # 2. the full matrix with a few queries
+    for s in live:
+        if not time_left():
+            break
+        if s is abl and f"{ABLATION_SCENE}::main" in doc["runs"]:
+            continue
+        guarded(s["name"], do_run, s, a.queries, "main")
+
+    # 3. more queries on as many scenes as fit
+    if a.extend_to > max(a.queries, a.ablation_queries if abl else 0):
+        for s in live:
+            if not time_left():
+                log("deadline reached: no more extension runs")
+                break
+            variants = None
+            cfg = None
+            if s is abl:
+                variants = {"main": 3, **{f"dense_iterations_{k}": k for k in range(6)}}
+                cfg = LocalizerConfig(num_dense_iterations=5)
+            guarded(f"{s['name']} q{a.extend_to}", do_run, s, a.extend_to, "main", cfg, variants=variants)
+    save()
+    log(f"done in {time.perf_counter() - t_start:.0f} s; wrote {out_md} and {out_json}")
+    print(out_md.read_text())
+    return 0
+
+
+def timing_640(a, spec, doc, save) -> None:
+    """A handful of 640x480 queries (fx 512, the same field of view) against the ablation scene's map, localized
+    on a 640 px fine grid (LocalizerConfig(fine_long_edge=640)): the latency of the ≤ 1 s target."""
+    from hi2gsloc_ros.synthetic.render import render_view
+    from hi2gsloc_ros.synthetic.scene import build_world
+
+    cache = a.work / "runs" / f"timing640_q{a.timing_640}.json"
+    info, _ = get_scene(a.work, spec, a.ablation_queries)
+    map_dir, _, _ = get_map(a.work, spec, info)
+    store = MapStore(map_dir)
+    n_g = int(sum(c["num_gaussians"] for c in store.manifest["partition"]["cells"]))
+    if cache.is_file():
+        recs = json.loads(cache.read_text())
+    else:
+        world = build_world(info.config)
+        cam = PinholeCamera(0.8 * T640_WIDTH, 0.8 * T640_WIDTH, T640_WIDTH / 2, T640_HEIGHT / 2, T640_WIDTH, T640_HEIGHT)
+        qs = []
+        for name, T, _ in info.queries[: a.timing_640]:
+            r = render_view(world.terrain, world.texture, cam, T, supersample=2)
+            qs.append((name, r.rgb, T, False))
+        loc = Localizer(store, LocalizerConfig(fine_long_edge=640))
+        gsd640 = info.config.altitude / cam.fx
+        recs = run_queries(loc, qs, cam, gsd640)
+        cache.write_text(json.dumps(recs))
+    doc["timing_640"] = {
+        "note": (f"{a.timing_640} queries of {spec['name']} re-rendered at 640x480 (fx 512), localized against its map "
+                 f"(built from 320x240 views) with LocalizerConfig(fine_long_edge=640): features, matching and the "
+                 f"dense renders all run at 640x480 / 640x480 fine grid. Accuracy here is secondary (map features were "
+                 f"fitted at 320 px); GSD(640) = altitude / 512."),
+        "num_gaussians": n_g, "summary": summarize(recs["main"]), "records": recs["main"]}
+    log(f"640x480 timing: total median {doc['timing_640']['summary']['latency']['total']['median_ms']:.0f} ms")
+    save()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
