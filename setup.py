@@ -31,6 +31,7 @@ setup(
         "tqdm",
         "matplotlib",
         "pillow",
+        "numba",
         "mcap",
         "mcap-ros2-support",
     ],

@@ -73,6 +73,14 @@ ABLATION_SCENE = "procedural_80m_nadir"
 T640_WIDTH, T640_HEIGHT = 640, 480
 
 
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
 def log(msg: str) -> None:
     print(f"[bench {dt.datetime.now(dt.timezone.utc).strftime('%H:%M:%S')}] {msg}", flush=True)
 
@@ -146,15 +154,18 @@ def get_map(work: Path, spec: dict, info, sampling: str = "cras") -> tuple[Path,
     return d, time.perf_counter() - t, {k: round(float(v), 2) for k, v in rep.timings_s.items()}
 
 
-def query_images(work: Path, spec: dict, info) -> list[tuple[str, np.ndarray, np.ndarray, bool]]:
-    """(name, image RGB, T_cam_world ground truth, photometric?) per query; odd indices photometric."""
+def query_images(work: Path, spec: dict, info, indices) -> list[tuple[str, np.ndarray, np.ndarray, bool]]:
+    """(name, image RGB, T_cam_world ground truth, photometric?) for the queries at ``indices``; odd indices of
+    the flight are photometric."""
     from hi2gsloc_ros.synthetic.render import Photometric, render_view
     from hi2gsloc_ros.synthetic.scene import build_world
 
     photo_dir = work / "photometric" / info.out_dir.name
     out, world = [], None
-    for k, (name, T, _stamp) in enumerate(info.queries):
-        photometric = k % 2 == 1
+    for k in indices:
+        name, T, _stamp = info.queries[k]
+        k = int(k)
+        photometric = bool(k % 2 == 1)
         if photometric:
             p = photo_dir / f"{name}.png"
             if not p.is_file():
@@ -198,7 +209,10 @@ def record_from(result, T_gt, gsd, name, photometric, wall_ms, cpu_ms, num_dense
             timings.pop(f"dense_{i + 1}", None)
         timings["dense"] = timings.get("dense", 0.0) - dropped
         timings["total"] = timings.get("total", 0.0) - dropped
-        wall_ms, cpu_ms = wall_ms - dropped, None  # CPU time of the dropped iterations is not known separately
+        full = wall_ms
+        wall_ms = wall_ms - dropped
+        if cpu_ms is not None and full > 0:  # CPU time per iteration is not measured: scaled with the wall share
+            cpu_ms = cpu_ms * wall_ms / full
     stages = {}
     cur = result.sparse.T_cam_world if result.sparse is not None else None
     stages["sparse"] = {"err": _err(cur, T_gt), "produced": cur is not None,
@@ -216,8 +230,10 @@ def record_from(result, T_gt, gsd, name, photometric, wall_ms, cpu_ms, num_dense
             "cpu_ms": cpu_ms, "gsd_m": gsd}
 
 
-def run_queries(localizer, queries, camera, gsd, variants=None, warmup=True):
-    """Localize every query; -> {variant: [records]}. variants: {name: num_dense} to derive from one run."""
+def run_queries(localizer, queries, camera, gsd, variants=None, warmup=True, from_gt=False):
+    """Localize every query; -> {variant: [records]}. variants: {name: num_dense} to derive from one run.
+    from_gt: skip the sparse stage and start the dense iterations at the ground-truth pose (a diagnostic: a
+    correct dense stage keeps the true pose within noise)."""
     cfg = localizer.config
     variants = variants or {"main": None}
     out = {v: [] for v in variants}
@@ -225,7 +241,10 @@ def run_queries(localizer, queries, camera, gsd, variants=None, warmup=True):
         localizer.localize(queries[0][1], camera)
     for name, img, T_gt, photometric in queries:
         w0, c0 = time.perf_counter(), time.process_time()
-        res = localizer.localize(img, camera)
+        if from_gt:
+            res = localizer.refine_dense(localizer.sparse_output_from_pose(img, camera, T_gt, name="gt_start", num_matches=1000, num_inliers=1000))
+        else:
+            res = localizer.localize(img, camera)
         wall_ms, cpu_ms = (time.perf_counter() - w0) * 1e3, (time.process_time() - c0) * 1e3
         for v, nd in variants.items():
             out[v].append(record_from(res, T_gt, gsd, name, photometric, wall_ms, cpu_ms, nd, cfg))
@@ -412,7 +431,7 @@ def render_md(doc: dict) -> str:
               "| variant | queries | valid / unrel / failed | VBW | sparse med TE GSD | sparse 5GSD/1° | final med TE GSD | "
               "final med AE ° | final 5GSD/1° | final 1GSD/0.2° | total ms p50 |", "|" + "---|" * 11]
         order = ["cras_lgd_pmm_dense3", "landmarks_random", "detector_xfeat", "matcher_mnn"] + \
-                [f"dense_iterations_{k}" for k in range(6)]
+                [f"dense_iterations_{k}" for k in range(6)] + ["dense_from_gt"]
         main = doc["runs"].get(f"{ABLATION_SCENE}::main")
         rows = ([("cras_lgd_pmm_dense3 (main)", main)] if main else []) + \
                [(k.split("::")[1], r) for k, r in sorted(abl, key=lambda kr: order.index(kr[1]["variant"])
@@ -427,7 +446,9 @@ def render_md(doc: dict) -> str:
                      f"{f(fs.get('median_ae_deg'), '{:.3f}')} | {pc(fs['recall']['5gsd_1deg'])} | "
                      f"{pc(fs['recall']['1gsd_0.2deg'])} | {f(s['latency']['total']['median_ms'], '{:.0f}')} |")
         L += ["", "dense_iterations_k rows come from one 5-iteration run (the first k iterations + the gate on them); "
-              "their latency drops the later iterations' time.", ""]
+              "their latency drops the later iterations' time (CPU time scaled by the wall share). dense_from_gt is a "
+              "diagnostic, not an ablation: the 3 dense iterations start at the ground-truth pose (its 'sparse' "
+              "columns are then the ground truth, 0 error); a dense stage without bias stays within noise of it.", ""]
 
     t6 = doc.get("timing_640")
     if t6:
@@ -553,7 +574,7 @@ def main(argv=None) -> int:
         doc["targets"] = targets(doc)
         out_json.parent.mkdir(parents=True, exist_ok=True)
         tmp = out_json.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(doc, indent=1, default=float))
+        tmp.write_text(json.dumps(doc, indent=1, default=_json_default))
         os.replace(tmp, out_json)
         out_md.write_text(render_md(doc))
 
@@ -562,32 +583,42 @@ def main(argv=None) -> int:
         want = set(a.scenes.split(","))
         specs = [s for s in specs if s["name"] in want]
 
-    def do_run(spec, nq, variant, loc_cfg=None, sampling="cras", variants=None):
-        """Localize scene spec's nq queries with a config; cached per (scene, nq, variant)."""
-        cache = runs_dir / f"{spec['name']}__{variant}__q{nq}.json"
-        if cache.is_file():
-            recs = json.loads(cache.read_text())
-        else:
-            info, t_gen = get_scene(a.work, spec, nq)
-            if t_gen:
-                doc["build_times"][f"scene {spec['name']} q{nq}"] = round(t_gen, 1)
-                log(f"generated {spec['name']} q{nq} in {t_gen:.0f} s ({info.num_gaussians} Gaussians)")
+    nq_gen = max(a.queries, a.extend_to, a.ablation_queries, a.timing_640)
+
+    def do_run(spec, nq, variant, loc_cfg=None, sampling="cras", variants=None, from_gt=False):
+        """Localize nq of the scene's queries (evenly spaced over its nq_gen-query flight) with a config; each
+        query's record is cached per (scene, variant), so a larger nq only localizes the queries not yet done."""
+        cache = runs_dir / f"{spec['name']}__{variant}.json"
+        recs = json.loads(cache.read_text()) if cache.is_file() else {}
+        info, t_gen = get_scene(a.work, spec, nq_gen)
+        if t_gen:
+            doc["build_times"][f"scene {spec['name']} ({nq_gen} queries)"] = round(t_gen, 1)
+            log(f"generated {spec['name']} in {t_gen:.0f} s ({info.num_gaussians} Gaussians)")
+        idx = sorted(set(np.round(np.linspace(0, len(info.queries) - 1, min(nq, len(info.queries)))).astype(int)))
+        names = [info.queries[i][0] for i in idx]
+        vnames = list(variants) if variants else ["main"]
+        todo = [i for i, n in zip(idx, names) if any(n not in recs.get(v, {}) for v in vnames)]
+        if todo:
             map_dir, t_map, mt = get_map(a.work, spec, info, sampling)
             if t_map:
                 doc["build_times"][f"map {map_dir.name}"] = round(t_map, 1)
                 doc["build_times"][f"map {map_dir.name} stages"] = mt
                 log(f"built map {map_dir.name} in {t_map:.0f} s")
-            qs = query_images(a.work, spec, info)
-            store = MapStore(map_dir)
-            loc = Localizer(store, loc_cfg or LocalizerConfig())
+            qs = query_images(a.work, spec, info, todo)
+            loc = Localizer(MapStore(map_dir), loc_cfg or LocalizerConfig())
             t = time.perf_counter()
-            recs = run_queries(loc, qs, info.pinhole, info.gsd_m, variants)
-            log(f"localized {spec['name']} q{nq} [{variant}] in {time.perf_counter() - t:.0f} s")
-            cache.write_text(json.dumps(recs))
-        for v, rs in recs.items():
+            new = run_queries(loc, qs, info.pinhole, info.gsd_m, variants, from_gt=from_gt)
+            for v, rs in new.items():
+                recs.setdefault(v, {}).update({r["name"]: r for r in rs})
+            tmp = cache.with_suffix(".tmp")
+            tmp.write_text(json.dumps(recs, default=_json_default))
+            os.replace(tmp, cache)
+            log(f"localized {len(todo)} queries of {spec['name']} [{variant}] in {time.perf_counter() - t:.0f} s")
+        for v in vnames:
+            rs = [recs[v][n] for n in names]
             key_variant = variant if v == "main" else v
             doc["runs"][f"{spec['name']}::{key_variant}"] = {"scene": spec["name"], "variant": key_variant,
-                                                             "queries": nq, "summary": summarize(rs), "records": rs}
+                                                             "queries": len(rs), "summary": summarize(rs), "records": rs}
         save()
 
     def guarded(label, fn, *args, **kw):
@@ -617,8 +648,10 @@ def main(argv=None) -> int:
             guarded("matcher_mnn", do_run, abl, nq, "matcher_mnn", LocalizerConfig(matcher="mnn"))
         if time_left():
             guarded("landmarks_random", do_run, abl, nq, "landmarks_random", LocalizerConfig(), sampling="random")
+        if time_left():
+            guarded("dense_from_gt", do_run, abl, nq, "dense_from_gt", LocalizerConfig(), from_gt=True)
     if a.timing_640 and abl is not None and time_left():
-        guarded("timing_640", timing_640, a, abl, doc, save)
+        guarded("timing_640", timing_640, a, abl, doc, save, nq_gen)
 
     # 2. the full matrix with a few queries
     for s in live:
@@ -627,6 +660,8 @@ def main(argv=None) -> int:
         if s is abl and f"{ABLATION_SCENE}::main" in doc["runs"]:
             continue
         guarded(s["name"], do_run, s, a.queries, "main")
+    if a.timing_640 and abl is not None and a.no_ablations and time_left():
+        guarded("timing_640", timing_640, a, abl, doc, save, nq_gen)
 
     # 3. more queries on as many scenes as fit
     if a.extend_to > max(a.queries, a.ablation_queries if abl else 0):
@@ -646,14 +681,14 @@ def main(argv=None) -> int:
     return 0
 
 
-def timing_640(a, spec, doc, save) -> None:
+def timing_640(a, spec, doc, save, nq_gen) -> None:
     """A handful of 640x480 queries (fx 512, the same field of view) against the ablation scene's map, localized
     on a 640 px fine grid (LocalizerConfig(fine_long_edge=640)): the latency of the ≤ 1 s target."""
     from hi2gsloc_ros.synthetic.render import render_view
     from hi2gsloc_ros.synthetic.scene import build_world
 
     cache = a.work / "runs" / f"timing640_q{a.timing_640}.json"
-    info, _ = get_scene(a.work, spec, a.ablation_queries)
+    info, _ = get_scene(a.work, spec, nq_gen)
     map_dir, _, _ = get_map(a.work, spec, info)
     store = MapStore(map_dir)
     n_g = int(sum(c["num_gaussians"] for c in store.manifest["partition"]["cells"]))
@@ -663,13 +698,14 @@ def timing_640(a, spec, doc, save) -> None:
         world = build_world(info.config)
         cam = PinholeCamera(0.8 * T640_WIDTH, 0.8 * T640_WIDTH, T640_WIDTH / 2, T640_HEIGHT / 2, T640_WIDTH, T640_HEIGHT)
         qs = []
-        for name, T, _ in info.queries[: a.timing_640]:
+        idx = np.round(np.linspace(0, len(info.queries) - 1, a.timing_640)).astype(int)
+        for name, T, _ in [info.queries[i] for i in idx]:
             r = render_view(world.terrain, world.texture, cam, T, supersample=2)
             qs.append((name, r.rgb, T, False))
         loc = Localizer(store, LocalizerConfig(fine_long_edge=640))
         gsd640 = info.config.altitude / cam.fx
         recs = run_queries(loc, qs, cam, gsd640)
-        cache.write_text(json.dumps(recs))
+        cache.write_text(json.dumps(recs, default=_json_default))
     doc["timing_640"] = {
         "note": (f"{a.timing_640} queries of {spec['name']} re-rendered at 640x480 (fx 512), localized against its map "
                  f"(built from 320x240 views) with LocalizerConfig(fine_long_edge=640): features, matching and the "

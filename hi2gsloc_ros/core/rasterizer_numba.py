@@ -4,29 +4,40 @@ Same semantics as the pure-torch backend (``core.rasterizer_cpu``, gsplat 1.5.3,
 autograd: for inference renders (the localizer's dense stage) and map building (visibility and blend weights).
 Callers use ``core.rasterizer.render``, which validates the inputs; this module does no validation of its own.
 
-Algorithm:
+Algorithm (four compiled passes; N Gaussians, K Gaussian-tile entries; pixel p = v*W + u):
 
-1. Projection and culling: ``rasterizer_cpu.project_gaussians`` under ``torch.no_grad`` (the very same code as
-   the torch backend: z culling, EWA with the clamped Jacobian, eps2d, antialiased compensation, the opacity-aware
-   α >= 1/255 region test against the image, one stable depth sort).
-2. Tile binning (``_bin_tiles``, serial, O(M + pairs of Gaussian × tile)): each Gaussian's α >= 1/255 pixel box
-   (``sqrt(2 ln(255·o)·cov)`` per axis, as the torch backend) is mapped to 16×16 tiles; count per tile, prefix
-   sum, fill. The Gaussians are visited in depth order, so every tile's list is front to back without a sort.
-3. Blending (``_blend_tiles``, ``prange`` over tiles): per tile, Gaussian-major front to back; for each pixel row
-   of the Gaussian's box inside the tile, the exact pixel span of the ellipse ``σ <= ln(255·o)`` (widened by
+1. ``_project`` (``prange`` over Gaussians): ``rasterizer_cpu.project_gaussians`` rewritten per Gaussian in
+   float64 with the same formulas and culling order: camera z outside [near, far] culled; EWA covariance with
+   the Jacobian at the direction clamped to the frustum grown by 30 % of the half field of view; + eps2d·I;
+   antialiased opacity compensation; culled when det <= 0, o < 1/255, or when the opacity-aware α >= 1/255 box
+   (``sqrt(2 ln(255·o)·cov)`` per axis, widened by ``_SPAN_SLACK``) holds no pixel centre of the image.
+2. ``_bin_tiles`` (serial, O(N + K)): each box is mapped to 16×16 tiles; count per tile, prefix sum, fill
+   (gsplat's tile intersection). The lists come out in index order.
+3. ``_sort_tiles`` (``prange`` over tiles): a stable sort of each tile's list by camera z, which equals one
+   global stable depth sort restricted to the tile (what the torch backend and gsplat do); the sorted entries'
+   parameters are gathered into one sequential array for the blending.
+4. ``_blend_tiles`` (``prange`` over tiles, ``_blend_tile`` each): Gaussian-major front to back; for each pixel
+   row of the Gaussian's box inside the tile, the pixel span of the ellipse ``σ <= ln(255·o)`` (widened by
    ``_SPAN_SLACK`` as in the torch backend), then per pixel the exact gsplat rules: ``σ < 0`` skipped,
    ``α = min(0.999, o·exp(-σ))``, ``α < 1/255`` skipped, exclusive early stop when ``T·(1 - α) <= 1e-4`` (the
-   pixel is then done for every Gaussian behind), weight ``w = α·T``. Tiles are disjoint, so no two threads
-   write the same pixel; a tile stops early once all its pixels are done.
-4. Blend weights: the blending pass counts the blended pairs of every pixel; a prefix sum over pixels gives each
-   pixel's slot, and a second pass (same loop, no channel accumulation) writes (pixel, gaussian, weight) there,
+   pixel is then done for every Gaussian behind it), weight ``w = α·T``. Tiles are disjoint, so no two threads
+   write the same pixel; a tile stops early once all its pixels are done. Channels are accumulated for any
+   channel count in one pass (no chunking).
+5. Blend weights: the blending pass counts the blended pairs of every pixel; a prefix sum over pixels gives each
+   pixel's slot, and a second blending pass (no channel accumulation) writes (pixel, gaussian, weight) there,
    which is directly pixel-major and front to back within a pixel (the ``BlendWeights`` order).
 
-Precision: geometry and the per-pixel α / T / weight maths are float64 whatever the input dtype (the per-Gaussian
-parameters come from the projection in the input dtype); colour / feature values are read as float32 and
-accumulated per tile in float64, then stored in the input dtype. So float64 inputs agree with the float64 torch
-backend to ~1e-7 relative (the float32 rounding of the values), and every kernel has exactly one compiled
-specialisation (``cache=True``: compiled once per installation, loaded from ``__pycache__`` afterwards).
+Precision: geometry and the per-pixel α / T / weight maths are float64 whatever the input dtype; colour / feature
+values are read as float32 and accumulated per tile in float64, and images are stored as float32, then converted
+to the input dtype. So on float64 inputs alpha, depth, visibility and blend-weight pairs agree with the float64
+torch backend to float64 rounding, images to ~1e-7 relative; on float32 inputs everything agrees to float32
+accuracy (a pair whose α lies within float32 rounding of 1/255 may be kept by one backend and cut by the other).
+
+Compilation: ``cache=True`` everywhere (compiled once per installation, loaded from ``__pycache__`` next to this
+file afterwards). ``_project`` has one specialisation per input dtype (float32 / float64); every other kernel
+has exactly one. Threads: numba's (``numba.get_num_threads()``); with numba's "omp" layer the
+``OMP_WAIT_POLICY=PASSIVE`` advice of benchmarks/results/rasterizer.md applies here too. The kernels release the
+GIL (``nogil``), so renders from several Python threads can run concurrently.
 """
 
 from __future__ import annotations
@@ -268,8 +279,8 @@ def _blend_tiles(ent, ent_rows, tile_start, tile_list, width, height, vals_a, va
 def _blend_tile(t, ent, ent_rows, tile_start, tile_list, width, height, vals_a, vals_b, out_a, out_b,
                 alpha_out, depth_out, visible, pix_count, pix_start, w_pixel, w_gauss, w_weight, emit):
     """Blend tile t (row-major over the 16×16 tile grid). tile_start / tile_list from ``_bin_tiles`` +
-    ``_sort_tiles``, ent / ent_rows the sorted entries' parameters from ``_sort_tiles``; vals_a [N, Ca], vals_b [N, Cb] float32 per-Gaussian values (Ca, Cb may be
-    0; N may be 0 when both are).
+    ``_sort_tiles``, ent / ent_rows the sorted entries' parameters from ``_sort_tiles``; vals_a [N, Ca],
+    vals_b [N, Cb] float32 per-Gaussian values (Ca, Cb may be 0).
 
     emit False (the render pass): writes the tile's pixels of out_a [H*W, Ca], out_b [H*W, Cb] float32,
     alpha_out [H*W] (Σ w), depth_out [H*W] (Σ w z / max(Σ w, 1e-10); skipped when of size 0), pix_count [H*W]
@@ -423,8 +434,8 @@ def render_numba_raw(
     try:
         ent, ent_rows = _sort_tiles(tile_start, tile_list, geo, rows)
         del geo, rows
-        _blend_tiles(ent, ent_rows, tile_start, tile_list, int(width), int(height), vals[0], vals[1], outs[0], outs[1],
-                     alpha, depth_img, vis, pix_count, no_i64, no_i64, no_i64, no_f32, False)
+        _blend_tiles(ent, ent_rows, tile_start, tile_list, int(width), int(height), vals[0], vals[1], outs[0],
+                     outs[1], alpha, depth_img, vis, pix_count, no_i64, no_i64, no_i64, no_f32, False)
         if blend_weights:
             pix_start = np.zeros(n_pix, dtype=np.int64)
             np.cumsum(pix_count[:-1], out=pix_start[1:])
@@ -481,3 +492,20 @@ def render_numba(means, quats, scales, opacities, *, camera, viewmat, colors, fe
         weights = BlendWeights(pixel=torch.from_numpy(r.pixel).to(dev), gaussian=torch.from_numpy(r.gaussian).to(dev),
                                weight=torch.from_numpy(r.weight).to(dev), height=H, width=W)
     return RenderOutput(rgb=rgb, features=feats, depth=depth_img, alpha=alpha, visible=visible, weights=weights)
+
+
+def warm_up(float64: bool = False) -> None:
+    """Compile (first use after installation, ~12 s CPU) or load from numba's cache (~0.4-0.6 s CPU) every
+    kernel, by rendering a tiny scene with all outputs; ``float64`` also the float64 projection. For node
+    start-up, so the first real render does not pay it."""
+    dtypes = (torch.float32, torch.float64) if float64 else (torch.float32,)
+    g = torch.Generator().manual_seed(0)
+    for dtype in dtypes:
+        n = 4
+        means = torch.cat([torch.rand(n, 2, generator=g) - 0.5, 3.0 + torch.rand(n, 1, generator=g)], 1)
+        render_numba_raw(
+            means.to(dtype), torch.randn(n, 4, generator=g).to(dtype), torch.full((n, 3), 0.2, dtype=dtype),
+            torch.full((n,), 0.5, dtype=dtype), torch.eye(4, dtype=dtype), [torch.rand(n, 3), torch.rand(n, 2)],
+            fx=20.0, fy=20.0, cx=8.0, cy=8.0, width=16, height=16, depth=True, visibility=True, blend_weights=True,
+            near_plane=0.01, far_plane=1e10, eps2d=0.3, antialiased=False,
+        )

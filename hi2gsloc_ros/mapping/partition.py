@@ -277,10 +277,12 @@ def owner_of(xy: np.ndarray, plans: Sequence[CellPlan]) -> np.ndarray:
 # Model subsets (per cell, and for hold-out benchmarks)
 # ------------------------------------------------------------------------------------------------------------
 def subset_model(model: ColmapModel, image_ids: Sequence[int], point_ids: Sequence[int] | None = None) -> ColmapModel:
-    """The model restricted to ``image_ids`` (and ``point_ids``; None = every point still observed).
+    """The model restricted to ``image_ids`` and ``point_ids``.
 
-    Tracks lose the observations of removed images; a point left with no observation is dropped (it was only
-    triangulated from removed images); 2D keypoints of kept images keep their place in POINTS2D but point to -1
+    Tracks lose the observations of removed images. With point_ids None, every point still observed by a kept
+    image is kept and a point left with no observation is dropped (it was only triangulated from removed images,
+    e.g. held-out queries); with point_ids given, exactly those points are kept, observed or not (a cell's points
+    inside its box). 2D keypoints of kept images keep their place in POINTS2D but point to -1
     when their 3D point is gone, so POINT2D_IDX references stay valid.
     """
     keep_imgs = [int(i) for i in image_ids]
@@ -294,8 +296,8 @@ def subset_model(model: ColmapModel, image_ids: Sequence[int], point_ids: Sequen
         if wanted is not None and pid not in wanted:
             continue
         mask = np.isin(p.image_ids, keep_arr)
-        if not mask.any():
-            continue
+        if wanted is None and not mask.any():
+            continue  # only triangulated from removed images
         points[pid] = Point3D(pid, p.xyz.copy(), p.rgb.copy(), p.error, p.image_ids[mask], p.point2D_idxs[mask])
     kept_points = np.fromiter(points.keys(), dtype=np.int64, count=len(points))
     images = {}

@@ -136,7 +136,7 @@ def test_many_tiles_partial_tiles_and_many_channels():
 
 
 def test_dense_opaque_stack_stops_whole_tiles_early():
-    """300 large opaque Gaussians over a 40x36 image: every pixel's transmittance falls below 1e-4 after a few
+    """400 large opaque Gaussians over a 40x36 image: every pixel's transmittance falls below 1e-4 after a few
     layers, so the tiles stop before their lists end; the outputs must still match."""
     means, quats, scales, opac, colors, feats = random_scene(400, seed=8, spread=3.0, scale=(0.6, 1.2),
                                                              opacity=(0.9, 0.99))
@@ -144,7 +144,7 @@ def test_dense_opaque_stack_stops_whole_tiles_early():
     a, b = both(means, quats, scales, opac, camera=cam, viewmat=EYE4, colors=colors, features=feats,
                 visibility=True, blend_weights=True)
     assert float(a.alpha.min()) > 0.998
-    assert 0 < int(a.visible.sum()) < 100  # most Gaussians are entirely hidden behind the stopped pixels  # some Gaussians are entirely hidden behind the stopped pixels
+    assert 0 < int(a.visible.sum()) < 100  # most are entirely hidden behind the stopped pixels
     assert_same_render(a, b)
 
 
@@ -311,12 +311,28 @@ def test_explicit_numba_backend_refuses_a_gradient():
                backend="numba")
 
 
-def test_one_compiled_specialisation_for_every_dtype():
-    """float32 and float64 inputs and every output combination share one compiled kernel (compile time and the
-    numba cache stay small)."""
+def test_compiled_specialisations_stay_few():
+    """float32 and float64 inputs and every output combination share one compiled blending kernel; only the
+    projection is specialised per input dtype (compile time and the numba cache stay small)."""
     for dtype in (torch.float32, torch.float64):
         means, quats, scales, opac, colors, feats = random_scene(10, seed=1, dtype=dtype)
         render(means, quats, scales, opac, camera=CAM, viewmat=EYE4, colors=colors, features=feats,
                visibility=True, blend_weights=True, backend="numba")
         render(means, quats, scales, opac, camera=CAM, viewmat=EYE4, depth=False, backend="numba")
-    assert len(rn._blend_tiles.signatures) == 1 and len(rn._bin_tiles.signatures) == 1
+    for kernel in (rn._bin_tiles, rn._sort_tiles, rn._blend_tiles):
+        assert len(kernel.signatures) == 1, kernel
+    assert len(rn._project.signatures) == 2
+
+
+def test_warm_up_loads_every_kernel():
+    rn.warm_up(float64=True)
+    assert len(rn._blend_tiles.signatures) == 1 and len(rn._project.signatures) == 2
+
+
+def test_without_numba_auto_falls_back_to_torch_and_numba_raises(monkeypatch):
+    monkeypatch.setattr(rz, "gsplat_available", lambda: False)
+    monkeypatch.setattr(rz, "numba_available", lambda: False)
+    assert resolve_backend("auto", needs_grad=False) == "cpu"
+    means, quats, scales, opac, colors, _ = random_scene(5, seed=6, dtype=torch.float32)
+    with pytest.raises(RasterizerError, match="needs the numba package"):
+        render(means, quats, scales, opac, camera=CAM, viewmat=torch.eye(4), colors=colors, backend="numba")
