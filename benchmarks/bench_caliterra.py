@@ -56,6 +56,37 @@ def split(model):
     return train_ids, queries
 
 
+def depth_check(cloud, model, query_ids, long_edge=480) -> dict:
+    """Rendered expected depth / SfM depth at the query poses, over the SfM points each query observes.
+
+    The dense stage lifts rendered pixels with this depth, so a bias here becomes a pose error there.
+    Returns the median and 90th percentile of the ratio over all queries' points."""
+    from hi2gsloc_ros.core.rasterizer import render
+    from hi2gsloc_ros.mapping.train_gaussians import training_size
+
+    ratios = []
+    for iid in query_ids:
+        im = model.images[iid]
+        cam_model = model.cameras[im.camera_id]
+        w, h = training_size(cam_model.width, cam_model.height, long_edge)
+        cam = cam_model.pinhole().scaled(w, h)
+        T = im.T_cam_world
+        with torch.no_grad():
+            out = render(torch.from_numpy(cloud.means), torch.from_numpy(cloud.quats), torch.from_numpy(cloud.scales()),
+                         torch.from_numpy(cloud.opacities()), camera=cam, viewmat=T.astype(np.float32), depth=True)
+        d = out.depth.cpu().numpy()
+        ok = im.point3D_ids >= 0
+        xyz = np.array([model.points3D[int(i)].xyz for i in im.point3D_ids[ok]])
+        z = (xyz @ T[:3, :3].T + T[:3, 3])[:, 2]
+        uv = cam_model.undistort_points(im.xys[ok]) * np.array([w / cam_model.width, h / cam_model.height])
+        u = np.clip(uv[:, 0].astype(int), 0, w - 1)
+        v = np.clip(uv[:, 1].astype(int), 0, h - 1)
+        ratios.append(d[v, u] / z)
+    r = np.concatenate(ratios)
+    return {"median_ratio": float(np.median(r)), "p10_ratio": float(np.percentile(r, 10)),
+            "p90_ratio": float(np.percentile(r, 90)), "num_points": int(r.size)}
+
+
 def stats(errors, n_total):
     """errors: list of (te, ae) or None per query -> median TE/AE over posed queries, recalls over all."""
     posed = [e for e in errors if e is not None]
@@ -94,7 +125,9 @@ def main(argv=None):
     ap.add_argument("--num-landmarks", type=int, default=8192)
     ap.add_argument("--detector-iterations", type=int, default=300)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--dense-iterations", type=int, default=3, help="LocalizerConfig.num_dense_iterations")
     ap.add_argument("--skip-localizer", action="store_true", help="SIFT baseline and training PSNR only")
+    ap.add_argument("--skip-sift", action="store_true", help="no SIFT baseline (e.g. a second localizer setting)")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "caliterra.md"))
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -119,11 +152,12 @@ def main(argv=None):
           f"{len(model.points3D)} SfM points remain", flush=True)
 
     # 1. Gaussians -------------------------------------------------------------------------------------------
-    ply = work / f"gaussians_{args.iterations}_{args.long_edge}.ply"
+    ply = work / f"gaussians_{args.iterations}_{args.long_edge}_v2.ply"
     tcfg = TrainConfig(iterations=args.iterations, long_edge=args.long_edge, max_gaussians=args.max_gaussians,
                        densify_from=min(500, args.iterations // 6), densify_until=int(args.iterations * 0.7),
                        densify_every=max(25, args.iterations // 15), opacity_reset_every=10 ** 9,
-                       checkpoint_every=100, checkpoint_dir=str(work / f"ckpt_{args.iterations}_{args.long_edge}"))
+                       drop_isolated=10.0, init_scale_cap=3.0, prune_big_from=0,
+                       checkpoint_every=100, checkpoint_dir=str(work / f"ckpt_{args.iterations}_{args.long_edge}_v2"))
     t0 = time.perf_counter()
     if ply.is_file():
         cloud = read_ply(ply)
@@ -136,10 +170,11 @@ def main(argv=None):
                       "num_gaussians": len(cloud), "extent": res.extent}
         (work / (ply.stem + ".json")).write_text(json.dumps(train_info))
     check_ply_matches_model(cloud, train_model)
-    init = init_from_points(train_model, 0, 0.1)
+    init = init_from_points(train_model, 0, 0.1, tcfg.drop_isolated, tcfg.init_scale_cap)
     ev_init = evaluate_views(init, model, image_dir, query_ids, long_edge=args.long_edge, backend="auto")
     ev = evaluate_views(cloud, model, image_dir, query_ids, long_edge=args.long_edge, backend="auto")
-    report["training"] = {**train_info, "config": {k: v for k, v in tcfg.to_dict().items() if k != "checkpoint_dir"},
+    depth = depth_check(cloud, model, query_ids, args.fine_long_edge)
+    report["training"] = {**train_info, "depth_check": depth, "config": {k: v for k, v in tcfg.to_dict().items() if k != "checkpoint_dir"},
                           "heldout_psnr": ev["psnr"], "heldout_ssim": ev["ssim"],
                           "heldout_psnr_init": ev_init["psnr"], "heldout_ssim_init": ev_init["ssim"]}
     print(f"training: {train_info['seconds']:.0f} s, {len(cloud)} Gaussians, held-out PSNR {ev['psnr']:.2f} dB "
@@ -153,6 +188,20 @@ def main(argv=None):
         queries.append((im.name, rgb, im.T_cam_world, model.cameras[im.camera_id]))
 
     # 2. SIFT baseline ----------------------------------------------------------------------------------------
+    if not args.skip_sift:
+        sift_run(report, train_model, image_dir, train_ids, queries)
+
+    # 3. feature map + Localizer -------------------------------------------------------------------------------
+    if not args.skip_localizer:
+        localizer_run(report, args, work, sparse_train, image_dir, ply, queries)
+
+    write_markdown(Path(args.out), report, args)
+    (Path(args.out).with_suffix(".json")).write_text(json.dumps(report, indent=1, default=float))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def sift_run(report, train_model, image_dir, train_ids, queries):
     scfg = sift_baseline.SiftConfig()
     db = sift_baseline.build_database(train_model, image_dir, train_ids, scfg)
     sift_err, sift_t, sift_rows = [], [], []
@@ -168,58 +217,54 @@ def main(argv=None):
                       "db_seconds": db.seconds, "median_time_s": float(np.median(sift_t))}
     print("SIFT:", json.dumps(report["sift"]["stats"]), flush=True)
 
-    # 3. feature map + Localizer -------------------------------------------------------------------------------
-    if not args.skip_localizer:
-        from hi2gsloc_ros.core.localizer import Localizer, LocalizerConfig
-        from hi2gsloc_ros.core.map_store import MapStore
-        from hi2gsloc_ros.mapping.build_map import BuildConfig, build_map
 
-        map_dir = work / f"map_{args.iterations}_{args.long_edge}_{args.fine_long_edge}"
+def localizer_run(report, args, work, sparse_train, image_dir, ply, queries):
+    from hi2gsloc_ros.core.localizer import Localizer, LocalizerConfig
+    from hi2gsloc_ros.core.map_store import MapStore
+    from hi2gsloc_ros.mapping.build_map import BuildConfig, build_map
+
+    map_dir = work / f"map_{ply.stem}_{args.fine_long_edge}"
+    build_log = work / f"{map_dir.name}.json"  # the build time, kept for re-runs that reuse the map
+    if not (map_dir / "map.yaml").is_file():
         t0 = time.perf_counter()
-        if not (map_dir / "map.yaml").is_file():
-            build_map(BuildConfig(colmap=sparse_train, images=image_dir, out=map_dir, gaussians=ply,
-                                  fine_long_edge=args.fine_long_edge, num_landmarks=args.num_landmarks,
-                                  detector_iterations=args.detector_iterations, force=True, progress=True))
-            build_s = time.perf_counter() - t0
-        else:
-            build_s = float("nan")
-        size = sum(p.stat().st_size for p in map_dir.rglob("*") if p.is_file())
-        report["map"] = {"build_seconds": build_s, "bytes": size, "dir": str(map_dir)}
-        store = MapStore(map_dir)
-        loc = Localizer(store, LocalizerConfig())
-        stage_err: dict[str, list] = {}
-        status_counts = {"valid": 0, "unreliable": 0, "failed": 0}
-        rows, times = [], []
-        for name, rgb, T_gt, cam in queries:
-            t1 = time.perf_counter()
-            r = loc.localize(rgb, cam)
-            times.append(time.perf_counter() - t1)
-            status_counts[r.status] += 1
-            stages = [("sparse", r.sparse)] + [(s.name, s) for s in r.dense]
-            row = {"name": name, "status": r.status, "reason": r.reason, "seconds": times[-1],
-                   "timings_ms": r.timings_ms}
-            for sname, s in stages:
-                e = None if s is None or s.T_cam_world is None else pose_errors(s.T_cam_world, T_gt)
-                stage_err.setdefault(sname, []).append(e)
-                row[sname] = None if e is None else {"te_m": e[0], "ae_deg": e[1], "inliers": s.num_inliers}
-            e = None if r.T_cam_world is None else pose_errors(r.T_cam_world, T_gt)
-            stage_err.setdefault("final (any status)", []).append(e)
-            stage_err.setdefault("final (valid only)", []).append(e if r.status == "valid" else None)
-            row["final"] = None if e is None else {"te_m": e[0], "ae_deg": e[1]}
-            rows.append(row)
-            print(f"  {name}: {r.status} {'' if e is None else f'TE {e[0]:.3f} m AE {e[1]:.3f} deg'} "
-                  f"({times[-1]:.1f} s) {r.reason}", flush=True)
-        n = len(queries)
-        for sname in list(stage_err):
-            if len(stage_err[sname]) < n:  # a stage some queries never reached
-                stage_err[sname] += [None] * (n - len(stage_err[sname]))
-        report["hi2gsloc"] = {"stages": {k: stats(v, n) for k, v in stage_err.items()}, "status": status_counts,
-                              "per_query": rows, "median_time_s": float(np.median(times))}
-
-    write_markdown(Path(args.out), report, args)
-    (Path(args.out).with_suffix(".json")).write_text(json.dumps(report, indent=1, default=float))
-    print(f"wrote {args.out}")
-    return 0
+        build_map(BuildConfig(colmap=sparse_train, images=image_dir, out=map_dir, gaussians=ply,
+                              fine_long_edge=args.fine_long_edge, num_landmarks=args.num_landmarks,
+                              detector_iterations=args.detector_iterations, force=True, progress=True))
+        build_log.write_text(json.dumps({"build_seconds": time.perf_counter() - t0}))
+    build_s = json.loads(build_log.read_text())["build_seconds"] if build_log.is_file() else float("nan")
+    size = sum(p.stat().st_size for p in map_dir.rglob("*") if p.is_file())
+    report["map"] = {"build_seconds": build_s, "bytes": size, "dir": str(map_dir)}
+    store = MapStore(map_dir)
+    loc = Localizer(store, LocalizerConfig(num_dense_iterations=args.dense_iterations))
+    stage_err: dict[str, list] = {}
+    status_counts = {"valid": 0, "unreliable": 0, "failed": 0}
+    rows, times = [], []
+    for name, rgb, T_gt, cam in queries:
+        t1 = time.perf_counter()
+        r = loc.localize(rgb, cam)
+        times.append(time.perf_counter() - t1)
+        status_counts[r.status] += 1
+        stages = [("sparse", r.sparse)] + [(s.name, s) for s in r.dense]
+        row = {"name": name, "status": r.status, "reason": r.reason, "seconds": times[-1],
+               "timings_ms": r.timings_ms}
+        for sname, s in stages:
+            e = None if s is None or s.T_cam_world is None else pose_errors(s.T_cam_world, T_gt)
+            stage_err.setdefault(sname, []).append(e)
+            row[sname] = None if e is None else {"te_m": e[0], "ae_deg": e[1], "inliers": s.num_inliers}
+        e = None if r.T_cam_world is None else pose_errors(r.T_cam_world, T_gt)
+        stage_err.setdefault("final (any status)", []).append(e)
+        stage_err.setdefault("final (valid only)", []).append(e if r.status == "valid" else None)
+        row["final"] = None if e is None else {"te_m": e[0], "ae_deg": e[1]}
+        rows.append(row)
+        print(f"  {name}: {r.status} {'' if e is None else f'TE {e[0]:.3f} m AE {e[1]:.3f} deg'} "
+              f"({times[-1]:.1f} s) {r.reason}", flush=True)
+    n = len(queries)
+    for sname in list(stage_err):
+        if len(stage_err[sname]) < n:  # a stage some queries never reached
+            stage_err[sname] += [None] * (n - len(stage_err[sname]))
+    report["hi2gsloc"] = {"stages": {k: stats(v, n) for k, v in stage_err.items()}, "status": status_counts,
+                          "per_query": rows, "median_time_s": float(np.median(times)),
+                          "dense_iterations": args.dense_iterations}
 
 
 def _num(d, key):
@@ -236,8 +281,9 @@ def write_markdown(path: Path, rep: dict, args) -> None:
         f"no GPU)",
         f"- Command: `.venv/bin/python benchmarks/bench_caliterra.py --iterations {args.iterations} --long-edge "
         f"{args.long_edge} --max-gaussians {args.max_gaussians} --fine-long-edge {args.fine_long_edge} "
-        f"--num-landmarks {args.num_landmarks} --detector-iterations {args.detector_iterations}"
-        f"{' --skip-localizer' if args.skip_localizer else ''}`",
+        f"--num-landmarks {args.num_landmarks} --detector-iterations {args.detector_iterations} "
+        f"--dense-iterations {args.dense_iterations}{' --skip-localizer' if args.skip_localizer else ''}"
+        f"{' --skip-sift' if args.skip_sift else ''}`",
         f"- Split: {rep['train_images']} training images, {len(rep['queries'])} queries (every 6th by name: "
         f"{', '.join(rep['queries'])}); held-out images and their observations removed from the COLMAP model "
         f"({rep['train_points']} of {rep['all_points']} SfM points remain).",
@@ -251,6 +297,9 @@ def write_markdown(path: Path, rep: dict, args) -> None:
         f"- Held-out renders (10 query poses, long edge {tr['config']['long_edge']} px): PSNR {tr['heldout_psnr']:.2f} dB, "
         f"SSIM {tr['heldout_ssim']:.3f} (SfM-point initialisation before training: {tr['heldout_psnr_init']:.2f} dB, "
         f"{tr['heldout_ssim_init']:.3f}).",
+        f"- Rendered depth / SfM depth at the query poses ({tr['depth_check']['num_points']} observed SfM points, "
+        f"{args.fine_long_edge} px): median {tr['depth_check']['median_ratio']:.3f}, 10–90 % "
+        f"{tr['depth_check']['p10_ratio']:.3f}–{tr['depth_check']['p90_ratio']:.3f} (1 = exact geometry).",
     ]
     if "map" in rep:
         m = rep["map"]
@@ -264,8 +313,9 @@ def write_markdown(path: Path, rep: dict, args) -> None:
         h = rep["hi2gsloc"]
         for name, s in h["stages"].items():
             lines.append(fmt_row(f"Hi²-GSLoc {name}", s, h["median_time_s"] if name.startswith("final") else None))
-    s = rep["sift"]
-    lines.append(fmt_row("SIFT + PnP baseline", s["stats"], s["median_time_s"]))
+    if "sift" in rep:
+        s = rep["sift"]
+        lines.append(fmt_row("SIFT + PnP baseline", s["stats"], s["median_time_s"]))
     lines += ["", "Recall counts a query as a miss when it has no pose (for \"valid only\": when it is not valid)."]
     if "hi2gsloc" in rep:
         st = rep["hi2gsloc"]["status"]

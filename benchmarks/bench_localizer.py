@@ -538,7 +538,12 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     ap.add_argument("--no-ablations", action="store_true")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "localizer")
+    ap.add_argument("--diagnose", type=int, default=0, metavar="N",
+                    help="only print, for N queries of the cached ablation scene, the feature alignment at the "
+                         "ground-truth pose (best integer shift of the rendered feature map and of the RGB render)")
     a = ap.parse_args(argv)
+    if a.diagnose:
+        return diagnose(a.work, a.diagnose)
     t_start = time.perf_counter()
     now = dt.datetime.now(dt.timezone.utc)
     deadline = None
@@ -714,6 +719,49 @@ def timing_640(a, spec, doc, save, nq_gen) -> None:
         "num_gaussians": n_g, "summary": summarize(recs["main"]), "records": recs["main"]}
     log(f"640x480 timing: total median {doc['timing_640']['summary']['latency']['total']['median_ms']:.0f} ms")
     save()
+
+
+def diagnose(work: Path, n: int) -> int:
+    """At the ground-truth pose, where do the rendered map and the query agree best? For an unbiased dense stage
+    the best shift of the rendered fine feature map against the query's fine features is (0, 0) (and the RGB
+    render's phase-correlation shift is ~0). Needs the cached ablation scene and map (run the benchmark first)."""
+    from hi2gsloc_ros.core.rasterizer import render_cloud
+    from hi2gsloc_ros.synthetic.scene import load_scene
+
+    scenes = sorted((work / "scenes").glob(f"{ABLATION_SCENE}_q*"))
+    if not scenes or not (work / "maps" / ABLATION_SCENE / "map.yaml").is_file():
+        print(f"no cached {ABLATION_SCENE} scene/map under {work}: run the benchmark first")
+        return 2
+    info = load_scene(scenes[-1])
+    store = MapStore(work / "maps" / ABLATION_SCENE)
+    loc = Localizer(store, LocalizerConfig())
+    cam = info.pinhole
+    for qi in np.round(np.linspace(0, len(info.queries) - 1, n)).astype(int):
+        name, T, _ = info.queries[qi]
+        img = cv2.imread(str(info.paths["query_images"] / f"{name}.png"))[:, :, ::-1].copy()
+        feats, _, _, _ = loc.extract(img, cam)
+        cf = feats.camera_fine
+        with torch.inference_mode():
+            rf, depth, alpha, _ = loc.render_view(cf, T)
+            rf = rf / rf.norm(dim=0, keepdim=True).clamp_min(1e-12)
+            m = 12
+            res = sorted((((feats.fine * torch.roll(rf, shifts=(dy, dx), dims=(1, 2))).sum(0)[m:-m, m:-m].mean().item(),
+                           dx, dy) for dy in range(-4, 5) for dx in range(-4, 5)), reverse=True)
+            c0 = (feats.fine * rf).sum(0)[m:-m, m:-m].mean().item()
+        out = render_cloud(store.gaussians_for_view(cf, T), cf, T)
+        rgb = out.rgb.detach().cpu().numpy() if hasattr(out.rgb, "detach") else np.asarray(out.rgb)
+        rgb = np.clip(rgb * 255 if rgb.max() <= 1.5 else rgb, 0, 255).astype(np.uint8)
+        g = loc.extractor.fine_grid(cam.width, cam.height)
+        q = cv2.resize(img, (g.resized_w, g.resized_h), interpolation=cv2.INTER_AREA)
+        q = q[g.crop_y:g.crop_y + g.height_fine, g.crop_x:g.crop_x + g.width_fine]
+        shift, _ = cv2.phaseCorrelate(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32),
+                                      cv2.cvtColor(q, cv2.COLOR_RGB2GRAY).astype(np.float32))
+        R = T[:3, :3].T
+        yaw = math.degrees(math.atan2(R[1, 0], R[0, 0]))
+        print(f"{name} (image x axis at yaw {yaw:+.0f}°): feature cosine at GT {c0:.4f}, best render shift "
+              f"(dx, dy) = ({res[0][1]:+d}, {res[0][2]:+d}) px with cosine {res[0][0]:.4f}; RGB render vs query "
+              f"phase-correlation shift ({shift[0]:+.2f}, {shift[1]:+.2f}) px", flush=True)
+    return 0
 
 
 if __name__ == "__main__":

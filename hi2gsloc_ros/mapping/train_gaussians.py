@@ -6,8 +6,10 @@
   cost grows with the pixel count and the CPU rasterizer is the bottleneck); the pinhole camera is scaled to
   match. Undistortion leaves border pixels without a source; a validity mask keeps them out of the loss.
 - Initialisation from the SfM points: colour from the point RGB (SH DC), isotropic scale = RMS distance to the
-  3 nearest neighbours (3DGS's ``distCUDA2``), opacity 0.1, identity rotation, SH degree ``sh_degree``
-  (raised one degree every ``sh_degree_interval`` iterations, as 3DGS).
+  3 nearest neighbours (3DGS's ``distCUDA2``), opacity 0.1, identity rotation; isolated SfM outliers (kNN
+  distance > ``drop_isolated`` × the median) are dropped and scales optionally capped (``init_scale_cap``),
+  because one such point becomes a Gaussian hundreds of metres wide that biases every rendered depth; SH
+  degree ``sh_degree`` (raised one degree every ``sh_degree_interval`` iterations, as 3DGS).
 - Loss (1 − λ)·L1 + λ·(1 − SSIM), λ = 0.2, over valid pixels. Adam with the 3DGS learning rates: means
   1.6e-4 · extent decaying exponentially to 1.6e-6 · extent over the run, scales 5e-3, quaternions 1e-3,
   opacity 5e-2, SH DC 2.5e-3 (higher orders / 20). extent = 1.1 × the largest distance of a camera centre from
@@ -78,6 +80,11 @@ class TrainConfig:
     lr_opacity: float = 5e-2
     lr_sh: float = 2.5e-3  # DC; higher orders use lr_sh / 20
     init_opacity: float = 0.1
+    # SfM outliers: drop points whose kNN distance exceeds this many times the median (0 = keep all). An isolated
+    # point far below the ground otherwise becomes a Gaussian of its kNN size (270 m on Caliterra) that leaks
+    # into the expected depth of every view through the not-yet-opaque surface.
+    drop_isolated: float = 10.0
+    init_scale_cap: float = 0.0  # clamp initial scales to this × the median kNN distance (0 = no cap)
     densify_from: int = 500
     densify_until: int = 15000
     densify_every: int = 100
@@ -85,6 +92,7 @@ class TrainConfig:
     percent_dense: float = 0.01  # clone below / split above this fraction of the extent
     prune_opacity: float = 0.005
     prune_scale: float = 0.1  # prune Gaussians larger than this fraction of the extent
+    prune_big_from: int | None = None  # first iteration of that size pruning; None = after the first opacity reset (3DGS)
     opacity_reset_every: int = 3000
     max_gaussians: int = 200_000
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -186,8 +194,9 @@ def scene_extent(model: ColmapModel) -> float:
     return 1.1 * r if r > 0 else 1.0
 
 
-def init_from_points(model: ColmapModel, sh_degree: int, init_opacity: float) -> GaussianCloud:
-    """Gaussians at the SfM points (see the module doc)."""
+def init_from_points(model: ColmapModel, sh_degree: int, init_opacity: float, drop_isolated: float = 0.0,
+                     scale_cap: float = 0.0) -> GaussianCloud:
+    """Gaussians at the SfM points (see the module doc); drop_isolated / scale_cap as in TrainConfig."""
     from scipy.spatial import cKDTree
 
     xyz = model.points_xyz()
@@ -196,6 +205,13 @@ def init_from_points(model: ColmapModel, sh_degree: int, init_opacity: float) ->
     rgb = model.points_rgb().astype(np.float64) / 255.0
     d, _ = cKDTree(xyz).query(xyz, k=4)
     dist = np.sqrt(np.maximum((d[:, 1:] ** 2).mean(1), 1e-14))  # RMS of the 3 nearest, floored as 3DGS (1e-7²)
+    med = float(np.median(dist))
+    if drop_isolated > 0:
+        keep = dist <= drop_isolated * med
+        log.info("dropping %d isolated SfM points (kNN distance > %.3g)", int((~keep).sum()), drop_isolated * med)
+        xyz, rgb, dist = xyz[keep], rgb[keep], dist[keep]
+    if scale_cap > 0:
+        dist = np.minimum(dist, scale_cap * med)
     n, k = len(xyz), (sh_degree + 1) ** 2
     sh = np.zeros((n, k, 3))
     sh[:, 0] = (rgb - 0.5) / SH_C0
@@ -458,8 +474,8 @@ def train(model: ColmapModel, image_dir: str | os.PathLike, config: TrainConfig 
         raise TrainError("no training images: the model (or image_ids) is empty")
     views = [load_view(model, i, image_dir, config.long_edge, config.device) for i in ids]
     extent = scene_extent(model)
-    params = GaussianParams(init_from_points(model, config.sh_degree, config.init_opacity), config, extent,
-                            config.device)
+    init = init_from_points(model, config.sh_degree, config.init_opacity, config.drop_isolated, config.init_scale_cap)
+    params = GaussianParams(init, config, extent, config.device)
     signature = _views_signature(views)
     gen = np.random.default_rng(config.seed)
     torch.manual_seed(config.seed)
@@ -517,7 +533,8 @@ def train(model: ColmapModel, image_dir: str | os.PathLike, config: TrainConfig 
                 ema_loss = lv if ema_loss is None else 0.9 * ema_loss + 0.1 * lv
                 ema_psnr = pv if ema_psnr is None else 0.9 * ema_psnr + 0.1 * pv
             if config.densify_from <= it <= config.densify_until and it % config.densify_every == 0:
-                stats = params.densify_and_prune(prune_big=it > config.opacity_reset_every)
+                big_from = config.opacity_reset_every if config.prune_big_from is None else config.prune_big_from
+                stats = params.densify_and_prune(prune_big=it > big_from)
                 log.debug("iteration %d density control: %s", it, stats)
             if it % config.opacity_reset_every == 0 and it <= config.densify_until:
                 params.reset_opacity()

@@ -233,3 +233,28 @@ def test_input_errors(scene, tmp_path):
         TrainConfig(iterations=0)
     with pytest.raises(TrainError, match="at least 4 are needed"):
         init_from_points(ColmapModel(model.cameras, model.images, dict(list(model.points3D.items())[:3])), 0, 0.1)
+
+
+def test_isolated_sfm_points_dropped_and_scales_capped(scene):
+    model, _ = scene
+    pts = dict(model.points3D)
+    far = max(pts) + 1
+    pts[far] = Point3D(far, [0.0, 0.0, -250.0], [0, 0, 0], 0.5)  # an SfM outlier far below the ground
+    noisy = ColmapModel(model.cameras, model.images, pts)
+    plain = init_from_points(noisy, 0, 0.1)
+    assert len(plain) == len(pts) and plain.scales().max() > 100.0  # its kNN size: a huge Gaussian
+    cleaned = init_from_points(noisy, 0, 0.1, drop_isolated=10.0)
+    assert len(cleaned) == len(pts) - 1 and cleaned.means[:, 2].min() > -10.0
+    capped = init_from_points(noisy, 0, 0.1, scale_cap=3.0)
+    median = np.median(plain.scales()[:, 0])
+    assert len(capped) == len(pts) and capped.scales().max() <= 3.0 * median * (1 + 1e-5)
+
+
+def test_prune_big_from(scene):
+    model, root = scene
+    cfg = small_config(iterations=12, densify_from=5, densify_until=12, densify_every=5, prune_scale=1e-4,
+                       densify_grad_threshold=1e9)
+    kept = train(model, root / "images", cfg)  # size pruning waits for the (never reached) opacity reset
+    assert len(kept.cloud) == len(model.points3D)
+    pruned = train(model, root / "images", cfg.replace(prune_big_from=0))
+    assert len(pruned.cloud) < len(model.points3D)
