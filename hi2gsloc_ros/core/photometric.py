@@ -11,8 +11,8 @@ Pipeline of ``photometric_correspondences``:
 1. Both images -> grey -> local mean/std normalisation (Gaussian window): removes exposure gain, offset, haze and
    (locally) gamma differences between the map and the query; a std floor keeps flat areas flat instead of
    amplifying noise into fake texture.
-2. Dense flow render -> query and query -> render (cv2.DISOpticalFlow, or pyramidal LK on the grid points),
-   forward-backward consistency check rejects occlusions, mismatches and drift.
+2. Flow render -> query and back (pyramidal LK on the grid points, the default, or dense cv2.DISOpticalFlow);
+   the forward-backward consistency check rejects occlusions, mismatches and drift.
 3. Masks: render alpha, valid depth, depth discontinuities (lifting at an edge mixes two surfaces), image
    borders on both sides, texture-less areas (min eigenvalue of the structure tensor of the normalised render).
 4. Subsample on a regular grid (``grid_step`` px) to bound PnP cost.
@@ -53,7 +53,11 @@ class PhotometricError(ValueError):
 class PhotometricConfig:
     """Parameters of the photometric stage (pixels of the image the camera describes)."""
 
-    method: str = "dis"  # "dis" (dense inverse search + variational refinement) or "lk" (pyramidal Lucas-Kanade)
+    # "lk" (pyramidal Lucas-Kanade on the grid points) or "dis" (dense inverse search + variational refinement).
+    # Measured on the synthetic scene: same pose accuracy (0.02-0.07 GSD self-consistent, both robust from 15 GSD /
+    # 4° off with 3 rounds), LK has the tighter per-vector tail (pure shift p99 0.16-0.19 px vs 0.37-0.51 px for
+    # DIS, whose variational smoothing leaks across weak texture) and costs half the time: LK is the default.
+    method: str = "lk"
     dis_preset: str = "medium"
     dis_finest_scale: int = 0  # 0 = flow at full resolution (the point of this stage is sub-pixel accuracy)
     dis_patch_size: int = 8
@@ -67,6 +71,9 @@ class PhotometricConfig:
     norm_std_floor: float = 4.0  # grey levels (0..255): below this local std a region counts as flat
     pre_blur_sigma_px: float = 0.7  # a light blur on both sides suppresses sensor noise and aliasing differences
     grid_step: int = 4  # one correspondence per grid_step x grid_step cell
+    # At most this many textured grid points are tracked (evenly thinned): LK's cost is per point and PnP gains
+    # little beyond a few thousand correspondences with ~0.05 px noise.
+    max_points: int = 2500
     border_px: int = 8  # ignore this band at the image borders (both images)
     min_alpha: float = 0.98  # render pixels less covered than this mix map content with background
     max_depth_step: float = 0.02  # max relative depth change to the 8 neighbours (edges are not lifted)
@@ -88,10 +95,12 @@ class PhotometricConfig:
         if self.method not in _METHODS:
             raise PhotometricError(f"PhotometricConfig.method must be one of {_METHODS}, got {self.method!r}")
         if self.dis_preset not in _DIS_PRESETS:
-            raise PhotometricError(f"PhotometricConfig.dis_preset must be one of {tuple(_DIS_PRESETS)}, got {self.dis_preset!r}")
+            raise PhotometricError(f"PhotometricConfig.dis_preset must be one of {tuple(_DIS_PRESETS)}, "
+                                   f"got {self.dis_preset!r}")
         if self.normalization not in _NORMALISATIONS:
-            raise PhotometricError(f"PhotometricConfig.normalization must be one of {_NORMALISATIONS}, got {self.normalization!r}")
-        for name in ("grid_step", "max_iterations", "lk_window", "lk_levels"):
+            raise PhotometricError(f"PhotometricConfig.normalization must be one of {_NORMALISATIONS}, "
+                                   f"got {self.normalization!r}")
+        for name in ("grid_step", "max_iterations", "lk_window", "lk_levels", "max_points"):
             if int(getattr(self, name)) < 1:
                 raise PhotometricError(f"PhotometricConfig.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("fb_max_px", "pnp_threshold_px", "norm_sigma_px", "max_flow_px"):
@@ -208,17 +217,15 @@ def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def _depth_ok(depth: np.ndarray, max_step: float) -> np.ndarray:
     """[H, W] True where depth is finite, > 0 and within max_step (relative) of its 8 neighbours."""
-    d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0)
-    ok = d > 0
-    pad = np.pad(d, 1, mode="edge")
-    h, w = d.shape
-    for dy in range(3):
-        for dx in range(3):
-            if dy == 1 and dx == 1:
-                continue
-            nb = pad[dy:dy + h, dx:dx + w]
-            ok &= (nb > 0) & (np.abs(nb - d) <= max_step * np.maximum(d, 1e-9))
-    return ok
+    import cv2
+
+    d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    k = np.ones((3, 3), np.uint8)
+    # 3x3 max - min (grey dilation / erosion): one pass each instead of eight shifted comparisons. Border
+    # pixels see a replicated border, and a 0 (nothing rendered) neighbour makes the min 0, so it is rejected.
+    lo = cv2.erode(d, k, borderType=cv2.BORDER_REPLICATE)
+    hi = cv2.dilate(d, k, borderType=cv2.BORDER_REPLICATE)
+    return (lo > 0) & ((hi - lo) <= max_step * d)
 
 
 def photometric_correspondences(
@@ -289,6 +296,10 @@ def photometric_correspondences(
     if cand.sum() < 4:
         return _empty(f"render is texture-less: {int(cand.sum())} textured grid points", stats)
     uu, vv = uu[cand], vv[cand]
+    if len(uu) > cfg.max_points:  # thin evenly in row-major order, which keeps the spatial spread
+        pick = np.unique(np.linspace(0, len(uu) - 1, int(cfg.max_points)).round().astype(int))
+        uu, vv = uu[pick], vv[pick]
+    stats["tracked"] = int(len(uu))
     eig_c = eig[vv, uu]
 
     # --- flow render -> query, with a forward-backward check -------------------------------------------------
@@ -305,7 +316,7 @@ def photometric_correspondences(
         tracked = np.ones(len(uu), bool)
     else:
         p0 = np.stack([uu, vv], 1).astype(np.float32).reshape(-1, 1, 2)
-        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.005)
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
         win = (int(cfg.lk_window), int(cfg.lk_window))
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(ir, iq, p0, None, winSize=win, maxLevel=int(cfg.lk_levels), criteria=crit)
         p2, st2, _ = cv2.calcOpticalFlowPyrLK(iq, ir, p1, None, winSize=win, maxLevel=int(cfg.lk_levels), criteria=crit)
