@@ -14,7 +14,8 @@ subset_model``); points seen only by them disappear. From the remaining 50 image
 The SfM poses agree with a full-resolution reconstruction to a median 0.18 m / 0.19°: errors below that are
 within the noise of the ground truth.
 
-Usage: .venv/bin/python benchmarks/bench_caliterra.py [--iterations 600] [--long-edge 256] [--work /tmp/cal]
+Usage: .venv/bin/python benchmarks/bench_caliterra.py [--iterations 200] [--long-edge 192] [--work /tmp/cal]
+(defaults = the recorded run in benchmarks/results/caliterra.md; about 30 min on 2 busy cores)
 """
 
 from __future__ import annotations
@@ -118,12 +119,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default=os.environ.get("HI2GSLOC_DATA", str(REPO.parent / "shared" / "data")))
     ap.add_argument("--work", default="/tmp/caliterra_bench")
-    ap.add_argument("--iterations", type=int, default=600)
-    ap.add_argument("--long-edge", type=int, default=256)
+    ap.add_argument("--iterations", type=int, default=200)
+    ap.add_argument("--long-edge", type=int, default=192)
     ap.add_argument("--max-gaussians", type=int, default=80_000)
-    ap.add_argument("--fine-long-edge", type=int, default=640)
-    ap.add_argument("--num-landmarks", type=int, default=8192)
-    ap.add_argument("--detector-iterations", type=int, default=300)
+    ap.add_argument("--fine-long-edge", type=int, default=480)
+    ap.add_argument("--num-landmarks", type=int, default=4096)
+    ap.add_argument("--detector-iterations", type=int, default=150)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--dense-iterations", type=int, default=3, help="LocalizerConfig.num_dense_iterations")
     ap.add_argument("--skip-localizer", action="store_true", help="SIFT baseline and training PSNR only")

@@ -123,13 +123,23 @@ def scene_config(spec: dict, num_query: int):
 
 
 def get_scene(work: Path, spec: dict, num_query: int):
-    from hi2gsloc_ros.synthetic.scene import generate_scene, load_scene
+    from hi2gsloc_ros.synthetic.scene import SceneError, generate_scene, load_scene
 
     d = work / "scenes" / f"{spec['name']}_q{num_query}"
     if (d / "scene.yaml").is_file():
         return load_scene(d), 0.0
     t = time.perf_counter()
-    info = generate_scene(scene_config(spec, num_query), d, force=True)
+    cfg = scene_config(spec, num_query)
+    try:
+        info = generate_scene(cfg, d, force=True)
+    except SceneError as e:
+        if "opaque" not in str(e):
+            raise
+        # Oblique views of an orthomosaic see past its edge: accept views with >= 75 % real imagery instead of 90 %
+        # (the rest of the image is the texture's fill); recorded in the scene's config and in the report.
+        log(f"{spec['name']}: {e}; retrying with min_opaque 0.75")
+        cfg.min_opaque = 0.75
+        info = generate_scene(cfg, d, force=True)
     return info, time.perf_counter() - t
 
 
@@ -427,7 +437,7 @@ def render_md(doc: dict) -> str:
     # Ablations
     abl = [(k, r) for k, r in doc["runs"].items() if r.get("variant") != "main" and r["scene"] == ABLATION_SCENE]
     if abl:
-        L += [f"## Ablations ({ABLATION_SCENE})", "",
+        L += [f"## Ablations ({ABLATION_SCENE}; all rows on the same queries)", "",
               "| variant | queries | valid / unrel / failed | VBW | sparse med TE GSD | sparse 5GSD/1° | final med TE GSD | "
               "final med AE ° | final 5GSD/1° | final 1GSD/0.2° | total ms p50 |", "|" + "---|" * 11]
         order = ["cras_lgd_pmm_dense3", "landmarks_random", "detector_xfeat", "matcher_mnn"] + \
@@ -436,8 +446,14 @@ def render_md(doc: dict) -> str:
         rows = ([("cras_lgd_pmm_dense3 (main)", main)] if main else []) + \
                [(k.split("::")[1], r) for k, r in sorted(abl, key=lambda kr: order.index(kr[1]["variant"])
                                                           if kr[1]["variant"] in order else 99)]
+        # every row on the same queries (the ablations may have fewer than the extended main run)
+        common = None
+        for _, run in rows:
+            names = {r["name"] for r in run.get("records", [])}
+            common = names if common is None else common & names
         for label, run in rows:
-            s = run["summary"]
+            recs = [r for r in run.get("records", []) if r["name"] in (common or set())]
+            s = summarize(recs) if recs else run["summary"]
             if not s.get("n"):
                 continue
             c, sp, fs = s["counts"], s["stages"]["sparse"], s["stages"]["final"]
@@ -538,6 +554,10 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     ap.add_argument("--no-ablations", action="store_true")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "localizer")
+    ap.add_argument("--merge-previous", action="store_true",
+                    help="keep start time, command and build times of the existing --out JSON (re-render from caches)")
+    ap.add_argument("--cached-only", action="store_true", help="localize nothing: report the cached per-query results")
+    ap.add_argument("--merge-build-times", nargs="*", help="other result JSONs whose build times to add")
     ap.add_argument("--diagnose", type=int, default=0, metavar="N",
                     help="only print, for N queries of the cached ablation scene, the feature alignment at the "
                          "ground-truth pose (best integer shift of the rendered feature map and of the RGB render)")
@@ -568,9 +588,21 @@ def main(argv=None) -> int:
                      f"scene, {BUILD['num_landmarks']} C.R-A.S landmarks, L-G.D {BUILD['detector_iterations']} iterations, "
                      f"seed {SEED}; queries between the survey lines at the survey altitude/tilt (±5 % altitude, ±8° yaw jitter), "
                      f"2×2 supersampled ray casts; odd-numbered queries photometric. Localizer: LocalizerConfig() defaults "
-                     f"(3 dense iterations, PMM, L-G.D, gate 20°), no pose prior."),
+                     f"(3 dense iterations, PMM, L-G.D, gate 20°), no pose prior. Where the generator cannot place 16 views "
+                     f"over >= 90 % real orthomosaic imagery (Seneca at 30° tilt) the scene is made with min_opaque 0.75."),
            "runs": {}, "build_times": {}, "skipped": {}, "errors": {}}
     out_json, out_md = a.out.with_suffix(".json"), a.out.with_suffix(".md")
+    if a.merge_previous and out_json.is_file():
+        # A re-render from the caches: keep what only the earlier invocation knew (when it started, how long the
+        # scenes and maps took to build, its command and load).
+        prev = json.loads(out_json.read_text())
+        doc["build_times"] = dict(prev.get("build_times", {}))
+        doc["started_utc"] = prev.get("started_utc", doc["started_utc"])
+        doc["command"] = prev.get("command", "") + " ; then " + doc["command"]
+        doc["machine"]["load_start"] = prev.get("machine", {}).get("load_start", doc["machine"]["load_start"])
+    for extra in a.merge_build_times or []:
+        if Path(extra).is_file():
+            doc["build_times"].update(json.loads(Path(extra).read_text()).get("build_times", {}))
 
     def save():
         doc["updated_utc"] = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
@@ -595,6 +627,8 @@ def main(argv=None) -> int:
         query's record is cached per (scene, variant), so a larger nq only localizes the queries not yet done."""
         cache = runs_dir / f"{spec['name']}__{variant}.json"
         recs = json.loads(cache.read_text()) if cache.is_file() else {}
+        if a.cached_only and not recs:
+            return
         info, t_gen = get_scene(a.work, spec, nq_gen)
         if t_gen:
             doc["build_times"][f"scene {spec['name']} ({nq_gen} queries)"] = round(t_gen, 1)
@@ -603,6 +637,11 @@ def main(argv=None) -> int:
         names = [info.queries[i][0] for i in idx]
         vnames = list(variants) if variants else ["main"]
         todo = [i for i, n in zip(idx, names) if any(n not in recs.get(v, {}) for v in vnames)]
+        if a.cached_only:  # re-render: report every query already localized, compute nothing
+            names = [n for n in names if all(n in recs.get(v, {}) for v in vnames)]
+            todo = []
+            if not names:
+                return
         if todo:
             map_dir, t_map, mt = get_map(a.work, spec, info, sampling)
             if t_map:

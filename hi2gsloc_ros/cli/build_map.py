@@ -21,11 +21,11 @@ PROG = "hi2gsloc-build-map"
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG,
-        description="Build a Hi2-GSLoc feature Gaussian map from an RGB 3DGS (Inria PLY), its COLMAP model and "
-        "the training images: fits a 64-D XFeat feature per Gaussian, samples C.R-A.S landmarks, trains the "
+        description="Build a Hi2-GSLoc feature Gaussian map from a COLMAP model and its images (training the RGB "
+        "Gaussians, or keeping a given Inria 3DGS PLY): fits a 64-D XFeat feature per Gaussian, samples C.R-A.S landmarks, trains the "
         "L-G.D detector and writes a partitioned map directory.",
     )
-    p.add_argument("--gaussians", metavar="SCENE.ply", help="Inria-format 3DGS PLY in the COLMAP model's frame (required for now)")
+    p.add_argument("--gaussians", metavar="SCENE.ply", help="Inria-format 3DGS PLY in the COLMAP model's frame; without it the Gaussians are trained from the images")
     p.add_argument("--colmap", required=True, metavar="SPARSE_DIR", help="COLMAP model folder (text or binary)")
     p.add_argument("--images", required=True, metavar="IMAGE_DIR", help="folder with the model's images (by name)")
     p.add_argument("--out", required=True, metavar="MAP_DIR", help="map directory to write")
@@ -40,6 +40,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--geo-origin", metavar="LAT,LON,ALT", help="geodetic position of the map origin (optional)")
     p.add_argument("--holdout-every", type=int, default=0, metavar="K", help="keep every K-th image out, to evaluate the fit")
     p.add_argument("--fit-pixel-stride", type=int, default=1, metavar="S", help="fit features on every S-th fine pixel")
+    p.add_argument("--train-iterations", type=int, default=600, help="Gaussian training iterations without --gaussians (default 600)")
+    p.add_argument("--train-long-edge", type=int, default=256, help="training resolution, long image edge in px (default 256)")
+    p.add_argument("--train-workers", type=int, default=1, help="worker processes for partitioned training (default 1)")
     p.add_argument("--force", action="store_true", help="replace MAP_DIR if it exists")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("-v", "--verbose", action="store_true", help="log every stage")
@@ -64,6 +67,9 @@ def main(argv: list[str] | None = None) -> int:
             landmark_sampling=args.landmark_sampling,
             detector_iterations=args.detector_iterations,
             partition_grid=parse_grid(args.partition_grid),
+            train_iterations=args.train_iterations,
+            train_long_edge=args.train_long_edge,
+            train_workers=args.train_workers,
             device=args.device,
             seed=args.seed,
             force=args.force,

@@ -82,6 +82,11 @@ class BuildConfig:
     feature_cache_bytes: int = 1 << 30
     progress: bool = True
     command: str | None = None  # the command line, recorded in built_by
+    # Training the Gaussians from the images when no --gaussians PLY is given (mapping/train_gaussians.py).
+    train_iterations: int = 600
+    train_long_edge: int = 256  # training resolution (long image edge, px)
+    train_workers: int = 1  # worker processes for partitioned (grid > 1x1) training
+    train: dict = field(default_factory=dict)  # further TrainConfig overrides
 
     def __post_init__(self) -> None:
         for name in ("colmap", "images", "out"):
@@ -154,9 +159,6 @@ def validate_inputs(cfg: BuildConfig):
     """Check every input; returns (cloud, colmap model, views, holdout views). Raises BuildError."""
     from .colmap import ColmapError, read_model
 
-    if cfg.gaussians is None:
-        raise BuildError("--gaussians is required: training the Gaussians from images is not implemented in this "
-                         "build tool yet; pass an Inria 3DGS PLY in the COLMAP model's frame")
     if cfg.extractor not in EXTRACTORS:
         raise BuildError(f"--extractor {cfg.extractor!r} is unknown; available: {sorted(EXTRACTORS)}")
     if cfg.landmark_sampling not in METHODS:
@@ -181,14 +183,29 @@ def validate_inputs(cfg: BuildConfig):
         if unknown:
             raise BuildError(f"unknown {key} option(s) {sorted(unknown)}")
 
-    if not cfg.gaussians.is_file():
-        raise BuildError(f"--gaussians {cfg.gaussians}: file not found")
-    try:
-        cloud = read_ply(cfg.gaussians)
-    except (GaussianFormatError, OSError, ValueError) as e:
-        raise BuildError(f"--gaussians {cfg.gaussians}: unreadable PLY ({_one_line(e)})") from e
-    if len(cloud) == 0:
-        raise BuildError(f"--gaussians {cfg.gaussians}: the PLY holds no Gaussians")
+    cloud = None  # None: the Gaussians are trained from the images (build_map)
+    if cfg.gaussians is not None:
+        if not cfg.gaussians.is_file():
+            raise BuildError(f"--gaussians {cfg.gaussians}: file not found")
+        try:
+            cloud = read_ply(cfg.gaussians)
+        except (GaussianFormatError, OSError, ValueError) as e:
+            raise BuildError(f"--gaussians {cfg.gaussians}: unreadable PLY ({_one_line(e)})") from e
+        if len(cloud) == 0:
+            raise BuildError(f"--gaussians {cfg.gaussians}: the PLY holds no Gaussians")
+    else:
+        from .train_gaussians import TrainConfig
+
+        if cfg.train_iterations < 1 or cfg.train_long_edge < 32 or cfg.train_workers < 1:
+            raise BuildError(f"training needs --train-iterations >= 1, --train-long-edge >= 32 and "
+                             f"--train-workers >= 1, got {cfg.train_iterations}, {cfg.train_long_edge}, "
+                             f"{cfg.train_workers}")
+        unknown = set(cfg.train) - {f.name for f in fields(TrainConfig)}
+        if unknown:
+            raise BuildError(f"unknown train option(s) {sorted(unknown)}")
+        if cfg.holdout_every > 0 and tuple(cfg.partition_grid) != (1, 1):
+            raise BuildError("holdout_every with partitioned training (grid > 1x1) is not supported: hold the "
+                             "images out of the COLMAP model instead")
 
     try:
         model = read_model(cfg.colmap)
@@ -209,6 +226,13 @@ def validate_inputs(cfg: BuildConfig):
         more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
         raise BuildError(f"--images {cfg.images}: {len(missing)} of {len(model.images)} images of the COLMAP model "
                          f"are missing: {', '.join(missing[:5])}{more}")
+    if cloud is not None:
+        from .validation import InputValidationError, check_ply_matches_model
+
+        try:  # a PLY in another unit or frame than the model: refuse before any long work
+            check_ply_matches_model(cloud, model)
+        except InputValidationError as e:
+            raise BuildError(f"--gaussians {cfg.gaussians}: {_one_line(e)}") from e
     _check_image_headers(views)
     holdout: list[_View] = []
     if cfg.holdout_every > 0:
@@ -326,6 +350,27 @@ def partition_cells(means: np.ndarray, grid: tuple[int, int]) -> tuple[np.ndarra
 # ------------------------------------------------------------------------------------------------------------
 # the pipeline
 # ------------------------------------------------------------------------------------------------------------
+def _train_gaussians(cfg: BuildConfig, model, views: list) -> GaussianCloud:
+    """RGB Gaussians trained from the training views (no --gaussians): one model, or VastGaussian-style cells
+    trained independently (in worker processes) and merged seamlessly for a grid > 1x1. Checkpoints live beside
+    the output folder, so an interrupted build resumes its training instead of starting over."""
+    from .partition import CellTrainConfig, merge_cells, plan_partition, train_partitioned
+    from .train_gaussians import TrainConfig, train
+
+    ckpt_root = cfg.out.parent / f".{cfg.out.name}.train"
+    tc = TrainConfig(**{"iterations": cfg.train_iterations, "long_edge": cfg.train_long_edge, "device": cfg.device,
+                        "backend": cfg.render_backend, "progress": cfg.progress, "seed": cfg.seed,
+                        "checkpoint_dir": str(ckpt_root / "single"), **cfg.train})
+    if tuple(cfg.partition_grid) == (1, 1):
+        ids = [model.image_by_name(v.name).id for v in views]
+        return train(model, cfg.images, tc, image_ids=ids).cloud
+    plans = plan_partition(model, tuple(cfg.partition_grid))
+    tc.checkpoint_dir = None  # each cell worker checkpoints into its own folder under out_dir
+    paths = train_partitioned(plans, CellTrainConfig(str(cfg.colmap), str(cfg.images), str(ckpt_root / "cells"), tc,
+                                                     num_threads=1), max_workers=cfg.train_workers)
+    return GaussianCloud.concat(merge_cells([read_ply(p) for p in paths], plans))
+
+
 def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None) -> BuildReport:
     """Run the whole build; returns a report (also recorded in the manifest's built_by / extra).
     Raises BuildError for bad inputs (before long work), MapError / FeatureFittingError / ... for failures later;
@@ -341,6 +386,12 @@ def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None) -
 
     t = stage("validate")
     cloud, model, views, holdout = validate_inputs(cfg)
+    if cloud is None:
+        timings["validate"] = time.perf_counter() - t
+        t = stage("train-gaussians")
+        cloud = _train_gaussians(cfg, model, views)
+        timings["train_gaussians"] = time.perf_counter() - t
+        t = time.perf_counter()
     try:
         extractor = create_extractor(cfg.extractor, device=cfg.device, fine_long_edge=cfg.fine_long_edge)
     except FeatureExtractorError as e:

@@ -176,3 +176,32 @@ def test_cli_help_and_success(scene, tmp_path, capsys):
     assert m["built_by"]["command"].startswith("hi2gsloc-build-map --gaussians")
     assert m["extra"]["landmarks"]["method"] == "random"
     assert (m["extractor"]["input_width"], m["extractor"]["input_height"]) == (96, 64)
+
+
+def test_build_map_trains_the_gaussians_without_a_ply(scene, tmp_path):
+    """No --gaussians: RGB Gaussians are trained from the images (few iterations here), then the usual stages;
+    a second run with the same checkpoint folder resumes instead of training again."""
+    out = tmp_path / "trained_map"
+    cfg = small_config(scene, out, gaussians=None, partition_grid=(1, 1), holdout_every=0,
+                       train_iterations=12, train_long_edge=64, train={"checkpoint_every": 6})
+    report = build_map(cfg)
+    store = MapStore(out)
+    m = store.manifest
+    assert "train_gaussians" in m["built_by"]["timings_s"]
+    assert m["built_by"]["inputs"]["gaussians"] == "None"
+    clouds = [store.load_cell(c) for c in store.cell_ids]
+    n = sum(len(c) for c in clouds)
+    assert n == report.num_gaussians > 0
+    # trained Gaussians sit on the SfM points' surface (the synthetic terrain is within a few metres of z = 0)
+    means = np.concatenate([c.means for c in clouds])
+    assert np.all(np.isfinite(means)) and abs(float(np.median(means[:, 2]))) < 10.0
+    assert store.has_landmarks
+    ckpts = list((tmp_path / ".trained_map.train" / "single").iterdir())
+    assert ckpts, "training wrote no checkpoint"
+
+
+def test_build_map_training_options_are_validated(scene, tmp_path):
+    with pytest.raises(BuildError, match="train-iterations"):
+        build_map(small_config(scene, tmp_path / "m", gaussians=None, train_iterations=0))
+    with pytest.raises(BuildError, match="unknown train option"):
+        build_map(small_config(scene, tmp_path / "m", gaussians=None, train={"no_such_option": 1}))
