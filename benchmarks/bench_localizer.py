@@ -215,6 +215,7 @@ def record_from(result, T_gt, gsd, name, photometric, wall_ms, cpu_ms, num_dense
                                dense_expected=num_dense > 0)
         status, reason = dec.status, dec.reason
         dropped = sum(timings.get(f"dense_{i + 1}", 0.0) for i in range(num_dense, len(result.dense)))
+        dropped += timings.pop("photometric", 0.0)  # the refinement after the last iteration is not part of it
         for i in range(num_dense, len(result.dense)):
             timings.pop(f"dense_{i + 1}", None)
         timings["dense"] = timings.get("dense", 0.0) - dropped
@@ -234,7 +235,15 @@ def record_from(result, T_gt, gsd, name, photometric, wall_ms, cpu_ms, num_dense
             cur = d.T_cam_world
         stages[d.name] = {"err": _err(cur, T_gt), "produced": d.T_cam_world is not None,
                           "inliers": int(d.num_inliers), "matches": int(d.num_matches), "reason": d.reason}
-    final_T = cur
+    truncated = num_dense is not None and num_dense != len(result.dense)
+    photo = getattr(result, "photometric", None)  # the localizer's optional refinement after the dense iterations
+    if photo is not None and not truncated:
+        if photo.T_cam_world is not None and cur is not None:
+            cur = photo.T_cam_world
+        stages["photometric"] = {"err": _err(cur, T_gt), "produced": photo.T_cam_world is not None,
+                                 "inliers": int(photo.num_inliers), "matches": int(photo.num_matches),
+                                 "reason": photo.reason}
+    final_T = cur if truncated else result.T_cam_world
     return {"name": name, "photometric": photometric, "status": status, "reason": reason,
             "final_err": _err(final_T, T_gt), "stages": stages, "timings_ms": timings, "wall_ms": wall_ms,
             "cpu_ms": cpu_ms, "gsd_m": gsd}

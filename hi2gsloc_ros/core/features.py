@@ -53,6 +53,9 @@ class DenseFeatures:
     keypoint_scores: torch.Tensor | None
     camera_fine: PinholeCamera
     camera_coarse: PinholeCamera
+    # The image itself on the fine grid, RGB uint8 [Hf, Wf, 3] (same resize + crop as the features): what the
+    # photometric refinement stage aligns against the map's RGB render. None for grey inputs.
+    image_fine: np.ndarray | None = None
 
     @property
     def dim(self) -> int:
@@ -132,6 +135,20 @@ def to_grey_fine(image: np.ndarray, grid: FineGrid) -> np.ndarray:
     return np.ascontiguousarray(grey[y0 : y0 + grid.height_fine, x0 : x0 + grid.width_fine])
 
 
+def to_rgb_fine(image: np.ndarray, grid: FineGrid) -> np.ndarray | None:
+    """RGB uint8 [H, W, 3] -> RGB uint8 [Hf, Wf, 3] on the fine grid (the resampling of ``to_grey_fine``);
+    None for a grey image."""
+    if image.ndim != 3:
+        return None
+    h, w = image.shape[:2]
+    img = image
+    if (grid.resized_w, grid.resized_h) != (w, h):
+        interp = cv2.INTER_AREA if grid.resized_w < w else cv2.INTER_LINEAR
+        img = cv2.resize(image, (grid.resized_w, grid.resized_h), interpolation=interp)
+    y0, x0 = grid.crop_y, grid.crop_x
+    return np.ascontiguousarray(img[y0 : y0 + grid.height_fine, x0 : x0 + grid.width_fine, :3])
+
+
 def upsample_features(coarse: torch.Tensor, stride: int = COARSE_STRIDE) -> torch.Tensor:
     """coarse [B, D, Hc, Wc] -> fine [B, D, Hc*stride, Wc*stride], bilinear, L2-normalised per pixel.
 
@@ -196,7 +213,8 @@ class DenseFeatureExtractor(ABC):
         cam_f = fine_camera(camera, grid)
         grey = torch.from_numpy(to_grey_fine(image_rgb, grid)).to(self.device)
         coarse, fine, kp = self._extract_grey(grey)
-        return DenseFeatures(fine=fine, coarse=coarse, keypoint_scores=kp, camera_fine=cam_f, camera_coarse=coarse_camera(cam_f))
+        return DenseFeatures(fine=fine, coarse=coarse, keypoint_scores=kp, camera_fine=cam_f, camera_coarse=coarse_camera(cam_f),
+                             image_fine=to_rgb_fine(image_rgb, grid))
 
     @abstractmethod
     def _extract_grey(self, grey: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:

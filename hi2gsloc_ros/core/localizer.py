@@ -104,7 +104,15 @@ class LocalizerConfig:
     dense_ransac_min_iterations: int = 100
     dense_ransac_max_iterations: int = 1000
     min_dense_inliers: int = 20
-    render_backend: str = "auto"  # rasterizer backend: "auto" (gsplat on CUDA when present), "cpu", "gsplat"
+    render_backend: str = "auto"  # rasterizer backend: "auto" (gsplat / numba / torch), "cpu", "numba", "gsplat"
+    # --- photometric refinement (core/photometric.py): after the dense iterations, align the query with the map's
+    # RGB render at the refined pose (optical flow -> lifted with rendered depth -> PnP). XFeat's 1/8 descriptors
+    # are too smooth for sub-pixel accuracy; the RGB render is not. Its pose enters the consistency gate as one
+    # more iterate, and a jump beyond the limits below is treated as a wrong lock (the stage keeps the dense pose).
+    photometric: bool = True
+    photometric_iterations: int = 2  # render -> flow -> PnP rounds
+    photometric_max_shift_gsd: float = 8.0  # max camera-centre change, in fine-grid pixels at the scene depth
+    photometric_max_deg: float = 3.0
     # --- gate, confidence, covariance ---------------------------------------------------------------------
     gate_rotation_deg: float = 20.0  # Hi²-GSLoc's consistency threshold between consecutive iterates
     gate_translation_m: float = 0.0  # optional camera-centre jump threshold; 0 = off (the paper uses rotation only)
@@ -128,7 +136,7 @@ class LocalizerConfig:
         one_of("subpixel", SUBPIXEL_METHODS)
         one_of("coarse_source", COARSE_SOURCES)
         one_of("pnp_backend", PNP_BACKENDS)
-        one_of("render_backend", ("auto", "cpu", "torch", "gsplat"))
+        one_of("render_backend", ("auto", "cpu", "torch", "numba", "gsplat"))
         positive = ("temperature", "sparse_ransac_threshold_px", "dense_ransac_threshold_px", "max_keypoints", "top_k",
                     "sparse_ransac_max_iterations", "dense_ransac_max_iterations", "max_dense_matches")
         for name in positive:
@@ -584,14 +592,24 @@ class Localizer:
             dense_total += timings[name]
         timings["dense"] = dense_total
 
+        photo = None
+        if cfg.photometric and sparse.features.image_fine is not None and any(d.T_cam_world is not None for d in dense):
+            tp = _now()
+            photo, q2, q3 = self.photometric_stage(sparse.features, T, sparse.query_valid)
+            if photo.T_cam_world is not None:
+                T, p2, p3 = photo.T_cam_world, q2, q3
+            timings["photometric"] = _ms(tp)
+
         tg = _now()
+        # the photometric pose is checked by the gate like one more iterate (rotation change, inliers)
+        chain = dense + ([photo] if photo is not None else [])
         decision = consistency_gate(
-            est, dense, max_rotation_deg=cfg.gate_rotation_deg,
+            est, chain, max_rotation_deg=cfg.gate_rotation_deg,
             max_translation_m=cfg.gate_translation_m or None,
             min_sparse_inliers=cfg.min_sparse_inliers, min_dense_inliers=cfg.min_dense_inliers,
             dense_expected=cfg.num_dense_iterations > 0,
         )
-        final = ([est] + [d for d in dense if d.T_cam_world is not None])[-1]
+        final = ([est] + [d for d in chain if d.T_cam_world is not None])[-1]
         cov = None
         if p2 is not None and len(p2) >= 4:
             cov = pose_covariance(
@@ -604,7 +622,60 @@ class Localizer:
             conf = pose_confidence(final.num_inliers, final.num_matches, min_inl, cfg.confidence_count_scale)
         timings["gate"] = _ms(tg)
         timings["total"] = timings.get("features", 0.0) + timings.get("sparse", 0.0) + _ms(t0)
-        return LocalizationResult(decision.status, decision.reason, T, est, dense, timings, conf, cov)
+        return LocalizationResult(decision.status, decision.reason, T, est, dense, timings, conf, cov, photo)
+
+    def photometric_stage(
+        self, features: DenseFeatures, T_cam_world: np.ndarray, query_valid: torch.Tensor | None = None
+    ) -> tuple[StageEstimate, np.ndarray | None, np.ndarray | None]:
+        """Photometric refinement at the fine grid. -> (StageEstimate "photometric", inlier 2D [M, 2], 3D [M, 3]);
+        the estimate has no pose (and a reason) when it fails or jumps beyond the configured limits."""
+        from .photometric import PhotometricConfig, PhotometricError, refine_pose_photometric
+        from .rasterizer import render
+
+        cfg = self.config
+        cam = features.camera_fine
+
+        def render_rgb(T):
+            cloud = self.map_store.gaussians_for_view(cam, T)
+            if cloud is None or len(cloud) == 0:
+                raise ValueError("no map Gaussians in view")
+            dev = self.device
+            out = render(
+                torch.from_numpy(cloud.means).to(dev), torch.from_numpy(cloud.quats).to(dev),
+                torch.from_numpy(np.ascontiguousarray(cloud.scales(), dtype=np.float32)).to(dev),
+                torch.from_numpy(np.ascontiguousarray(cloud.opacities(), dtype=np.float32)).to(dev),
+                camera=cam, viewmat=torch.from_numpy(np.asarray(T, dtype=np.float32)).to(dev),
+                colors=torch.from_numpy(np.ascontiguousarray(cloud.colors(), dtype=np.float32)).to(dev),
+                depth=True, backend=cfg.render_backend,
+            )
+            return out.rgb.cpu().numpy(), out.depth.cpu().numpy(), out.alpha.cpu().numpy()
+
+        qv = None if query_valid is None else query_valid.cpu().numpy()
+        try:
+            st, info = refine_pose_photometric(
+                features.image_fine, cam, T_cam_world, render_fn=render_rgb,
+                config=PhotometricConfig(max_iterations=cfg.photometric_iterations), query_valid=qv,
+            )
+        except (ValueError, RuntimeError, PhotometricError) as e:  # never let this stage end the query
+            return StageEstimate("photometric", None, 0, 0, f"{type(e).__name__}: {e}"), None, None
+        if st.T_cam_world is None:
+            return st, None, None
+        # a jump the flow cannot have produced from a near-correct pose means it locked onto something else
+        gsd = self._gsd_at(T_cam_world, cam)
+        if info["delta_t_m"] > cfg.photometric_max_shift_gsd * gsd or info["delta_deg"] > cfg.photometric_max_deg:
+            return StageEstimate("photometric", None, st.num_matches, st.num_inliers,
+                                 f"photometric moved {info['delta_t_m']:.2f} m / {info['delta_deg']:.2f} deg "
+                                 f"(limits {cfg.photometric_max_shift_gsd * gsd:.2f} m / {cfg.photometric_max_deg} deg): "
+                                 f"kept the dense pose"), None, None
+        return st, info["inlier_points2d"], info["inlier_points3d"]
+
+    def _gsd_at(self, T_cam_world: np.ndarray, camera: PinholeCamera) -> float:
+        """Metres per fine pixel at the map's median ground height below the camera (for pixel-scaled limits)."""
+        from .geometry import camera_center
+
+        c = camera_center(T_cam_world)
+        ground_z = float(np.median(self.landmark_positions[:, 2])) if len(self.landmark_positions) else 0.0
+        return max(abs(c[2] - ground_z), 1.0) / camera.fx
 
     def localize(self, image_rgb: np.ndarray, camera, prior: PosePrior | None = None) -> LocalizationResult:
         """Sparse + dense + gate for one image (see localize_sparse for the arguments)."""

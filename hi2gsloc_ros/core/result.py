@@ -56,6 +56,8 @@ class LocalizationResult:
     confidence: float = 0.0
     # 6x6 covariance over (x, y, z, rot x, rot y, rot z) of the camera pose in the map frame, or None.
     covariance: np.ndarray | None = None
+    # The photometric refinement after the dense iterations (None when disabled or not reached).
+    photometric: StageEstimate | None = None
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
@@ -81,6 +83,8 @@ class LocalizationResult:
             "sparse": self.sparse.to_dict() if self.sparse is not None else None,
             "dense": [s.to_dict() for s in self.dense],
         }
+        if self.photometric is not None:
+            d["stages"]["photometric"] = self.photometric.to_dict()
         d["timings_ms"] = {k: float(v) for k, v in self.timings_ms.items()}
         d["confidence"] = float(self.confidence)
         return d
