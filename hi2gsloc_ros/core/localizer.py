@@ -630,7 +630,7 @@ class Localizer:
         """Photometric refinement at the fine grid. -> (StageEstimate "photometric", inlier 2D [M, 2], 3D [M, 3]);
         the estimate has no pose (and a reason) when it fails or jumps beyond the configured limits."""
         from .photometric import PhotometricConfig, PhotometricError, refine_pose_photometric
-        from .rasterizer import render
+        from .rasterizer import render_cloud
 
         cfg = self.config
         cam = features.camera_fine
@@ -639,15 +639,8 @@ class Localizer:
             cloud = self.map_store.gaussians_for_view(cam, T)
             if cloud is None or len(cloud) == 0:
                 raise ValueError("no map Gaussians in view")
-            dev = self.device
-            out = render(
-                torch.from_numpy(cloud.means).to(dev), torch.from_numpy(cloud.quats).to(dev),
-                torch.from_numpy(np.ascontiguousarray(cloud.scales(), dtype=np.float32)).to(dev),
-                torch.from_numpy(np.ascontiguousarray(cloud.opacities(), dtype=np.float32)).to(dev),
-                camera=cam, viewmat=torch.from_numpy(np.asarray(T, dtype=np.float32)).to(dev),
-                colors=torch.from_numpy(np.ascontiguousarray(cloud.colors(), dtype=np.float32)).to(dev),
-                depth=True, backend=cfg.render_backend,
-            )
+            out = render_cloud(cloud, cam, T, with_rgb=True, with_features=False, device=self.device,
+                               backend=cfg.render_backend)
             return out.rgb.cpu().numpy(), out.depth.cpu().numpy(), out.alpha.cpu().numpy()
 
         qv = None if query_valid is None else query_valid.cpu().numpy()
