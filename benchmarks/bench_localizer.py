@@ -23,7 +23,10 @@ queries. "final" counts only results with status valid (unreliable and failed co
 Everything is cached under ``--work`` (default /tmp/hi2gsloc_bench): scenes, maps and per-query results; a rerun
 skips finished steps. Results go to benchmarks/results/localizer.{md,json} (rewritten after every step).
 
-Usage: .venv/bin/python benchmarks/bench_localizer.py [--queries 12] [--extend-to 50] [--deadline 08:55]
+Usage (the recorded run): .venv/bin/python benchmarks/bench_localizer.py --queries 12 --extend-to 50
+    --ablation-queries 20 --timing-640 3 --deadline HH:MM      (about 50 min on the loaded 2-core machine)
+Re-render the tables from the caches: add --cached-only --merge-previous (this rewrites localizer.md, dropping
+any hand-written notes). Diagnostics at the ground-truth pose: --diagnose 4.
 """
 
 from __future__ import annotations
@@ -565,6 +568,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "localizer")
     ap.add_argument("--merge-previous", action="store_true",
                     help="keep start time, command and build times of the existing --out JSON (re-render from caches)")
+    ap.add_argument("--tag", default="", help="suffix of the per-query result caches (e.g. one per localizer version)")
     ap.add_argument("--cached-only", action="store_true", help="localize nothing: report the cached per-query results")
     ap.add_argument("--merge-build-times", nargs="*", help="other result JSONs whose build times to add")
     ap.add_argument("--diagnose", type=int, default=0, metavar="N",
@@ -591,6 +595,7 @@ def main(argv=None) -> int:
     doc = {"started_utc": now.strftime("%Y-%m-%d %H:%M"),
            "command": "cd /work/main && " + " ".join(shlex.quote(x) for x in [".venv/bin/python", "benchmarks/bench_localizer.py", *(argv if argv is not None else sys.argv[1:])]),
            "machine": machine_info(),
+           "localizer_sha256": __import__("hashlib").sha256((REPO / "hi2gsloc_ros" / "core" / "localizer.py").read_bytes()).hexdigest(),
            "sizes": (f"images {WIDTH}x{HEIGHT} (fx = 0.8·W = {0.8 * WIDTH:g} px, centred principal point), fine grid 320 px "
                      f"(the map's), {NUM_TRAIN} training views per map (lawnmower), area side {AREA_PER_ALTITUDE:g}× altitude "
                      f"(200 m at 80 m, 375 m at 150 m; orthomosaics: longer side), ~{TARGET_GAUSSIANS // 1000}k Gaussians per "
@@ -634,7 +639,7 @@ def main(argv=None) -> int:
     def do_run(spec, nq, variant, loc_cfg=None, sampling="cras", variants=None, from_gt=False):
         """Localize nq of the scene's queries (evenly spaced over its nq_gen-query flight) with a config; each
         query's record is cached per (scene, variant), so a larger nq only localizes the queries not yet done."""
-        cache = runs_dir / f"{spec['name']}__{variant}.json"
+        cache = runs_dir / f"{spec['name']}__{variant}{a.tag}.json"
         recs = json.loads(cache.read_text()) if cache.is_file() else {}
         if a.cached_only and not recs:
             return
@@ -740,7 +745,7 @@ def timing_640(a, spec, doc, save, nq_gen) -> None:
     from hi2gsloc_ros.synthetic.render import render_view
     from hi2gsloc_ros.synthetic.scene import build_world
 
-    cache = a.work / "runs" / f"timing640_q{a.timing_640}.json"
+    cache = a.work / "runs" / f"timing640_q{a.timing_640}{a.tag}.json"
     info, _ = get_scene(a.work, spec, nq_gen)
     map_dir, _, _ = get_map(a.work, spec, info)
     store = MapStore(map_dir)
