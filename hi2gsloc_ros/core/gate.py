@@ -51,6 +51,7 @@ def consistency_gate(
     min_sparse_inliers: int = 4,
     min_dense_inliers: int = 4,
     dense_expected: bool = True,
+    min_dense_inlier_ratio: float = 0.0,
 ) -> GateDecision:
     """Status of a localization from its stages (see module doc).
 
@@ -72,6 +73,15 @@ def consistency_gate(
     min_final = min_dense_inliers if final is not sparse else min_sparse_inliers
     if final.num_inliers < min_final:
         return GateDecision(FAILED, f"{final.name} has {final.num_inliers} inliers < {min_final}", final_stage=final.name)
+
+    # A dense iterate whose PnP explains only a small share of its matches has locked onto a wrong pose (measured:
+    # a 166°-flipped pose whose iterates agreed within 17° had 10-13 % inliers; correct poses >= 34 %).
+    last_dense = next((d for d in reversed(dense) if d.T_cam_world is not None and d.name.startswith("dense")), None)
+    if last_dense is not None and min_dense_inlier_ratio > 0 and last_dense.num_matches > 0:
+        ratio = last_dense.num_inliers / last_dense.num_matches
+        if ratio < min_dense_inlier_ratio:
+            return GateDecision(UNRELIABLE, f"{last_dense.name} explains only {ratio:.0%} of its matches "
+                                            f"(< {min_dense_inlier_ratio:.0%})", final_stage=final.name)
 
     rot, trans = [], []
     worst_rot, worst_trans = None, None

@@ -104,6 +104,7 @@ class LocalizerConfig:
     dense_ransac_min_iterations: int = 100
     dense_ransac_max_iterations: int = 1000
     min_dense_inliers: int = 20
+    min_dense_inlier_ratio: float = 0.3  # gate: the last dense iterate's inliers / matches below this -> unreliable
     render_backend: str = "auto"  # rasterizer backend: "auto" (gsplat / numba / torch), "cpu", "numba", "gsplat"
     # --- photometric refinement (core/photometric.py): after the dense iterations, align the query with the map's
     # RGB render at the refined pose (optical flow -> lifted with rendered depth -> PnP). XFeat's 1/8 descriptors
@@ -607,7 +608,7 @@ class Localizer:
             est, chain, max_rotation_deg=cfg.gate_rotation_deg,
             max_translation_m=cfg.gate_translation_m or None,
             min_sparse_inliers=cfg.min_sparse_inliers, min_dense_inliers=cfg.min_dense_inliers,
-            dense_expected=cfg.num_dense_iterations > 0,
+            dense_expected=cfg.num_dense_iterations > 0, min_dense_inlier_ratio=cfg.min_dense_inlier_ratio,
         )
         final = ([est] + [d for d in chain if d.T_cam_world is not None])[-1]
         cov = None

@@ -141,3 +141,21 @@ def test_covariance_floors_and_degenerate():
     assert np.all(np.diag(c)[3:] >= math.radians(0.1) ** 2)
     assert np.all(np.isfinite(c))
     assert np.allclose(pose_covariance(T0, uv[:3], X[:3], CAM), np.diag(np.full(6, 1e6)))
+
+
+def test_low_dense_inlier_ratio_is_unreliable():
+    """A dense iterate that explains few of its matches has locked onto a wrong pose, even when the iterates agree."""
+    import numpy as np
+
+    from hi2gsloc_ros.core.gate import consistency_gate
+    from hi2gsloc_ros.core.result import StageEstimate
+
+    T = np.eye(4)
+    sparse = StageEstimate("sparse", T, 200, 100)
+    dense = [StageEstimate("dense_1", T, 1000, 500), StageEstimate("dense_2", T, 1000, 120)]
+    d = consistency_gate(sparse, dense, min_dense_inlier_ratio=0.3)
+    assert d.status == "unreliable" and "12%" in d.reason
+    assert consistency_gate(sparse, dense, min_dense_inlier_ratio=0.1).status == "valid"
+    # a photometric iterate after the dense ones does not hide the ratio of the last dense iterate
+    photo = StageEstimate("photometric", T, 2000, 1900)
+    assert consistency_gate(sparse, dense + [photo], min_dense_inlier_ratio=0.3).status == "unreliable"
