@@ -18,6 +18,7 @@ from typing import Any, Callable, Generic, Iterable, TypeVar
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 
@@ -472,3 +473,27 @@ def ms_since(t0: float) -> float:
 
 def finite(x: float) -> bool:
     return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+class ReleasingLifecycleNode(LifecycleNode):
+    """The lifecycle transitions the hi2gsloc nodes share: deactivate stops processing (``_active``), cleanup and
+    shutdown call ``release()`` (the subclass frees its resources there); ``state`` names the current state for
+    diagnostics. Subclasses implement on_configure / on_activate and release()."""
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._active = False
+        self.state = "inactive"
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.release()
+        self.state = "unconfigured"
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.release()
+        self.state = "finalized"
+        return TransitionCallbackReturn.SUCCESS
+
+    def release(self) -> None:  # pragma: no cover - every subclass overrides it
+        raise NotImplementedError

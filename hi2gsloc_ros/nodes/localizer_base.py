@@ -7,9 +7,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 
-from .common import (CameraInfoCache, DiagnosticsReporter, LATCHED_QOS, SENSOR_QOS, Param, SharedResources,
+from .common import (ReleasingLifecycleNode, CameraInfoCache, DiagnosticsReporter, LATCHED_QOS, SENSOR_QOS, Param, SharedResources,
                      StageStats, declare_params, stats_check)
 from .conversions import ERROR, OK, WARN, CameraInfoError, camera_from_camera_info, camera_info_key
 
@@ -104,7 +104,7 @@ def common_localizing_params() -> list[Param]:
     ]
 
 
-class LocalizingNode(LifecycleNode):
+class LocalizingNode(ReleasingLifecycleNode):
     """Base of the two localizing lifecycle nodes (not a node executable itself)."""
 
     node_name = ""
@@ -225,21 +225,6 @@ class LocalizingNode(LifecycleNode):
         self._active = True
         self.state = "active"
         return ret
-
-    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._active = False
-        self.state = "inactive"
-        return super().on_deactivate(state)
-
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self.release()
-        self.state = "unconfigured"
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self.release()
-        self.state = "finalized"
-        return TransitionCallbackReturn.SUCCESS
 
     def release(self) -> None:  # overridden
         self.drop_localizer()

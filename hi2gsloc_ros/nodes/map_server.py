@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import String
 
-from .common import (LATCHED_QOS, POSE_QOS, DiagnosticsReporter, LatestOnlyWorker, Param, SharedResources,
+from .common import (ReleasingLifecycleNode, LATCHED_QOS, POSE_QOS, DiagnosticsReporter, LatestOnlyWorker, Param, SharedResources,
                      StageStats, declare_params, ms_since, run_node_main, stats_check, topic_params)
 from .conversions import ERROR, OK, WARN, geo_origin_from_manifest
 
@@ -46,7 +46,7 @@ def map_server_params() -> list[Param]:
     ]
 
 
-class MapServer(LifecycleNode):
+class MapServer(ReleasingLifecycleNode):
     def __init__(self, shared: SharedResources | None = None, **kwargs: Any):
         super().__init__(NODE_NAME, **kwargs)
         self.p = declare_params(self, map_server_params())
@@ -104,21 +104,6 @@ class MapServer(LifecycleNode):
             self._worker.submit(None)
         self.publish_map_info()
         return ret
-
-    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._active = False
-        self.state = "inactive"
-        return super().on_deactivate(state)
-
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self.release()
-        self.state = "unconfigured"
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self.release()
-        self.state = "finalized"
-        return TransitionCallbackReturn.SUCCESS
 
     def release(self) -> None:
         """Stop paging and drop the MapStore (and the shared reference to it)."""
