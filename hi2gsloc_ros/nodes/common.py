@@ -497,3 +497,14 @@ class ReleasingLifecycleNode(LifecycleNode):
 
     def release(self) -> None:  # pragma: no cover - every subclass overrides it
         raise NotImplementedError
+
+    def _stop_processing(self) -> None:
+        """The first half of every release(): stop taking work, stop the worker thread, drop the subscriptions
+        (subclasses keep them in ``_subs`` and their worker in ``_worker``)."""
+        self._active = False
+        if getattr(self, "_worker", None) is not None:
+            self._worker.stop()
+            self._worker = None
+        for s in getattr(self, "_subs", []):
+            self.destroy_subscription(s)
+        self._subs = []

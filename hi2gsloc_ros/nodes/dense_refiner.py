@@ -129,13 +129,7 @@ class DenseRefinerNode(LocalizingNode):
         return super().on_deactivate(state)
 
     def release(self) -> None:
-        self._active = False
-        if self._worker is not None:
-            self._worker.stop()
-            self._worker = None
-        for s in self._subs:
-            self.destroy_subscription(s)
-        self._subs = []
+        self._stop_processing()
         for p in list(self._pubs.values()) + ([self._tf_pub] if self._tf_pub is not None else []):
             self.destroy_lifecycle_publisher(p)
         self._pubs, self._tf_pub = {}, None

@@ -107,13 +107,7 @@ class MapServer(ReleasingLifecycleNode):
 
     def release(self) -> None:
         """Stop paging and drop the MapStore (and the shared reference to it)."""
-        self._active = False
-        if self._worker is not None:
-            self._worker.stop()
-            self._worker = None
-        for s in self._subs:
-            self.destroy_subscription(s)
-        self._subs = []
+        self._stop_processing()
         if self._map_info_pub is not None:
             self.destroy_lifecycle_publisher(self._map_info_pub)
             self._map_info_pub = None

@@ -124,12 +124,7 @@ class SparseLocalizerNode(LocalizingNode):
             self.destroy_timer(self._wait_timer)
             self._wait_timer = None
         self._waiting.clear()
-        if self._worker is not None:
-            self._worker.stop()
-            self._worker = None
-        for s in self._subs:
-            self.destroy_subscription(s)
-        self._subs = []
+        self._stop_processing()
         for p in self._pubs.values():
             self.destroy_lifecycle_publisher(p)
         self._pubs = {}
