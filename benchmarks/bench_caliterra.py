@@ -4,9 +4,11 @@ Protocol (shared/data/README.md): images sorted by name, every 6th (index % 6 ==
 images are removed from the COLMAP model together with their 2D observations (``mapping.partition.
 subset_model``); points seen only by them disappear. From the remaining 50 images and their SfM points:
 
-1. train RGB Gaussians (``mapping.train_gaussians``) at reduced resolution (``--long-edge``, ``--iterations``),
-   checkpointed in the work folder (a re-run resumes), and report PSNR / SSIM of held-out renders;
-2. build the feature map (``mapping.build_map`` with ``--gaussians``: XFeat features, landmarks, detector);
+1. build the map with the CLI from the images alone, as a user would (``hi2gsloc-build-map`` without
+   ``--gaussians``): RGB Gaussians trained at reduced resolution (``--long-edge``, ``--iterations``), then XFeat
+   features, landmarks and detector; the training checkpoints beside the map make ``--rebuild`` resume; the
+   held-out renders' PSNR / SSIM are reported;
+2. (the map's build time, size and stage timings come from its manifest);
 3. localize every query from its image alone (no prior) with the real ``Localizer``; compare the sparse stage,
    each dense iteration and the final pose with the SfM pose of the full model;
 4. the SIFT baseline (``sift_baseline.py``) on the same split with the same metrics.
@@ -14,7 +16,7 @@ subset_model``); points seen only by them disappear. From the remaining 50 image
 The SfM poses agree with a full-resolution reconstruction to a median 0.18 m / 0.19°: errors below that are
 within the noise of the ground truth.
 
-Usage: .venv/bin/python benchmarks/bench_caliterra.py [--iterations 200] [--long-edge 192] [--work /tmp/cal]
+Usage: .venv/bin/python benchmarks/bench_caliterra.py [--iterations 600] [--long-edge 256] [--work /tmp/cal] [--rebuild]
 (defaults = the recorded run in benchmarks/results/caliterra.md; about 30 min on 2 busy cores)
 """
 
@@ -25,6 +27,7 @@ import datetime as dt
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -32,16 +35,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from hi2gsloc_ros.core.gaussians import read_ply, write_ply  # noqa: E402
+from hi2gsloc_ros.core.gaussians import GaussianCloud, read_ply  # noqa: E402
 from hi2gsloc_ros.core.geometry import pose_errors  # noqa: E402
 from hi2gsloc_ros.mapping.colmap import read_model, write_model_text  # noqa: E402
 from hi2gsloc_ros.mapping.partition import subset_model  # noqa: E402
-from hi2gsloc_ros.mapping.train_gaussians import TrainConfig, evaluate_views, init_from_points, train  # noqa: E402
+from hi2gsloc_ros.mapping.train_gaussians import TrainConfig, evaluate_views, init_from_points  # noqa: E402
 from hi2gsloc_ros.mapping.validation import check_images_present, check_ply_matches_model  # noqa: E402
 
 import sift_baseline  # noqa: E402
@@ -119,9 +123,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default=os.environ.get("HI2GSLOC_DATA", str(REPO.parent / "shared" / "data")))
     ap.add_argument("--work", default="/tmp/caliterra_bench")
-    ap.add_argument("--iterations", type=int, default=200)
-    ap.add_argument("--long-edge", type=int, default=192)
-    ap.add_argument("--max-gaussians", type=int, default=80_000)
+    ap.add_argument("--iterations", type=int, default=600)
+    ap.add_argument("--long-edge", type=int, default=256)
+    ap.add_argument("--max-gaussians", type=int, default=120_000)
     ap.add_argument("--fine-long-edge", type=int, default=480)
     ap.add_argument("--num-landmarks", type=int, default=4096)
     ap.add_argument("--detector-iterations", type=int, default=150)
@@ -129,6 +133,7 @@ def main(argv=None):
     ap.add_argument("--dense-iterations", type=int, default=3, help="LocalizerConfig.num_dense_iterations")
     ap.add_argument("--skip-localizer", action="store_true", help="SIFT baseline and training PSNR only")
     ap.add_argument("--skip-sift", action="store_true", help="no SIFT baseline (e.g. a second localizer setting)")
+    ap.add_argument("--rebuild", action="store_true", help="rebuild the map (training resumes from its checkpoint)")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "caliterra.md"))
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -152,35 +157,40 @@ def main(argv=None):
     print(f"{len(train_ids)} training images, {len(query_ids)} queries; {len(train_model.points3D)} of "
           f"{len(model.points3D)} SfM points remain", flush=True)
 
-    # 1. Gaussians -------------------------------------------------------------------------------------------
-    ply = work / f"gaussians_{args.iterations}_{args.long_edge}_v2.ply"
-    tcfg = TrainConfig(iterations=args.iterations, long_edge=args.long_edge, max_gaussians=args.max_gaussians,
-                       densify_from=min(500, args.iterations // 6), densify_until=int(args.iterations * 0.7),
-                       densify_every=max(25, args.iterations // 15), opacity_reset_every=10 ** 9,
-                       drop_isolated=10.0, init_scale_cap=3.0, prune_big_from=0,
-                       checkpoint_every=100, checkpoint_dir=str(work / f"ckpt_{args.iterations}_{args.long_edge}_v2"))
-    t0 = time.perf_counter()
-    if ply.is_file():
-        cloud = read_ply(ply)
-        train_info = json.loads((work / (ply.stem + ".json")).read_text())
-    else:
-        res = train(train_model, image_dir, tcfg)
-        cloud = res.cloud
-        write_ply(ply, cloud)
-        train_info = {"seconds": res.seconds, "train_psnr": res.train_psnr, "start_iteration": res.start_iteration,
-                      "num_gaussians": len(cloud), "extent": res.extent}
-        (work / (ply.stem + ".json")).write_text(json.dumps(train_info))
+    # 1.-2. the map, built by the CLI from the images alone (no --gaussians): train, fit features, landmarks,
+    # detector. Training checkpoints live beside the map (.<map>.train/), so --rebuild (after a change in the
+    # feature stages) resumes the finished training instead of repeating it.
+    map_dir = work / (f"map_cli_{args.iterations}_{args.long_edge}_{args.max_gaussians}_{args.fine_long_edge}_"
+                      f"{args.num_landmarks}_{args.detector_iterations}")
+    cmd = [sys.executable, "-m", "hi2gsloc_ros.cli.build_map", "--colmap", str(sparse_train), "--images",
+           str(image_dir), "--out", str(map_dir), "--train-iterations", str(args.iterations), "--train-long-edge",
+           str(args.long_edge), "--train-max-gaussians", str(args.max_gaussians), "--fine-long-edge",
+           str(args.fine_long_edge), "--num-landmarks", str(args.num_landmarks), "--detector-iterations",
+           str(args.detector_iterations), "--force"]
+    report["build_command"] = "hi2gsloc-build-map " + " ".join(cmd[3:])
+    if args.rebuild or not (map_dir / "map.yaml").is_file():
+        print("$", report["build_command"], flush=True)
+        subprocess.run(cmd, check=True, cwd=REPO)
+    manifest = yaml.safe_load((map_dir / "map.yaml").read_text())
+    timings = manifest["built_by"]["timings_s"]
+    first_train = work / f"{map_dir.name}.train_seconds.json"  # a --rebuild resumes training: keep the real time
+    if not first_train.is_file():
+        first_train.write_text(json.dumps({"train_seconds": timings.get("train_gaussians")}))
+    timings["train_gaussians"] = json.loads(first_train.read_text())["train_seconds"]
+    cloud = GaussianCloud.concat([read_ply(map_dir / c["ply"]["file"]) for c in manifest["partition"]["cells"]])
+    tcfg = TrainConfig.for_budget(args.iterations, long_edge=args.long_edge, max_gaussians=args.max_gaussians)
+    train_info = {"seconds": timings.get("train_gaussians", float("nan")), "num_gaussians": len(cloud)}
     check_ply_matches_model(cloud, train_model)
     init = init_from_points(train_model, 0, 0.1, tcfg.drop_isolated, tcfg.init_scale_cap)
     ev_init = evaluate_views(init, model, image_dir, query_ids, long_edge=args.long_edge, backend="auto")
     ev = evaluate_views(cloud, model, image_dir, query_ids, long_edge=args.long_edge, backend="auto")
     depth = depth_check(cloud, model, query_ids, args.fine_long_edge)
-    report["training"] = {**train_info, "depth_check": depth, "config": {k: v for k, v in tcfg.to_dict().items() if k != "checkpoint_dir"},
+    report["training"] = {**train_info, "depth_check": depth,
+                          "config": {k: v for k, v in tcfg.to_dict().items() if k != "checkpoint_dir"},
                           "heldout_psnr": ev["psnr"], "heldout_ssim": ev["ssim"],
                           "heldout_psnr_init": ev_init["psnr"], "heldout_ssim_init": ev_init["ssim"]}
     print(f"training: {train_info['seconds']:.0f} s, {len(cloud)} Gaussians, held-out PSNR {ev['psnr']:.2f} dB "
           f"(SfM initialisation {ev_init['psnr']:.2f}), SSIM {ev['ssim']:.3f}", flush=True)
-
     camera = model.cameras[model.images[query_ids[0]].camera_id]
     queries = []
     for iid in query_ids:
@@ -190,11 +200,16 @@ def main(argv=None):
 
     # 2. SIFT baseline ----------------------------------------------------------------------------------------
     if not args.skip_sift:
-        sift_run(report, train_model, image_dir, train_ids, queries)
+        sift_cache = work / "sift_result.json"  # the baseline does not depend on the map: run it once per work dir
+        if sift_cache.is_file():
+            report["sift"] = json.loads(sift_cache.read_text())
+        else:
+            sift_run(report, train_model, image_dir, train_ids, queries)
+            sift_cache.write_text(json.dumps(report["sift"], default=float))
 
     # 3. feature map + Localizer -------------------------------------------------------------------------------
     if not args.skip_localizer:
-        localizer_run(report, args, work, sparse_train, image_dir, ply, queries)
+        localizer_run(report, map_dir, manifest, args.dense_iterations, queries)
 
     write_markdown(Path(args.out), report, args)
     (Path(args.out).with_suffix(".json")).write_text(json.dumps(report, indent=1, default=float))
@@ -219,24 +234,16 @@ def sift_run(report, train_model, image_dir, train_ids, queries):
     print("SIFT:", json.dumps(report["sift"]["stats"]), flush=True)
 
 
-def localizer_run(report, args, work, sparse_train, image_dir, ply, queries):
+def localizer_run(report, map_dir, manifest, dense_iterations, queries):
     from hi2gsloc_ros.core.localizer import Localizer, LocalizerConfig
     from hi2gsloc_ros.core.map_store import MapStore
-    from hi2gsloc_ros.mapping.build_map import BuildConfig, build_map
 
-    map_dir = work / f"map_{ply.stem}_{args.fine_long_edge}"
-    build_log = work / f"{map_dir.name}.json"  # the build time, kept for re-runs that reuse the map
-    if not (map_dir / "map.yaml").is_file():
-        t0 = time.perf_counter()
-        build_map(BuildConfig(colmap=sparse_train, images=image_dir, out=map_dir, gaussians=ply,
-                              fine_long_edge=args.fine_long_edge, num_landmarks=args.num_landmarks,
-                              detector_iterations=args.detector_iterations, force=True, progress=True))
-        build_log.write_text(json.dumps({"build_seconds": time.perf_counter() - t0}))
-    build_s = json.loads(build_log.read_text())["build_seconds"] if build_log.is_file() else float("nan")
+    timings = manifest["built_by"]["timings_s"]
     size = sum(p.stat().st_size for p in map_dir.rglob("*") if p.is_file())
-    report["map"] = {"build_seconds": build_s, "bytes": size, "dir": str(map_dir)}
+    report["map"] = {"build_seconds": timings["total"], "train_seconds": timings.get("train_gaussians"),
+                     "bytes": size, "dir": str(map_dir), "timings_s": timings}
     store = MapStore(map_dir)
-    loc = Localizer(store, LocalizerConfig(num_dense_iterations=args.dense_iterations))
+    loc = Localizer(store, LocalizerConfig(num_dense_iterations=dense_iterations))
     stage_err: dict[str, list] = {}
     status_counts = {"valid": 0, "unreliable": 0, "failed": 0}
     rows, times = [], []
@@ -265,7 +272,7 @@ def localizer_run(report, args, work, sparse_train, image_dir, ply, queries):
             stage_err[sname] += [None] * (n - len(stage_err[sname]))
     report["hi2gsloc"] = {"stages": {k: stats(v, n) for k, v in stage_err.items()}, "status": status_counts,
                           "per_query": rows, "median_time_s": float(np.median(times)),
-                          "dense_iterations": args.dense_iterations}
+                          "dense_iterations": dense_iterations}
 
 
 def _num(d, key):
@@ -284,7 +291,7 @@ def write_markdown(path: Path, rep: dict, args) -> None:
         f"{args.long_edge} --max-gaussians {args.max_gaussians} --fine-long-edge {args.fine_long_edge} "
         f"--num-landmarks {args.num_landmarks} --detector-iterations {args.detector_iterations} "
         f"--dense-iterations {args.dense_iterations}{' --skip-localizer' if args.skip_localizer else ''}"
-        f"{' --skip-sift' if args.skip_sift else ''}`",
+        f"{' --skip-sift' if args.skip_sift else ''}`; the map: `{rep['build_command']}`",
         f"- Split: {rep['train_images']} training images, {len(rep['queries'])} queries (every 6th by name: "
         f"{', '.join(rep['queries'])}); held-out images and their observations removed from the COLMAP model "
         f"({rep['train_points']} of {rep['all_points']} SfM points remain).",
@@ -304,8 +311,10 @@ def write_markdown(path: Path, rep: dict, args) -> None:
     ]
     if "map" in rep:
         m = rep["map"]
-        lines += [f"- Feature map build (XFeat, landmarks, detector): {m['build_seconds']:.0f} s; map size "
-                  f"{m['bytes'] / 1e6:.1f} MB."]
+        lines += [f"- Map build by the CLI, total {m['build_seconds']:.0f} s (training {m['train_seconds']:.0f} s "
+                  f"in the first build; stages of the last: "
+                  + ", ".join(f"{k} {v:.0f} s" for k, v in m["timings_s"].items() if k != "total")
+                  + f"); map size {m['bytes'] / 1e6:.1f} MB."]
     hdr = ("| method / stage | posed | median TE (m) | median AE (°) | "
            + " | ".join(f"recall {t} m / {a}°" for t, a in THRESHOLDS) + " | time / query (s) |")
     sep = "|" + "---|" * (5 + len(THRESHOLDS))

@@ -49,6 +49,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import yaml
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
@@ -153,11 +154,13 @@ def get_map(work: Path, spec: dict, info, sampling: str = "cras") -> tuple[Path,
     d = work / "maps" / (spec["name"] + ("" if sampling == "cras" else f"_{sampling}"))
     poses_file = d.parent / f"{d.name}.train_poses.npy"
     train = np.stack([T for _, T in info.train])
+    canonical = BUILD.get("canonical_heading", True)
     if (d / "map.yaml").is_file() and poses_file.is_file():
         old = np.load(poses_file)
-        if old.shape == train.shape and np.allclose(old, train, atol=1e-9):
+        built_canonical = bool(yaml.safe_load((d / "map.yaml").read_text())["extractor"].get("canonical_heading", False))
+        if old.shape == train.shape and np.allclose(old, train, atol=1e-9) and built_canonical == canonical:
             return d, 0.0, {}
-        log(f"{d.name}: training poses changed, rebuilding the map")
+        log(f"{d.name}: training poses or canonical_heading changed, rebuilding the map")
     d.parent.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
     rep = build_map(BuildConfig(colmap=info.paths["sparse"], images=info.paths["images"], out=d,
@@ -792,7 +795,7 @@ def diagnose(work: Path, n: int) -> int:
     for qi in np.round(np.linspace(0, len(info.queries) - 1, n)).astype(int):
         name, T, _ = info.queries[qi]
         img = cv2.imread(str(info.paths["query_images"] / f"{name}.png"))[:, :, ::-1].copy()
-        feats, _, _, _ = loc.extract(img, cam)
+        feats, _, _, _ = loc.extract(img, cam, T)  # at the true heading (canonical-heading maps)
         cf = feats.camera_fine
         with torch.inference_mode():
             rf, depth, alpha, _ = loc.render_view(cf, T)

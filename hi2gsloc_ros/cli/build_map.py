@@ -33,6 +33,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--fine-long-edge", type=int, default=640, help="long edge of the fine feature grid in px (default 640)")
     p.add_argument("--num-landmarks", type=int, default=16384, help="landmarks to sample (default 16384)")
     p.add_argument("--landmark-sampling", choices=("cras", "random"), default="cras", help="C.R-A.S or random (ablation)")
+    p.add_argument("--no-canonical-heading", action="store_true",
+                   help="extract features as the images are, not north-up (ablation; the localizer follows the map)")
     p.add_argument("--detector-iterations", type=int, default=300, help="L-G.D optimizer steps (default 300)")
     p.add_argument("--partition-grid", default="1x1", metavar="MxN", help="cells along x and y (default 1x1)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda")
@@ -42,6 +44,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--fit-pixel-stride", type=int, default=1, metavar="S", help="fit features on every S-th fine pixel")
     p.add_argument("--train-iterations", type=int, default=600, help="Gaussian training iterations without --gaussians (default 600)")
     p.add_argument("--train-long-edge", type=int, default=256, help="training resolution, long image edge in px (default 256)")
+    p.add_argument("--train-max-gaussians", type=int, default=200_000, help="cap on the trained Gaussians (default 200000)")
     p.add_argument("--train-workers", type=int, default=1, help="worker processes for partitioned training (default 1)")
     p.add_argument("--force", action="store_true", help="replace MAP_DIR if it exists")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -65,11 +68,13 @@ def main(argv: list[str] | None = None) -> int:
             fine_long_edge=args.fine_long_edge,
             num_landmarks=args.num_landmarks,
             landmark_sampling=args.landmark_sampling,
+            canonical_heading=not args.no_canonical_heading,
             detector_iterations=args.detector_iterations,
             partition_grid=parse_grid(args.partition_grid),
             train_iterations=args.train_iterations,
             train_long_edge=args.train_long_edge,
             train_workers=args.train_workers,
+            train={"max_gaussians": args.train_max_gaussians},
             device=args.device,
             seed=args.seed,
             force=args.force,

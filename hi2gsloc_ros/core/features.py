@@ -24,6 +24,7 @@ All tensors returned are torch tensors on the extractor's device.
 from __future__ import annotations
 
 import importlib.util
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
@@ -206,19 +207,80 @@ class DenseFeatureExtractor(ABC):
         return d
 
     @torch.no_grad()  # not inference_mode: callers (detector training) may feed the maps into autograd graphs
-    def extract(self, image_rgb: np.ndarray, camera: PinholeCamera) -> DenseFeatures:
-        """image_rgb [H, W, 3] uint8 (or [H, W] grey) taken with the pinhole ``camera`` (size H x W) -> DenseFeatures."""
+    def extract(self, image_rgb: np.ndarray, camera: PinholeCamera, rotation_deg: float | None = None) -> DenseFeatures:
+        """image_rgb [H, W, 3] uint8 (or [H, W] grey) taken with the pinhole ``camera`` (size H x W) -> DenseFeatures.
+
+        rotation_deg: None = the image as it is. A number: the network sees the fine-grid image rotated by this
+        angle about its centre (cv2's sense: counter-clockwise as displayed) on a square canvas, and the maps
+        are rotated back onto this image's grid (``extract_rotated``). With ``heading_rotation_deg`` that makes
+        the descriptors of a ground point those of a north-up view, whatever the camera's heading (the
+        extractor is not rotation invariant). 0 also goes through the canvas: the canvas alone changes the
+        descriptors (cosine ~0.95 to the plain ones, from the context the network sees), so a map and its
+        queries must both use it or both not."""
         validate_image(image_rgb, camera)
         grid = self.fine_grid(camera.width, camera.height)
         cam_f = fine_camera(camera, grid)
-        grey = torch.from_numpy(to_grey_fine(image_rgb, grid)).to(self.device)
-        coarse, fine, kp = self._extract_grey(grey)
+        grey_np = to_grey_fine(image_rgb, grid)
+        if rotation_deg is None:
+            coarse, fine, kp = self._extract_grey(torch.from_numpy(grey_np).to(self.device))
+        else:
+            coarse, fine, kp = self.extract_rotated(grey_np, float(rotation_deg))
         return DenseFeatures(fine=fine, coarse=coarse, keypoint_scores=kp, camera_fine=cam_f, camera_coarse=coarse_camera(cam_f),
                              image_fine=to_rgb_fine(image_rgb, grid))
+
+    def extract_rotated(self, grey: np.ndarray, rotation_deg: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """grey [Hf, Wf] float32 -> (coarse [D, Hf/8, Wf/8], fine [D, Hf, Wf], keypoint_scores [Hf, Wf] | None) of
+        the image rotated by ``rotation_deg``, resampled back onto the unrotated grid.
+
+        The rotated image goes onto a square canvas that holds it whole (side = the diagonal rounded up to a
+        multiple of 32; the corners outside the image are mirrored image content, not black, so features near
+        the image border see texture as they do in an unrotated image). Every output cell / pixel centre p
+        (continuous, +0.5 convention) maps to canvas position q = centre_c + Rot(p − centre_i); the canvas maps
+        are sampled there bilinearly (align_corners=False, the convention of ``sample_features``) and
+        re-normalised."""
+        h, w = grey.shape
+        side = int(math.ceil(math.hypot(w, h) / GRID_MULTIPLE)) * GRID_MULTIPLE
+        # Rotation about the image centre, then the image centre moved onto the canvas centre. cv2 works in
+        # pixel-index coordinates; rotating about centres makes the +0.5 shift cancel.
+        M = cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), rotation_deg, 1.0)
+        M[:, 2] += [(side - w) / 2.0, (side - h) / 2.0]
+        canvas = cv2.warpAffine(grey, M, (side, side), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+        coarse_c, fine_c, kp_c = self._extract_grey(torch.from_numpy(canvas).to(self.device))
+
+        def grid_at(stride: int) -> torch.Tensor:
+            # centres of the output cells of size `stride` in fine-pixel index coordinates, mapped to the canvas
+            u = (np.arange(w // stride) + 0.5) * stride - 0.5
+            v = (np.arange(h // stride) + 0.5) * stride - 0.5
+            uu, vv = np.meshgrid(u, v)
+            q = np.stack([uu, vv, np.ones_like(uu)], axis=-1) @ M.T  # [h', w', 2] canvas index coordinates
+            g = (q + 0.5) / side * 2.0 - 1.0
+            return torch.from_numpy(g.astype(np.float32))[None].to(self.device)
+
+        def back(m: torch.Tensor, g: torch.Tensor) -> torch.Tensor:  # m [C, side', side'] -> [C, h', w']
+            return F.grid_sample(m[None].float(), g, mode="bilinear", padding_mode="border", align_corners=False)[0]
+
+        g_fine = grid_at(1)
+        coarse = F.normalize(back(coarse_c, grid_at(COARSE_STRIDE)), dim=0)
+        fine = F.normalize(back(fine_c, g_fine), dim=0)
+        kp = None if kp_c is None else back(kp_c[None], g_fine)[0]
+        return coarse.contiguous(), fine.contiguous(), None if kp is None else kp.contiguous()
 
     @abstractmethod
     def _extract_grey(self, grey: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """grey [Hf, Wf] float32 in [0, 1] -> (coarse [D, Hf/8, Wf/8], fine [D, Hf, Wf], keypoint_scores [Hf, Wf] | None)."""
+
+
+def heading_rotation_deg(T_cam_world: np.ndarray) -> float:
+    """The image rotation (degrees, cv2's sense as in ``extract``) that turns the map's north (+y of the ENU map
+    frame) to the top of the image of a camera at ``T_cam_world`` [4, 4] (world -> camera).
+
+    North's direction in the image is that of the camera-frame vector R·(0, 1, 0) (exact at the principal point;
+    an aerial camera sees north clearly for any heading, nadir or oblique). Returns 0 when north is (nearly)
+    along the optical axis, where no image direction is north."""
+    d = np.asarray(T_cam_world, dtype=np.float64)[:3, :3] @ np.array([0.0, 1.0, 0.0])
+    if math.hypot(d[0], d[1]) < 1e-3:
+        return 0.0
+    return math.degrees(math.atan2(d[0], -d[1]))
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
@@ -320,6 +382,7 @@ __all__ = [
     "create_extractor",
     "fine_camera",
     "fine_grid_for",
+    "heading_rotation_deg",
     "sample_features",
     "upsample_features",
     "xfeat_weights_path",

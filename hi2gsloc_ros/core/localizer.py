@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from .camera import CameraModel, PinholeCamera
-from .features import DenseFeatures, create_extractor, sample_features
+from .features import DenseFeatures, create_extractor, heading_rotation_deg, sample_features
 from .gate import consistency_gate, pose_confidence, pose_covariance
 from .geometry import camera_center, invert_pose
 from .matching import MATCHERS, SUBPIXEL_METHODS, coarse_to_fine_matches, cosine_topk, pool_coarse
@@ -86,6 +86,11 @@ class LocalizerConfig:
     sparse_ransac_min_iterations: int = 1000
     sparse_ransac_max_iterations: int = 100000
     min_sparse_inliers: int = 12
+    # Maps built with canonical_heading (features of north-up views): without a full-pose prior the query's
+    # heading is unknown, so the sparse stage tries this many north-up rotations (360°/n apart; XFeat matches
+    # well within ±45°) and keeps the one with the most PnP inliers; the dense stage then uses the heading of
+    # that pose.
+    heading_candidates: int = 4
     # --- dense stage --------------------------------------------------------------------------------------
     num_dense_iterations: int = 3
     matcher: str = "pmm"  # "pmm" (probabilistic mutual matching) or "mnn" (plain mutual NN, ablation)
@@ -143,6 +148,8 @@ class LocalizerConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise LocalizerError(f"LocalizerConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if self.heading_candidates < 1:
+            raise LocalizerError(f"heading_candidates must be >= 1, got {self.heading_candidates}")
         non_negative = ("num_dense_iterations", "nms_radius", "keypoint_border_px", "prior_radius_m", "fine_long_edge",
                         "gate_translation_m", "min_sparse_inliers", "min_dense_inliers", "min_dense_matches", "fine_margin_px")
         for name in non_negative:
@@ -248,6 +255,12 @@ class SparseOutput:
     refused: bool = False
 
 
+def _sparse_rank(out: SparseOutput) -> tuple[int, int, int]:
+    """Order of sparse results across heading candidates: a pose beats none, then more inliers, more matches."""
+    e = out.estimate
+    return (int(e.T_cam_world is not None), int(e.num_inliers), int(e.num_matches))
+
+
 def _now() -> float:
     return time.perf_counter()
 
@@ -308,6 +321,8 @@ class Localizer:
                         f"map detector takes {self.detector.dim}-D features, extractor gives {self.extractor.dim}-D"
                     )
         self.training_camera: PinholeCamera | None = getattr(map_store, "training_camera", None)
+        # the map's features are those of north-up views (build_map canonical_heading): extract queries likewise
+        self.canonical_heading = bool(info.get("canonical_heading", False))
 
     # ------------------------------------------------------------------------------------------------- input
     def _prepare_camera(self, image_rgb, camera) -> tuple[np.ndarray | None, PinholeCamera | None, np.ndarray | None, str]:
@@ -360,16 +375,28 @@ class Localizer:
         return SparseOutput(StageEstimate("sparse", None, 0, 0, reason), None, None, dict(timings or {}), refused=True)
 
     # ------------------------------------------------------------------------------------------------ sparse
-    def extract(self, image_rgb: np.ndarray, camera) -> tuple[DenseFeatures | None, torch.Tensor | None, str, float]:
-        """Undistort + scale check + features. -> (features, query validity [Hf, Wf] | None, reason, ms)."""
+    def extract(self, image_rgb: np.ndarray, camera, T_cam_world: np.ndarray | None = None
+                ) -> tuple[DenseFeatures | None, torch.Tensor | None, str, float]:
+        """Undistort + scale check + features. -> (features, query validity [Hf, Wf] | None, reason, ms).
+        T_cam_world: the (approximate) pose whose heading turns the image north-up for a canonical-heading map;
+        None there = as the image is."""
         t0 = _now()
         img, pinhole, valid, reason = self._prepare_camera(image_rgb, camera)
         if reason:
             return None, None, reason, _ms(t0)
+        rotation = heading_rotation_deg(T_cam_world) if self.canonical_heading and T_cam_world is not None else None
+        feats, qvalid, reason = self._features(img, pinhole, valid, rotation)
+        return feats, qvalid, reason, _ms(t0)
+
+    def _features(self, img: np.ndarray, pinhole: PinholeCamera, valid: np.ndarray | None, rotation_deg: float | None
+                  ) -> tuple[DenseFeatures | None, torch.Tensor | None, str]:
+        """Features of a prepared (undistorted) image, rotated by ``rotation_deg`` for the network (None = not)."""
+        if self.canonical_heading and rotation_deg is None:
+            rotation_deg = 0.0  # the map's features all went through the rotation canvas; so must the query's
         try:
-            feats = self.extractor.extract(img, pinhole)
+            feats = self.extractor.extract(img, pinhole, rotation_deg)
         except ValueError as e:  # FeatureExtractorError: the image cannot be put on the fine grid
-            return None, None, f"feature extraction failed: {e}", _ms(t0)
+            return None, None, f"feature extraction failed: {e}"
         qvalid = None
         if valid is not None:
             grid = self.extractor.fine_grid(pinhole.width, pinhole.height)
@@ -381,7 +408,7 @@ class Localizer:
             k = 2 * max(1, self.config.nms_radius) + 1
             m = cv2.erode(m, np.ones((k, k), np.uint8))
             qvalid = torch.from_numpy(m > 0).to(self.device)
-        return feats, qvalid, "", _ms(t0)
+        return feats, qvalid, ""
 
     def _landmark_subset(self, prior: PosePrior | None) -> tuple[np.ndarray | None, str]:
         """Indices of the landmarks allowed by the prior (None = all), or a reason when too few remain."""
@@ -419,13 +446,48 @@ class Localizer:
     def localize_sparse(self, image_rgb: np.ndarray, camera, prior: PosePrior | None = None) -> SparseOutput:
         """image_rgb [H, W, 3] uint8 taken by ``camera`` (PinholeCamera or CameraModel, size W x H) -> SparseOutput.
 
-        Never raises for bad data: a refused or failed query comes back with estimate.T_cam_world None and a
-        reason.
+        For a canonical-heading map the query is tried at ``heading_candidates`` north-up rotations (only the
+        prior's heading when the prior is a full pose); the best pose's heading then gives the features the
+        dense stage uses. Never raises for bad data: a refused or failed query comes back with
+        estimate.T_cam_world None and a reason.
         """
-        feats, qvalid, reason, t_feat = self.extract(image_rgb, camera)
+        t0 = _now()
+        img, pinhole, valid, reason = self._prepare_camera(image_rgb, camera)
         if reason:
-            return self._refused(reason, {"features": t_feat})
-        return self.sparse_from_features(feats, prior, qvalid, {"features": t_feat})
+            return self._refused(reason, {"features": _ms(t0)})
+        if not self.canonical_heading:
+            feats, qvalid, reason = self._features(img, pinhole, valid, None)
+            if reason:
+                return self._refused(reason, {"features": _ms(t0)})
+            return self.sparse_from_features(feats, prior, qvalid, {"features": _ms(t0)})
+        if prior is not None and prior.T_cam_world is not None:
+            rotations = [heading_rotation_deg(prior.T_cam_world)]
+        else:
+            n = self.config.heading_candidates
+            rotations = [360.0 * k / n for k in range(n)]
+        t_feat, t_sparse, best = _ms(t0), 0.0, None
+        for rotation in rotations:
+            tf = _now()
+            feats, qvalid, reason = self._features(img, pinhole, valid, rotation)
+            t_feat += _ms(tf)
+            if reason:
+                return self._refused(reason, {"features": t_feat})
+            out = self.sparse_from_features(feats, prior, qvalid)
+            t_sparse += out.timings_ms["sparse"]
+            if best is None or _sparse_rank(out) > _sparse_rank(best):
+                best = out
+        timings = {"features": t_feat, "sparse": t_sparse}
+        if best.estimate.T_cam_world is None:
+            best.timings_ms = timings
+            return best
+        # re-extract at the found heading: the candidates are up to 180°/n off, the pose a few degrees at most
+        tf = _now()
+        feats, qvalid, reason = self._features(img, pinhole, valid, heading_rotation_deg(best.estimate.T_cam_world))
+        timings["features"] += _ms(tf)
+        if reason:
+            return self._refused(reason, timings)
+        return SparseOutput(best.estimate, feats, feats.camera_fine, timings, qvalid, best.inlier_points2d,
+                            best.inlier_points3d)
 
     def sparse_from_features(
         self, features: DenseFeatures, prior: PosePrior | None = None, query_valid: torch.Tensor | None = None,
@@ -478,7 +540,7 @@ class Localizer:
         """A SparseOutput whose initial pose comes from elsewhere (the sparse node over a topic, a tracker, a test):
         features are extracted here, the estimate is ``T_cam_world`` with the given counts. Lets the dense
         refiner run without the in-process handoff."""
-        feats, qvalid, reason, t_feat = self.extract(image_rgb, camera)
+        feats, qvalid, reason, t_feat = self.extract(image_rgb, camera, T_cam_world)
         if reason:
             return self._refused(reason, {"features": t_feat})
         est = StageEstimate(name, np.asarray(T_cam_world, dtype=np.float64).copy(), int(num_matches), int(num_inliers))

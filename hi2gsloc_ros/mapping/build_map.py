@@ -37,7 +37,8 @@ import torch
 from .. import __version__
 from ..core.camera import CameraModelError, PinholeCamera
 from ..core.detector import DetectorTrainConfig, detect_keypoints, keypoint_recall, landmark_target, train_detector
-from ..core.features import EXTRACTORS, DenseFeatureExtractor, FeatureExtractorError, create_extractor
+from ..core.features import (EXTRACTORS, DenseFeatureExtractor, FeatureExtractorError, create_extractor,
+                             heading_rotation_deg)
 from ..core.gaussians import GaussianCloud, GaussianFormatError, read_ply
 from ..core.landmarks import METHODS, LandmarkSamplingConfig, ViewForScoring, sample_landmarks
 from ..core.map_store import MapWriter
@@ -67,6 +68,9 @@ class BuildConfig:
     fine_long_edge: int = 640
     num_landmarks: int = 16384
     landmark_sampling: str = "cras"
+    # Extract every view's features as seen north-up (features.heading_rotation_deg); recorded in the manifest
+    # (extractor.canonical_heading) so the localizer does the same. False = as the images are (ablation).
+    canonical_heading: bool = True
     detector_iterations: int = 300
     partition_grid: tuple[int, int] = (1, 1)
     device: str = "cpu"
@@ -283,13 +287,23 @@ def load_undistorted(view: _View) -> tuple[np.ndarray, PinholeCamera]:
     return view.model.undistort_image(rgb)
 
 
+def extract_view(extractor: DenseFeatureExtractor, img: np.ndarray, cam: PinholeCamera, T_cam_world: np.ndarray,
+                 canonical_heading: bool):
+    """The features of a posed view; canonical_heading: as seen north-up (``features.heading_rotation_deg``), so
+    that views flown in opposite directions give one descriptor per ground point to fit."""
+    rotation = heading_rotation_deg(T_cam_world) if canonical_heading else None
+    return extractor.extract(img, cam, rotation)
+
+
 class FineMapSource:
     """Fine feature maps of the views by index: [D, Hf, Wf] float16, cached under a byte budget, re-extracted
     (image read + undistort + extractor) beyond it. Usable as a lazy sequence by ``train_detector``."""
 
-    def __init__(self, views: list[_View], extractor: DenseFeatureExtractor, budget_bytes: int) -> None:
+    def __init__(self, views: list[_View], extractor: DenseFeatureExtractor, budget_bytes: int,
+                 canonical_heading: bool = True) -> None:
         self.views = views
         self.extractor = extractor
+        self.canonical_heading = canonical_heading
         self.budget = int(budget_bytes)
         self.cache: dict[int, torch.Tensor] = {}
         self.cached_bytes = 0
@@ -301,7 +315,7 @@ class FineMapSource:
 
     def extract(self, i: int):
         img, cam = load_undistorted(self.views[i])
-        feats = self.extractor.extract(img, cam)
+        feats = extract_view(self.extractor, img, cam, self.views[i].T_cam_world, self.canonical_heading)
         self.cameras_fine[i] = feats.camera_fine
         return feats, cam
 
@@ -358,9 +372,9 @@ def _train_gaussians(cfg: BuildConfig, model, views: list) -> GaussianCloud:
     from .train_gaussians import TrainConfig, train
 
     ckpt_root = cfg.out.parent / f".{cfg.out.name}.train"
-    tc = TrainConfig(**{"iterations": cfg.train_iterations, "long_edge": cfg.train_long_edge, "device": cfg.device,
-                        "backend": cfg.render_backend, "progress": cfg.progress, "seed": cfg.seed,
-                        "checkpoint_dir": str(ckpt_root / "single"), **cfg.train})
+    tc = TrainConfig.for_budget(cfg.train_iterations, **{
+        "long_edge": cfg.train_long_edge, "device": cfg.device, "backend": cfg.render_backend,
+        "progress": cfg.progress, "seed": cfg.seed, "checkpoint_dir": str(ckpt_root / "single"), **cfg.train})
     if tuple(cfg.partition_grid) == (1, 1):
         ids = [model.image_by_name(v.name).id for v in views]
         return train(model, cfg.images, tc, image_ids=ids).cloud
@@ -408,7 +422,7 @@ def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None) -
 
     # 2. views: features, blend weights, visibility; normal equations accumulate view by view.
     t = stage("features+render")
-    source = FineMapSource(views, extractor, cfg.feature_cache_bytes)
+    source = FineMapSource(views, extractor, cfg.feature_cache_bytes, cfg.canonical_heading)
     ne = NormalEquations(N, extractor.dim, fit_cfg)
     visible_bits: list[np.ndarray] = []
     undistorted_cams: dict[int, PinholeCamera] = {}
@@ -479,7 +493,8 @@ def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None) -
     fine_cams = {views[i].camera_id: source.cameras_fine[i] for i in range(len(views))}
     cam_ids = sorted(undistorted_cams)
     first_fine = fine_cams[cam_ids[0]]
-    extractor_info = {**extractor.info(), "input_width": int(first_fine.width), "input_height": int(first_fine.height)}
+    extractor_info = {**extractor.info(), "input_width": int(first_fine.width), "input_height": int(first_fine.height),
+                      "canonical_heading": bool(cfg.canonical_heading)}
     frame = {"name": "map", "convention": "ENU", "units": "m", "geo_origin": None}
     if cfg.geo_origin is not None:
         lat, lon, alt = (float(v) for v in cfg.geo_origin)
@@ -592,7 +607,7 @@ def _evaluate_fit(cfg, cloud, features, views, holdout, source, extractor, min_a
         )
     for v in holdout:
         img, cam = load_undistorted(v)
-        feats = extractor.extract(img, cam)
+        feats = extract_view(extractor, img, cam, v.T_cam_world, cfg.canonical_heading)
         out = render_weights(cloud, feats.camera_fine, v.T_cam_world, cfg.render_backend)
         res["heldout_views"].append(
             {"name": v.name, "cosine": rendered_feature_cosine(out.weights, features, feats.fine, out.alpha, min_alpha)}

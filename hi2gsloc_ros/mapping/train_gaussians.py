@@ -122,6 +122,19 @@ class TrainConfig:
     def replace(self, **changes) -> "TrainConfig":
         return dataclasses.replace(self, **changes)
 
+    @classmethod
+    def for_budget(cls, iterations: int, **overrides) -> "TrainConfig":
+        """3DGS's schedule compressed into ``iterations`` (a CPU budget of a few hundred): densify from 1/6 to
+        7/10 of the run in ~15 steps, no opacity reset (a reset needs thousands of iterations to recover),
+        isolated SfM points dropped, initial scales capped at 3 × the median kNN distance and oversized
+        Gaussians pruned from the start. These are the settings of the recorded Caliterra run
+        (benchmarks/results/caliterra.md); ``overrides`` replace any of them."""
+        schedule = {"iterations": iterations, "densify_from": min(500, iterations // 6),
+                    "densify_until": int(iterations * 0.7), "densify_every": max(25, iterations // 15),
+                    "opacity_reset_every": 10 ** 9, "drop_isolated": 10.0, "init_scale_cap": 3.0,
+                    "prune_big_from": 0, "checkpoint_every": 100}
+        return cls(**{**schedule, **overrides})
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 

@@ -4,8 +4,9 @@ Terrain 64 m x 64 m with up to ±3 m relief, one flat-ish Gaussian every 0.4 m c
 noise plus a few saturated blocks (buildings). Training views: a 3 x 3 grid of slightly tilted cameras at 40 m,
 320 x 240 px, f = 260 px (GSD ≈ 0.15 m/px). Per-Gaussian features are fitted by least squares through the
 blending weights (mapping.feature_fitting, the map builder's method) to the XFeat fine maps of the training views.
-Training views share one heading (±5°): XFeat descriptors are not rotation invariant and view-independent
-Gaussian features average over headings (a survey flight's parallel lines give the same). Landmarks = 3000 random visible Gaussians. Written with the real
+Training views share one heading (±5°) by default: XFeat descriptors are not rotation invariant, and
+view-independent Gaussian features average over headings; ``survey_headings`` flies the rows in alternating
+directions as a survey does, and ``canonical_heading`` extracts north-up features as build_map does. Landmarks = 3000 random visible Gaussians. Written with the real
 MapWriter, read with the real MapStore. Query images are rendered from the same Gaussians (RGB).
 """
 
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 
 from hi2gsloc_ros.core.camera import PinholeCamera
-from hi2gsloc_ros.core.features import create_extractor
+from hi2gsloc_ros.core.features import create_extractor, heading_rotation_deg
 from hi2gsloc_ros.mapping.feature_fitting import FeatureFitConfig, FitView, fit_features
 from hi2gsloc_ros.core.gaussians import GaussianCloud
 from hi2gsloc_ros.core.geometry import axis_angle_to_rotmat, look_at, make_pose
@@ -91,17 +92,22 @@ class TinyMap:
     train_poses: list
 
 
-def build_tiny_map(out_dir: Path, seed: int = 0, num_landmarks: int = 3000, detector_state: dict | None = None) -> TinyMap:
+def build_tiny_map(out_dir: Path, seed: int = 0, num_landmarks: int = 3000, detector_state: dict | None = None,
+                   survey_headings: bool = False, canonical_heading: bool = False) -> TinyMap:
+    """survey_headings: the grid's rows are flown in alternating directions (headings 0° and 180°, as a
+    lawnmower survey) instead of one; canonical_heading: features extracted north-up, as build_map does."""
     torch.manual_seed(seed)
     cloud = make_cloud(seed)
     ext = create_extractor("xfeat", fine_long_edge=FINE_LONG_EDGE)
     poses, views = [], []
     rng = np.random.default_rng(seed + 10)
-    for gx in np.linspace(-20, 20, 3):
+    for row, gx in enumerate(np.linspace(-20, 20, 3)):
         for gy in np.linspace(-20, 20, 3):
-            T = view_pose(gx, gy, ALTITUDE, rng.uniform(-5, 5), rng.uniform(-5, 5, 2))
+            heading = 180.0 * (row % 2) if survey_headings else 0.0
+            T = view_pose(gx, gy, ALTITUDE, heading + rng.uniform(-5, 5), rng.uniform(-5, 5, 2))
             poses.append(T)
-            f = ext.extract(render_rgb(cloud, TRAIN_CAM, T), TRAIN_CAM)
+            rotation = heading_rotation_deg(T) if canonical_heading else None
+            f = ext.extract(render_rgb(cloud, TRAIN_CAM, T), TRAIN_CAM, rotation)
             views.append(FitView(f.camera_fine, T, f.fine))
     # Least squares through the blending weights (mapping.feature_fitting, what build_map does): the render at a
     # training pose then reproduces that view's features, including the blending's own asymmetries.
@@ -116,5 +122,6 @@ def build_tiny_map(out_dir: Path, seed: int = 0, num_landmarks: int = 3000, dete
         w.set_landmarks(lms)
         if detector_state is not None:
             w.set_detector(detector_state, {"name": "lgd"})
-        w.finalize(ext.info(TRAIN_CAM), [TRAIN_CAM], built_by={"tool": "test/core/tiny_scene.py"})
+        w.finalize({**ext.info(TRAIN_CAM), "canonical_heading": canonical_heading}, [TRAIN_CAM],
+                   built_by={"tool": "test/core/tiny_scene.py"})
     return TinyMap(Path(out_dir), cloud, poses)
