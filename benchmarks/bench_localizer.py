@@ -130,10 +130,13 @@ def get_scene(work: Path, spec: dict, num_query: int):
     from hi2gsloc_ros.synthetic.scene import SceneError, generate_scene, load_scene
 
     d = work / "scenes" / f"{spec['name']}_q{num_query}"
-    if (d / "scene.yaml").is_file():
-        return load_scene(d), 0.0
-    t = time.perf_counter()
     cfg = scene_config(spec, num_query)
+    if (d / "scene.yaml").is_file():
+        cached = yaml.safe_load((d / "scene.yaml").read_text())["gaussians"].get("depth_jitter", 0.0)
+        if cached == cfg.depth_jitter:
+            return load_scene(d), 0.0
+        log(f"{d.name}: made with depth_jitter {cached}, now {cfg.depth_jitter}: regenerating")
+    t = time.perf_counter()
     try:
         info = generate_scene(cfg, d, force=True)
     except SceneError as e:
@@ -155,19 +158,29 @@ def get_map(work: Path, spec: dict, info, sampling: str = "cras") -> tuple[Path,
     poses_file = d.parent / f"{d.name}.train_poses.npy"
     train = np.stack([T for _, T in info.train])
     canonical = BUILD.get("canonical_heading", True)
-    if (d / "map.yaml").is_file() and poses_file.is_file():
+    scene_file = d.parent / f"{d.name}.scene.yaml"  # the scene the map was built from
+    scene_text = (info.out_dir / "scene.yaml").read_text()
+    if (d / "map.yaml").is_file() and poses_file.is_file() and scene_file.is_file():
         old = np.load(poses_file)
         built_canonical = bool(yaml.safe_load((d / "map.yaml").read_text())["extractor"].get("canonical_heading", False))
-        if old.shape == train.shape and np.allclose(old, train, atol=1e-9) and built_canonical == canonical:
+        same_scene = _map_inputs(scene_file.read_text()) == _map_inputs(scene_text)
+        if old.shape == train.shape and np.allclose(old, train, atol=1e-9) and built_canonical == canonical and same_scene:
             return d, 0.0, {}
-        log(f"{d.name}: training poses or canonical_heading changed, rebuilding the map")
+        log(f"{d.name}: training poses, scene or canonical_heading changed, rebuilding the map")
     d.parent.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
     rep = build_map(BuildConfig(colmap=info.paths["sparse"], images=info.paths["images"], out=d,
                                 gaussians=info.paths["ply"], landmark_sampling=sampling, seed=SEED, force=True,
                                 progress=False, **BUILD))
     np.save(poses_file, train)
+    scene_file.write_text(scene_text)
     return d, time.perf_counter() - t, {k: round(float(v), 2) for k, v in rep.timings_s.items()}
+
+
+def _map_inputs(scene_yaml: str) -> dict:
+    """What of a scene.yaml defines its map (not the query count; training poses are compared on their own)."""
+    doc = yaml.safe_load(scene_yaml)
+    return {k: doc.get(k) for k in ("texture", "terrain", "gaussians", "camera")}
 
 
 def query_images(work: Path, spec: dict, info, indices) -> list[tuple[str, np.ndarray, np.ndarray, bool]]:

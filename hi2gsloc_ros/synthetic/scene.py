@@ -96,6 +96,7 @@ class SceneConfig:
     bag_storage: str = "mcap"
     num_points3d: int = 20_000
     opacity: float = 0.95
+    depth_jitter: float = 0.75  # ground Gaussians' random offset along the normal, × spacing (surface.py: why)
     min_opaque: float = 0.9
     progress: bool = True
 
@@ -106,7 +107,7 @@ class SceneConfig:
             ("height", self.height > 0), ("num_train", self.num_train >= 1), ("num_query", self.num_query >= 1),
             ("supersample", self.supersample >= 1), ("rate_hz", self.rate_hz > 0),
             ("texture_resolution", self.texture_resolution > 0), ("terrain_resolution", self.terrain_resolution > 0),
-            ("spacing", self.spacing is None or self.spacing > 0),
+            ("spacing", self.spacing is None or self.spacing > 0), ("depth_jitter", self.depth_jitter >= 0),
             ("query_altitude", self.query_altitude is None or self.query_altitude > 0),
             ("prior_noise_m", self.prior_noise_m is None or self.prior_noise_m >= 0),
             ("distortion", len(self.distortion) <= 5), ("start_stamp_ns", self.start_stamp_ns >= 0),
@@ -338,7 +339,8 @@ def _generate_into(config: SceneConfig, camera: CameraModel, root: Path) -> Scen
         spacing = float(config.spacing) if config.spacing is not None else default_spacing(sx, sy)
         bar.set_postfix_str("gaussians")
         cloud = sample_surface_gaussians(world.terrain, world.texture, world.extent, spacing, opacity=config.opacity,
-                                         buildings=world.layout.buildings if config.buildings else None)
+                                         buildings=world.layout.buildings if config.buildings else None,
+                                         depth_jitter=config.depth_jitter, seed=config.seed)
         write_ply(root / "scene.ply", cloud)
         bar.update(1)
 
@@ -450,7 +452,7 @@ def _write_yaml(path: Path, info: SceneInfo, world: SceneWorld, config: SceneCon
                    "gsd_m": float(info.gsd_m)},
         "camera": {**info.camera.to_dict(), "pinhole": info.pinhole.to_dict()},
         "gaussians": {"count": int(info.num_gaussians), "spacing_m": float(info.spacing), "sh_degree": 0,
-                      "opacity": config.opacity},
+                      "opacity": config.opacity, "depth_jitter": config.depth_jitter},
         "counts": {"train": len(info.train), "query": len(info.queries), "points3D": int(info.num_points3d),
                    "gaussians": int(info.num_gaussians)},
         "render": {"supersample": config.supersample, "photometric_queries": bool(config.photometric)},

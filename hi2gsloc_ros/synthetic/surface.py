@@ -95,16 +95,30 @@ def sample_surface_gaussians(
     normal_scale_ratio: float = 0.01,
     color_samples: int = 2,
     buildings: list[Building] | None = None,
+    depth_jitter: float = 0.0,
+    seed: int = 0,
 ) -> GaussianCloud:
     """Flat Gaussians on the surface over ``extent`` every ``spacing`` metres (about area / spacing^2 of them),
-    plus wall Gaussians for ``buildings`` (the raised ones; see wall_gaussians), appended after the ground."""
+    plus wall Gaussians for ``buildings`` (the raised ones; see wall_gaussians), appended after the ground.
+
+    depth_jitter: each ground Gaussian is moved along its normal by a uniform random amount in ±depth_jitter ×
+    spacing (seeded). Why: neighbouring discs overlap and are nearly opaque, so alpha compositing shows the one
+    nearest the camera; on a slope that is always the uphill one, which shifts the rendered texture towards the
+    slope by a good part of a disc (0.64 px median at 80 m over the procedural scene, measured against the
+    ray-cast images) — a map bias that every pose estimate inherits. Random depths make the front disc random:
+    at 0.75 × spacing the shift drops to 0.15 px; the parallax the jitter adds is random, not a bias."""
     if not 0 < opacity < 1:
         raise ValueError(f"opacity must be in (0, 1), got {opacity}")
+    if depth_jitter < 0:
+        raise ValueError(f"depth_jitter must be >= 0, got {depth_jitter}")
     x, y = surface_grid(extent, spacing)
     z = terrain.height(x, y)
     hx, hy = terrain.gradient(x, y)
     n = np.stack([-hx, -hy, np.ones_like(hx)], axis=1)
     n /= np.linalg.norm(n, axis=1, keepdims=True)
+    offset = np.zeros((len(x), 3))
+    if depth_jitter > 0:
+        offset = n * np.random.default_rng(seed).uniform(-depth_jitter * spacing, depth_jitter * spacing, (len(x), 1))
     # Tangent 1: +x projected into the tangent plane (never degenerate: the normal is never horizontal on a
     # height field); tangent 2 completes a right-handed frame with the normal as the local z axis.
     ex = np.array([1.0, 0.0, 0.0])
@@ -119,7 +133,7 @@ def sample_surface_gaussians(
                        np.full_like(hx, normal_scale_ratio * spacing)], axis=1)
     rgb = cell_colors(texture, x, y, spacing, color_samples, normals=n, z=z)
     ground = GaussianCloud(
-        means=np.stack([x, y, z], axis=1),
+        means=np.stack([x, y, z], axis=1) + offset,
         quats=quats,
         log_scales=np.log(scales),
         opacity_logits=np.full(len(x), math.log(opacity / (1 - opacity))),

@@ -20,9 +20,10 @@ from hi2gsloc_ros.synthetic.surface import cell_colors
 
 SH_C0 = 0.28209479177387814
 # A scene that generates in about a second: 80 m x 80 m, 160x120 images, 0.5 m Gaussian spacing (25.6k).
+# depth_jitter 0: the PLY checks below compare the Gaussians with the exact surface (the jitter has its own test).
 TINY = dict(seed=3, area=80.0, altitude=30.0, width=160, height=120, fx=120.0, cx=83.5, cy=57.0,
             distortion=(-0.08, 0.01, 0.0005, -0.0003), num_train=6, num_query=4, spacing=0.5, buildings=True,
-            progress=False, texture_resolution=0.2, prior_noise_m=5.0)
+            progress=False, texture_resolution=0.2, prior_noise_m=5.0, depth_jitter=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -355,3 +356,25 @@ def test_scene_gaussians_render_like_the_true_surface(tiny) -> None:
     assert psnr > 24.0, psnr
     assert out.alpha.detach().numpy().min() > 0.9
     assert np.median(np.abs(out.depth.detach().numpy() - ref.depth)) < 0.2
+
+
+def test_depth_jitter_is_bounded_unbiased_and_seeded() -> None:
+    """Ground Gaussians move along their normal by U(-j, j) x spacing (surface.py: it removes the front-disc
+    bias of overlapping opaque discs); walls are not moved; the same seed gives the same cloud."""
+    from hi2gsloc_ros.synthetic.surface import sample_surface_gaussians
+
+    world = build_world(SceneConfig(**{**TINY, "buildings": False}))
+    ext = (-20.0, -20.0, 20.0, 20.0)
+    flat = sample_surface_gaussians(world.terrain, world.texture, ext, 0.5)
+    a = sample_surface_gaussians(world.terrain, world.texture, ext, 0.5, depth_jitter=0.75, seed=4)
+    b = sample_surface_gaussians(world.terrain, world.texture, ext, 0.5, depth_jitter=0.75, seed=4)
+    np.testing.assert_array_equal(a.means, b.means)
+    normals = world.terrain.normal(flat.means[:, 0], flat.means[:, 1])
+    d = a.means - flat.means
+    along = np.sum(d * normals, axis=1)
+    np.testing.assert_allclose(d, along[:, None] * normals, atol=1e-5)  # only along the normal (float32 means)
+    assert np.abs(along).max() <= 0.375 + 1e-5 and abs(along.mean()) < 0.01
+    assert abs(along.std() - 0.375 / np.sqrt(3)) < 0.01  # uniform on [-0.375, 0.375]
+    np.testing.assert_array_equal(a.sh, flat.sh)  # colours stay those of the cell
+    with pytest.raises(ValueError, match="depth_jitter"):
+        sample_surface_gaussians(world.terrain, world.texture, ext, 0.5, depth_jitter=-1.0)
