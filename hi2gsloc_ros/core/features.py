@@ -245,7 +245,7 @@ class DenseFeatureExtractor(ABC):
         M = cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), rotation_deg, 1.0)
         M[:, 2] += [(side - w) / 2.0, (side - h) / 2.0]
         canvas = cv2.warpAffine(grey, M, (side, side), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
-        coarse_c, fine_c, kp_c = self._extract_grey(torch.from_numpy(canvas).to(self.device))
+        coarse_c, fine_c, kp_c = self._extract_grey(torch.from_numpy(canvas).to(self.device), fine=not self.fine_is_upsampled_coarse)
 
         def grid_at(stride: int) -> torch.Tensor:
             # centres of the output cells of size `stride` in fine-pixel index coordinates, mapped to the canvas
@@ -261,13 +261,20 @@ class DenseFeatureExtractor(ABC):
 
         g_fine = grid_at(1)
         coarse = F.normalize(back(coarse_c, grid_at(COARSE_STRIDE)), dim=0)
-        fine = F.normalize(back(fine_c, g_fine), dim=0)
+        # A fine map that is the bilinearly upsampled coarse map is the coarse canvas sampled at the fine pixels:
+        # one interpolation instead of two, and no [D, side, side] canvas-sized fine map.
+        fine = F.normalize(back(coarse_c if self.fine_is_upsampled_coarse else fine_c, g_fine), dim=0)
         kp = None if kp_c is None else back(kp_c[None], g_fine)[0]
         return coarse.contiguous(), fine.contiguous(), None if kp is None else kp.contiguous()
 
+    # True when ``fine`` is ``upsample_features(coarse)``: lets the rotated path skip the canvas-sized fine map
+    fine_is_upsampled_coarse: bool = False
+    has_keypoint_scores: bool = False  # DenseFeatures.keypoint_scores is not None
+
     @abstractmethod
-    def _extract_grey(self, grey: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """grey [Hf, Wf] float32 in [0, 1] -> (coarse [D, Hf/8, Wf/8], fine [D, Hf, Wf], keypoint_scores [Hf, Wf] | None)."""
+    def _extract_grey(self, grey: torch.Tensor, fine: bool = True) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """grey [Hf, Wf] float32 in [0, 1] -> (coarse [D, Hf/8, Wf/8], fine [D, Hf, Wf] (None when not ``fine``),
+        keypoint_scores [Hf, Wf] | None)."""
 
 
 def heading_rotation_deg(T_cam_world: np.ndarray) -> float:
@@ -334,14 +341,17 @@ class XFeatExtractor(DenseFeatureExtractor):
             raise FeatureExtractorError(f"XFeat weights {self.weights_path} do not match the architecture: {e}") from e
         self.net = self.net.to(self.device).eval()
 
-    def _extract_grey(self, grey: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    fine_is_upsampled_coarse = True
+    has_keypoint_scores = True
+
+    def _extract_grey(self, grey: torch.Tensor, fine: bool = True) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         x = grey[None, None]  # [1, 1, Hf, Wf]
         feats, kpt_logits, _reliability = self.net(x)  # [1,64,Hc,Wc], [1,65,Hc,Wc], [1,1,Hc,Wc]
         coarse = F.normalize(feats, dim=1)
-        fine = upsample_features(coarse)
+        fine_map = upsample_features(coarse)[0].contiguous() if fine else None
         probs = F.softmax(kpt_logits, dim=1)[:, :64]  # drop the dustbin
         kp = F.pixel_shuffle(probs, COARSE_STRIDE)  # [1, 1, Hf, Wf]; channel k -> offset (k // 8, k % 8)
-        return coarse[0].contiguous(), fine[0].contiguous(), kp[0, 0].contiguous()
+        return coarse[0].contiguous(), fine_map, kp[0, 0].contiguous()
 
 
 # --- registry ----------------------------------------------------------------------------------------------

@@ -427,10 +427,11 @@ class Localizer:
             )
         return idx, ""
 
-    def keypoints(self, features: DenseFeatures, query_valid: torch.Tensor | None = None):
-        """-> (uv [K, 2] fine-grid pixels with centres at +0.5, scores [K]) from the configured detector."""
+    def keypoints(self, features: DenseFeatures, query_valid: torch.Tensor | None = None, extractor_keypoints: bool = False):
+        """-> (uv [K, 2] fine-grid pixels with centres at +0.5, scores [K]) from the configured detector
+        (``extractor_keypoints``: from the extractor's own keypoint scores instead, whatever is configured)."""
         cfg = self.config
-        if self.detector is not None:
+        if self.detector is not None and not extractor_keypoints:
             score = self.detector.score_map(features.fine)
         else:
             if features.keypoint_scores is None:
@@ -465,24 +466,37 @@ class Localizer:
         else:
             n = self.config.heading_candidates
             rotations = [360.0 * k / n for k in range(n)]
-        t_feat, t_sparse, best = _ms(t0), 0.0, None
+        # Screening: the candidates are ranked with the extractor's own keypoints (free with the features; L-G.D
+        # is a CNN pass over the fine map, most of the sparse stage's time), then the configured detector runs
+        # on the winner only. A wrong heading gets ~10 % of the right one's inliers (test_heading.py).
+        screen = len(rotations) > 1 and self.detector is not None and self.extractor.has_keypoint_scores
+        t_feat, t_sparse, best, best_rotation = _ms(t0), 0.0, None, None
         for rotation in rotations:
             tf = _now()
             feats, qvalid, reason = self._features(img, pinhole, valid, rotation)
             t_feat += _ms(tf)
             if reason:
                 return self._refused(reason, {"features": t_feat})
-            out = self.sparse_from_features(feats, prior, qvalid)
+            out = self.sparse_from_features(feats, prior, qvalid, extractor_keypoints=screen)
             t_sparse += out.timings_ms["sparse"]
             if best is None or _sparse_rank(out) > _sparse_rank(best):
+                best, best_rotation = out, rotation
+        if screen:
+            out = self.sparse_from_features(best.features, prior, best.query_valid)
+            t_sparse += out.timings_ms["sparse"]
+            if _sparse_rank(out) >= _sparse_rank(best) or best.estimate.T_cam_world is None:
                 best = out
         timings = {"features": t_feat, "sparse": t_sparse}
         if best.estimate.T_cam_world is None:
             best.timings_ms = timings
             return best
         # re-extract at the found heading: the candidates are up to 180°/n off, the pose a few degrees at most
+        rotation = heading_rotation_deg(best.estimate.T_cam_world)
+        if abs(math.remainder(rotation - best_rotation, 360.0)) < 1.0:
+            return SparseOutput(best.estimate, best.features, best.camera, timings, best.query_valid,
+                                best.inlier_points2d, best.inlier_points3d)
         tf = _now()
-        feats, qvalid, reason = self._features(img, pinhole, valid, heading_rotation_deg(best.estimate.T_cam_world))
+        feats, qvalid, reason = self._features(img, pinhole, valid, rotation)
         timings["features"] += _ms(tf)
         if reason:
             return self._refused(reason, timings)
@@ -491,9 +505,10 @@ class Localizer:
 
     def sparse_from_features(
         self, features: DenseFeatures, prior: PosePrior | None = None, query_valid: torch.Tensor | None = None,
-        timings_ms: dict | None = None,
+        timings_ms: dict | None = None, extractor_keypoints: bool = False,
     ) -> SparseOutput:
-        """The sparse stage on already extracted features (see localize_sparse)."""
+        """The sparse stage on already extracted features (see localize_sparse); ``extractor_keypoints``: see
+        ``keypoints``."""
         cfg = self.config
         timings = dict(timings_ms or {})
         t0 = _now()
@@ -506,7 +521,7 @@ class Localizer:
         subset, reason = self._landmark_subset(prior)
         if reason:
             return done(StageEstimate("sparse", None, 0, 0, reason))
-        uv, _scores = self.keypoints(features, query_valid)
+        uv, _scores = self.keypoints(features, query_valid, extractor_keypoints)
         if len(uv) < 4:
             return done(StageEstimate("sparse", None, 0, 0, f"only {len(uv)} keypoints detected"))
         desc = sample_features(features.fine, uv.to(features.fine.device))

@@ -104,3 +104,30 @@ def test_canonical_map_has_more_sparse_inliers_than_plain_features(survey_maps):
         loc = Localizer(MapStore(tm.map_dir), LocalizerConfig(detector="xfeat", photometric=False))
         inliers[canonical] = loc.localize_sparse(img, TRAIN_CAM).estimate.num_inliers
     assert inliers[True] > 2 * max(inliers[False], 1), inliers
+
+
+def test_heading_screening_runs_the_detector_once(survey_maps):
+    """With an L-G.D detector the heading candidates are ranked on the extractor's keypoints and the detector
+    (a CNN over the fine map) runs once, on the winner; the better of the two sparse results is kept."""
+    from hi2gsloc_ros.core.detector import LandmarkDetector
+
+    store = MapStore(survey_maps[True].map_dir)
+    state = {k: v.detach().clone() for k, v in LandmarkDetector(64).state_dict().items()}  # untrained
+
+    class WithDetector:
+        def __getattr__(self, name):
+            return getattr(store, name)
+
+        def detector_state(self):
+            return state
+
+    loc = Localizer(WithDetector(), LocalizerConfig(detector="lgd", photometric=False, heading_candidates=4))
+    calls = []
+    score_map = loc.detector.score_map
+    loc.detector.score_map = lambda fine: calls.append(1) or score_map(fine)
+    T_gt = view_pose(2.0, 5.0, ALTITUDE, 100.0, (1.0, 2.0))
+    r = loc.localize(render_rgb(make_cloud(0), TRAIN_CAM, T_gt), TRAIN_CAM)
+    assert len(calls) == 1
+    assert r.status == "valid", r.reason
+    te, ae = pose_errors(r.T_cam_world, T_gt)
+    assert te < 3 * GSD and ae < 0.5, (te, ae)
