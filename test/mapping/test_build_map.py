@@ -46,6 +46,7 @@ def test_build_map_end_to_end(scene, tmp_path):
     assert m["extractor"]["name"] == "xfeat" and m["extractor"]["dim"] == 64
     assert (m["extractor"]["input_width"], m["extractor"]["input_height"]) == (160, 96)
     assert m["extractor"]["coarse_stride"] == 8 and m["extractor"]["fine_long_edge"] == 160
+    assert m["extractor"]["canonical_heading"] is True  # north-up features by default (features.heading_rotation_deg)
     assert store.training_camera == CAM
     assert m["extra"]["fine_cameras"][0] == PinholeCamera(128.0, 128.0, 80.0, 60.0 - 12, 160, 96).to_dict()
     assert m["frame"]["geo_origin"] == {"latitude": 47.4, "longitude": 8.5, "altitude": 400.0}
@@ -168,13 +169,15 @@ def test_cli_help_and_success(scene, tmp_path, capsys):
     out = tmp_path / "map"
     code = main(["--gaussians", str(scene / "scene.ply"), "--colmap", str(scene / "sparse" / "0"), "--images",
                  str(scene / "images"), "--out", str(out), "--fine-long-edge", "96", "--num-landmarks", "100",
-                 "--detector-iterations", "5", "--landmark-sampling", "random", "--no-progress"])
+                 "--detector-iterations", "5", "--landmark-sampling", "random", "--no-canonical-heading",
+                 "--no-progress"])
     cap = capsys.readouterr()
     assert code == 0, cap.err
     assert "wrote" in cap.out and "100 landmarks" in cap.out
     m = yaml.safe_load((out / "map.yaml").read_text())
     assert m["built_by"]["command"].startswith("hi2gsloc-build-map --gaussians")
     assert m["extra"]["landmarks"]["method"] == "random"
+    assert m["extractor"]["canonical_heading"] is False
     assert (m["extractor"]["input_width"], m["extractor"]["input_height"]) == (96, 64)
 
 

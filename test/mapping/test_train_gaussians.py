@@ -258,3 +258,15 @@ def test_prune_big_from(scene):
     assert len(kept.cloud) == len(model.points3D)
     pruned = train(model, root / "images", cfg.replace(prune_big_from=0))
     assert len(pruned.cloud) < len(model.points3D)
+
+
+def test_budget_schedule_scales_with_the_iterations():
+    """build-map without --gaussians trains with TrainConfig.for_budget: densification inside the run, whatever
+    its length (3DGS's defaults would densify from iteration 500 of 3000 and reset opacity at 3000)."""
+    for n in (12, 200, 600, 3000):
+        c = TrainConfig.for_budget(n)
+        assert c.iterations == n
+        assert 0 <= c.densify_from < c.densify_until <= n and c.densify_every >= 25
+        assert c.opacity_reset_every > n and c.prune_big_from == 0
+    c = TrainConfig.for_budget(600, long_edge=128, densify_every=50)
+    assert (c.long_edge, c.densify_every, c.densify_from, c.densify_until) == (128, 50, 100, 420)
