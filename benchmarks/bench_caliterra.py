@@ -133,6 +133,8 @@ def main(argv=None):
     ap.add_argument("--dense-iterations", type=int, default=3, help="LocalizerConfig.num_dense_iterations")
     ap.add_argument("--skip-localizer", action="store_true", help="SIFT baseline and training PSNR only")
     ap.add_argument("--skip-sift", action="store_true", help="no SIFT baseline (e.g. a second localizer setting)")
+    ap.add_argument("--partition-grid", default="1x1", help="build a partitioned map (VastGaussian cells), e.g. 2x1")
+    ap.add_argument("--train-workers", type=int, default=1, help="processes training the cells in parallel")
     ap.add_argument("--rebuild", action="store_true", help="rebuild the map (training resumes from its checkpoint)")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "caliterra.md"))
     args = ap.parse_args(argv)
@@ -160,13 +162,15 @@ def main(argv=None):
     # 1.-2. the map, built by the CLI from the images alone (no --gaussians): train, fit features, landmarks,
     # detector. Training checkpoints live beside the map (.<map>.train/), so --rebuild (after a change in the
     # feature stages) resumes the finished training instead of repeating it.
+    grid = "" if args.partition_grid == "1x1" else f"_grid{args.partition_grid}"
     map_dir = work / (f"map_cli_{args.iterations}_{args.long_edge}_{args.max_gaussians}_{args.fine_long_edge}_"
-                      f"{args.num_landmarks}_{args.detector_iterations}")
+                      f"{args.num_landmarks}_{args.detector_iterations}{grid}")
     cmd = [sys.executable, "-m", "hi2gsloc_ros.cli.build_map", "--colmap", str(sparse_train), "--images",
            str(image_dir), "--out", str(map_dir), "--train-iterations", str(args.iterations), "--train-long-edge",
            str(args.long_edge), "--train-max-gaussians", str(args.max_gaussians), "--fine-long-edge",
            str(args.fine_long_edge), "--num-landmarks", str(args.num_landmarks), "--detector-iterations",
-           str(args.detector_iterations), "--force"]
+           str(args.detector_iterations), "--partition-grid", args.partition_grid, "--train-workers",
+           str(args.train_workers), "--force"]
     report["build_command"] = "hi2gsloc-build-map " + " ".join(cmd[3:])
     if args.rebuild or not (map_dir / "map.yaml").is_file():
         print("$", report["build_command"], flush=True)
@@ -291,7 +295,9 @@ def write_markdown(path: Path, rep: dict, args) -> None:
         f"{args.long_edge} --max-gaussians {args.max_gaussians} --fine-long-edge {args.fine_long_edge} "
         f"--num-landmarks {args.num_landmarks} --detector-iterations {args.detector_iterations} "
         f"--dense-iterations {args.dense_iterations}{' --skip-localizer' if args.skip_localizer else ''}"
-        f"{' --skip-sift' if args.skip_sift else ''}`; the map: `{rep['build_command']}`",
+        f"{' --skip-sift' if args.skip_sift else ''}"
+        f"{'' if args.partition_grid == '1x1' else f' --partition-grid {args.partition_grid} --train-workers {args.train_workers}'}`"
+        f"; the map: `{rep['build_command']}`",
         f"- Split: {rep['train_images']} training images, {len(rep['queries'])} queries (every 6th by name: "
         f"{', '.join(rep['queries'])}); held-out images and their observations removed from the COLMAP model "
         f"({rep['train_points']} of {rep['all_points']} SfM points remain).",
