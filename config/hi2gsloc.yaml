@@ -18,6 +18,7 @@ hi2gsloc_stack:                   # read by hi2gsloc-stack only: which nodes to 
       fine_long_edge: 0           # 0 = the map's
       max_keypoints: 2048
       min_sparse_inliers: 12
+      heading_candidates: 4       # canonical-heading maps, no pose prior: north-up rotations tried (360/n apart)
       num_dense_iterations: 3
       gate_rotation_deg: 20.0
       min_dense_inliers: 20

@@ -34,5 +34,6 @@ sparse_localizer:
       fine_long_edge: 0           # 0 = the map's
       max_keypoints: 2048
       min_sparse_inliers: 12
+      heading_candidates: 4       # canonical-heading maps, no pose prior: north-up rotations tried (360/n apart)
       sparse_ransac_threshold_px: 12.0
       max_scale_ratio: 4.0

@@ -91,6 +91,9 @@ class LocalizerConfig:
     # well within ±45°) and keeps the one with the most PnP inliers; the dense stage then uses the heading of
     # that pose.
     heading_candidates: int = 4
+    # RANSAC iterations per heading candidate while ranking them: the right heading's inlier ratio is high (RANSAC
+    # stops early), a wrong one's is near 0 and would run to sparse_ransac_max_iterations (1 s each at 640 px)
+    heading_screen_ransac_iterations: int = 5000
     # --- dense stage --------------------------------------------------------------------------------------
     num_dense_iterations: int = 3
     matcher: str = "pmm"  # "pmm" (probabilistic mutual matching) or "mnn" (plain mutual NN, ablation)
@@ -148,8 +151,9 @@ class LocalizerConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise LocalizerError(f"LocalizerConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        if self.heading_candidates < 1:
-            raise LocalizerError(f"heading_candidates must be >= 1, got {self.heading_candidates}")
+        if self.heading_candidates < 1 or self.heading_screen_ransac_iterations < 1:
+            raise LocalizerError(f"heading_candidates and heading_screen_ransac_iterations must be >= 1, got "
+                                 f"{self.heading_candidates}, {self.heading_screen_ransac_iterations}")
         non_negative = ("num_dense_iterations", "nms_radius", "keypoint_border_px", "prior_radius_m", "fine_long_edge",
                         "gate_translation_m", "min_sparse_inliers", "min_dense_inliers", "min_dense_matches", "fine_margin_px")
         for name in non_negative:
@@ -452,6 +456,7 @@ class Localizer:
         dense stage uses. Never raises for bad data: a refused or failed query comes back with
         estimate.T_cam_world None and a reason.
         """
+        cfg = self.config
         t0 = _now()
         img, pinhole, valid, reason = self._prepare_camera(image_rgb, camera)
         if reason:
@@ -467,9 +472,11 @@ class Localizer:
             n = self.config.heading_candidates
             rotations = [360.0 * k / n for k in range(n)]
         # Screening: the candidates are ranked with the extractor's own keypoints (free with the features; L-G.D
-        # is a CNN pass over the fine map, most of the sparse stage's time), then the configured detector runs
-        # on the winner only. A wrong heading gets ~10 % of the right one's inliers (test_heading.py).
-        screen = len(rotations) > 1 and self.detector is not None and self.extractor.has_keypoint_scores
+        # is a CNN pass over the fine map) and capped RANSAC; then the configured detector and full RANSAC run on
+        # the winner only, and the better of the two results is kept. A wrong heading gets ~10 % of the right
+        # one's inliers (test_heading.py).
+        screen = len(rotations) > 1
+        kps = screen and self.extractor.has_keypoint_scores
         t_feat, t_sparse, best, best_rotation = _ms(t0), 0.0, None, None
         for rotation in rotations:
             tf = _now()
@@ -477,7 +484,8 @@ class Localizer:
             t_feat += _ms(tf)
             if reason:
                 return self._refused(reason, {"features": t_feat})
-            out = self.sparse_from_features(feats, prior, qvalid, extractor_keypoints=screen)
+            out = self.sparse_from_features(feats, prior, qvalid, extractor_keypoints=kps,
+                                            max_ransac_iterations=cfg.heading_screen_ransac_iterations if screen else None)
             t_sparse += out.timings_ms["sparse"]
             if best is None or _sparse_rank(out) > _sparse_rank(best):
                 best, best_rotation = out, rotation
@@ -505,10 +513,10 @@ class Localizer:
 
     def sparse_from_features(
         self, features: DenseFeatures, prior: PosePrior | None = None, query_valid: torch.Tensor | None = None,
-        timings_ms: dict | None = None, extractor_keypoints: bool = False,
+        timings_ms: dict | None = None, extractor_keypoints: bool = False, max_ransac_iterations: int | None = None,
     ) -> SparseOutput:
         """The sparse stage on already extracted features (see localize_sparse); ``extractor_keypoints``: see
-        ``keypoints``."""
+        ``keypoints``; ``max_ransac_iterations``: a lower cap than the configured one (heading screening)."""
         cfg = self.config
         timings = dict(timings_ms or {})
         t0 = _now()
@@ -535,9 +543,12 @@ class Localizer:
             lm_idx = subset[lm_idx]
         p2 = uv[m.idx_a.to(uv.device)].double().cpu().numpy()
         p3 = self.landmark_positions[lm_idx]
+        max_iter = cfg.sparse_ransac_max_iterations
+        if max_ransac_iterations is not None:
+            max_iter = min(max_iter, max_ransac_iterations)
         pnp = solve_pnp_ransac(
-            p2, p3, cam, cfg.sparse_ransac_threshold_px, cfg.sparse_ransac_max_iterations,
-            cfg.sparse_ransac_min_iterations, cfg.sparse_ransac_confidence, cfg.pnp_backend, cfg.seed,
+            p2, p3, cam, cfg.sparse_ransac_threshold_px, max_iter,
+            min(cfg.sparse_ransac_min_iterations, max_iter), cfg.sparse_ransac_confidence, cfg.pnp_backend, cfg.seed,
         )
         if not pnp.success:
             return done(StageEstimate("sparse", None, len(m), 0, pnp.reason))

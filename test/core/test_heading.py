@@ -131,3 +131,11 @@ def test_heading_screening_runs_the_detector_once(survey_maps):
     assert r.status == "valid", r.reason
     te, ae = pose_errors(r.T_cam_world, T_gt)
     assert te < 3 * GSD and ae < 0.5, (te, ae)
+
+
+def test_heading_options_are_validated():
+    from hi2gsloc_ros.core.localizer import LocalizerError
+
+    for bad in ({"heading_candidates": 0}, {"heading_screen_ransac_iterations": 0}):
+        with pytest.raises(LocalizerError, match="heading_"):
+            LocalizerConfig(**bad)
