@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from .camera import CameraModel, PinholeCamera
-from .features import DenseFeatures, create_extractor, heading_rotation_deg, sample_features
+from .features import DenseFeatures, create_extractor, fine_camera, fine_grid_for, heading_rotation_deg, sample_features
 from .gate import consistency_gate, pose_confidence, pose_covariance
 from .geometry import camera_center, invert_pose
 from .matching import MATCHERS, SUBPIXEL_METHODS, coarse_to_fine_matches, cosine_topk, pool_coarse
@@ -325,6 +325,11 @@ class Localizer:
                         f"map detector takes {self.detector.dim}-D features, extractor gives {self.extractor.dim}-D"
                     )
         self.training_camera: PinholeCamera | None = getattr(map_store, "training_camera", None)
+        # focal length of the map's own fine grid (the resolution its features were fitted at), None if unknown
+        self.map_fine_fx: float | None = None
+        if self.training_camera is not None and info.get("fine_long_edge"):
+            tc = self.training_camera
+            self.map_fine_fx = fine_camera(tc, fine_grid_for(tc.width, tc.height, int(info["fine_long_edge"]))).fx
         # the map's features are those of north-up views (build_map canonical_heading): extract queries likewise
         self.canonical_heading = bool(info.get("canonical_heading", False))
 
@@ -752,12 +757,15 @@ class Localizer:
         return st, info["inlier_points2d"], info["inlier_points3d"]
 
     def _gsd_at(self, T_cam_world: np.ndarray, camera: PinholeCamera) -> float:
-        """Metres per fine pixel at the map's median ground height below the camera (for pixel-scaled limits)."""
+        """Metres per fine pixel at the map's median ground height below the camera (for pixel-scaled limits).
+        The pixel is the coarser of the query's and the map's fine pixels: a 640 px query against a map fitted at
+        320 px is only as precise as the map (its dense pose is a few map pixels off, not query pixels)."""
         from .geometry import camera_center
 
         c = camera_center(T_cam_world)
         ground_z = float(np.median(self.landmark_positions[:, 2])) if len(self.landmark_positions) else 0.0
-        return max(abs(c[2] - ground_z), 1.0) / camera.fx
+        fx = camera.fx if self.map_fine_fx is None else min(camera.fx, self.map_fine_fx)
+        return max(abs(c[2] - ground_z), 1.0) / fx
 
     def localize(self, image_rgb: np.ndarray, camera, prior: PosePrior | None = None) -> LocalizationResult:
         """Sparse + dense + gate for one image (see localize_sparse for the arguments)."""
