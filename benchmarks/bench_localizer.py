@@ -489,7 +489,8 @@ def render_md(doc: dict) -> str:
                      f"{f(sp.get('median_te_gsd'))} | {pc(sp['recall']['5gsd_1deg'])} | {f(fs.get('median_te_gsd'))} | "
                      f"{f(fs.get('median_ae_deg'), '{:.3f}')} | {pc(fs['recall']['5gsd_1deg'])} | "
                      f"{pc(fs['recall']['1gsd_0.2deg'])} | {f(s['latency']['total']['median_ms'], '{:.0f}')} |")
-        L += ["", "dense_iterations_k rows come from one 5-iteration run (the first k iterations + the gate on them); "
+        L += ["", "dense_iterations_k rows come from one 5-iteration run without the photometric stage (the first k "
+              "iterations + the gate on them: the dense stage alone; the main rows have the photometric stage); "
               "their latency drops the later iterations' time (CPU time scaled by the wall share). dense_from_gt is a "
               "diagnostic, not an ablation: the 3 dense iterations start at the ground-truth pose (its 'sparse' "
               "columns are then the ground truth, 0 error); a dense stage without bias stays within noise of it.", ""]
@@ -709,13 +710,15 @@ def main(argv=None) -> int:
             doc["skipped"][s["name"]] = s["skip"]
     live = [s for s in specs if not s["skip"]]
 
-    # 1. the ablation scene first (main run with 5 dense iterations -> k = 0..5 derived), then its ablations
+    # 1. the ablation scene first: its ablations, among them the dense-iteration sweep (one run with 5 dense
+    # iterations and no photometric stage -> k = 0..5 derived: the dense stage alone). Its main run (the default
+    # pipeline, photometric stage included) comes with the other scenes below.
     abl = next((s for s in live if s["name"] == ABLATION_SCENE), None)
     if abl is not None and not a.no_ablations:
         nq = a.ablation_queries
-        variants = {"main": 3, **{f"dense_iterations_{k}": k for k in range(6)}}
-        guarded(f"{ABLATION_SCENE} main+dense", do_run, abl, nq, "main", LocalizerConfig(num_dense_iterations=5),
-                variants=variants)
+        variants = {f"dense_iterations_{k}": k for k in range(6)}
+        guarded(f"{ABLATION_SCENE} dense sweep", do_run, abl, nq, "dense_iterations_5",
+                LocalizerConfig(num_dense_iterations=5, photometric=False), variants=variants)
         if time_left():
             guarded("detector_xfeat", do_run, abl, nq, "detector_xfeat", LocalizerConfig(detector="xfeat"))
         if time_left():
@@ -731,8 +734,6 @@ def main(argv=None) -> int:
     for s in live:
         if not time_left():
             break
-        if s is abl and f"{ABLATION_SCENE}::main" in doc["runs"]:
-            continue
         guarded(s["name"], do_run, s, a.queries, "main")
     if a.timing_640 and abl is not None and a.no_ablations and time_left():
         guarded("timing_640", timing_640, a, abl, doc, save, nq_gen)
@@ -743,12 +744,7 @@ def main(argv=None) -> int:
             if not time_left():
                 log("deadline reached: no more extension runs")
                 break
-            variants = None
-            cfg = None
-            if s is abl:
-                variants = {"main": 3, **{f"dense_iterations_{k}": k for k in range(6)}}
-                cfg = LocalizerConfig(num_dense_iterations=5)
-            guarded(f"{s['name']} q{a.extend_to}", do_run, s, a.extend_to, "main", cfg, variants=variants)
+            guarded(f"{s['name']} q{a.extend_to}", do_run, s, a.extend_to, "main")
     save()
     log(f"done in {time.perf_counter() - t_start:.0f} s; wrote {out_md} and {out_json}")
     print(out_md.read_text())

@@ -32,8 +32,9 @@ from ..core.image_codec import ImageDecodeError, decode_image
 from ..core.result import FAILED
 from .common import (POSE_QOS, SENSOR_QOS, VALIDITY_QOS, LatestOnlyWorker, Param, SharedResources, StampBuffer,
                      ms_since, run_node_main, topic_params)
-from .conversions import (ERROR, OK, WARN, covariance_with_floor, geo_origin_from_manifest, geodetic_to_enu,
-                          ns_to_stamp, pose_with_covariance_msg, sparse_status_msg, stamp_to_ns, validity_msg)
+from .conversions import (ERROR, OK, WARN, T_cam_world_from_pose_msg, covariance_with_floor, geo_origin_from_manifest,
+                          geodetic_to_enu, ns_to_stamp, pose_with_covariance_msg, sparse_status_msg, stamp_to_ns,
+                          validity_msg)
 from .localizer_base import LocalizingNode
 
 NODE_NAME = "sparse_localizer"
@@ -67,6 +68,29 @@ class _Job:
     camera: Any
     prior: Any
     t_received: float  # perf_counter at reception
+
+
+# A prior's orientation is used (as the query's heading, skipping the heading search of canonical-heading maps)
+# only when its yaw standard deviation is known and at most this; XFeat matches well within ±45° of the heading.
+PRIOR_MAX_YAW_SIGMA_DEG = 20.0
+
+
+def _prior_orientation(msg: PoseWithCovarianceStamped, cov: np.ndarray) -> np.ndarray | None:
+    """T_cam_world [4, 4] of a /hi2gsloc/prior message (camera optical pose in map) when its orientation is usable:
+    a unit quaternion and a finite, positive yaw variance (covariance[5, 5], rotation about the map's z) of at
+    most PRIOR_MAX_YAW_SIGMA_DEG². A zero yaw variance is taken as "not filled in" (the message default), not
+    as certainty. None otherwise: the prior is then a position only."""
+    o = msg.pose.pose.orientation
+    q = np.array([o.w, o.x, o.y, o.z])
+    yaw_var = float(cov[5, 5])
+    if not (np.all(np.isfinite(q)) and abs(np.linalg.norm(q) - 1.0) < 1e-3):
+        return None
+    if not (math.isfinite(yaw_var) and 0.0 < yaw_var <= math.radians(PRIOR_MAX_YAW_SIGMA_DEG) ** 2):
+        return None
+    try:
+        return T_cam_world_from_pose_msg(msg.pose.pose)
+    except ValueError:
+        return None
 
 
 class SparseLocalizerNode(LocalizingNode):
@@ -202,7 +226,7 @@ class SparseLocalizerNode(LocalizingNode):
             return
         cov = np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)
         sigma = math.sqrt(max(float(np.max(np.diag(cov)[:3])), 0.0)) if np.all(np.isfinite(cov)) else 0.0
-        self._set_prior(pos, 3.0 * sigma, stamp_to_ns(msg.header.stamp))
+        self._set_prior(pos, 3.0 * sigma, stamp_to_ns(msg.header.stamp), _prior_orientation(msg, cov))
 
     def _on_prior_fix(self, msg: NavSatFix) -> None:
         if self._geo_origin is None:
@@ -220,14 +244,21 @@ class SparseLocalizerNode(LocalizingNode):
         sigma = math.sqrt(max(cov[0], cov[4], 0.0)) if known else 0.0
         self._set_prior(pos, 3.0 * sigma, stamp_to_ns(msg.header.stamp))
 
-    def _set_prior(self, position: np.ndarray, radius_m: float, stamp_ns: int) -> None:
+    def _set_prior(self, position: np.ndarray, radius_m: float, stamp_ns: int,
+                   T_cam_world: np.ndarray | None = None) -> None:
+        """T_cam_world: the prior's full pose when its orientation is known well enough (see _prior_orientation):
+        the localizer then needs no heading search. Otherwise a position prior."""
         if not self.p["use_prior"]:
             return
         from ..core.localizer import PosePrior
 
         radius = max(float(self.p["prior_radius_m"]), float(radius_m))
+        if T_cam_world is not None:
+            prior = PosePrior(T_cam_world=T_cam_world, radius_m=radius)
+        else:
+            prior = PosePrior(position=np.asarray(position, dtype=np.float64), radius_m=radius)
         with self._prior_lock:
-            self._prior = (PosePrior(position=np.asarray(position, dtype=np.float64), radius_m=radius), stamp_ns)
+            self._prior = (prior, stamp_ns)
         self.stats.count("priors")
 
     def _current_prior(self, image_stamp_ns: int):

@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter
 from rclpy.lifecycle import TransitionCallbackReturn
 from sensor_msgs.msg import CameraInfo, Image, NavSatFix
 
-from hi2gsloc_ros.core.geometry import invert_pose
+from hi2gsloc_ros.core.geometry import invert_pose, look_at
 from hi2gsloc_ros.nodes.common import POSE_QOS, SENSOR_QOS, VALIDITY_QOS, SharedResources
 from hi2gsloc_ros.nodes.conversions import ERROR, OK, WARN, T_world_frame_from_pose_msg, ns_to_stamp, parse_validity, stamp_to_ns
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode
@@ -276,6 +276,40 @@ def test_navsatfix_prior_is_converted_with_the_map_geo_origin(graph):
     io["image"].publish(image_msg(tagged_image("valid"), T0 + 60 * 10**9))
     graph.wait_for(lambda: len(io["initial"]) == 2, what="pose 2")
     assert shared.localizer.priors[-1] is None
+
+
+def test_pose_prior_with_known_yaw_is_a_full_pose_prior(graph):
+    """/hi2gsloc/prior with a yaw standard deviation <= 20 deg gives the localizer a full-pose prior (its heading
+    replaces the heading search of canonical-heading maps); without a usable yaw variance it is a position."""
+    from hi2gsloc_ros.core.geometry import pose_errors
+    from hi2gsloc_ros.nodes.conversions import pose_msg_from_T_world_frame
+
+    node, shared, io = _setup(graph)
+    pub = graph.publisher(PoseWithCovarianceStamped, "/hi2gsloc/prior", POSE_QOS)
+    graph.wait_matched(pub)
+    io["info"].publish(camera_info_msg(TINY_CAMERA, T0))
+    # a nadir camera 100 m up, image top towards the east
+    T_cw = look_at(np.array([30.0, -20.0, 100.0]), np.array([30.0, -20.0, 0.0]), up=np.array([1.0, 0.0, 0.0]))
+    cases = [((np.radians(10.0)) ** 2, True), (0.0, False), (np.radians(40.0) ** 2, False)]
+    for k, (yaw_var, full) in enumerate(cases):
+        msg = PoseWithCovarianceStamped()
+        msg.header.stamp = ns_to_stamp(T0 + k * 10**9)
+        msg.header.frame_id = "map"
+        msg.pose.pose = pose_msg_from_T_world_frame(invert_pose(T_cw))
+        cov = np.diag([4.0, 4.0, 4.0, 0.01, 0.01, yaw_var])
+        msg.pose.covariance = [float(v) for v in cov.ravel()]
+        pub.publish(msg)
+        graph.wait_for(lambda: node.stats.counts["priors"] == k + 1, what=f"prior {k}")
+        io["image"].publish(image_msg(tagged_image("valid"), T0 + k * 10**9 + 10**7))
+        graph.wait_for(lambda: len(io["initial"]) == k + 1, what=f"pose {k}")
+        prior = shared.localizer.priors[-1]
+        np.testing.assert_allclose(prior.center(), [30.0, -20.0, 100.0], atol=1e-6)
+        if full:
+            assert prior.T_cam_world is not None
+            te, ae = pose_errors(prior.T_cam_world, T_cw)
+            assert te < 1e-6 and ae < 1e-6
+        else:
+            assert prior.T_cam_world is None, yaw_var
 
 
 def test_image_before_its_camera_info_waits_for_it(graph):
