@@ -5,6 +5,11 @@ Pipeline for one query image (all poses ``T_cam_world``, world = map frame):
    real K (principal point off-centre is fine). Scale check against the map's training camera (below).
 2. Features: the map's extractor (manifest) on the query → fine [D, Hf, Wf] + coarse maps and the fine-grid
    camera ``camera_fine`` built from the query's own K. Every pixel of every later stage is on this fine grid.
+   Canonical-heading maps (manifest ``extractor.canonical_heading``, the default of build_map): the map's
+   features are those of north-up views, so the query is extracted rotated north-up too — at the heading of a
+   full-pose prior, or else at ``heading_candidates`` rotations 90° apart, each screened with XFeat's keypoints
+   and capped RANSAC; the configured detector then runs on the winner, and the features are extracted once more
+   at the heading of the sparse pose for the dense stage.
 3. Sparse: keypoints from L-G.D on the fine map (ablation: XFeat's own keypoint scores), NMS + top-k;
    descriptors sampled from the fine map; cosine top-k against the map's landmarks (optionally only those
    within the prior radius); PnP + RANSAC (12 px, 0.99999, 1000–100000 iterations by default).
@@ -18,7 +23,10 @@ Pipeline for one query image (all poses ``T_cam_world``, world = map frame):
    refinement of the query position (Gauss-Newton feature alignment); rendered pixels lifted with the rendered depth
    (K⁻¹[u+0.5, v+0.5, 1]·z, then camera-to-world); PnP + RANSAC (8 px, 100–1000 iterations). An iteration whose
    render is empty or that finds too few matches/inliers keeps the previous pose and records why.
-5. Gate (``core.gate.consistency_gate``): rotation change between consecutive iterates > 20° → unreliable; too
+5. Photometric refinement (``core.photometric``): LK flow between the query and the map's RGB render at the
+   refined pose, lifted with the rendered depth, PnP; a jump beyond a few map pixels is refused.
+6. Gate (``core.gate.consistency_gate``): rotation change between consecutive iterates (sparse, dense_1..n,
+   photometric) > 20° → unreliable; the last dense iterate explaining < 30 % of its matches → unreliable; too
    few inliers → failed. Confidence and a 6×6 covariance come from the final PnP.
 
 Scale check (METHOD.md §8: a silent resolution mismatch once gave a 3000 m error): the angular size of one fine
@@ -26,7 +34,7 @@ pixel of the query, 1 / f_fine, is compared with that of the map's training view
 built from each image's own K, any resolution works as long as the field of view per fine pixel is comparable;
 ``ratio = f_fine(query) / f_fine(training)`` beyond ``max_scale_ratio`` (either way) is refused with a reason.
 
-Timings (ms) are reported per stage: features, sparse, dense_1..n, dense (sum), gate, total.
+Timings (ms) are reported per stage: features, sparse, dense_1..n, dense (sum), photometric, gate, total.
 """
 
 from __future__ import annotations
@@ -388,7 +396,7 @@ class Localizer:
                 ) -> tuple[DenseFeatures | None, torch.Tensor | None, str, float]:
         """Undistort + scale check + features. -> (features, query validity [Hf, Wf] | None, reason, ms).
         T_cam_world: the (approximate) pose whose heading turns the image north-up for a canonical-heading map;
-        None there = as the image is."""
+        None = heading unknown (the image then goes through the rotation canvas unrotated)."""
         t0 = _now()
         img, pinhole, valid, reason = self._prepare_camera(image_rgb, camera)
         if reason:
