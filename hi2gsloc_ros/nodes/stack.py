@@ -175,8 +175,15 @@ class Stack:
             pass
 
     def stop(self) -> None:
-        """Shut the lifecycle nodes down (their workers stop after the current item, resources are released),
-        stop the executor, destroy the nodes. Safe to call twice."""
+        """Stop the executor, then shut the lifecycle nodes down (their workers stop after the current item,
+        resources are released) and destroy them. Safe to call twice. The executor goes first: releasing a node
+        destroys its subscriptions, and rclpy's executor raises InvalidHandle ("destruction was requested") when
+        it meets one while building its wait set in another thread (seen once in the flood test's teardown)."""
+        if self.executor is not None:
+            self.executor.shutdown(timeout_sec=5.0)
+        if self._thread is not None:
+            self._thread.join(10.0)
+            self._thread = None
         for node in reversed(list(self.nodes.values())):
             if isinstance(node, LifecycleNode):
                 try:
@@ -186,11 +193,6 @@ class Stack:
             rel = getattr(node, "release", None)
             if rel is not None:
                 rel()
-        if self.executor is not None:
-            self.executor.shutdown(timeout_sec=5.0)
-        if self._thread is not None:
-            self._thread.join(10.0)
-            self._thread = None
         self._destroy_nodes()
 
     def _destroy_nodes(self) -> None:

@@ -87,12 +87,14 @@ class Graph:
         self.wait_for(lambda: pub.get_subscription_count() >= n, timeout, f"{n} subscribers on {pub.topic_name}")
 
     def close(self) -> None:
+        # The executor stops first: a node's release() destroys its subscriptions, and a still-spinning rclpy
+        # executor raises InvalidHandle when it meets one being destroyed (the order NodeStack.stop uses too).
+        self.executor.shutdown(timeout_sec=5.0)
+        self._thread.join(10.0)
         for node in self.nodes:
             rel = getattr(node, "release", None)
             if rel is not None:
                 rel()
-        self.executor.shutdown(timeout_sec=5.0)
-        self._thread.join(10.0)
         for node in self.nodes:
             node.destroy_node()
         self.probe.destroy_node()
