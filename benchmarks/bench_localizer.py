@@ -13,8 +13,10 @@ altitude / fx), median AE, recall at (5 GSD, 1°), (2 GSD, 0.5°), (1 GSD, 0.2°
 200 cm/5°, 5 cm/5°, 2 cm/2°; counts valid / unreliable / failed / valid-but-wrong (> 20 GSD or > 5°); per-stage
 latency (median, p90) with wall and CPU (process) time. Ablations on the procedural / nadir / 80 m scene:
 random vs C.R-A.S landmarks, XFeat keypoints vs L-G.D, MNN vs PMM, 0–5 dense iterations (one run with 5
-iterations; the k-iteration result is its first k iterations plus the gate on them, which is exactly what a
-k-iteration run computes). A handful of 640x480 queries are timed against the same map with a 640 px fine grid.
+iterations and the photometric stage off — the dense stage alone; the k-iteration result is its first k
+iterations plus the gate on them, which is exactly what a k-iteration run computes), and the dense + photometric
+stages started at the true pose (a diagnostic of the map's own bias). A handful of 640x480 queries are timed
+against the same map with a 640 px fine grid.
 
 Stage semantics: "pose after stage s" is the last pose produced up to s (a dense iteration that gives up keeps the
 previous pose, as the localizer does); stage medians are over queries with such a pose, recalls are over all
@@ -23,8 +25,8 @@ queries. "final" counts only results with status valid (unreliable and failed co
 Everything is cached under ``--work`` (default /tmp/hi2gsloc_bench): scenes, maps and per-query results; a rerun
 skips finished steps. Results go to benchmarks/results/localizer.{md,json} (rewritten after every step).
 
-Usage (the recorded run): .venv/bin/python benchmarks/bench_localizer.py --queries 12 --extend-to 50
-    --ablation-queries 20 --timing-640 3 --deadline HH:MM      (about 50 min on the loaded 2-core machine)
+Usage (the recorded run): .venv/bin/python benchmarks/bench_localizer.py --queries 50 --extend-to 0
+    --ablation-queries 20 --timing-640 5 --deadline HH:MM --tag final3   (about 50 min on the shared 2-core machine)
 Re-render the tables from the caches: add --cached-only --merge-previous (this rewrites localizer.md, dropping
 any hand-written notes). Diagnostics at the ground-truth pose: --diagnose 4.
 """
