@@ -487,7 +487,7 @@ class Localizer:
         # Screening: the candidates are ranked with the extractor's own keypoints (free with the features; L-G.D
         # is a CNN pass over the fine map) and capped RANSAC; then the configured detector and full RANSAC run on
         # the winner only, and the better of the two results is kept. A wrong heading gets ~10 % of the right
-        # one's inliers (test_heading.py).
+        # one's inliers (27-35 against 241 on a procedural benchmark query).
         screen = len(rotations) > 1
         kps = screen and self.extractor.has_keypoint_scores
         t_feat, t_sparse, best, best_rotation = _ms(t0), 0.0, None, None
