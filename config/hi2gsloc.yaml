@@ -19,6 +19,7 @@ hi2gsloc_stack:                   # read by hi2gsloc-stack only: which nodes to 
       max_keypoints: 2048
       min_sparse_inliers: 12
       heading_candidates: 4       # canonical-heading maps, no pose prior: north-up rotations tried (360/n apart)
+      prior_heading_min_inlier_ratio: 0.3  # a pose prior's heading explaining fewer matches -> heading search
       num_dense_iterations: 3
       gate_rotation_deg: 20.0
       min_dense_inliers: 20

@@ -35,5 +35,6 @@ sparse_localizer:
       max_keypoints: 2048
       min_sparse_inliers: 12
       heading_candidates: 4       # canonical-heading maps, no pose prior: north-up rotations tried (360/n apart)
+      prior_heading_min_inlier_ratio: 0.3  # a pose prior's heading explaining fewer matches -> heading search
       sparse_ransac_threshold_px: 12.0
       max_scale_ratio: 4.0

@@ -102,6 +102,10 @@ class LocalizerConfig:
     # RANSAC iterations per heading candidate while ranking them: the right heading's inlier ratio is high (RANSAC
     # stops early), a wrong one's is near 0 and would run to sparse_ransac_max_iterations (1 s each at 640 px)
     heading_screen_ransac_iterations: int = 5000
+    # A full-pose prior's heading is trusted only if its sparse PnP explains at least this share of the matches
+    # (the right heading: ~0.9; a heading 90° or more off: ~0.1); below it, the heading search runs as without
+    # a prior. A wrong compass must not turn into a failed or wrong pose.
+    prior_heading_min_inlier_ratio: float = 0.3
     # --- dense stage --------------------------------------------------------------------------------------
     num_dense_iterations: int = 3
     matcher: str = "pmm"  # "pmm" (probabilistic mutual matching) or "mnn" (plain mutual NN, ablation)
@@ -159,6 +163,8 @@ class LocalizerConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise LocalizerError(f"LocalizerConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.prior_heading_min_inlier_ratio <= 1.0:
+            raise LocalizerError(f"prior_heading_min_inlier_ratio must be in [0, 1], got {self.prior_heading_min_inlier_ratio}")
         if self.heading_candidates < 1 or self.heading_screen_ransac_iterations < 1:
             raise LocalizerError(f"heading_candidates and heading_screen_ransac_iterations must be >= 1, got "
                                  f"{self.heading_candidates}, {self.heading_screen_ransac_iterations}")
@@ -265,6 +271,11 @@ class SparseOutput:
     inlier_points2d: np.ndarray | None = None
     inlier_points3d: np.ndarray | None = None
     refused: bool = False
+
+
+def _inlier_ratio(out: SparseOutput) -> float:
+    e = out.estimate
+    return e.num_inliers / e.num_matches if e.T_cam_world is not None and e.num_matches > 0 else 0.0
 
 
 def _sparse_rank(out: SparseOutput) -> tuple[int, int, int]:
@@ -465,7 +476,8 @@ class Localizer:
         """image_rgb [H, W, 3] uint8 taken by ``camera`` (PinholeCamera or CameraModel, size W x H) -> SparseOutput.
 
         For a canonical-heading map the query is tried at ``heading_candidates`` north-up rotations (only the
-        prior's heading when the prior is a full pose); the best pose's heading then gives the features the
+        prior's heading when the prior is a full pose, unless its PnP explains fewer than
+        ``prior_heading_min_inlier_ratio`` of the matches); the best pose's heading then gives the features the
         dense stage uses. Never raises for bad data: a refused or failed query comes back with
         estimate.T_cam_world None and a reason.
         """
@@ -479,11 +491,23 @@ class Localizer:
             if reason:
                 return self._refused(reason, {"features": _ms(t0)})
             return self.sparse_from_features(feats, prior, qvalid, {"features": _ms(t0)})
+        n = self.config.heading_candidates
+        searched = [360.0 * k / n for k in range(n)]
         if prior is not None and prior.T_cam_world is not None:
-            rotations = [heading_rotation_deg(prior.T_cam_world)]
-        else:
-            n = self.config.heading_candidates
-            rotations = [360.0 * k / n for k in range(n)]
+            first = self._sparse_at_headings(img, pinhole, valid, prior, [heading_rotation_deg(prior.T_cam_world)], t0)
+            # no matches at all (no landmark within the prior's radius, no keypoints) does not depend on heading
+            if first.refused or first.estimate.num_matches == 0 or _inlier_ratio(first) >= cfg.prior_heading_min_inlier_ratio:
+                return first
+            log.info("prior heading rejected (%s inliers of %s matches): searching %d headings",
+                     first.estimate.num_inliers, first.estimate.num_matches, n)
+            out = self._sparse_at_headings(img, pinhole, valid, prior, searched, _now())
+            out.timings_ms = {k: out.timings_ms.get(k, 0.0) + first.timings_ms.get(k, 0.0) for k in ("features", "sparse")}
+            return out
+        return self._sparse_at_headings(img, pinhole, valid, prior, searched, t0)
+
+    def _sparse_at_headings(self, img, pinhole, valid, prior, rotations: list[float], t0: float) -> SparseOutput:
+        """The sparse stage of a prepared image at the given north-up rotations (see localize_sparse)."""
+        cfg = self.config
         # Screening: the candidates are ranked with the extractor's own keypoints (free with the features; L-G.D
         # is a CNN pass over the fine map) and capped RANSAC; then the configured detector and full RANSAC run on
         # the winner only, and the better of the two results is kept. A wrong heading gets ~10 % of the right

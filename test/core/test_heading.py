@@ -136,6 +136,27 @@ def test_heading_screening_runs_the_detector_once(survey_maps):
 def test_heading_options_are_validated():
     from hi2gsloc_ros.core.localizer import LocalizerError
 
-    for bad in ({"heading_candidates": 0}, {"heading_screen_ransac_iterations": 0}):
+    for bad in ({"heading_candidates": 0}, {"heading_screen_ransac_iterations": 0},
+                {"prior_heading_min_inlier_ratio": 1.5}):
         with pytest.raises(LocalizerError, match="heading_"):
             LocalizerConfig(**bad)
+
+
+def test_full_pose_prior_gives_the_heading_and_a_wrong_one_falls_back_to_the_search(survey_maps):
+    """A right prior heading: one extraction for the sparse stage. A prior heading 180° off (a bad compass): its
+    PnP explains few matches, the heading search runs and the pose is still right."""
+    loc = Localizer(MapStore(survey_maps[True].map_dir), LocalizerConfig(detector="xfeat", photometric=False))
+    rotations = []
+    extract = loc.extractor.extract
+    loc.extractor.extract = lambda img, cam, rotation=None: rotations.append(rotation) or extract(img, cam, rotation)
+    T_gt = view_pose(-3.0, 4.0, ALTITUDE, 60.0, (1.0, -2.0))
+    img = render_rgb(make_cloud(0), TRAIN_CAM, T_gt)
+    sp = loc.localize_sparse(img, TRAIN_CAM, PosePrior(T_cam_world=T_gt))
+    assert len(rotations) == 1 and sp.estimate.T_cam_world is not None
+    rotations.clear()
+    wrong = view_pose(-3.0, 4.0, ALTITUDE, 240.0, (1.0, -2.0))
+    r = loc.refine_dense(loc.localize_sparse(img, TRAIN_CAM, PosePrior(T_cam_world=wrong)))
+    assert len(rotations) >= 1 + 4  # the prior's heading, then the 4 candidates (+ the re-extraction)
+    assert r.status == "valid", r.reason
+    te, ae = pose_errors(r.T_cam_world, T_gt)
+    assert te < 3 * GSD and ae < 0.5, (te, ae)
