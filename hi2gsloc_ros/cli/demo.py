@@ -261,7 +261,13 @@ def replay(out: Path, scene_dir: Path, map_dir: Path, device: str, max_frames: i
 
     try:
         outcome = run_replay(cfg, stack_factory=factory)
-        time.sleep(0.5)  # the last ODOMETRY may still be in flight on the loopback
+        # The last ODOMETRY may still be in flight on the loopback: wait (up to 3 s) until the listener has as
+        # many as the bridge wrote, instead of a fixed pause (one run in four of an earlier 0.5 s pause came up
+        # one short; whether that one was late or lost is not known).
+        sent = stacks[0].bridge_stats.poses_sent if stacks and stacks[0].bridge_stats is not None else None
+        deadline = time.monotonic() + (3.0 if sent else 0.5)
+        while time.monotonic() < deadline and not (sent and listener.counts.get("ODOMETRY", 0) >= sent):
+            time.sleep(0.05)
     finally:
         listener.close()
     return outcome, listener, (stacks[0].bridge_stats if stacks else None)
