@@ -222,6 +222,7 @@ def test_flood_at_30hz_keeps_newest_drops_stale_and_memory_is_bounded(graph):
         # arrive while the executor has not taken the previous ones: measured 0-20 of these 60 back-to-back images
         # on this 2-core machine (more on an idle machine than a loaded one; not fully explained yet). The
         # contract is one outcome per *received* image, which is what this test checks.
+        t_flood = time.monotonic() - t_start  # ~2 s; longer when the machine is loaded
         time.sleep(0.5)
         graph.wait_for(lambda: len(io["initial"]) + len(io["validity"]) >= node.stats.counts["images"], timeout=15,
                        what="one outcome per received image")
@@ -239,7 +240,11 @@ def test_flood_at_30hz_keeps_newest_drops_stale_and_memory_is_bounded(graph):
     # validity level follows the status (failed = ERROR); the diagnostics level for a drop is WARN
     assert all(r["reason"].startswith("dropped") and r["level"] == ERROR for r in records), records[:3]
     assert _diag_status(graph, io["diag"]).level in (OK, WARN)
-    assert len(records) >= received // 2 and 5 <= len(poses) <= 20  # ~2 s of work at 0.15 s per image
+    # The worker takes 0.15 s per image, so it can process at most one image per 0.15 s of flood (plus the one in
+    # hand and the newest at the end); a fixed bound of 20 failed once when a loaded machine stretched the 2 s
+    # flood (21 poses).
+    max_poses = int((t_flood + 0.5) / 0.15) + 2
+    assert len(records) >= received // 2 and 5 <= len(poses) <= max_poses, (len(poses), max_poses, t_flood)
     # the newest image is always processed: the last one sent must have a pose
     assert stamp_to_ns(poses[-1].header.stamp) == T0 + (n_images - 1) * 33_333_333
     assert node.stats.counts["dropped_stale"] == len(records)
