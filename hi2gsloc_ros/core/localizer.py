@@ -409,34 +409,41 @@ class Localizer:
         T_cam_world: the (approximate) pose whose heading turns the image north-up for a canonical-heading map;
         None = heading unknown (the image then goes through the rotation canvas unrotated)."""
         t0 = _now()
-        img, pinhole, valid, reason = self._prepare_camera(image_rgb, camera)
+        img, pinhole, qvalid, reason = self._prepare(image_rgb, camera)
         if reason:
             return None, None, reason, _ms(t0)
         rotation = heading_rotation_deg(T_cam_world) if self.canonical_heading and T_cam_world is not None else None
-        feats, qvalid, reason = self._features(img, pinhole, valid, rotation)
-        return feats, qvalid, reason, _ms(t0)
+        feats, reason = self._features(img, pinhole, rotation)
+        return feats, None if feats is None else qvalid, reason, _ms(t0)
 
-    def _features(self, img: np.ndarray, pinhole: PinholeCamera, valid: np.ndarray | None, rotation_deg: float | None
-                  ) -> tuple[DenseFeatures | None, torch.Tensor | None, str]:
+    def _prepare(self, image_rgb, camera) -> tuple[np.ndarray | None, PinholeCamera | None, torch.Tensor | None, str]:
+        """_prepare_camera, then its validity mask on the fine grid (once per image: every heading candidate's
+        features share it). -> (undistorted image, pinhole camera, query validity [Hf, Wf] | None, reason)."""
+        img, pinhole, valid, reason = self._prepare_camera(image_rgb, camera)
+        if reason or valid is None:
+            return img, pinhole, None, reason
+        import cv2
+
+        try:
+            grid = self.extractor.fine_grid(pinhole.width, pinhole.height)
+        except ValueError as e:  # FeatureExtractorError: the image cannot be put on the fine grid
+            return None, None, None, f"feature extraction failed: {e}"
+        m = cv2.resize(valid.astype(np.uint8), (grid.resized_w, grid.resized_h), interpolation=cv2.INTER_NEAREST)
+        m = m[grid.crop_y : grid.crop_y + grid.height_fine, grid.crop_x : grid.crop_x + grid.width_fine]
+        # Erode by the NMS radius: features next to the black fill are contaminated by it.
+        k = 2 * max(1, self.config.nms_radius) + 1
+        m = cv2.erode(m, np.ones((k, k), np.uint8))
+        return img, pinhole, torch.from_numpy(m > 0).to(self.device), ""
+
+    def _features(self, img: np.ndarray, pinhole: PinholeCamera, rotation_deg: float | None
+                  ) -> tuple[DenseFeatures | None, str]:
         """Features of a prepared (undistorted) image, rotated by ``rotation_deg`` for the network (None = not)."""
         if self.canonical_heading and rotation_deg is None:
             rotation_deg = 0.0  # the map's features all went through the rotation canvas; so must the query's
         try:
-            feats = self.extractor.extract(img, pinhole, rotation_deg)
+            return self.extractor.extract(img, pinhole, rotation_deg), ""
         except ValueError as e:  # FeatureExtractorError: the image cannot be put on the fine grid
-            return None, None, f"feature extraction failed: {e}"
-        qvalid = None
-        if valid is not None:
-            grid = self.extractor.fine_grid(pinhole.width, pinhole.height)
-            import cv2
-
-            m = cv2.resize(valid.astype(np.uint8), (grid.resized_w, grid.resized_h), interpolation=cv2.INTER_NEAREST)
-            m = m[grid.crop_y : grid.crop_y + grid.height_fine, grid.crop_x : grid.crop_x + grid.width_fine]
-            # Erode by the NMS radius: features next to the black fill are contaminated by it.
-            k = 2 * max(1, self.config.nms_radius) + 1
-            m = cv2.erode(m, np.ones((k, k), np.uint8))
-            qvalid = torch.from_numpy(m > 0).to(self.device)
-        return feats, qvalid, ""
+            return None, f"feature extraction failed: {e}"
 
     def _landmark_subset(self, prior: PosePrior | None) -> tuple[np.ndarray | None, str]:
         """Indices of the landmarks allowed by the prior (None = all), or a reason when too few remain."""
@@ -483,29 +490,29 @@ class Localizer:
         """
         cfg = self.config
         t0 = _now()
-        img, pinhole, valid, reason = self._prepare_camera(image_rgb, camera)
+        img, pinhole, qvalid, reason = self._prepare(image_rgb, camera)
         if reason:
             return self._refused(reason, {"features": _ms(t0)})
         if not self.canonical_heading:
-            feats, qvalid, reason = self._features(img, pinhole, valid, None)
+            feats, reason = self._features(img, pinhole, None)
             if reason:
                 return self._refused(reason, {"features": _ms(t0)})
             return self.sparse_from_features(feats, prior, qvalid, {"features": _ms(t0)})
         n = self.config.heading_candidates
         searched = [360.0 * k / n for k in range(n)]
         if prior is not None and prior.T_cam_world is not None:
-            first = self._sparse_at_headings(img, pinhole, valid, prior, [heading_rotation_deg(prior.T_cam_world)], t0)
+            first = self._sparse_at_headings(img, pinhole, qvalid, prior, [heading_rotation_deg(prior.T_cam_world)], t0)
             # no matches at all (no landmark within the prior's radius, no keypoints) does not depend on heading
             if first.refused or first.estimate.num_matches == 0 or _inlier_ratio(first) >= cfg.prior_heading_min_inlier_ratio:
                 return first
             log.info("prior heading rejected (%s inliers of %s matches): searching %d headings",
                      first.estimate.num_inliers, first.estimate.num_matches, n)
-            out = self._sparse_at_headings(img, pinhole, valid, prior, searched, _now())
+            out = self._sparse_at_headings(img, pinhole, qvalid, prior, searched, _now())
             out.timings_ms = {k: out.timings_ms.get(k, 0.0) + first.timings_ms.get(k, 0.0) for k in ("features", "sparse")}
             return out
-        return self._sparse_at_headings(img, pinhole, valid, prior, searched, t0)
+        return self._sparse_at_headings(img, pinhole, qvalid, prior, searched, t0)
 
-    def _sparse_at_headings(self, img, pinhole, valid, prior, rotations: list[float], t0: float) -> SparseOutput:
+    def _sparse_at_headings(self, img, pinhole, qvalid, prior, rotations: list[float], t0: float) -> SparseOutput:
         """The sparse stage of a prepared image at the given north-up rotations (see localize_sparse)."""
         cfg = self.config
         # Screening: the candidates are ranked with the extractor's own keypoints (free with the features; L-G.D
@@ -517,7 +524,7 @@ class Localizer:
         t_feat, t_sparse, best, best_rotation = _ms(t0), 0.0, None, None
         for rotation in rotations:
             tf = _now()
-            feats, qvalid, reason = self._features(img, pinhole, valid, rotation)
+            feats, reason = self._features(img, pinhole, rotation)
             t_feat += _ms(tf)
             if reason:
                 return self._refused(reason, {"features": t_feat})
@@ -541,7 +548,7 @@ class Localizer:
             return SparseOutput(best.estimate, best.features, best.camera, timings, best.query_valid,
                                 best.inlier_points2d, best.inlier_points3d)
         tf = _now()
-        feats, qvalid, reason = self._features(img, pinhole, valid, rotation)
+        feats, reason = self._features(img, pinhole, rotation)
         timings["features"] += _ms(tf)
         if reason:
             return self._refused(reason, timings)
