@@ -41,9 +41,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from hi2gsloc_ros.core.gaussians import GaussianCloud, read_ply  # noqa: E402
-from hi2gsloc_ros.core.geometry import pose_errors  # noqa: E402
-from hi2gsloc_ros.mapping.colmap import read_model, write_model_text  # noqa: E402
+from hi2gsloc_ros.map.gaussians import GaussianCloud, read_ply  # noqa: E402
+from hi2gsloc_ros.geometry.poses import pose_errors  # noqa: E402
+from hi2gsloc_ros.formats.colmap import read_model, write_model_text  # noqa: E402
 from hi2gsloc_ros.mapping.partition import subset_model  # noqa: E402
 from hi2gsloc_ros.mapping.train_gaussians import TrainConfig, evaluate_views, init_from_points  # noqa: E402
 from hi2gsloc_ros.mapping.validation import check_images_present, check_ply_matches_model  # noqa: E402
@@ -66,7 +66,7 @@ def depth_check(cloud, model, query_ids, long_edge=480) -> dict:
 
     The dense stage lifts rendered pixels with this depth, so a bias here becomes a pose error there.
     Returns the median and 90th percentile of the ratio over all queries' points."""
-    from hi2gsloc_ros.core.rasterizer import render
+    from hi2gsloc_ros.render.rasterizer import render
     from hi2gsloc_ros.mapping.train_gaussians import training_size
 
     ratios = []
@@ -239,8 +239,8 @@ def sift_run(report, train_model, image_dir, train_ids, queries):
 
 
 def localizer_run(report, map_dir, manifest, dense_iterations, queries):
-    from hi2gsloc_ros.core.localizer import Localizer, LocalizerConfig
-    from hi2gsloc_ros.core.map_store import MapStore
+    from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
+    from hi2gsloc_ros.map.store import MapStore
 
     timings = manifest["built_by"]["timings_s"]
     size = sum(p.stat().st_size for p in map_dir.rglob("*") if p.is_file())

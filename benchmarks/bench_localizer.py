@@ -57,12 +57,12 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from hi2gsloc_ros.core.camera import PinholeCamera  # noqa: E402
-from hi2gsloc_ros.core.gate import consistency_gate  # noqa: E402
-from hi2gsloc_ros.core.geometry import pose_errors  # noqa: E402
-from hi2gsloc_ros.core.localizer import Localizer, LocalizerConfig  # noqa: E402
-from hi2gsloc_ros.core.map_store import MapStore  # noqa: E402
-from hi2gsloc_ros.core.result import FAILED, UNRELIABLE, VALID  # noqa: E402
+from hi2gsloc_ros.geometry.camera import PinholeCamera  # noqa: E402
+from hi2gsloc_ros.localize.gate import consistency_gate  # noqa: E402
+from hi2gsloc_ros.geometry.poses import pose_errors  # noqa: E402
+from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig  # noqa: E402
+from hi2gsloc_ros.map.store import MapStore  # noqa: E402
+from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID  # noqa: E402
 
 WIDTH, HEIGHT = 320, 240
 NUM_TRAIN = 16
@@ -792,7 +792,7 @@ def diagnose(work: Path, n: int) -> int:
     """At the ground-truth pose, where do the rendered map and the query agree best? For an unbiased dense stage
     the best shift of the rendered fine feature map against the query's fine features is (0, 0) (and the RGB
     render's phase-correlation shift is ~0). Needs the cached ablation scene and map (run the benchmark first)."""
-    from hi2gsloc_ros.core.rasterizer import render_cloud
+    from hi2gsloc_ros.render.rasterizer import render_cloud
     from hi2gsloc_ros.synthetic.scene import load_scene
 
     scenes = sorted((work / "scenes").glob(f"{ABLATION_SCENE}_q*"))

@@ -34,9 +34,9 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hi2gsloc_ros.core.camera import PinholeCamera  # noqa: E402
-from hi2gsloc_ros.core.rasterizer import render  # noqa: E402
-from hi2gsloc_ros.core.rasterizer_cpu import generate_pairs, project_gaussians  # noqa: E402
+from hi2gsloc_ros.geometry.camera import PinholeCamera  # noqa: E402
+from hi2gsloc_ros.render.rasterizer import render  # noqa: E402
+from hi2gsloc_ros.render.backend_torch import generate_pairs, project_gaussians  # noqa: E402
 
 ALTITUDE = 100.0
 OVERLAP = 20.0
@@ -62,10 +62,10 @@ NOTES = """Notes:
   1.8-2.1 s wall / 0.73 s CPU, one thread 2.4-2.7 s wall / 0.75 s CPU. A node sharing its CPU should be
   started with `OMP_WAIT_POLICY=PASSIVE` (it must be in the environment before torch is imported).
 - Backends: `cpu` is the pure-torch, differentiable backend; `numba` the compiled forward-only tile kernel
-  (core/rasterizer_numba.py: per-Gaussian projection, 16x16 tile binning, per-tile stable depth sort, one pass
+  (render/backend_numba.py: per-Gaussian projection, 16x16 tile binning, per-tile stable depth sort, one pass
   over the tiles that blends front to back per pixel with the exact α / early-stop rules; blend weights by a
   second pass into per-pixel slots). `render(backend="auto")` uses numba on the CPU whenever no gradient is
-  needed. Both produce the same outputs (test/core/test_rasterizer_numba.py).
+  needed. Both produce the same outputs (test/render/test_rasterizer_numba.py).
 - Where the torch forward time goes (torch profiler, 200k Gaussians, 640x480, RGB + depth, ~6.6 M pairs): the
   stable int32 sort of the pair pixel ids and the two random gathers through its permutation about 40 %,
   some 35 streaming passes over the pair arrays (span expansion, α polynomial, exp, log1p, float64 running
@@ -151,8 +151,8 @@ _COMPILE_PROBE = """
 import sys, time
 sys.path.insert(0, sys.argv[1])
 import torch
-from hi2gsloc_ros.core.rasterizer import render
-from hi2gsloc_ros.core.camera import PinholeCamera
+from hi2gsloc_ros.render.rasterizer import render
+from hi2gsloc_ros.geometry.camera import PinholeCamera
 g = torch.Generator().manual_seed(0)
 n = 50
 args = (torch.cat([torch.rand(n, 2, generator=g) - 0.5, 4 + torch.rand(n, 1, generator=g)], 1),

@@ -5,7 +5,7 @@ of the COLMAP POINTS2D observation (a triangulated SIFT keypoint of the same ima
 so the database is exactly the SfM model's tracks, with OpenCV descriptors. Query: SIFT on the query image,
 matched against every training image with Lowe's ratio test (0.8), 2D-3D correspondences pooled from the
 ``top_images`` training images with the most matches (retrieval by match count, as an oracle-free stand-in for
-image retrieval), keypoints undistorted with the query's camera model, PnP + RANSAC (``core.pnp``, poselib
+image retrieval), keypoints undistorted with the query's camera model, PnP + RANSAC (``localize.pnp``, poselib
 LO-RANSAC) on the undistorted pinhole camera.
 """
 
@@ -18,9 +18,9 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from hi2gsloc_ros.core.camera import CameraModel
-from hi2gsloc_ros.core.pnp import solve_pnp_ransac
-from hi2gsloc_ros.mapping.colmap import ColmapModel
+from hi2gsloc_ros.geometry.camera import CameraModel
+from hi2gsloc_ros.localize.pnp import solve_pnp_ransac
+from hi2gsloc_ros.formats.colmap import ColmapModel
 
 
 @dataclass

@@ -27,7 +27,7 @@ sparse_localizer:
       prior: "/hi2gsloc/prior"
       prior_fix: "/hi2gsloc/prior_fix"
       diagnostics: "/diagnostics"
-    # core.localizer.LocalizerConfig (every field is a localizer.<name> parameter; unlisted ones keep defaults)
+    # localize.pipeline.LocalizerConfig (every field is a localizer.<name> parameter; unlisted ones keep defaults)
     localizer:
       device: "cpu"               # cpu | cuda | cuda:0
       extractor: ""               # "" = the map's

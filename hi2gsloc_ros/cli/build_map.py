@@ -55,7 +55,7 @@ def make_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = make_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
-    from ..mapping.build_map import BuildConfig, BuildError, build_map, parse_geo_origin, parse_grid
+    from hi2gsloc_ros.mapping.build_map import BuildConfig, BuildError, build_map, parse_geo_origin, parse_grid
 
     argv_list = sys.argv[1:] if argv is None else list(argv)
     try:

@@ -79,13 +79,13 @@ def _digest(obj) -> str:
 
 def scene_config():
     """The embedded default scene and flight, sized for a 2-core CPU."""
-    from ..synthetic import SceneConfig
+    from hi2gsloc_ros.synthetic import SceneConfig
 
     return SceneConfig(seed=SEED, **DEMO_SCENE)
 
 
 def build_config(scene_dir: Path, map_dir: Path):
-    from ..mapping.build_map import BuildConfig
+    from hi2gsloc_ros.mapping.build_map import BuildConfig
 
     return BuildConfig(colmap=scene_dir / "sparse" / "0", images=scene_dir / "images", out=map_dir,
                        gaussians=scene_dir / "scene.ply", **DEMO_BUILD)
@@ -122,7 +122,7 @@ def _map_ok(map_dir: Path) -> bool:
     if not (map_dir / "map.yaml").is_file():
         return False
     try:
-        from ..core.map_store import MapStore
+        from hi2gsloc_ros.map.store import MapStore
 
         MapStore(map_dir)  # validates the manifest and every file's size
         return True
@@ -175,7 +175,7 @@ class MavlinkListener:
 
 # ------------------------------------------------------------------------------------------------ steps
 def make_scene(out: Path, state: dict, fresh: bool) -> Path:
-    from ..synthetic import generate_scene
+    from hi2gsloc_ros.synthetic import generate_scene
 
     scene_dir = out / "scene"
     cfg = scene_config()
@@ -197,7 +197,7 @@ def make_scene(out: Path, state: dict, fresh: bool) -> Path:
 
 
 def make_map(out: Path, scene_dir: Path, state: dict, fresh: bool) -> Path:
-    from ..mapping.build_map import build_map
+    from hi2gsloc_ros.mapping.build_map import build_map
 
     map_dir = out / "map"
     cfg = build_config(scene_dir, map_dir)
@@ -222,7 +222,7 @@ class _StackKeepingBridgeStats:
     the stack shuts down, so the demo can account for every valid pose."""
 
     def __init__(self, cfg, context):
-        from ..evaluation.replay import start_stack_in_process
+        from hi2gsloc_ros.evaluation.replay import start_stack_in_process
 
         self.handle = start_stack_in_process(cfg, context)
         self.bridge_stats = None
@@ -239,7 +239,7 @@ class _StackKeepingBridgeStats:
 
 
 def replay(out: Path, scene_dir: Path, map_dir: Path, device: str, max_frames: int | None):
-    from ..evaluation.replay import ReplayConfig, run_replay
+    from hi2gsloc_ros.evaluation.replay import ReplayConfig, run_replay
 
     listener = MavlinkListener()
     _say(f"  MAVLink: pymavlink listener (stand-in autopilot) on udp 127.0.0.1:{listener.port}")
@@ -280,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     ap.add_argument("--max-frames", type=int, default=None, help="replay only the first N images")
     args = ap.parse_args(argv)
-    from ..evaluation.replay import ReplayError
+    from hi2gsloc_ros.evaluation.replay import ReplayError
 
     # Keep DDS on this machine (the Makefile sets the same); a demo must not talk to other robots' graphs.
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")

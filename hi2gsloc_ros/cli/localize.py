@@ -13,7 +13,7 @@ Cameras (COLMAP cameras.txt, any supported model; distorted images are undistort
 Priors (optional), one line per image, '#' comments: ``NAME X Y Z`` (camera position in the map frame) or
 ``NAME QW QX QY QZ TX TY TZ`` (COLMAP world-to-camera pose). Only landmarks within ``--prior-radius`` metres
 (horizontal) of the prior are matched; images without a line get no prior.
-Config: a YAML mapping of core.localizer.LocalizerConfig fields (optionally under a top-level ``localizer:``
+Config: a YAML mapping of localize.pipeline.LocalizerConfig fields (optionally under a top-level ``localizer:``
 key); unknown keys are an error.
 
 Output: one JSON object per image and line (LocalizationResult.to_json_dict: name, status, reason, qvec, tvec,
@@ -94,7 +94,7 @@ def _data_lines(path: Path):
 
 
 def read_cameras(path: Path) -> dict:
-    from ..mapping.colmap import ColmapError, read_cameras_text
+    from hi2gsloc_ros.formats.colmap import ColmapError, read_cameras_text
 
     if not path.is_file():
         raise InputError(f"--cameras {path}: no such file")
@@ -124,7 +124,7 @@ def read_image_cameras(path: Path) -> dict[str, int]:
         except ValueError:
             pass
     if is_colmap:
-        from ..mapping.colmap import ColmapError, read_images_text
+        from hi2gsloc_ros.formats.colmap import ColmapError, read_images_text
 
         try:
             return {im.name: int(im.camera_id) for im in read_images_text(path).values()}
@@ -145,8 +145,8 @@ def read_image_cameras(path: Path) -> dict[str, int]:
 
 def read_priors(path: Path, radius: float | None):
     """NAME -> PosePrior (see the module docstring for the two line formats)."""
-    from ..core.geometry import pose_from_qvec_tvec
-    from ..core.localizer import PosePrior
+    from hi2gsloc_ros.geometry.poses import pose_from_qvec_tvec
+    from hi2gsloc_ros.localize.pipeline import PosePrior
 
     if not path.is_file():
         raise InputError(f"--prior {path}: no such file")
@@ -174,7 +174,7 @@ def read_priors(path: Path, radius: float | None):
 
 
 def read_config(path: Path | None, device: str | None):
-    from ..core.localizer import LocalizerConfig, LocalizerError
+    from hi2gsloc_ros.localize.pipeline import LocalizerConfig, LocalizerError
 
     d: dict = {}
     if path is not None:
@@ -212,14 +212,14 @@ def read_image_rgb(path: Path) -> np.ndarray | None:
 
 # ------------------------------------------------------------------------------------------------- run
 def _failed_line(name: str, reason: str) -> dict:
-    from ..core.result import FAILED, LocalizationResult
+    from hi2gsloc_ros.localize.result import FAILED, LocalizationResult
 
     return LocalizationResult(FAILED, reason, None).to_json_dict(name)
 
 
 def run(args) -> int:
-    from ..core.localizer import Localizer, LocalizerError
-    from ..core.map_store import MapError, MapStore
+    from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerError
+    from hi2gsloc_ros.map.store import MapError, MapStore
 
     image_dir = Path(args.images)
     out = Path(args.out)

@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..evaluation.bags import BagError
-from ..synthetic.scene import SceneConfig, generate_scene
+from hi2gsloc_ros.formats.bags import BagError
+from hi2gsloc_ros.synthetic.scene import SceneConfig, generate_scene
 
 _D = SceneConfig()
 

@@ -5,7 +5,7 @@ localized in-process or through the ROS graph.
 
 Definitions (the ones metrics.json and report.md use):
 - TE: distance in metres between the estimated and the ground-truth camera centres; AE: rotation angle in degrees
-  between the two camera orientations (clamped-trace formula, ``core.geometry.pose_errors``).
+  between the two camera orientations (clamped-trace formula, ``geometry.poses.pose_errors``).
 - "unfiltered": every frame's estimate that has a pose, whatever its status (what the localizer produced before
   the consistency gate had its say). Recall = share of the frames with ground truth whose estimate is within
   both thresholds; a frame without a pose counts as a miss.
@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.geometry import pose_errors
-from ..core.result import FAILED, STATUSES, UNRELIABLE, VALID
+from hi2gsloc_ros.geometry.poses import pose_errors
+from hi2gsloc_ros.localize.result import FAILED, STATUSES, UNRELIABLE, VALID
 
 # (metres, degrees): the paper's four columns (500 cm/10°, 200 cm/5°, 5 cm/5°, 2 cm/2°) plus a few in between
 # that separate "roughly right" from "good enough to fly on" for aerial scenes.

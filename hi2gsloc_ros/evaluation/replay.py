@@ -1,7 +1,7 @@
 """Replay a recorded flight (rosbag2, MCAP or sqlite3) through the localizer and write a report folder.
 
 Two modes give the same numbers (within noise), which a test checks:
-- in-process: every image goes straight into ``core.localizer.Localizer.localize`` as fast as the machine allows;
+- in-process: every image goes straight into ``localize.pipeline.Localizer.localize`` as fast as the machine allows;
 - through ROS (``through_ros=True``): the bag's images and camera infos are published into a live ROS 2 graph
   (the node stack started in this process, or an already running graph) with ``/clock`` for sim time, and the
   replay collects ``/hi2gsloc/validity`` (one record per image) and ``/hi2gsloc/pose`` (valid poses).
@@ -40,14 +40,14 @@ from typing import Callable
 import numpy as np
 import yaml
 
-from ..core.geometry import invert_pose, rotmat_to_quat
-from ..core.result import FAILED, UNRELIABLE, VALID, LocalizationResult
-from .bags import (CAMERA_INFO_TOPIC, GT_TOPIC, IMAGE_TOPIC, POSE_TOPIC, BagError, FlightBag, camera_model_from_info,
+from hi2gsloc_ros.geometry.poses import invert_pose, rotmat_to_quat
+from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID, LocalizationResult
+from hi2gsloc_ros.formats.bags import (CAMERA_INFO_TOPIC, GT_TOPIC, IMAGE_TOPIC, POSE_TOPIC, BagError, FlightBag, camera_model_from_info,
                    open_bag)
-from .metrics import FrameEval, MetricsConfig, compute_metrics, match_stamps
-from .plots import write_plots
-from .report import summary_text, write_report_md
-from .tum import TumError, format_stamp_ns, read_tum, write_tum
+from hi2gsloc_ros.evaluation.metrics import FrameEval, MetricsConfig, compute_metrics, match_stamps
+from hi2gsloc_ros.evaluation.plots import write_plots
+from hi2gsloc_ros.evaluation.report import summary_text, write_report_md
+from hi2gsloc_ros.formats.tum import TumError, format_stamp_ns, read_tum, write_tum
 
 VALIDITY_TOPIC = "/hi2gsloc/validity"
 MAP_INFO_TOPIC = "/hi2gsloc/map_info"
@@ -208,7 +208,7 @@ def load_ground_truth(cfg: ReplayConfig, bag: FlightBag) -> tuple[np.ndarray, li
         if GT_TOPIC not in bag.topics:
             return np.zeros(0, dtype=np.int64), [], "none"
         topic = GT_TOPIC
-    from .bags import POSE_TYPES
+    from hi2gsloc_ros.formats.bags import POSE_TYPES
 
     _require_topic(bag, topic, "ground-truth", POSE_TYPES)
     try:
@@ -255,8 +255,8 @@ class _Progress:
 # --------------------------------------------------------------------------------------------------------------
 def make_localizer(cfg: ReplayConfig):
     """The real Localizer over the map (imported here so metrics/plots work without torch loaded)."""
-    from ..core.localizer import Localizer, LocalizerConfig
-    from ..core.map_store import MapError, MapStore
+    from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
+    from hi2gsloc_ros.map.store import MapError, MapStore
 
     try:
         store = MapStore(cfg.map_dir)
@@ -319,7 +319,7 @@ def start_stack_in_process(cfg: ReplayConfig, context) -> _StackHandle:
     "params_file": path, "/**": {...}, "<node name>": {parameter: value}}``), merged over the replay's own
     settings (map_dir, device, localizer.* from ``cfg.localizer_config``).
     """
-    from ..nodes.stack import Stack, StackError
+    from hi2gsloc_ros.nodes.stack import Stack, StackError
 
     extra = dict(cfg.stack_params or {})
     params_file = extra.pop("params_file", None)
@@ -416,7 +416,7 @@ class _GraphReplayer:
                 self.callback_errors.append(f"{type(e).__name__}: {e}")
 
     def _on_validity(self, msg) -> None:
-        from ..nodes.conversions import parse_validity
+        from hi2gsloc_ros.nodes.conversions import parse_validity
 
         rec = parse_validity(msg)
         # Rejected frames carry no /hi2gsloc/pose; when the graph adds the estimate to the validity record
@@ -424,7 +424,7 @@ class _GraphReplayer:
         vals = {kv.key: kv.value for kv in msg.status[0].values} if msg.status else {}
         if "qvec" in vals and "tvec" in vals:
             try:
-                from ..core.geometry import pose_from_qvec_tvec
+                from hi2gsloc_ros.geometry.poses import pose_from_qvec_tvec
 
                 rec["T_cam_world"] = pose_from_qvec_tvec(np.array(json.loads(vals["qvec"]), dtype=np.float64),
                                                          np.array(json.loads(vals["tvec"]), dtype=np.float64))
@@ -435,7 +435,7 @@ class _GraphReplayer:
             self.cond.notify_all()
 
     def _on_pose(self, msg) -> None:
-        from ..nodes.conversions import T_cam_world_from_pose_msg, stamp_to_ns
+        from hi2gsloc_ros.nodes.conversions import T_cam_world_from_pose_msg, stamp_to_ns
 
         stamp = stamp_to_ns(msg.header.stamp)
         T = T_cam_world_from_pose_msg(msg.pose.pose)
@@ -479,7 +479,7 @@ class _GraphReplayer:
             time.sleep(0.05)
 
     def publish_frame(self, stamp_ns: int, image_msg, info_msg) -> float:
-        from ..nodes.conversions import ns_to_stamp
+        from hi2gsloc_ros.nodes.conversions import ns_to_stamp
 
         self.clock_pub.publish(self.Clock(clock=ns_to_stamp(stamp_ns)))
         if info_msg is not None:

@@ -5,11 +5,11 @@ Stages (each a module of its own; this file only chains them and writes the map 
 1. validate   every input before any long work (PLY readable, COLMAP model non-empty with supported cameras,
               an image file for every registered image, output folder free unless ``force``)
 2. views      per training image: undistort to pinhole with its real K (``CameraModel.undistort_image``),
-              dense features (``core.features``), one render of the Gaussians at the fine grid for blend weights +
-              visibility (``core.rasterizer``), added to the least-squares normal equations and then dropped
+              dense features (``localize.features``), one render of the Gaussians at the fine grid for blend weights +
+              visibility (``render.rasterizer``), added to the least-squares normal equations and then dropped
 3. fit        solve for every Gaussian's feature (``mapping.feature_fitting``)
 4. partition  m x n cells over the ground plane (x, y of the ENU map frame) of the Gaussian means
-5. landmarks  C.R-A.S over the training views (``core.landmarks``)
+5. landmarks  C.R-A.S over the training views (``mapping.landmarks``)
 6. detector   L-G.D trained on the views' fine maps -> targets at the visible landmarks' projections
 7. evaluate   mean cosine of rendered vs. extracted fine features on a few training views (and held-out views)
 8. write      through ``MapWriter`` (temporary sibling folder, renamed at the end: never a half-written map)
@@ -34,15 +34,15 @@ import cv2
 import numpy as np
 import torch
 
-from .. import __version__
-from ..core.camera import CameraModelError, PinholeCamera
-from ..core.detector import DetectorTrainConfig, detect_keypoints, keypoint_recall, landmark_target, train_detector
-from ..core.features import (EXTRACTORS, DenseFeatureExtractor, FeatureExtractorError, create_extractor,
+from hi2gsloc_ros import __version__
+from hi2gsloc_ros.geometry.camera import CameraModelError, PinholeCamera
+from hi2gsloc_ros.localize.detector import DetectorTrainConfig, detect_keypoints, keypoint_recall, landmark_target, train_detector
+from hi2gsloc_ros.localize.features import (EXTRACTORS, DenseFeatureExtractor, FeatureExtractorError, create_extractor,
                              heading_rotation_deg)
-from ..core.gaussians import GaussianCloud, GaussianFormatError, read_ply
-from ..core.landmarks import METHODS, LandmarkSamplingConfig, ViewForScoring, sample_landmarks
-from ..core.map_store import MapWriter
-from .feature_fitting import FeatureFitConfig, NormalEquations, render_weights, rendered_feature_cosine
+from hi2gsloc_ros.map.gaussians import GaussianCloud, GaussianFormatError, read_ply
+from hi2gsloc_ros.mapping.landmarks import METHODS, LandmarkSamplingConfig, ViewForScoring, sample_landmarks
+from hi2gsloc_ros.map.store import MapWriter
+from hi2gsloc_ros.mapping.feature_fitting import FeatureFitConfig, NormalEquations, render_weights, rendered_feature_cosine
 
 log = logging.getLogger(__name__)
 TOOL = "hi2gsloc-build-map"
@@ -108,7 +108,7 @@ class BuildConfig:
 
 
 # Detector defaults of a CPU build (DetectorTrainConfig keeps STDLoc's): positives are ~0.5 % of the pixels, and
-# with a few hundred steps unweighted BCE mostly learns "background everywhere" (see core.detector). 64 px crops
+# with a few hundred steps unweighted BCE mostly learns "background everywhere" (see localize.detector). 64 px crops
 # (72 px with context) x 2 per step: 300 steps are ~3 M pixel evaluations, about a minute on two cores.
 BUILD_DETECTOR_DEFAULTS = {"pos_weight": 10.0, "lr": 2e-3, "lr_min": 1e-3, "grad_accum": 2, "crop": 64,
                            "positive_fraction": 0.25}
@@ -161,7 +161,7 @@ def parse_geo_origin(text: str) -> tuple[float, float, float]:
 
 def validate_inputs(cfg: BuildConfig):
     """Check every input; returns (cloud, colmap model, views, holdout views). Raises BuildError."""
-    from .colmap import ColmapError, read_model
+    from hi2gsloc_ros.formats.colmap import ColmapError, read_model
 
     if cfg.extractor not in EXTRACTORS:
         raise BuildError(f"--extractor {cfg.extractor!r} is unknown; available: {sorted(EXTRACTORS)}")
@@ -198,7 +198,7 @@ def validate_inputs(cfg: BuildConfig):
         if len(cloud) == 0:
             raise BuildError(f"--gaussians {cfg.gaussians}: the PLY holds no Gaussians")
     else:
-        from .train_gaussians import TrainConfig
+        from hi2gsloc_ros.mapping.train_gaussians import TrainConfig
 
         if cfg.train_iterations < 1 or cfg.train_long_edge < 32 or cfg.train_workers < 1:
             raise BuildError(f"training needs --train-iterations >= 1, --train-long-edge >= 32 and "
@@ -231,7 +231,7 @@ def validate_inputs(cfg: BuildConfig):
         raise BuildError(f"--images {cfg.images}: {len(missing)} of {len(model.images)} images of the COLMAP model "
                          f"are missing: {', '.join(missing[:5])}{more}")
     if cloud is not None:
-        from .validation import InputValidationError, check_ply_matches_model
+        from hi2gsloc_ros.mapping.validation import InputValidationError, check_ply_matches_model
 
         try:  # a PLY in another unit or frame than the model: refuse before any long work
             check_ply_matches_model(cloud, model)
@@ -368,8 +368,8 @@ def _train_gaussians(cfg: BuildConfig, model, views: list) -> GaussianCloud:
     """RGB Gaussians trained from the training views (no --gaussians): one model, or VastGaussian-style cells
     trained independently (in worker processes) and merged seamlessly for a grid > 1x1. Checkpoints live beside
     the output folder, so an interrupted build resumes its training instead of starting over."""
-    from .partition import CellTrainConfig, merge_cells, plan_partition, train_partitioned
-    from .train_gaussians import TrainConfig, train
+    from hi2gsloc_ros.mapping.partition import CellTrainConfig, merge_cells, plan_partition, train_partitioned
+    from hi2gsloc_ros.mapping.train_gaussians import TrainConfig, train
 
     ckpt_root = cfg.out.parent / f".{cfg.out.name}.train"
     tc = TrainConfig.for_budget(cfg.train_iterations, **{

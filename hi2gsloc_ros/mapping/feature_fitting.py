@@ -40,7 +40,7 @@ import scipy.sparse as sp
 import torch
 from scipy.spatial import cKDTree
 
-from ..core.camera import PinholeCamera
+from hi2gsloc_ros.geometry.camera import PinholeCamera
 
 log = logging.getLogger(__name__)
 
@@ -277,7 +277,7 @@ class FitView:
 
 def render_weights(cloud, camera: PinholeCamera, T_cam_world: np.ndarray, backend: str = "auto"):
     """Blend weights + visibility + alpha of ``cloud`` (GaussianCloud) from one view: RenderOutput."""
-    from ..core.rasterizer import render
+    from hi2gsloc_ros.render.rasterizer import render
 
     return render(
         torch.from_numpy(cloud.means),

@@ -46,9 +46,9 @@ from typing import Sequence
 
 import numpy as np
 
-from ..core.camera import PinholeCamera
-from ..core.gaussians import GaussianCloud
-from .colmap import ColmapImage, ColmapModel, Point3D
+from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.map.gaussians import GaussianCloud
+from hi2gsloc_ros.formats.colmap import ColmapImage, ColmapModel, Point3D
 
 log = logging.getLogger(__name__)
 
@@ -364,9 +364,9 @@ def train_cell(plan: CellPlan, config: CellTrainConfig) -> str:
     """
     import torch
 
-    from ..core.gaussians import write_ply
-    from .colmap import read_model
-    from .train_gaussians import TrainConfig, train
+    from hi2gsloc_ros.map.gaussians import write_ply
+    from hi2gsloc_ros.formats.colmap import read_model
+    from hi2gsloc_ros.mapping.train_gaussians import TrainConfig, train
 
     out = cell_ply_path(config, plan)
     if out.is_file():

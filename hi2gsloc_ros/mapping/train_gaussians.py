@@ -31,7 +31,7 @@
 - Progress: a tqdm bar (iteration, loss, PSNR, Gaussian count, ETA). Evaluation on held-out views:
   ``evaluate_views`` (PSNR / SSIM of renders at the views' poses against their undistorted images).
 
-Rendering uses ``core.rasterizer.render``: the differentiable torch backend on the CPU, gsplat with
+Rendering uses ``render.rasterizer.render``: the differentiable torch backend on the CPU, gsplat with
 ``backend="auto"`` on CUDA.
 """
 
@@ -51,11 +51,12 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..core.camera import PinholeCamera
-from ..core.gaussians import SH_C0, GaussianCloud
-from ..core.rasterizer import render
-from .colmap import ColmapModel
-from .ssim import psnr, ssim, ssim_map
+from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.map.gaussians import GaussianCloud
+from hi2gsloc_ros.render.rasterizer import render, sh_to_rgb
+from hi2gsloc_ros.render.types import SH_C0
+from hi2gsloc_ros.formats.colmap import ColmapModel
+from hi2gsloc_ros.mapping.ssim import psnr, ssim, ssim_map
 
 log = logging.getLogger(__name__)
 
@@ -238,34 +239,6 @@ def init_from_points(model: ColmapModel, sh_degree: int, init_opacity: float, dr
 
 
 # ------------------------------------------------------------------------------------------------------------
-# Spherical harmonics (3DGS's eval_sh, degrees 0..3)
-# ------------------------------------------------------------------------------------------------------------
-_C1 = 0.4886025119029199
-_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154, -0.4570457994644658,
-       1.445305721320277, -0.5900435899266435)
-
-
-def eval_sh(degree: int, sh: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
-    """sh [N, K, 3], dirs [N, 3] unit view directions (camera centre -> Gaussian) -> RGB [N, 3] (+0.5, clamped ≥ 0)."""
-    out = SH_C0 * sh[:, 0]
-    if degree > 0:
-        x, y, z = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]
-        out = out - _C1 * y * sh[:, 1] + _C1 * z * sh[:, 2] - _C1 * x * sh[:, 3]
-        if degree > 1:
-            xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
-            out = (out + _C2[0] * xy * sh[:, 4] + _C2[1] * yz * sh[:, 5] + _C2[2] * (2 * zz - xx - yy) * sh[:, 6]
-                   + _C2[3] * xz * sh[:, 7] + _C2[4] * (xx - yy) * sh[:, 8])
-            if degree > 2:
-                out = (out + _C3[0] * y * (3 * xx - yy) * sh[:, 9] + _C3[1] * xy * z * sh[:, 10]
-                       + _C3[2] * y * (4 * zz - xx - yy) * sh[:, 11]
-                       + _C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * sh[:, 12]
-                       + _C3[4] * x * (4 * zz - xx - yy) * sh[:, 13] + _C3[5] * z * (xx - yy) * sh[:, 14]
-                       + _C3[6] * x * (xx - 3 * yy) * sh[:, 15])
-    return torch.clamp(out + 0.5, min=0.0)
-
-
-# ------------------------------------------------------------------------------------------------------------
 # The trainable model
 # ------------------------------------------------------------------------------------------------------------
 PARAM_NAMES = ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest")
@@ -318,7 +291,7 @@ class GaussianParams:
             return torch.clamp(SH_C0 * sh[:, 0] + 0.5, min=0.0)
         d = self.p["means"] - camera_center
         d = d / d.norm(dim=1, keepdim=True).clamp(min=1e-12)
-        return eval_sh(degree, sh, d)
+        return sh_to_rgb(sh, d, degree)
 
     # --- optimizer-state surgery ----------------------------------------------------------------------------
     def _replace(self, new: dict[str, torch.Tensor], keep: torch.Tensor | None, n_added: int) -> None:
@@ -370,7 +343,7 @@ class GaussianParams:
         if len(si):
             s = self.p["log_scales"][si].exp()
             q = torch.nn.functional.normalize(self.p["quats"][si], dim=1)
-            from ..core.rasterizer_cpu import quat_to_rotmat
+            from hi2gsloc_ros.render.backend_torch import quat_to_rotmat
 
             R = quat_to_rotmat(q)
             for _ in range(2):
@@ -586,7 +559,7 @@ def render_cloud_rgb(cloud: GaussianCloud, camera: PinholeCamera, T_cam_world: n
         colors = torch.from_numpy(cloud.colors())
     else:
         d = means - (-T[:3, :3].T @ T[:3, 3])
-        colors = eval_sh(cloud.sh_degree, torch.from_numpy(cloud.sh), d / d.norm(dim=1, keepdim=True).clamp(min=1e-12))
+        colors = sh_to_rgb(torch.from_numpy(cloud.sh), d, cloud.sh_degree)
     out = render(means, torch.from_numpy(cloud.quats), torch.from_numpy(cloud.scales()),
                  torch.from_numpy(cloud.opacities()), camera=camera, viewmat=T, colors=colors, depth=False,
                  backend=backend)

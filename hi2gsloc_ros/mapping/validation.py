@@ -25,9 +25,9 @@ from typing import Sequence
 
 import numpy as np
 
-from ..core.camera import COLMAP_CAMERA_MODELS
-from ..core.gaussians import GaussianCloud, GaussianFormatError, read_ply
-from .colmap import ColmapError, ColmapModel, read_model
+from hi2gsloc_ros.geometry.camera import COLMAP_CAMERA_MODELS
+from hi2gsloc_ros.map.gaussians import GaussianCloud, GaussianFormatError, read_ply
+from hi2gsloc_ros.formats.colmap import ColmapError, ColmapModel, read_model
 
 SUPPORTED_CAMERA_MODELS = tuple(COLMAP_CAMERA_MODELS)
 

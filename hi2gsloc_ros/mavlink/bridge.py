@@ -29,11 +29,11 @@ from typing import Callable
 
 import numpy as np
 
-from ..core.geometry import rotation_angle_deg
-from ..core.result import FAILED, STATUSES, VALID
-from .frames import extrinsics_T_body_cam
-from .link import LinkConfig, LinkStatus, MavlinkLink
-from .messages import (
+from hi2gsloc_ros.geometry.poses import rotation_angle_deg
+from hi2gsloc_ros.localize.result import FAILED, STATUSES, VALID
+from hi2gsloc_ros.mavlink.frames import extrinsics_T_body_cam
+from hi2gsloc_ros.mavlink.link import LinkConfig, LinkStatus, MavlinkLink
+from hi2gsloc_ros.mavlink.messages import (
     MESSAGE_TYPES,
     PROFILES,
     GeoOrigin,

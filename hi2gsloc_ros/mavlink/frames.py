@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from ..core.geometry import (
+from hi2gsloc_ros.geometry.poses import (
     invert_pose,
     make_pose,
     quat_multiply,

@@ -25,7 +25,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from .frames import (  # noqa: E402
+from hi2gsloc_ros.mavlink.frames import (  # noqa: E402
     body_pose_from_camera,
     camera_covariance_to_body,
     covariance_enu_to_ned,
@@ -34,7 +34,7 @@ from .frames import (  # noqa: E402
     pose_enu_flu_to_ned_frd,
     rotmat_to_euler_zyx,
 )
-from ..core.geometry import quat_to_rotmat  # noqa: E402
+from hi2gsloc_ros.geometry.poses import quat_to_rotmat  # noqa: E402
 
 PROFILES = ("px4", "ardupilot")
 MESSAGE_TYPES = ("odometry", "vision_position_estimate")

@@ -22,7 +22,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 
-from .conversions import OK, camera_info_key, diagnostic_status, stamp_to_ns
+from hi2gsloc_ros.nodes.conversions import OK, camera_info_key, diagnostic_status, stamp_to_ns
 
 T = TypeVar("T")
 

@@ -17,9 +17,9 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Pose, PoseWithCovarianceStamped, TransformStamped
 
-from ..core.camera import PinholeCamera
-from ..core.geometry import invert_pose, make_pose, quat_to_rotmat, qvec_tvec_from_pose, rotmat_to_quat
-from ..core.result import FAILED, UNRELIABLE, VALID, LocalizationResult
+from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.geometry.poses import invert_pose, make_pose, quat_to_rotmat, qvec_tvec_from_pose, rotmat_to_quat
+from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID, LocalizationResult
 
 OK = DiagnosticStatus.OK
 WARN = DiagnosticStatus.WARN
@@ -140,7 +140,7 @@ def transform_stamped(T_parent_child: np.ndarray, stamp: Time, parent: str, chil
 
 # ---------------------------------------------------------------------------------------------------- camera
 def camera_from_camera_info(msg: Any):
-    """sensor_msgs/CameraInfo -> PinholeCamera (no distortion) or core.camera.CameraModel (distorted).
+    """sensor_msgs/CameraInfo -> PinholeCamera (no distortion) or geometry.camera.CameraModel (distorted).
 
     Uses K (not P): K is the intrinsic matrix of the raw image the localizer receives. Raises CameraInfoError
     naming the bad field: zero size, uncalibrated (K[0] == 0), NaN or non-positive focal length, non-finite
@@ -169,9 +169,9 @@ def camera_from_camera_info(msg: Any):
         # point exactly as CameraModel.from_camera_info does for distorted cameras.
         return PinholeCamera(float(fx), float(fy), float(cx) + 0.5, float(cy) + 0.5, w, h)
     try:
-        from ..core.camera import CameraModel  # the formats owner's distorted models
-    except ImportError as e:  # pragma: no cover - only while core.camera lacks CameraModel
-        raise CameraInfoError("distorted camera info needs core.camera.CameraModel, which is missing") from e
+        from hi2gsloc_ros.geometry.camera import CameraModel  # the formats owner's distorted models
+    except ImportError as e:  # pragma: no cover - only while geometry.camera lacks CameraModel
+        raise CameraInfoError("distorted camera info needs geometry.camera.CameraModel, which is missing") from e
     try:
         return CameraModel.from_camera_info(w, h, str(msg.distortion_model), d, k)
     except ValueError as e:

@@ -1,5 +1,5 @@
 """What sparse_localizer and dense_refiner have in common: the map + Localizer they use (shared in the stack, their
-own when standalone), the ``localizer.*`` parameters mirrored from core.localizer.LocalizerConfig, and camera
+own when standalone), the ``localizer.*`` parameters mirrored from localize.pipeline.LocalizerConfig, and camera
 info handling (pairing, validation, conversion cached per calibration)."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ from typing import Any
 
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 
-from .common import (ReleasingLifecycleNode, CameraInfoCache, DiagnosticsReporter, LATCHED_QOS, SENSOR_QOS, Param, SharedResources,
+from hi2gsloc_ros.nodes.common import (ReleasingLifecycleNode, CameraInfoCache, DiagnosticsReporter, LATCHED_QOS, SENSOR_QOS, Param, SharedResources,
                      StageStats, declare_params, stats_check)
-from .conversions import ERROR, OK, WARN, CameraInfoError, camera_from_camera_info, camera_info_key
+from hi2gsloc_ros.nodes.conversions import ERROR, OK, WARN, CameraInfoError, camera_from_camera_info, camera_info_key
 
 # Parameters whose values are lists of mixed or nested types cannot be ROS parameters; LocalizerConfig fields
 # of these kinds keep their defaults (and are listed in the startup log).
@@ -20,7 +20,7 @@ _SCALARS = (bool, int, float, str)
 
 def localizer_config_defaults() -> dict[str, Any]:
     """LocalizerConfig().to_dict(), flattened to dotted names (nested dicts) — the ``localizer.*`` parameters."""
-    from ..core.localizer import LocalizerConfig
+    from hi2gsloc_ros.localize.pipeline import LocalizerConfig
 
     cfg = LocalizerConfig()
     d = cfg.to_dict() if hasattr(cfg, "to_dict") else dataclasses.asdict(cfg)
@@ -61,19 +61,19 @@ def localizer_params() -> tuple[list[Param], list[str]]:
     try:
         defaults = localizer_config_defaults()
     except ImportError as e:  # reported again, as a configure failure, by acquire_localizer
-        return [], [f"(core.localizer unavailable: {e})"]
+        return [], [f"(localize.pipeline unavailable: {e})"]
     for k, v in defaults.items():
         pv = _ros_param_value(v)
         if pv is None:
             skipped.append(k)
             continue
-        params.append(Param(f"localizer.{k}", pv, f"core.localizer.LocalizerConfig.{k} (see its docstring)"))
+        params.append(Param(f"localizer.{k}", pv, f"localize.pipeline.LocalizerConfig.{k} (see its docstring)"))
     return params, skipped
 
 
 def localizer_config_from_params(values: dict[str, Any]):
     """LocalizerConfig from the declared ``localizer.*`` parameter values (nested dicts rebuilt)."""
-    from ..core.localizer import LocalizerConfig
+    from hi2gsloc_ros.localize.pipeline import LocalizerConfig
 
     nested: dict[str, Any] = {}
     for name, v in values.items():
@@ -131,7 +131,7 @@ class LocalizingNode(ReleasingLifecycleNode):
         """Shared MapStore/Localizer in the stack, own ones standalone. Sets self.error and returns False on
         failure (the transition then fails with the reason logged and on /diagnostics)."""
         def make_localizer(store):
-            from ..core.localizer import Localizer
+            from hi2gsloc_ros.localize.pipeline import Localizer
 
             # The torch device is the localizer.device parameter (LocalizerConfig.device).
             return Localizer(store, localizer_config_from_params(self.p))
@@ -148,7 +148,7 @@ class LocalizingNode(ReleasingLifecycleNode):
             else:
                 if not self.p["map_dir"]:
                     raise ValueError("parameter map_dir is empty: set it to the map directory")
-                from ..core.map_store import MapStore
+                from hi2gsloc_ros.map.store import MapStore
 
                 budget = int(self.p["memory_budget_mb"] * 1024 * 1024) or None
                 self.map_store = MapStore(self.p["map_dir"], budget_bytes=budget)

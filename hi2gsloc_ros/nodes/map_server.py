@@ -1,6 +1,6 @@
 """map_server: owns the map (lifecycle node).
 
-configure  opens MAP_DIR with core.map_store.MapStore (manifest + file sizes validated; a bad map fails the
+configure  opens MAP_DIR with map.store.MapStore (manifest + file sizes validated; a bad map fails the
            transition, the reason is logged and reported on /diagnostics);
 activate   publishes /hi2gsloc/map_info (latched JSON) and starts paging cells around the current pose
            (/hi2gsloc/pose) or the optional prior (/hi2gsloc/prior) under ``memory_budget_mb``;
@@ -23,9 +23,9 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import String
 
-from .common import (ReleasingLifecycleNode, LATCHED_QOS, POSE_QOS, DiagnosticsReporter, LatestOnlyWorker, Param, SharedResources,
+from hi2gsloc_ros.nodes.common import (ReleasingLifecycleNode, LATCHED_QOS, POSE_QOS, DiagnosticsReporter, LatestOnlyWorker, Param, SharedResources,
                      StageStats, declare_params, ms_since, run_node_main, stats_check, topic_params)
-from .conversions import ERROR, OK, WARN, geo_origin_from_manifest
+from hi2gsloc_ros.nodes.conversions import ERROR, OK, WARN, geo_origin_from_manifest
 
 NODE_NAME = "map_server"
 
@@ -72,7 +72,7 @@ class MapServer(ReleasingLifecycleNode):
         try:
             if not map_dir:
                 raise ValueError("parameter map_dir is empty: set it to a map directory built by hi2gsloc-build-map")
-            from ..core.map_store import MapStore
+            from hi2gsloc_ros.map.store import MapStore
 
             self.store = MapStore(map_dir, budget_bytes=budget)
         except Exception as e:  # MapError names the bad file; anything else is reported the same way

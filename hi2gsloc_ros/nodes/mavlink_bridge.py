@@ -28,13 +28,13 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from ..core.result import FAILED, UNRELIABLE, VALID
-from ..mavlink import link as mavlink_link
-from ..mavlink.bridge import MIN_RATE_HZ, BridgeConfig, MavlinkBridge
-from ..mavlink.frames import ExtrinsicsError
-from ..mavlink.link import LinkConfig
-from ..mavlink.messages import GeoOrigin, MavlinkConfigError, read_geo_origin
-from .conversions import T_world_frame_from_pose_msg, stamp_to_ns
+from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID
+from hi2gsloc_ros.mavlink import link as mavlink_link
+from hi2gsloc_ros.mavlink.bridge import MIN_RATE_HZ, BridgeConfig, MavlinkBridge
+from hi2gsloc_ros.mavlink.frames import ExtrinsicsError
+from hi2gsloc_ros.mavlink.link import LinkConfig
+from hi2gsloc_ros.mavlink.messages import GeoOrigin, MavlinkConfigError, read_geo_origin
+from hi2gsloc_ros.nodes.conversions import T_world_frame_from_pose_msg, stamp_to_ns
 
 NODE_NAME = "mavlink_bridge"
 POSE_TOPIC = "/hi2gsloc/pose"

@@ -28,14 +28,14 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import CameraInfo, Image, NavSatFix, NavSatStatus
 
-from ..core.image_codec import ImageDecodeError, decode_image
-from ..core.result import FAILED
-from .common import (POSE_QOS, SENSOR_QOS, VALIDITY_QOS, LatestOnlyWorker, Param, SharedResources, StampBuffer,
+from hi2gsloc_ros.formats.image_codec import ImageDecodeError, decode_image
+from hi2gsloc_ros.localize.result import FAILED
+from hi2gsloc_ros.nodes.common import (POSE_QOS, SENSOR_QOS, VALIDITY_QOS, LatestOnlyWorker, Param, SharedResources, StampBuffer,
                      ms_since, run_node_main, topic_params)
-from .conversions import (ERROR, OK, WARN, T_cam_world_from_pose_msg, covariance_with_floor, geo_origin_from_manifest,
+from hi2gsloc_ros.nodes.conversions import (ERROR, OK, WARN, T_cam_world_from_pose_msg, covariance_with_floor, geo_origin_from_manifest,
                           geodetic_to_enu, ns_to_stamp, pose_with_covariance_msg, sparse_status_msg, stamp_to_ns,
                           validity_msg)
-from .localizer_base import LocalizingNode
+from hi2gsloc_ros.nodes.localizer_base import LocalizingNode
 
 NODE_NAME = "sparse_localizer"
 
@@ -250,7 +250,7 @@ class SparseLocalizerNode(LocalizingNode):
         the localizer then needs no heading search. Otherwise a position prior."""
         if not self.p["use_prior"]:
             return
-        from ..core.localizer import PosePrior
+        from hi2gsloc_ros.localize.pipeline import PosePrior
 
         radius = max(float(self.p["prior_radius_m"]), float(radius_m))
         if T_cam_world is not None:

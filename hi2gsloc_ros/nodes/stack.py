@@ -28,10 +28,10 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 
-from .common import SharedResources
-from .dense_refiner import DenseRefinerNode
-from .map_server import MapServer
-from .sparse_localizer import SparseLocalizerNode
+from hi2gsloc_ros.nodes.common import SharedResources
+from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
+from hi2gsloc_ros.nodes.map_server import MapServer
+from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode
 
 DEFAULT_NODES = ("map_server", "sparse_localizer", "dense_refiner", "mavlink_bridge")
 STACK_SECTION = "hi2gsloc_stack"

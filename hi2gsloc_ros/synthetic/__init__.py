@@ -4,8 +4,8 @@
 ``build_world(config)`` gives the in-memory terrain + texture (for rendering extra views in tests).
 """
 
-from .render import Photometric, RenderResult, render_view
-from .scene import SceneConfig, SceneError, SceneInfo, SceneWorld, build_world, generate_scene, load_scene
+from hi2gsloc_ros.synthetic.render import Photometric, RenderResult, render_view
+from hi2gsloc_ros.synthetic.scene import SceneConfig, SceneError, SceneInfo, SceneWorld, build_world, generate_scene, load_scene
 
 __all__ = [
     "Photometric", "RenderResult", "SceneConfig", "SceneError", "SceneInfo", "SceneWorld", "build_world",

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.geometry import camera_center, look_at
-from .terrain import HeightField
+from hi2gsloc_ros.geometry.poses import camera_center, look_at
+from hi2gsloc_ros.synthetic.terrain import HeightField
 
 YAW_MODES = ("along_track", "fixed", "random")
 QUERY_PATTERNS = ("between_lines", "random")
@@ -58,7 +58,7 @@ def view_pose(target_xyz: np.ndarray, altitude: float, yaw_deg: float, tilt_deg:
 
 def footprint_offsets(camera, altitude: float, yaw_deg: float, tilt_deg: float, n: int = 5) -> np.ndarray:
     """Ground offsets [n*n, 2] from the target of an n x n pixel grid of a view over flat ground (for margins)."""
-    from .render import pixel_rays
+    from hi2gsloc_ros.synthetic.render import pixel_rays
 
     T = view_pose(np.zeros(3), altitude, yaw_deg, tilt_deg)
     pin = camera.pinhole() if hasattr(camera, "pinhole") else camera

@@ -17,9 +17,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..core.camera import CameraModel, PinholeCamera
-from .terrain import HeightField
-from .texture import Texture, surface_color
+from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
+from hi2gsloc_ros.synthetic.terrain import HeightField
+from hi2gsloc_ros.synthetic.texture import Texture, surface_color
 
 SKY_COLOR = np.array([0.72, 0.80, 0.90], dtype=np.float32)
 _CHUNK = 1 << 18  # rays per batch: bounds the working memory to a few hundred MB

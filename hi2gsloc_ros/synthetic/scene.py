@@ -10,7 +10,7 @@ Output layout of ``generate_scene(config, out_dir)`` (and of ``hi2gsloc-synth``)
     OUT/images/train_XXXX.png      training images (ray-cast renders of the true surface)
     OUT/queries/images/query_XXXX.png   held-out query images (optionally with photometric changes)
     OUT/queries/{cameras,images}.txt    their camera and ground-truth poses (COLMAP text; points3D.txt empty)
-    OUT/flight_bag/                rosbag2 (MCAP) of the queries in time order (see evaluation/bags.py)
+    OUT/flight_bag/                rosbag2 (MCAP) of the queries in time order (see formats/bags.py)
     OUT/scene.yaml                 what was generated: parameters, GSD, camera, counts, files
 
 The whole tree is written into a hidden sibling folder and renamed at the end, so an interrupted run leaves
@@ -29,18 +29,18 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..core.camera import CameraModel, PinholeCamera
-from ..core.geometry import axis_angle_to_rotmat, invert_pose, make_pose, qvec_tvec_from_pose
-from ..core.gaussians import write_ply
-from ..evaluation.bags import CAMERA_INFO_TOPIC, GT_TOPIC, IMAGE_TOPIC, PRIOR_TOPIC, FlightFrame, PriorPose
-from ..evaluation.bags import write_flight_bag
-from ..mapping.colmap import ColmapImage, ColmapModel, Point3D, read_model, write_model_text
-from .flight import FlightError, View, lawnmower_overlap, lawnmower_views, query_views
-from .layout import generate_layout
-from .render import Photometric, render_view
-from .surface import default_spacing, sample_surface_gaussians
-from .terrain import HeightField, TerrainConfig, make_terrain
-from .texture import Texture, image_extent, procedural_texture, texture_from_image
+from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
+from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, invert_pose, make_pose, qvec_tvec_from_pose
+from hi2gsloc_ros.map.gaussians import write_ply
+from hi2gsloc_ros.formats.bags import CAMERA_INFO_TOPIC, GT_TOPIC, IMAGE_TOPIC, PRIOR_TOPIC, FlightFrame, PriorPose
+from hi2gsloc_ros.formats.bags import write_flight_bag
+from hi2gsloc_ros.formats.colmap import ColmapImage, ColmapModel, Point3D, read_model, write_model_text
+from hi2gsloc_ros.synthetic.flight import FlightError, View, lawnmower_overlap, lawnmower_views, query_views
+from hi2gsloc_ros.synthetic.layout import generate_layout
+from hi2gsloc_ros.synthetic.render import Photometric, render_view
+from hi2gsloc_ros.synthetic.surface import default_spacing, sample_surface_gaussians
+from hi2gsloc_ros.synthetic.terrain import HeightField, TerrainConfig, make_terrain
+from hi2gsloc_ros.synthetic.texture import Texture, image_extent, procedural_texture, texture_from_image
 
 FORMAT_VERSION = 1
 DEFAULT_START_STAMP_NS = 1_700_000_000 * 1_000_000_000  # fixed epoch so identical seeds give identical bags
@@ -193,7 +193,7 @@ def build_world(config: SceneConfig) -> SceneWorld:
 
 
 def _opaque_fraction(world: SceneWorld, camera, view: View) -> float:
-    from .render import cast_rays, pixel_rays
+    from hi2gsloc_ros.synthetic.render import cast_rays, pixel_rays
 
     pin = camera.pinhole()
     uv = np.stack(np.meshgrid(np.linspace(0.5, pin.width - 0.5, 7), np.linspace(0.5, pin.height - 0.5, 7)),

@@ -12,10 +12,10 @@ import math
 
 import numpy as np
 
-from ..core.gaussians import GaussianCloud, rgb_to_sh_dc
-from .layout import Building
-from .terrain import HeightField
-from .texture import Texture, facade_color, surface_color
+from hi2gsloc_ros.map.gaussians import GaussianCloud, rgb_to_sh_dc
+from hi2gsloc_ros.synthetic.layout import Building
+from hi2gsloc_ros.synthetic.terrain import HeightField
+from hi2gsloc_ros.synthetic.texture import Texture, facade_color, surface_color
 
 
 def rotmats_to_quats(R: np.ndarray) -> np.ndarray:

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import maximum_filter
 
-from .layout import SceneLayout
-from .noise import fbm
+from hi2gsloc_ros.synthetic.layout import SceneLayout
+from hi2gsloc_ros.synthetic.noise import fbm
 
 
 @dataclass

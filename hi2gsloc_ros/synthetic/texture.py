@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .layout import ZONE_TYPES, SceneLayout
-from .noise import fbm, value_noise
-from .terrain import _reflect
+from hi2gsloc_ros.synthetic.layout import ZONE_TYPES, SceneLayout
+from hi2gsloc_ros.synthetic.noise import fbm, value_noise
+from hi2gsloc_ros.synthetic.terrain import _reflect
 
 NEUTRAL_GROUND = np.array([0.47, 0.44, 0.37], dtype=np.float32)  # fill for transparent orthomosaic pixels
 DETAIL_WAVELENGTHS = (0.04, 0.1, 0.25)  # m
@@ -34,7 +34,7 @@ def _speckles(x, y, seed: int) -> np.ndarray:
     """Sparse small blobs (pebbles, tufts of grass, litter) [...] in [-1.6, 1.4]: at most one per grid cell of each
     scale, at a hashed position, radius and brightness. Noise alone has no distinctive points; these give a keypoint
     detector corner-like structure at 1-5 cm per pixel, where the baked base image is only a smooth gradient."""
-    from .noise import _hash01
+    from hi2gsloc_ros.synthetic.noise import _hash01
 
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)

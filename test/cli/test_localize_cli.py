@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from hi2gsloc_ros.cli.localize import main
-from hi2gsloc_ros.core.geometry import camera_center, pose_errors, pose_from_qvec_tvec, qvec_tvec_from_pose
+from hi2gsloc_ros.geometry.poses import camera_center, pose_errors, pose_from_qvec_tvec, qvec_tvec_from_pose
 
-from ..core.tiny_scene import GSD, TRAIN_CAM, build_tiny_map, render_rgb, view_pose
+from ..localize.tiny_scene import GSD, TRAIN_CAM, build_tiny_map, render_rgb, view_pose
 
 torch.set_num_threads(2)
 

@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 import yaml
 
-from hi2gsloc_ros.core.camera import PinholeCamera
-from hi2gsloc_ros.core.geometry import (axis_angle_to_rotmat, invert_pose, look_at, make_pose, pose_errors,
+from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.geometry.poses import (axis_angle_to_rotmat, invert_pose, look_at, make_pose, pose_errors,
                                         qvec_tvec_from_pose)
-from hi2gsloc_ros.core.result import LocalizationResult, StageEstimate
-from hi2gsloc_ros.evaluation.bags import FlightFrame, write_flight_bag
+from hi2gsloc_ros.localize.result import LocalizationResult, StageEstimate
+from hi2gsloc_ros.formats.bags import FlightFrame, write_flight_bag
 from hi2gsloc_ros.evaluation.replay import REPORT_FILES, ReplayConfig, ReplayError, run_replay
-from hi2gsloc_ros.evaluation.tum import read_tum, write_tum
+from hi2gsloc_ros.formats.tum import read_tum, write_tum
 
 DOMAIN_ID = 73  # this file's own DDS domain (tests of other modules use others)
 CAMERA = PinholeCamera(40.0, 40.0, 16.0, 12.0, 32, 24)
@@ -87,8 +87,9 @@ class ScriptedGraph:
         from diagnostic_msgs.msg import KeyValue
         from sensor_msgs.msg import CameraInfo, Image
 
-        from hi2gsloc_ros.core.image_codec import decode_image
-        from hi2gsloc_ros.nodes import common, conversions as cv
+        from hi2gsloc_ros.formats.image_codec import decode_image
+        from hi2gsloc_ros.nodes import common
+        from hi2gsloc_ros.nodes import conversions as cv
         from rclpy.node import Node
 
         self.localizer = ScriptedLocalizer()
@@ -365,7 +366,8 @@ REAL_LOCALIZER = {"num_dense_iterations": 2}
 @pytest.fixture(scope="module")
 def real_scene(tmp_path_factory):
     from hi2gsloc_ros.mapping.build_map import BuildConfig, build_map
-    from hi2gsloc_ros.synthetic import SceneConfig, generate_scene
+    from hi2gsloc_ros.synthetic import SceneConfig
+    from hi2gsloc_ros.synthetic import generate_scene
 
     root = tmp_path_factory.mktemp("real")
     cfg = SceneConfig(seed=3, area=60.0, altitude=40.0, width=160, height=120, num_train=9, num_query=3,
@@ -383,8 +385,8 @@ def _poses_by_stamp(out: Path) -> dict[int, dict]:
 
 
 def test_real_stack_matches_in_process(real_scene, tmp_path):
-    from hi2gsloc_ros.core.geometry import pose_from_qvec_tvec
-    from hi2gsloc_ros.evaluation.bags import open_bag
+    from hi2gsloc_ros.geometry.poses import pose_from_qvec_tvec
+    from hi2gsloc_ros.formats.bags import open_bag
 
     info, map_dir, bag = real_scene
     a = run_replay(cfg_for(map_dir, bag, tmp_path / "inproc", localizer_config=REAL_LOCALIZER))

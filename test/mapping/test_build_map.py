@@ -9,10 +9,10 @@ import torch
 import yaml
 
 from hi2gsloc_ros.cli.build_map import main
-from hi2gsloc_ros.core.camera import PinholeCamera
-from hi2gsloc_ros.core.detector import LandmarkDetector
-from hi2gsloc_ros.core.gaussians import read_ply
-from hi2gsloc_ros.core.map_store import MapStore
+from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.localize.detector import LandmarkDetector
+from hi2gsloc_ros.map.gaussians import read_ply
+from hi2gsloc_ros.map.store import MapStore
 from hi2gsloc_ros.mapping.build_map import BuildConfig, BuildError, build_map, parse_grid, partition_cells
 from hi2gsloc_ros.synthetic.scene import SceneConfig, generate_scene
 

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from hi2gsloc_ros.core.camera import PinholeCamera
-from hi2gsloc_ros.core.gaussians import GaussianCloud
-from hi2gsloc_ros.core.geometry import look_at
-from hi2gsloc_ros.core.rasterizer import BlendWeights, render
+from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.map.gaussians import GaussianCloud
+from hi2gsloc_ros.geometry.poses import look_at
+from hi2gsloc_ros.render.rasterizer import BlendWeights, render
 from hi2gsloc_ros.mapping.feature_fitting import (
     FeatureFitConfig,
     FeatureFittingError,

@@ -3,10 +3,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hi2gsloc_ros.core.camera import CameraModel, PinholeCamera
-from hi2gsloc_ros.core.gaussians import GaussianCloud
-from hi2gsloc_ros.core.geometry import look_at, qvec_tvec_from_pose
-from hi2gsloc_ros.mapping.colmap import ColmapImage, ColmapModel, Point3D
+from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
+from hi2gsloc_ros.map.gaussians import GaussianCloud
+from hi2gsloc_ros.geometry.poses import look_at, qvec_tvec_from_pose
+from hi2gsloc_ros.formats.colmap import ColmapImage, ColmapModel, Point3D
 from hi2gsloc_ros.mapping.partition import (
     PartitionError,
     box_coverage,
@@ -217,7 +217,7 @@ def test_plan_errors():
 
 # --- training cells in worker processes ------------------------------------------------------------------------
 def test_train_partitioned_in_worker_processes_and_merge(tmp_path):
-    from hi2gsloc_ros.core.gaussians import read_ply
+    from hi2gsloc_ros.map.gaussians import read_ply
     from hi2gsloc_ros.mapping.partition import CellTrainConfig, train_partitioned
     from hi2gsloc_ros.mapping.train_gaussians import TrainConfig
 

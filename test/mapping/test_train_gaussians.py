@@ -7,16 +7,16 @@ import numpy as np
 import pytest
 import torch
 
-from hi2gsloc_ros.core.camera import CameraModel
-from hi2gsloc_ros.core.gaussians import SH_C0, GaussianCloud
-from hi2gsloc_ros.core.geometry import look_at, qvec_tvec_from_pose
-from hi2gsloc_ros.core.rasterizer import render
-from hi2gsloc_ros.mapping.colmap import ColmapImage, ColmapModel, Point3D, write_model_text
+from hi2gsloc_ros.geometry.camera import CameraModel
+from hi2gsloc_ros.map.gaussians import GaussianCloud
+from hi2gsloc_ros.geometry.poses import look_at, qvec_tvec_from_pose
+from hi2gsloc_ros.render.rasterizer import render, sh_to_rgb
+from hi2gsloc_ros.render.types import SH_C0
+from hi2gsloc_ros.formats.colmap import ColmapImage, ColmapModel, Point3D, write_model_text
 from hi2gsloc_ros.mapping.train_gaussians import (
     GaussianParams,
     TrainConfig,
     TrainError,
-    eval_sh,
     evaluate_views,
     init_from_points,
     latest_checkpoint,
@@ -213,10 +213,10 @@ def test_sh_evaluation_degree_zero_and_one():
     sh = torch.zeros(2, 4, 3)
     sh[:, 0] = torch.tensor([[0.5, -0.5, 0.0]])
     d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
-    np.testing.assert_allclose(eval_sh(0, sh, d).numpy(), np.clip(SH_C0 * sh[:, 0].numpy() + 0.5, 0, None))
+    np.testing.assert_allclose(sh_to_rgb(sh, d, 0).numpy(), np.clip(SH_C0 * sh[:, 0].numpy() + 0.5, 0, None))
     sh[:, 2] = 1.0  # the z coefficient: only the view along z changes colour
-    c = eval_sh(1, sh, d)
-    assert torch.allclose(c[1], eval_sh(0, sh, d)[1]) and not torch.allclose(c[0], eval_sh(0, sh, d)[0])
+    c = sh_to_rgb(sh, d, 1)
+    assert torch.allclose(c[1], sh_to_rgb(sh, d, 0)[1]) and not torch.allclose(c[0], sh_to_rgb(sh, d, 0)[0])
 
 
 def test_training_with_sh_degree_one(scene):

@@ -13,7 +13,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from hi2gsloc_ros.core.geometry import make_pose  # noqa: E402
+from hi2gsloc_ros.geometry.poses import make_pose  # noqa: E402
 
 
 def free_udp_port() -> int:

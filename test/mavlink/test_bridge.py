@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from hi2gsloc_ros.core.result import FAILED, UNRELIABLE, VALID
+from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID
 from hi2gsloc_ros.mavlink.bridge import BridgeConfig, MavlinkBridge
 from hi2gsloc_ros.mavlink.frames import extrinsics_T_body_cam
 from hi2gsloc_ros.mavlink.link import LinkConfig

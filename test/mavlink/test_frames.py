@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from hi2gsloc_ros.core.geometry import invert_pose, look_at, make_pose, quat_to_rotmat, rotmat_to_quat
+from hi2gsloc_ros.geometry.poses import invert_pose, look_at, make_pose, quat_to_rotmat, rotmat_to_quat
 from hi2gsloc_ros.mavlink import frames
 from hi2gsloc_ros.mavlink.frames import (
     COVARIANCE_DIAGONAL_INDICES,

@@ -16,10 +16,10 @@ import rclpy
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.qos import QoSProfile
 
-from hi2gsloc_ros.core.camera import PinholeCamera
-from hi2gsloc_ros.core.geometry import look_at
-from hi2gsloc_ros.core.image_codec import encode_image_rgb8
-from hi2gsloc_ros.core.result import UNRELIABLE, VALID, LocalizationResult, StageEstimate
+from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.geometry.poses import look_at
+from hi2gsloc_ros.formats.image_codec import encode_image_rgb8
+from hi2gsloc_ros.localize.result import UNRELIABLE, VALID, LocalizationResult, StageEstimate
 from hi2gsloc_ros.nodes.conversions import ns_to_stamp
 
 
@@ -126,7 +126,7 @@ def camera_info_msg(cam: PinholeCamera, stamp_ns: int, frame_id: str = "camera_o
     m.width, m.height = int(cam.width), int(cam.height)
     m.distortion_model = "plumb_bob"
     m.d = [0.0] * 5
-    # ROS/OpenCV pixel centres are integers, the project's are at +0.5 (as in evaluation/bags.py)
+    # ROS/OpenCV pixel centres are integers, the project's are at +0.5 (as in formats/bags.py)
     cx, cy = cam.cx - 0.5, cam.cy - 0.5
     m.k = [cam.fx, 0.0, cx, 0.0, cam.fy, cy, 0.0, 0.0, 1.0]
     m.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
@@ -178,7 +178,7 @@ class FakeMapStore:
 
 
 class FakeLocalizer:
-    """Deterministic stand-in for core.localizer.Localizer, driven by tagged_image(); ``delay_s`` simulates a
+    """Deterministic stand-in for localize.pipeline.Localizer, driven by tagged_image(); ``delay_s`` simulates a
     slow localizer so the newest-only queue drops images. Records the priors it was given."""
 
     def __init__(self, delay_s: float = 0.0):
@@ -233,7 +233,7 @@ CELL = 10.0
 
 
 def _grid_cloud(ix, iy, n=200, seed=0, dim=8):
-    from hi2gsloc_ros.core.gaussians import GaussianCloud
+    from hi2gsloc_ros.map.gaussians import GaussianCloud
 
     rng = np.random.default_rng(seed)
     lo = np.array([ix * CELL, iy * CELL, 0.0])
@@ -246,7 +246,7 @@ def _grid_cloud(ix, iy, n=200, seed=0, dim=8):
 def write_grid_map(out, dim: int = 8):
     """A real map directory (MapWriter) of 2 x 2 cells of 10 m with random Gaussians and 20 landmarks, with a
     geo origin: for the map_server (it loads, pages and reports maps; it never localizes)."""
-    from hi2gsloc_ros.core.map_store import Landmarks, MapWriter
+    from hi2gsloc_ros.map.store import Landmarks, MapWriter
 
     with MapWriter(out) as w:
         for ix in range(2):

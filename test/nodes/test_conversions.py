@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from builtin_interfaces.msg import Time
 
-from hi2gsloc_ros.core.geometry import look_at
-from hi2gsloc_ros.core.result import LocalizationResult, StageEstimate
+from hi2gsloc_ros.geometry.poses import look_at
+from hi2gsloc_ros.localize.result import LocalizationResult, StageEstimate
 from hi2gsloc_ros.nodes.common import CameraInfoCache, LatestOnlyWorker, StampBuffer
 from hi2gsloc_ros.nodes.conversions import (ERROR, OK, WARN, CameraInfoError, T_base_cam_from_params,
                                             T_cam_world_from_pose_msg, T_map_base, camera_from_camera_info,

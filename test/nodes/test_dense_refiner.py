@@ -12,8 +12,8 @@ from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image
 
-from hi2gsloc_ros.core.geometry import invert_pose
-from hi2gsloc_ros.core.result import StageEstimate
+from hi2gsloc_ros.geometry.poses import invert_pose
+from hi2gsloc_ros.localize.result import StageEstimate
 from hi2gsloc_ros.nodes import dense_refiner as dense_mod
 from hi2gsloc_ros.nodes.common import POSE_QOS, SENSOR_QOS, VALIDITY_QOS, SharedResources
 from hi2gsloc_ros.nodes.conversions import (ERROR, OK, WARN, T_world_frame_from_pose_msg, covariance_with_floor,

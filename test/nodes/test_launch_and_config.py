@@ -122,6 +122,6 @@ def test_parameter_ranges_are_declared(ctx):
         d = node.describe_parameter("rotation_sigma_floor_deg")
         assert d.floating_point_range[0].to_value == 180.0
         assert node.describe_parameter("localizer.num_dense_iterations").description.startswith(
-            "core.localizer.LocalizerConfig")
+            "localize.pipeline.LocalizerConfig")
     finally:
         node.destroy_node()

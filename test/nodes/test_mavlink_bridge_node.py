@@ -14,7 +14,7 @@ from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from hi2gsloc_ros.core.geometry import rotmat_to_quat
+from hi2gsloc_ros.geometry.poses import rotmat_to_quat
 from hi2gsloc_ros.mavlink.frames import extrinsics_T_body_cam
 from hi2gsloc_ros.nodes.conversions import ns_to_stamp
 from hi2gsloc_ros.nodes.mavlink_bridge import MavlinkBridgeNode, main

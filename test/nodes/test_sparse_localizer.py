@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter
 from rclpy.lifecycle import TransitionCallbackReturn
 from sensor_msgs.msg import CameraInfo, Image, NavSatFix
 
-from hi2gsloc_ros.core.geometry import invert_pose, look_at
+from hi2gsloc_ros.geometry.poses import invert_pose, look_at
 from hi2gsloc_ros.nodes.common import POSE_QOS, SENSOR_QOS, VALIDITY_QOS, SharedResources
 from hi2gsloc_ros.nodes.conversions import ERROR, OK, WARN, T_world_frame_from_pose_msg, ns_to_stamp, parse_validity, stamp_to_ns
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode
@@ -258,7 +258,7 @@ def test_flood_at_30hz_keeps_newest_drops_stale_and_memory_is_bounded(graph):
 
 
 def test_navsatfix_prior_is_converted_with_the_map_geo_origin(graph):
-    pytest.importorskip("hi2gsloc_ros.core.localizer", reason="PosePrior comes from core.localizer")
+    pytest.importorskip("hi2gsloc_ros.localize.pipeline", reason="PosePrior comes from localize.pipeline")
     node, shared, io = _setup(graph, overrides=[Parameter("prior_radius_m", value=20.0)])
     fix_pub = graph.publisher(NavSatFix, "/hi2gsloc/prior_fix", SENSOR_QOS)
     graph.wait_matched(fix_pub)
@@ -286,7 +286,7 @@ def test_navsatfix_prior_is_converted_with_the_map_geo_origin(graph):
 def test_pose_prior_with_known_yaw_is_a_full_pose_prior(graph):
     """/hi2gsloc/prior with a yaw standard deviation <= 20 deg gives the localizer a full-pose prior (its heading
     replaces the heading search of canonical-heading maps); without a usable yaw variance it is a position."""
-    from hi2gsloc_ros.core.geometry import pose_errors
+    from hi2gsloc_ros.geometry.poses import pose_errors
     from hi2gsloc_ros.nodes.conversions import pose_msg_from_T_world_frame
 
     node, shared, io = _setup(graph)

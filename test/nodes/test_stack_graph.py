@@ -14,7 +14,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
 
-from hi2gsloc_ros.core.geometry import invert_pose, pose_errors
+from hi2gsloc_ros.geometry.poses import invert_pose, pose_errors
 from hi2gsloc_ros.nodes.common import LATCHED_QOS, POSE_QOS, SENSOR_QOS, VALIDITY_QOS
 from hi2gsloc_ros.nodes.conversions import (T_cam_world_from_pose_msg, ns_to_stamp, parse_validity,
                                             stamp_to_ns)
@@ -63,7 +63,7 @@ def _bag_messages(bag_dir: Path):
 
 
 def _ground_truth(bag_dir: Path) -> dict[int, np.ndarray]:
-    from hi2gsloc_ros.evaluation.bags import open_bag
+    from hi2gsloc_ros.formats.bags import open_bag
 
     with open_bag(bag_dir) as bag:
         return {p.stamp_ns: invert_pose(p.T_world_cam) for p in bag.poses("/ground_truth/pose")}
@@ -144,8 +144,8 @@ def test_flight_bag_through_the_stack(graph, scene_and_map):
         assert np.all(errs[:, 0] < MAX_TE_M) and np.all(errs[:, 1] < MAX_AE_DEG), errs
         # The nodes add nothing: the first image localized directly with the core Localizer (same map, same
         # config, seeded RANSAC) gives the same pose as the graph published.
-        from hi2gsloc_ros.core.image_codec import decode_image
-        from hi2gsloc_ros.core.localizer import Localizer, LocalizerConfig
+        from hi2gsloc_ros.formats.image_codec import decode_image
+        from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
         from hi2gsloc_ros.nodes.conversions import camera_from_camera_info
 
         first = images[0]
@@ -213,8 +213,8 @@ def test_separate_nodes_without_sharing_recompute_and_agree(graph, scene_and_map
     """sparse_localizer and dense_refiner as if in separate processes (no SharedResources: each opens the map,
     the refiner pairs the initial pose with its buffered image and recomputes the features): the same validity
     and pose as the one-process stack path (the direct Localizer call)."""
-    from hi2gsloc_ros.core.image_codec import decode_image
-    from hi2gsloc_ros.core.localizer import Localizer, LocalizerConfig
+    from hi2gsloc_ros.formats.image_codec import decode_image
+    from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
     from hi2gsloc_ros.nodes.conversions import camera_from_camera_info
     from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
     from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode

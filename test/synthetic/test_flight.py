@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from hi2gsloc_ros.core.camera import PinholeCamera
-from hi2gsloc_ros.core.geometry import camera_center
+from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.geometry.poses import camera_center
 from hi2gsloc_ros.synthetic.flight import (FlightError, footprint_offsets, lawnmower_overlap, lawnmower_views,
                                            query_views, random_waypoint_views, view_pose)
 from hi2gsloc_ros.synthetic.terrain import flat_terrain

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from hi2gsloc_ros.core.camera import CameraModel, PinholeCamera
-from hi2gsloc_ros.core.geometry import look_at
+from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
+from hi2gsloc_ros.geometry.poses import look_at
 from hi2gsloc_ros.synthetic.layout import generate_layout
 from hi2gsloc_ros.synthetic.render import Photometric, RenderError, cast_rays, pixel_rays, render_view, with_photometric
 from hi2gsloc_ros.synthetic.terrain import HeightField, TerrainConfig, flat_terrain, make_terrain

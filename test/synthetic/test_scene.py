@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from hi2gsloc_ros.cli.synth import main as synth_main
-from hi2gsloc_ros.core.geometry import invert_pose, quat_to_rotmat
+from hi2gsloc_ros.geometry.poses import invert_pose, quat_to_rotmat
 from hi2gsloc_ros.synthetic import scene as scene_mod
 from hi2gsloc_ros.synthetic.scene import SceneConfig, SceneError, build_world, generate_scene, load_scene
 from hi2gsloc_ros.synthetic.surface import cell_colors
@@ -336,9 +336,9 @@ def test_cli(tmp_path: Path, capsys) -> None:
 def test_scene_gaussians_render_like_the_true_surface(tiny) -> None:
     """The PLY is a usable 3DGS of the scene: the project's rasterizer renders it close to the ray-cast image,
     fully opaque, with the true depth (checks quaternion order, scale and colour conventions end to end)."""
-    from hi2gsloc_ros.core.camera import PinholeCamera
-    from hi2gsloc_ros.core.gaussians import read_ply
-    from hi2gsloc_ros.core.rasterizer import render_cloud
+    from hi2gsloc_ros.geometry.camera import PinholeCamera
+    from hi2gsloc_ros.map.gaussians import read_ply
+    from hi2gsloc_ros.render.rasterizer import render_cloud
 
     cfg, info = tiny
     world = build_world(cfg)

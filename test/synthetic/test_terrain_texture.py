@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hi2gsloc_ros.core.geometry import quat_to_rotmat
+from hi2gsloc_ros.geometry.poses import quat_to_rotmat
 from hi2gsloc_ros.synthetic.layout import generate_layout
 from hi2gsloc_ros.synthetic.noise import fbm, value_noise
 from hi2gsloc_ros.synthetic.surface import rotmats_to_quats, sample_surface_gaussians
@@ -151,7 +151,7 @@ def _one_building_layout():
 
 
 def test_walls_get_gaussians_and_facade_colour() -> None:
-    from hi2gsloc_ros.core.camera import PinholeCamera
+    from hi2gsloc_ros.geometry.camera import PinholeCamera
     from hi2gsloc_ros.synthetic.flight import view_pose
     from hi2gsloc_ros.synthetic.render import render_view
     from hi2gsloc_ros.synthetic.surface import wall_gaussians

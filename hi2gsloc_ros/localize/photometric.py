@@ -1,0 +1,475 @@
+"""Final photometric refinement: sub-pixel 2D-3D correspondences from optical flow between the query image and
+the map's RGB render at the current pose, then PnP + RANSAC.
+
+Why: the dense stage matches 1/8-resolution XFeat descriptors (upsampled, smooth), which floors its accuracy
+at ~1-4 GSD / ~0.5-1°. The map's Gaussians also carry colour (a photometric 3DGS map), so once the pose is
+within a few pixels the RGB render and the query differ by a small, smooth image motion that dense optical flow
+recovers to ~0.1 px. Each render pixel with a valid rendered depth lifts to a 3D point; its flow-displaced
+position is where that point appears in the query.
+
+Pipeline of ``photometric_correspondences``:
+1. Both images -> grey -> local mean/std normalisation (Gaussian window): removes exposure gain, offset, haze and
+   (locally) gamma differences between the map and the query; a std floor keeps flat areas flat instead of
+   amplifying noise into fake texture.
+2. Flow render -> query and back (pyramidal LK on the grid points, the default, or dense cv2.DISOpticalFlow);
+   the forward-backward consistency check rejects occlusions, mismatches and drift.
+3. Masks: render alpha, valid depth, depth discontinuities (lifting at an edge mixes two surfaces), image
+   borders on both sides, texture-less areas (min eigenvalue of the structure tensor of the normalised render).
+4. Subsample on a regular grid (``grid_step`` px) to bound PnP cost.
+
+Conventions: pixel (u, v) has its centre at (u + 0.5, v + 0.5) (PinholeCamera). Flow f at render pixel (u, v)
+means "the content at render pixel (u, v) is at query pixel (u, v) + f" (OpenCV's calc(I0=render, I1=query):
+I0(x) ≈ I1(x + f(x))), so query_uv = (u + 0.5, v + 0.5) + f(u, v) in the same continuous coordinates.
+The lift is X_cam = K⁻¹ [u + 0.5, v + 0.5, 1] · z, X_world = inverse(T_cam_world) · X_cam.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.geometry.poses import invert_pose, pose_errors
+from hi2gsloc_ros.localize.pnp import reprojection_errors, solve_pnp_ransac
+from hi2gsloc_ros.localize.result import StageEstimate
+
+# render_fn(T_cam_world [4, 4]) -> (rgb [H, W, 3] float in [0, 1] or uint8, depth [H, W], alpha [H, W])
+RenderFn = Callable[[np.ndarray], tuple]
+
+_DIS_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
+_METHODS = ("dis", "lk")
+_NORMALISATIONS = ("local", "clahe", "none")
+
+
+class PhotometricError(ValueError):
+    """Bad configuration or arrays of the wrong shape (a caller bug); bad *data* never raises."""
+
+
+@dataclass
+class PhotometricConfig:
+    """Parameters of the photometric stage (pixels of the image the camera describes)."""
+
+    # "lk" (pyramidal Lucas-Kanade on the grid points) or "dis" (dense inverse search + variational refinement).
+    # Measured on the synthetic scene: same pose accuracy (0.02-0.07 GSD self-consistent, both robust from 15 GSD /
+    # 4° off with 3 rounds), LK has the tighter per-vector tail (pure shift p99 0.16-0.19 px vs 0.37-0.51 px for
+    # DIS, whose variational smoothing leaks across weak texture) and costs half the time: LK is the default.
+    method: str = "lk"
+    dis_preset: str = "medium"
+    dis_finest_scale: int = 0  # 0 = flow at full resolution (the point of this stage is sub-pixel accuracy)
+    dis_patch_size: int = 8
+    dis_patch_stride: int = 3
+    dis_grad_descent_iterations: int = 25
+    dis_variational_iterations: int = 5
+    lk_window: int = 15
+    lk_levels: int = 3
+    normalization: str = "local"  # "local" mean/std, "clahe", or "none"
+    norm_sigma_px: float = 6.0  # Gaussian window of the local normalisation
+    norm_std_floor: float = 4.0  # grey levels (0..255): below this local std a region counts as flat
+    pre_blur_sigma_px: float = 0.7  # a light blur on both sides suppresses sensor noise and aliasing differences
+    grid_step: int = 4  # one correspondence per grid_step x grid_step cell
+    # At most this many textured grid points are tracked (evenly thinned): LK's cost is per point and PnP gains
+    # little beyond a few thousand correspondences with ~0.05 px noise.
+    max_points: int = 2500
+    border_px: int = 8  # ignore this band at the image borders (both images)
+    min_alpha: float = 0.98  # render pixels less covered than this mix map content with background
+    max_depth_step: float = 0.02  # max relative depth change to the 8 neighbours (edges are not lifted)
+    min_eig: float = 0.02  # min eigenvalue of the structure tensor of the normalised render (3x3 window)
+    fb_max_px: float = 0.3  # forward-backward consistency threshold
+    max_flow_px: float = 40.0  # flows beyond this are not trusted (the stage assumes a near-correct pose)
+    min_matches: int = 30
+    pnp_threshold_px: float = 2.0
+    pnp_max_iterations: int = 10_000
+    pnp_min_iterations: int = 200
+    pnp_confidence: float = 0.9999
+    pnp_backend: str = "auto"
+    min_inliers: int = 30
+    max_iterations: int = 2  # render -> flow -> PnP rounds (rounds after the first need render_fn)
+    converge_px: float = 0.05  # stop when the pose moved the inlier points by less than this (mean, px)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method not in _METHODS:
+            raise PhotometricError(f"PhotometricConfig.method must be one of {_METHODS}, got {self.method!r}")
+        if self.dis_preset not in _DIS_PRESETS:
+            raise PhotometricError(f"PhotometricConfig.dis_preset must be one of {tuple(_DIS_PRESETS)}, "
+                                   f"got {self.dis_preset!r}")
+        if self.normalization not in _NORMALISATIONS:
+            raise PhotometricError(f"PhotometricConfig.normalization must be one of {_NORMALISATIONS}, "
+                                   f"got {self.normalization!r}")
+        for name in ("grid_step", "max_iterations", "lk_window", "lk_levels", "max_points"):
+            if int(getattr(self, name)) < 1:
+                raise PhotometricError(f"PhotometricConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("fb_max_px", "pnp_threshold_px", "norm_sigma_px", "max_flow_px"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise PhotometricError(f"PhotometricConfig.{name} must be finite and > 0, got {v}")
+
+
+@dataclass
+class PhotometricMatches:
+    """Correspondences of one render/query pair.
+
+    query_uv [M, 2] float64 query pixels (centre convention +0.5); render_uv [M, 2] the render pixels they come
+    from; points3d [M, 3] float64 world points; weights [M] float64 in (0, 1] (1 = perfect forward-backward
+    agreement on strong texture). stats: flow statistics (median / p90 flow and fb error over the kept points,
+    counts after each mask). reason: why there are (next to) no matches; empty when fine.
+    """
+
+    query_uv: np.ndarray
+    render_uv: np.ndarray
+    points3d: np.ndarray
+    weights: np.ndarray
+    stats: dict = field(default_factory=dict)
+    reason: str = ""
+
+    def __len__(self) -> int:
+        return int(self.query_uv.shape[0])
+
+
+def _empty(reason: str, stats: dict | None = None) -> PhotometricMatches:
+    z2 = np.zeros((0, 2))
+    return PhotometricMatches(z2, z2.copy(), np.zeros((0, 3)), np.zeros(0), dict(stats or {}), reason)
+
+
+def _to_numpy(x) -> np.ndarray:
+    if hasattr(x, "detach"):  # torch tensor from the rasterizer
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def _grey(img: np.ndarray) -> np.ndarray:
+    """[H, W, 3] or [H, W] uint8 / float in [0, 1] -> grey [H, W] float32 in 0..255."""
+    import cv2
+
+    a = np.asarray(img)
+    if a.dtype == np.uint8:
+        f = a.astype(np.float32)
+    else:
+        f = np.clip(np.nan_to_num(a.astype(np.float32)), 0.0, 1.0) * 255.0
+    if f.ndim == 3:
+        f = cv2.cvtColor(f, cv2.COLOR_RGB2GRAY)
+    return f
+
+
+def normalize_image(grey: np.ndarray, config: PhotometricConfig, valid: np.ndarray | None = None) -> np.ndarray:
+    """grey [H, W] float32 0..255 -> [H, W] float32, photometrically normalised (zero local mean, unit local
+    std, clipped to ±4). ``valid`` [H, W] bool: where the image has content; the statistics are taken over it
+    only (normalised convolution) so background does not bleed into the border of the content."""
+    import cv2
+
+    g = grey.astype(np.float32)
+    if config.pre_blur_sigma_px > 0:
+        g = cv2.GaussianBlur(g, (0, 0), config.pre_blur_sigma_px)
+    if config.normalization == "none":
+        return (g - 128.0) / 64.0
+    if config.normalization == "clahe":
+        clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8))
+        return (clahe.apply(np.clip(g, 0, 255).astype(np.uint8)).astype(np.float32) - 128.0) / 64.0
+    s = float(config.norm_sigma_px)
+    if valid is None:
+        mu = cv2.GaussianBlur(g, (0, 0), s)
+        m2 = cv2.GaussianBlur(g * g, (0, 0), s)
+    else:
+        w = valid.astype(np.float32)
+        ws = np.maximum(cv2.GaussianBlur(w, (0, 0), s), 1e-3)
+        mu = cv2.GaussianBlur(g * w, (0, 0), s) / ws
+        m2 = cv2.GaussianBlur(g * g * w, (0, 0), s) / ws
+    var = np.maximum(m2 - mu * mu, 0.0)
+    n = (g - mu) / np.sqrt(var + config.norm_std_floor ** 2)
+    if valid is not None:
+        n = np.where(valid, n, 0.0)
+    return np.clip(n, -4.0, 4.0).astype(np.float32)
+
+
+def _to_u8(n: np.ndarray) -> np.ndarray:
+    # DIS and LK take 8-bit images: ±4 normalised units -> 0..255 (32 grey levels per unit std keeps the
+    # quantisation step far below the texture contrast).
+    return np.clip(np.round(128.0 + 31.0 * n), 0, 255).astype(np.uint8)
+
+
+def _dis(config: PhotometricConfig):
+    import cv2
+
+    d = cv2.DISOpticalFlow_create(_DIS_PRESETS[config.dis_preset])
+    d.setFinestScale(int(config.dis_finest_scale))
+    d.setPatchSize(int(config.dis_patch_size))
+    d.setPatchStride(int(config.dis_patch_stride))
+    d.setGradientDescentIterations(int(config.dis_grad_descent_iterations))
+    d.setVariationalRefinementIterations(int(config.dis_variational_iterations))
+    d.setUseMeanNormalization(True)
+    d.setUseSpatialPropagation(True)
+    return d
+
+
+def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Sample img [H, W, C] at float array-index coordinates x, y [M] (index = pixel centre) -> [M, C]."""
+    import cv2
+
+    mx = x.astype(np.float32).reshape(-1, 1)
+    my = y.astype(np.float32).reshape(-1, 1)
+    out = cv2.remap(img.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(len(x), -1)
+
+
+def _depth_ok(depth: np.ndarray, max_step: float) -> np.ndarray:
+    """[H, W] True where depth is finite, > 0 and within max_step (relative) of its 8 neighbours."""
+    import cv2
+
+    d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    k = np.ones((3, 3), np.uint8)
+    # 3x3 max - min (grey dilation / erosion): one pass each instead of eight shifted comparisons. Border
+    # pixels see a replicated border, and a 0 (nothing rendered) neighbour makes the min 0, so it is rejected.
+    lo = cv2.erode(d, k, borderType=cv2.BORDER_REPLICATE)
+    hi = cv2.dilate(d, k, borderType=cv2.BORDER_REPLICATE)
+    return (lo > 0) & ((hi - lo) <= max_step * d)
+
+
+def photometric_correspondences(
+    query_rgb: np.ndarray,
+    rendered_rgb,
+    rendered_depth,
+    rendered_alpha,
+    camera: PinholeCamera,
+    T_cam_world: np.ndarray,
+    config: PhotometricConfig | None = None,
+    query_valid: np.ndarray | None = None,
+) -> PhotometricMatches:
+    """2D-3D correspondences from optical flow between the map render and the query.
+
+    query_rgb [H, W, 3] uint8 (or [H, W] grey); rendered_rgb [H, W, 3] float in [0, 1] or uint8 (numpy or
+    torch); rendered_depth [H, W] camera z (0 / non-finite = nothing rendered); rendered_alpha [H, W];
+    camera: the PinholeCamera of both images (H = camera.height, W = camera.width); T_cam_world [4, 4]: the
+    pose the render was made at. query_valid [H, W] bool | None: False where the query has no content
+    (undistortion fill). -> PhotometricMatches (no exception for bad data: an empty result with a reason).
+    Raises PhotometricError only for arrays whose shape does not fit the camera.
+    """
+    import cv2
+
+    cfg = config or PhotometricConfig()
+    H, W = int(camera.height), int(camera.width)
+    q = np.asarray(query_rgb)
+    rgb = _to_numpy(rendered_rgb)
+    depth = _to_numpy(rendered_depth).astype(np.float64)
+    alpha = _to_numpy(rendered_alpha).astype(np.float32)
+    for name, a, nd in (("query_rgb", q, None), ("rendered_rgb", rgb, None), ("rendered_depth", depth, 2),
+                        ("rendered_alpha", alpha, 2)):
+        if a.shape[:2] != (H, W) or (nd is not None and a.ndim != nd):
+            raise PhotometricError(f"{name} has shape {list(a.shape)}, camera is {W}x{H}")
+    T = np.asarray(T_cam_world, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return _empty("render pose is not a finite 4x4 matrix")
+    stats: dict = {}
+
+    # --- masks on the render side ---------------------------------------------------------------------------
+    covered = np.nan_to_num(alpha) >= cfg.min_alpha
+    valid_r = covered & _depth_ok(depth, cfg.max_depth_step)
+    stats["render_valid_fraction"] = float(valid_r.mean())
+    if not valid_r.any():
+        return _empty("render is empty: no pixel with alpha >= %.2f and a valid depth" % cfg.min_alpha, stats)
+    b = int(cfg.border_px)
+    inner = np.zeros((H, W), bool)
+    inner[b:H - b, b:W - b] = True
+
+    gq = _grey(q)
+    gr = _grey(rgb)
+    qvalid = None if query_valid is None else np.asarray(query_valid, bool)
+    nq = normalize_image(gq, cfg, qvalid)
+    nr = normalize_image(gr, cfg, covered)
+    # Texture: the min eigenvalue of the structure tensor of the normalised render, so "textured" means the
+    # same thing in a dark and in a bright region; flat areas stay at ~0 thanks to the std floor.
+    eig = cv2.cornerMinEigenVal(nr, 3, 3)
+    textured = eig >= cfg.min_eig
+
+    # --- grid of candidate render pixels ---------------------------------------------------------------------
+    s = int(cfg.grid_step)
+    vv, uu = np.mgrid[s // 2:H:s, s // 2:W:s]
+    uu, vv = uu.ravel(), vv.ravel()
+    cand = valid_r[vv, uu] & inner[vv, uu]
+    stats["grid_points"] = int(uu.size)
+    stats["after_render_mask"] = int(cand.sum())
+    cand &= textured[vv, uu]
+    stats["after_texture"] = int(cand.sum())
+    if cand.sum() < 4:
+        return _empty(f"render is texture-less: {int(cand.sum())} textured grid points", stats)
+    uu, vv = uu[cand], vv[cand]
+    if len(uu) > cfg.max_points:  # thin evenly in row-major order, which keeps the spatial spread
+        pick = np.unique(np.linspace(0, len(uu) - 1, int(cfg.max_points)).round().astype(int))
+        uu, vv = uu[pick], vv[pick]
+    stats["tracked"] = int(len(uu))
+    eig_c = eig[vv, uu]
+
+    # --- flow render -> query, with a forward-backward check -------------------------------------------------
+    ir, iq = _to_u8(nr), _to_u8(nq)
+    if cfg.method == "dis":
+        dis = _dis(cfg)
+        fwd = dis.calc(ir, iq, None)  # I_render(x) ≈ I_query(x + fwd(x))
+        bwd = dis.calc(iq, ir, None)  # I_query(y) ≈ I_render(y + bwd(y))
+        f = fwd[vv, uu].astype(np.float64)
+        xq = uu + f[:, 0]
+        yq = vv + f[:, 1]
+        bb = _bilinear(bwd, xq, yq).astype(np.float64)
+        fb = np.hypot(f[:, 0] + bb[:, 0], f[:, 1] + bb[:, 1])
+        tracked = np.ones(len(uu), bool)
+    else:
+        p0 = np.stack([uu, vv], 1).astype(np.float32).reshape(-1, 1, 2)
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+        win = (int(cfg.lk_window), int(cfg.lk_window))
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(ir, iq, p0, None, winSize=win, maxLevel=int(cfg.lk_levels), criteria=crit)
+        p2, st2, _ = cv2.calcOpticalFlowPyrLK(iq, ir, p1, None, winSize=win, maxLevel=int(cfg.lk_levels), criteria=crit)
+        p1 = p1.reshape(-1, 2).astype(np.float64)
+        p2 = p2.reshape(-1, 2).astype(np.float64)
+        tracked = (st1.ravel() == 1) & (st2.ravel() == 1)
+        f = p1 - np.stack([uu, vv], 1)
+        xq, yq = p1[:, 0], p1[:, 1]
+        fb = np.hypot(p2[:, 0] - uu, p2[:, 1] - vv)
+    mag = np.hypot(f[:, 0], f[:, 1])
+    keep = tracked & np.isfinite(fb) & (fb <= cfg.fb_max_px) & (mag <= cfg.max_flow_px)
+    stats["after_fb"] = int(keep.sum())
+    # Query side: inside the image away from the border, and on query content.
+    keep &= (xq >= b) & (xq <= W - 1 - b) & (yq >= b) & (yq <= H - 1 - b)
+    if qvalid is not None:
+        xi = np.clip(np.round(xq), 0, W - 1).astype(int)
+        yi = np.clip(np.round(yq), 0, H - 1).astype(int)
+        keep &= qvalid[yi, xi]
+    stats["after_query_mask"] = int(keep.sum())
+    if keep.sum() < 4:
+        reason = f"only {int(keep.sum())} consistent flow vectors (of {len(uu)} textured grid points)"
+        return _empty(reason, stats)
+    uu, vv, f, fb, eig_c = uu[keep], vv[keep], f[keep], fb[keep], eig_c[keep]
+    mag = mag[keep]
+    stats.update(
+        flow_median_px=float(np.median(mag)), flow_p90_px=float(np.percentile(mag, 90)),
+        fb_median_px=float(np.median(fb)), fb_p90_px=float(np.percentile(fb, 90)),
+    )
+
+    # --- lift the render pixels -------------------------------------------------------------------------------
+    ur = uu + 0.5  # pixel centres in the project's continuous coordinates
+    vr = vv + 0.5
+    z = depth[vv, uu]
+    Xc = np.stack([(ur - camera.cx) / camera.fx * z, (vr - camera.cy) / camera.fy * z, z], axis=1)
+    T_wc = invert_pose(T)
+    p3 = Xc @ T_wc[:3, :3].T + T_wc[:3, 3]
+    query_uv = np.stack([ur + f[:, 0], vr + f[:, 1]], axis=1)
+    render_uv = np.stack([ur, vr], axis=1)
+    # Weight: forward-backward agreement times texture strength (saturating), both in (0, 1].
+    w = (1.0 / (1.0 + (fb / (0.5 * cfg.fb_max_px)) ** 2)) * (eig_c / (eig_c + cfg.min_eig))
+    return PhotometricMatches(query_uv, render_uv, p3, w, stats)
+
+
+def _mean_motion_px(T_a: np.ndarray, T_b: np.ndarray, p3: np.ndarray, camera: PinholeCamera) -> float:
+    """Mean image displacement [px] of points p3 [N, 3] between poses T_a and T_b."""
+    if len(p3) == 0:
+        return float("inf")
+    ua = _project(T_a, p3, camera)
+    ub = _project(T_b, p3, camera)
+    return float(np.mean(np.hypot(ua[:, 0] - ub[:, 0], ua[:, 1] - ub[:, 1])))
+
+
+def _project(T: np.ndarray, p3: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+    Xc = p3 @ T[:3, :3].T + T[:3, 3]
+    z = np.maximum(Xc[:, 2], 1e-9)
+    return np.stack([camera.fx * Xc[:, 0] / z + camera.cx, camera.fy * Xc[:, 1] / z + camera.cy], axis=1)
+
+
+def refine_pose_photometric(
+    query_rgb: np.ndarray,
+    camera: PinholeCamera,
+    T_init: np.ndarray,
+    *,
+    rendered: tuple | None = None,
+    render_fn: RenderFn | None = None,
+    config: PhotometricConfig | None = None,
+    query_valid: np.ndarray | None = None,
+    name: str = "photometric",
+) -> tuple[StageEstimate, dict]:
+    """Refine T_init [4, 4] (world-to-camera) by flow against the map's RGB render, PnP + RANSAC on the result.
+
+    query_rgb [H, W, 3] uint8 on ``camera``'s grid. rendered: (rgb, depth, alpha) rendered at T_init on the same
+    grid; or render_fn(T) -> (rgb, depth, alpha), called at T_init and again after each pose update (up to
+    config.max_iterations rounds; without render_fn only one round is possible). query_valid [H, W] bool | None.
+
+    -> (StageEstimate(name, T or None, num_matches, num_inliers, reason), info). T is None (with the reason)
+    when the first round finds no pose; a failure in a later round keeps the previous round's pose and says so
+    in the reason. info: "rounds" (per-round stats), "inlier_points2d" [M, 2] / "inlier_points3d" [M, 3] of the
+    final round (for covariance / gate), "rms_reproj_px", "delta_t_m" / "delta_deg" (final vs T_init),
+    "timings_ms". Never raises for bad data (render errors become a reason).
+    """
+    cfg = config or PhotometricConfig()
+    t_start = time.perf_counter()
+    info: dict = {"rounds": [], "timings_ms": {}}
+    T0 = np.asarray(T_init, dtype=np.float64)
+    if T0.shape != (4, 4) or not np.all(np.isfinite(T0)):
+        return StageEstimate(name, None, 0, 0, "initial pose is not a finite 4x4 matrix"), info
+    if rendered is None and render_fn is None:
+        raise PhotometricError("refine_pose_photometric needs rendered=(rgb, depth, alpha) or render_fn")
+    T = T0
+    best: StageEstimate | None = None
+    rounds = int(cfg.max_iterations) if render_fn is not None else 1
+    for k in range(rounds):
+        rinfo: dict = {}
+        tr = time.perf_counter()
+        try:
+            img = rendered if (k == 0 and rendered is not None) else render_fn(T)
+        except (ValueError, RuntimeError) as e:  # a render failure ends refinement, not the process
+            img = None
+            rinfo["reason"] = f"render failed: {type(e).__name__}: {e}"
+        rinfo["render_ms"] = (time.perf_counter() - tr) * 1e3
+        if img is None:
+            reason = rinfo.get("reason", "render returned nothing")
+            info["rounds"].append(rinfo)
+            if best is None:
+                return StageEstimate(name, None, 0, 0, reason), _finish(info, t_start, T0, None)
+            best.reason = f"round {k + 1}: {reason}; kept round {k}"
+            break
+        tf = time.perf_counter()
+        m = photometric_correspondences(query_rgb, img[0], img[1], img[2], camera, T, cfg, query_valid)
+        rinfo["flow_ms"] = (time.perf_counter() - tf) * 1e3
+        rinfo.update(m.stats)
+        rinfo["num_matches"] = len(m)
+        fail = ""
+        pnp = None
+        if len(m) < cfg.min_matches:
+            fail = m.reason or f"only {len(m)} photometric matches < {cfg.min_matches}"
+        else:
+            tp = time.perf_counter()
+            pnp = solve_pnp_ransac(m.query_uv, m.points3d, camera, cfg.pnp_threshold_px, cfg.pnp_max_iterations,
+                                   cfg.pnp_min_iterations, cfg.pnp_confidence, cfg.pnp_backend, cfg.seed)
+            rinfo["pnp_ms"] = (time.perf_counter() - tp) * 1e3
+            if not pnp.success:
+                fail = pnp.reason
+            elif pnp.num_inliers < cfg.min_inliers:
+                fail = f"{pnp.num_inliers} photometric inliers < {cfg.min_inliers}"
+        if fail:
+            rinfo["reason"] = fail
+            info["rounds"].append(rinfo)
+            if best is None:
+                return StageEstimate(name, None, len(m), 0 if pnp is None else pnp.num_inliers, fail), \
+                    _finish(info, t_start, T0, None)
+            best.reason = f"round {k + 1}: {fail}; kept round {k}"
+            break
+        p2, p3 = m.query_uv[pnp.inliers], m.points3d[pnp.inliers]
+        err = reprojection_errors(pnp.T_cam_world, p2, p3, camera)
+        moved = _mean_motion_px(T, pnp.T_cam_world, p3, camera)
+        rinfo.update(num_inliers=pnp.num_inliers, rms_reproj_px=float(np.sqrt(np.mean(err ** 2))), moved_px=moved)
+        info["rounds"].append(rinfo)
+        T = pnp.T_cam_world
+        best = StageEstimate(name, T.copy(), len(m), pnp.num_inliers)
+        info["inlier_points2d"], info["inlier_points3d"] = p2, p3
+        info["inlier_weights"] = m.weights[pnp.inliers]
+        info["rms_reproj_px"] = rinfo["rms_reproj_px"]
+        # Converged: re-rendering would move the points by less than the flow's own noise.
+        if moved < cfg.converge_px:
+            break
+    return best, _finish(info, t_start, T0, best.T_cam_world)
+
+
+def _finish(info: dict, t_start: float, T0: np.ndarray, T: np.ndarray | None) -> dict:
+    info["timings_ms"]["total"] = (time.perf_counter() - t_start) * 1e3
+    if T is not None:
+        dt, dr = pose_errors(T, T0)
+        info["delta_t_m"], info["delta_deg"] = dt, dr
+    return info

@@ -1,0 +1,320 @@
+"""Render a set of 3D Gaussians from a pinhole camera: RGB, N-channel features, expected depth, alpha,
+per-Gaussian visibility and (optionally) the sparse per-pixel blending weights.
+
+One entry point, ``render``; three backends with the same conventions (gsplat 1.5.3, METHOD.md §9):
+
+- ``"cpu"`` (alias ``"torch"``): pure torch (``render.backend_torch``), differentiable with autograd, runs on the
+  tensors' device.
+- ``"numba"``: forward-only compiled tile kernel on the CPU (``render.backend_numba``), imported lazily; several
+  times faster than "cpu", no autograd (asking it for a gradient raises).
+- ``"gsplat"``: ``gsplat.rasterization`` on CUDA (``render.backend_gsplat``), imported lazily.
+- ``"auto"``: gsplat when ``torch.cuda.is_available()`` and ``import gsplat`` works; else numba when no
+  gradient is needed (grad mode off, or no input requires grad), the inputs are on the CPU and numba imports;
+  else cpu.
+
+Conventions: ``viewmat`` is world-to-camera (``T_cam_world``) in OpenCV axes (x right, y down, z forward);
+the camera is a ``PinholeCamera`` with its real principal point; the centre of pixel (u, v) is
+(u + 0.5, v + 0.5). Depth is the expected camera z of the Gaussian means, ``Σ w·z / Σ w``, and 0 where the
+accumulated alpha is 0. With frozen geometry, a rendered channel is linear in the per-Gaussian values:
+``out[p] = Σ_j w_pj f_j`` with the weights of ``BlendWeights`` (what feature fitting by least squares needs).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.render.types import BlendWeights, RasterizerError, RenderOutput, sh_to_rgb
+
+__all__ = ["BlendWeights", "RasterizerError", "RenderOutput", "gsplat_available", "numba_available", "render",
+           "render_cloud", "resolve_backend", "sh_to_rgb"]
+
+_BACKENDS = ("auto", "cpu", "torch", "gsplat", "numba")
+_MODES = ("classic", "antialiased")
+
+
+def gsplat_available() -> bool:
+    """True when the gsplat backend can run here (CUDA present and ``import gsplat`` works)."""
+    if not torch.cuda.is_available():
+        return False
+    try:
+        import gsplat  # noqa: F401
+    except Exception:  # ImportError, or a broken CUDA build raising at import
+        return False
+    return True
+
+
+_NUMBA_OK: bool | None = None
+
+
+def numba_available() -> bool:
+    """True when the numba backend can run here (``render.backend_numba`` imports, i.e. numba is installed).
+    Importing it does not compile anything; the kernels compile on first use, or load from numba's cache."""
+    global _NUMBA_OK
+    if _NUMBA_OK is None:
+        try:
+            from hi2gsloc_ros.render import backend_numba as rasterizer_numba  # noqa: F401
+        except Exception:  # ImportError, or a numba / llvmlite build that does not fit this numpy
+            _NUMBA_OK = False
+        else:
+            _NUMBA_OK = True
+    return _NUMBA_OK
+
+
+def resolve_backend(backend: str, *, needs_grad: bool = True, device: torch.device | str | None = None) -> str:
+    """The backend ``render`` uses: "cpu", "gsplat" or "numba". ``needs_grad`` / ``device`` describe the render
+    (the defaults, "a gradient may be needed" and the CPU, make "auto" choose between gsplat and cpu only)."""
+    if backend not in _BACKENDS:
+        raise RasterizerError(f"backend must be one of {_BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        if gsplat_available():
+            return "gsplat"
+        on_cpu = device is None or torch.device(device).type == "cpu"
+        return "numba" if (not needs_grad and on_cpu and numba_available()) else "cpu"
+    if backend == "torch":
+        return "cpu"
+    return backend
+
+
+def _as_tensor(name: str, x: Any, device, dtype) -> torch.Tensor:
+    if isinstance(x, np.ndarray):
+        x = torch.from_numpy(np.ascontiguousarray(x))
+    elif not isinstance(x, torch.Tensor):
+        try:
+            x = torch.as_tensor(x)
+        except Exception as exc:
+            raise RasterizerError(f"{name} must be a tensor or array, got {type(x).__name__}") from exc
+    if not (x.is_floating_point()):
+        raise RasterizerError(f"{name} must be floating point, got dtype {x.dtype}")
+    if device is not None and x.device != device:
+        x = x.to(device)
+    if dtype is not None and x.dtype != dtype:
+        x = x.to(dtype)
+    return x
+
+
+def _check_shape(name: str, x: torch.Tensor, shape: tuple) -> None:
+    ok = x.dim() == len(shape) and all(s is None or s == d for s, d in zip(shape, x.shape))
+    if not ok:
+        want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
+        raise RasterizerError(f"{name} must have shape {want}, got {list(x.shape)}")
+
+
+def _check_finite(name: str, x: torch.Tensor) -> None:
+    # One reduction instead of isfinite's three passes: any NaN/inf makes the float64 sum non-finite; only
+    # then (or on an overflowing sum of huge finite values) is the exact count taken.
+    if x.numel() and not math.isfinite(float(x.detach().sum(dtype=torch.float64))):
+        bad = int((~torch.isfinite(x.detach())).sum())
+        if bad:
+            raise RasterizerError(f"{name} contains {bad} NaN/inf values")
+
+
+def render(
+    means,
+    quats,
+    scales,
+    opacities,
+    *,
+    camera: PinholeCamera,
+    viewmat,
+    colors=None,
+    features=None,
+    depth: bool = True,
+    visibility: bool = False,
+    blend_weights: bool = False,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    eps2d: float = 0.3,
+    rasterize_mode: str = "classic",
+    background=None,
+    backend: str = "auto",
+) -> RenderOutput:
+    """Render Gaussians from one camera.
+
+    means [N, 3] world, quats [N, 4] (w, x, y, z; normalised inside), scales [N, 3] (activated, > 0),
+    opacities [N] (activated, in [0, 1]), colors [N, 3] | None, features [N, D] | None (float16 is upcast),
+    viewmat [4, 4] world-to-camera (torch or numpy). Everything is converted to the dtype and device of
+    ``means`` (float32 or float64).
+
+    Returns ``RenderOutput`` with rgb [H, W, 3] (+ (1 - alpha)·background when given), features [H, W, D],
+    depth [H, W] (expected camera z, 0 where alpha is 0), alpha [H, W], visible [N] bool and
+    ``BlendWeights`` as requested. Empty sets and sets entirely behind the camera give zero images.
+    Raises ``RasterizerError`` naming the bad input.
+    """
+    if not isinstance(camera, PinholeCamera):
+        raise RasterizerError(f"camera must be a PinholeCamera, got {type(camera).__name__}")
+    if rasterize_mode not in _MODES:
+        raise RasterizerError(f"rasterize_mode must be one of {_MODES}, got {rasterize_mode!r}")
+    if not (math.isfinite(near_plane) and near_plane > 0):
+        raise RasterizerError(f"near_plane must be finite and > 0, got {near_plane}")
+    if not (far_plane > near_plane):
+        raise RasterizerError(f"far_plane must be > near_plane, got far_plane={far_plane} near_plane={near_plane}")
+    if not (math.isfinite(eps2d) and eps2d >= 0):
+        raise RasterizerError(f"eps2d must be finite and >= 0, got {eps2d}")
+    resolve_backend(backend)  # validates the name; "auto" is decided below, once the inputs are known
+
+    means = _as_tensor("means", means, None, None)
+    if means.dtype not in (torch.float32, torch.float64):
+        means = means.float()
+    device, dtype = means.device, means.dtype
+    quats = _as_tensor("quats", quats, device, dtype)
+    scales = _as_tensor("scales", scales, device, dtype)
+    opacities = _as_tensor("opacities", opacities, device, dtype)
+    viewmat = _as_tensor("viewmat", viewmat, device, dtype)
+    _check_shape("means", means, (None, 3))
+    n = means.shape[0]
+    _check_shape("quats", quats, (n, 4))
+    _check_shape("scales", scales, (n, 3))
+    _check_shape("opacities", opacities, (n,))
+    _check_shape("viewmat", viewmat, (4, 4))
+    for name, x in (("means", means), ("quats", quats), ("scales", scales), ("opacities", opacities),
+                    ("viewmat", viewmat)):
+        _check_finite(name, x)
+    if n and bool((scales <= 0).any()):
+        raise RasterizerError(f"scales must be > 0 (activated), found {int((scales <= 0).sum())} entries <= 0")
+    if n and bool(((opacities < 0) | (opacities > 1)).any()):
+        raise RasterizerError("opacities must be activated values in [0, 1]")
+    if n and bool((quats.detach().norm(dim=-1) == 0).any()):
+        raise RasterizerError("quats contains zero-norm rows")
+    vm = viewmat.detach().double().cpu()
+    if not torch.allclose(vm[3], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)):
+        raise RasterizerError(f"viewmat bottom row must be [0, 0, 0, 1], got {vm[3].tolist()}")
+    if not torch.allclose(vm[:3, :3] @ vm[:3, :3].T, torch.eye(3, dtype=torch.float64), atol=1e-4):
+        raise RasterizerError("viewmat rotation block is not orthonormal")
+    if colors is not None:
+        colors = _as_tensor("colors", colors, device, dtype)
+        _check_shape("colors", colors, (n, 3))
+        _check_finite("colors", colors)
+    if features is not None:
+        features = _as_tensor("features", features, device, dtype)
+        _check_shape("features", features, (n, None))
+        _check_finite("features", features)
+    if background is not None:
+        if colors is None:
+            raise RasterizerError("background is only used with colors; colors is None")
+        background = _as_tensor("background", background, device, dtype).reshape(-1)
+        _check_shape("background", background, (3,))
+        _check_finite("background", background)
+
+    inputs = [x for x in (means, quats, scales, opacities, viewmat, colors, features, background) if x is not None]
+    needs_grad = torch.is_grad_enabled() and any(x.requires_grad for x in inputs)
+    backend = resolve_backend(backend, needs_grad=needs_grad, device=device)
+    if backend == "numba":
+        if needs_grad:
+            raise RasterizerError("backend 'numba' is forward-only, but an input requires grad (use backend 'cpu' "
+                                  "or 'auto', or render under torch.no_grad())")
+        if not numba_available():
+            raise RasterizerError("backend 'numba' needs the numba package, which does not import here")
+    kwargs = dict(
+        camera=camera, viewmat=viewmat, colors=colors, features=features, depth=depth, visibility=visibility,
+        blend_weights=blend_weights, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
+        antialiased=rasterize_mode == "antialiased", background=background,
+    )
+    if backend == "gsplat":
+        from hi2gsloc_ros.render.backend_gsplat import render_gsplat
+
+        return render_gsplat(means, quats, scales, opacities, **kwargs)
+    if backend == "numba":
+        from hi2gsloc_ros.render.backend_numba import render_numba
+
+        return render_numba(means, quats, scales, opacities, **kwargs)
+    return _render_cpu(means, quats, scales, opacities, **kwargs)
+
+
+def _render_cpu(means, quats, scales, opacities, *, camera, viewmat, colors, features, depth, visibility,
+                blend_weights, near_plane, far_plane, eps2d, antialiased, background) -> RenderOutput:
+    from hi2gsloc_ros.render.backend_torch import render_torch
+
+    H, W = int(camera.height), int(camera.width)
+    blocks = [x for x in (colors, features) if x is not None]
+    r = render_torch(
+        means, quats, scales, opacities, viewmat, blocks,
+        fx=float(camera.fx), fy=float(camera.fy), cx=float(camera.cx), cy=float(camera.cy), width=W, height=H,
+        depth=depth, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, antialiased=antialiased,
+    )
+    alpha = r.alpha.reshape(H, W)
+    images = list(r.images)
+    rgb = feats = None
+    if colors is not None:
+        rgb = images.pop(0).reshape(H, W, 3)
+        if background is not None:
+            rgb = rgb + (1.0 - alpha)[..., None] * background
+    if features is not None:
+        feats = images.pop(0).reshape(H, W, features.shape[1])
+    depth_img = None
+    if depth:
+        # gsplat "ED": Σ w z / max(Σ w, 1e-10), which is 0 where nothing was blended.
+        depth_img = (r.depth_sum / torch.clamp(r.alpha, min=1e-10)).reshape(H, W)
+    visible = weights = None
+    if visibility or blend_weights:
+        with torch.no_grad():
+            pos = r.pair_weight.detach() > 0
+            if visibility:
+                visible = torch.zeros(means.shape[0], dtype=torch.bool, device=means.device)
+                visible[r.gauss_ids[r.pair_gauss[pos].long()]] = True
+            if blend_weights:
+                weights = BlendWeights(
+                    pixel=r.pair_pixel[pos].long(),
+                    gaussian=r.gauss_ids[r.pair_gauss[pos].long()],
+                    weight=r.pair_weight.detach()[pos].float(),
+                    height=H,
+                    width=W,
+                )
+    return RenderOutput(rgb=rgb, features=feats, depth=depth_img, alpha=alpha, visible=visible, weights=weights)
+
+
+def render_cloud(
+    cloud,
+    camera: PinholeCamera,
+    T_cam_world,
+    *,
+    with_rgb: bool = True,
+    with_features: bool = True,
+    sh_degree: int | None = None,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype = torch.float32,
+    **kw,
+) -> RenderOutput:
+    """Render a GaussianCloud-like object (numpy attributes means [N,3], quats [N,4], log_scales [N,3],
+    opacity_logits [N], sh [N,K,3], features [N,D] | None) from ``T_cam_world`` [4, 4].
+
+    Colours come from the SH coefficients up to ``sh_degree`` (default: all the cloud has), view-dependent for
+    degree > 0; degree 0 is ``0.5 + C0·dc`` clamped at 0. ``kw`` goes to ``render`` (depth, visibility,
+    blend_weights, near_plane, far_plane, eps2d, rasterize_mode, background, backend).
+    """
+    for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
+        if not hasattr(cloud, name):
+            raise RasterizerError(f"cloud has no attribute {name!r}")
+
+    def t(name, x):
+        return _as_tensor(name, x, torch.device(device), dtype)
+
+    means = t("means", cloud.means)
+    logits = t("opacity_logits", cloud.opacity_logits)
+    log_scales = t("log_scales", cloud.log_scales)
+    _check_finite("log_scales", log_scales)
+    colors = None
+    if with_rgb:
+        sh = t("sh", cloud.sh)
+        if sh.dim() != 3 or sh.shape[2] != 3 or sh.shape[0] != means.shape[0]:
+            raise RasterizerError(f"sh must have shape [N, K, 3] with N={means.shape[0]}, got {list(sh.shape)}")
+        full = int(round(math.sqrt(sh.shape[1]))) - 1
+        degree = full if sh_degree is None else min(int(sh_degree), full)
+        dirs = None
+        if degree > 0:
+            T = np.asarray(T_cam_world, dtype=np.float64)
+            centre = -T[:3, :3].T @ T[:3, 3]
+            dirs = means - torch.as_tensor(centre, dtype=dtype, device=means.device)
+        colors = sh_to_rgb(sh, dirs, degree)
+    features = None
+    if with_features and getattr(cloud, "features", None) is not None:
+        features = t("features", np.asarray(cloud.features, dtype=np.float32))
+    return render(
+        means, t("quats", cloud.quats), torch.exp(log_scales), torch.sigmoid(logits),
+        camera=camera, viewmat=T_cam_world, colors=colors, features=features, **kw,
+    )
