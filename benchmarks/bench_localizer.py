@@ -1,4 +1,4 @@
-"""Localizer benchmark on synthetic aerial scenes with exact ground truth (issue "The Hi²-GSLoc localizer").
+"""Localizer benchmark on synthetic aerial scenes with exact ground truth.
 
 Scene matrix: texture {procedural, aukerman orthomosaic, seneca orthomosaic} x altitude {80 m, 150 m} x camera
 {nadir, 30° oblique} = 12 scenes (``hi2gsloc_ros.synthetic.generate_scene``), each with its own map
@@ -381,7 +381,7 @@ def render_md(doc: dict) -> str:
           f"Recorded {doc['started_utc']} – {doc.get('updated_utc', '')} UTC with `{doc['command']}`.", "",
           f"Machine: {m['cpu_model']}, nproc {m['nproc']}, torch {m['torch']} with {m['torch_threads']} threads, "
           f"OMP_WAIT_POLICY={m['omp_wait_policy']}, Python {m['python']}. Load average (1/5/15 min) at start "
-          f"{m['load_start']}, now {m.get('load_now', '')}: the 2 cores are shared with other engineers' work, so "
+          f"{m['load_start']}, at the end {m.get('load_now', '')}: the 2 cores are shared with other engineers' work, so "
           f"wall times are under contention; CPU time (process_time, all threads of this process) is given beside "
           f"them.", "",
           "Sizes: " + doc["sizes"], "",
@@ -514,7 +514,7 @@ def render_md(doc: dict) -> str:
     L += ["## Build and generation times (s, wall)", "", "| item | s |", "|---|---|"]
     for k, v in doc.get("build_times", {}).items():
         L.append(f"| {k} | {v} |")
-    L += ["", f"Benchmark wall time so far: {doc.get('elapsed_s', 0):.0f} s.", ""]
+    L += ["", f"Wall time of the invocation that wrote this file: {doc.get('elapsed_s', 0):.0f} s.", ""]
     if doc.get("errors"):
         L += ["## Errors", ""] + [f"- {k}: {v}" for k, v in doc["errors"].items()] + [""]
     return "\n".join(L)

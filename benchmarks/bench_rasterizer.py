@@ -57,7 +57,7 @@ NOTES = """Notes:
   the other work on the machine than the wall time; on an otherwise idle machine expect a wall time of about
   the CPU time divided by 1.5-2 (most passes run on both cores; the pixel sort does not).
 - OpenMP waiting: with torch's default (spinning) OpenMP wait policy and the cores taken by other processes,
-  every parallel region waits for a descheduled thread. Measured during this session (50k Gaussians, 640x480,
+  every parallel region waits for a descheduled thread. Measured on this machine on 2026-12-12 (50k Gaussians, 640x480,
   RGB + depth forward, load average ~10): default policy 6-10 s wall / 1.9-3.4 s CPU, `OMP_WAIT_POLICY=PASSIVE`
   1.8-2.1 s wall / 0.73 s CPU, one thread 2.4-2.7 s wall / 0.75 s CPU. A node sharing its CPU should be
   started with `OMP_WAIT_POLICY=PASSIVE` (it must be in the environment before torch is imported).
@@ -70,9 +70,9 @@ NOTES = """Notes:
   stable int32 sort of the pair pixel ids and the two random gathers through its permutation about 40 %,
   some 35 streaming passes over the pair arrays (span expansion, α polynomial, exp, log1p, float64 running
   sum, masks) about 45 %, the CSR products about 5 %, projection and culling about 10 %. The pair count is set
-  by the semantics (every pixel with α >= 1/255), so the remaining factor to the §6 targets needed fused
-  pair-stage kernels, not more torch-level restructuring: that is the numba backend for everything without a
-  gradient. Training (fwd+bwd) still runs on the torch backend.
+  by the semantics (every pixel with α >= 1/255), so the gap of the torch backend to the §6 targets is closed
+  by fused pair-stage kernels, not by torch-level restructuring: that is the numba backend, used for everything
+  without a gradient. Training (fwd+bwd) runs on the torch backend.
 - numba timings: at 1M Gaussians the blending is bound by memory latency (random per-Gaussian reads); the
   per-tile gathered copy of the sorted entries halves it. A map stored in spatial (e.g. Morton) order of its
   Gaussians would make the remaining per-Gaussian reads (projection, colour/feature rows) cache-friendly too.
