@@ -130,7 +130,7 @@ def main(argv=None):
     ap.add_argument("--num-landmarks", type=int, default=4096)
     ap.add_argument("--detector-iterations", type=int, default=150)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--dense-iterations", type=int, default=3, help="LocalizerConfig.num_dense_iterations")
+    ap.add_argument("--dense-iterations", type=int, default=3, help="LocalizerConfig.dense.num_iterations")
     ap.add_argument("--skip-localizer", action="store_true", help="SIFT baseline and training PSNR only")
     ap.add_argument("--skip-sift", action="store_true", help="no SIFT baseline (e.g. a second localizer setting)")
     ap.add_argument("--partition-grid", default="1x1", help="build a partitioned map (VastGaussian cells), e.g. 2x1")
@@ -239,6 +239,7 @@ def sift_run(report, train_model, image_dir, train_ids, queries):
 
 
 def localizer_run(report, map_dir, manifest, dense_iterations, queries):
+    from hi2gsloc_ros.localize.config import DenseConfig
     from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
     from hi2gsloc_ros.map.store import MapStore
 
@@ -247,7 +248,7 @@ def localizer_run(report, map_dir, manifest, dense_iterations, queries):
     report["map"] = {"build_seconds": timings["total"], "train_seconds": timings.get("train_gaussians"),
                      "bytes": size, "dir": str(map_dir), "timings_s": timings}
     store = MapStore(map_dir)
-    loc = Localizer(store, LocalizerConfig(num_dense_iterations=dense_iterations))
+    loc = Localizer(store, LocalizerConfig(dense=DenseConfig(num_iterations=dense_iterations)))
     stage_err: dict[str, list] = {}
     status_counts = {"valid": 0, "unreliable": 0, "failed": 0}
     rows, times = [], []

@@ -60,6 +60,7 @@ sys.path.insert(0, str(REPO))
 from hi2gsloc_ros.geometry.camera import PinholeCamera  # noqa: E402
 from hi2gsloc_ros.localize.gate import consistency_gate  # noqa: E402
 from hi2gsloc_ros.geometry.poses import pose_errors  # noqa: E402
+from hi2gsloc_ros.localize.config import DenseConfig, FeaturesConfig, PhotometricConfig, SparseConfig  # noqa: E402
 from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig  # noqa: E402
 from hi2gsloc_ros.map.store import MapStore  # noqa: E402
 from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID  # noqa: E402
@@ -230,9 +231,9 @@ def record_from(result, T_gt, gsd, name, photometric, wall_ms, cpu_ms, num_dense
     timings = dict(result.timings_ms)
     if num_dense is not None and num_dense != len(dense):
         dense = dense[:num_dense]
-        dec = consistency_gate(result.sparse, dense, max_rotation_deg=cfg.gate_rotation_deg,
-                               max_translation_m=cfg.gate_translation_m or None,
-                               min_sparse_inliers=cfg.min_sparse_inliers, min_dense_inliers=cfg.min_dense_inliers,
+        dec = consistency_gate(result.sparse, dense, max_rotation_deg=cfg.gate.rotation_deg,
+                               max_translation_m=cfg.gate.translation_m or None,
+                               min_sparse_inliers=cfg.sparse.min_inliers, min_dense_inliers=cfg.dense.min_inliers,
                                dense_expected=num_dense > 0)
         status, reason = dec.status, dec.reason
         dropped = sum(timings.get(f"dense_{i + 1}", 0.0) for i in range(num_dense, len(result.dense)))
@@ -614,7 +615,7 @@ def main(argv=None) -> int:
     doc = {"started_utc": now.strftime("%Y-%m-%d %H:%M"),
            "command": "cd /work/main && " + " ".join(shlex.quote(x) for x in [".venv/bin/python", "benchmarks/bench_localizer.py", *(argv if argv is not None else sys.argv[1:])]),
            "machine": machine_info(),
-           "localizer_sha256": __import__("hashlib").sha256((REPO / "hi2gsloc_ros" / "core" / "localizer.py").read_bytes()).hexdigest(),
+           "localizer_sha256": __import__("hashlib").sha256(b"".join(f.read_bytes() for f in sorted((REPO / "hi2gsloc_ros" / "localize").glob("*.py")))).hexdigest(),
            "sizes": (f"images {WIDTH}x{HEIGHT} (fx = 0.8·W = {0.8 * WIDTH:g} px, centred principal point), fine grid 320 px "
                      f"(the map's), {NUM_TRAIN} training views per map (lawnmower), area side {AREA_PER_ALTITUDE:g}× altitude "
                      f"(200 m at 80 m, 375 m at 150 m; orthomosaics: longer side), ~{TARGET_GAUSSIANS // 1000}k Gaussians per "
@@ -720,11 +721,11 @@ def main(argv=None) -> int:
         nq = a.ablation_queries
         variants = {f"dense_iterations_{k}": k for k in range(6)}
         guarded(f"{ABLATION_SCENE} dense sweep", do_run, abl, nq, "dense_iterations_5",
-                LocalizerConfig(num_dense_iterations=5, photometric=False), variants=variants)
+                LocalizerConfig(dense=DenseConfig(num_iterations=5), photometric=PhotometricConfig(enabled=False)), variants=variants)
         if time_left():
-            guarded("detector_xfeat", do_run, abl, nq, "detector_xfeat", LocalizerConfig(detector="xfeat"))
+            guarded("detector_xfeat", do_run, abl, nq, "detector_xfeat", LocalizerConfig(sparse=SparseConfig(detector="xfeat")))
         if time_left():
-            guarded("matcher_mnn", do_run, abl, nq, "matcher_mnn", LocalizerConfig(matcher="mnn"))
+            guarded("matcher_mnn", do_run, abl, nq, "matcher_mnn", LocalizerConfig(dense=DenseConfig(matcher="mnn")))
         if time_left():
             guarded("landmarks_random", do_run, abl, nq, "landmarks_random", LocalizerConfig(), sampling="random")
         if time_left():
@@ -755,7 +756,7 @@ def main(argv=None) -> int:
 
 def timing_640(a, spec, doc, save, nq_gen) -> None:
     """A handful of 640x480 queries (fx 512, the same field of view) against the ablation scene's map, localized
-    on a 640 px fine grid (LocalizerConfig(fine_long_edge=640)): the latency of the ≤ 1 s target."""
+    on a 640 px fine grid (LocalizerConfig(features=FeaturesConfig(fine_long_edge=640))): the latency of the ≤ 1 s target."""
     from hi2gsloc_ros.synthetic.render import render_view
     from hi2gsloc_ros.synthetic.scene import build_world
 
@@ -774,13 +775,13 @@ def timing_640(a, spec, doc, save, nq_gen) -> None:
         for name, T, _ in [info.queries[i] for i in idx]:
             r = render_view(world.terrain, world.texture, cam, T, supersample=2)
             qs.append((name, r.rgb, T, False))
-        loc = Localizer(store, LocalizerConfig(fine_long_edge=640))
+        loc = Localizer(store, LocalizerConfig(features=FeaturesConfig(fine_long_edge=640)))
         gsd640 = info.config.altitude / cam.fx
         recs = run_queries(loc, qs, cam, gsd640)
         cache.write_text(json.dumps(recs, default=_json_default))
     doc["timing_640"] = {
         "note": (f"{a.timing_640} queries of {spec['name']} re-rendered at 640x480 (fx 512), localized against its map "
-                 f"(built from 320x240 views) with LocalizerConfig(fine_long_edge=640): features, matching and the "
+                 f"(built from 320x240 views) with LocalizerConfig(features=FeaturesConfig(fine_long_edge=640)): features, matching and the "
                  f"dense renders all run at 640x480 / 640x480 fine grid. Accuracy here is secondary (map features were "
                  f"fitted at 320 px); GSD(640) = altitude / 512."),
         "num_gaussians": n_g, "summary": summarize(recs["main"]), "records": recs["main"]}

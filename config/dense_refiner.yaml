@@ -29,9 +29,11 @@ dense_refiner:
       pose: "/hi2gsloc/pose"
       validity: "/hi2gsloc/validity"
       diagnostics: "/diagnostics"
-    localizer:
+    localizer:                    # localize.config.LocalizerConfig: localizer.<section>.<field>
       device: "cpu"
-      num_dense_iterations: 3
-      gate_rotation_deg: 20.0
-      min_dense_inliers: 20
-      dense_ransac_threshold_px: 8.0
+      dense:
+        num_iterations: 3
+        min_inliers: 20
+        ransac_threshold_px: 8.0
+      gate:
+        rotation_deg: 20.0

@@ -12,18 +12,26 @@ hi2gsloc_stack:                   # read by hi2gsloc-stack only: which nodes to 
     map_frame: "map"
     diagnostics_period_s: 1.0
     # One Localizer serves both localizing nodes in the stack: set its LocalizerConfig fields here, once.
+    # Every field of localize.config.LocalizerConfig is a parameter localizer.<section>.<field> (docs/NODES.md);
+    # the flat names of earlier releases (localizer.num_dense_iterations, ...) are still accepted, with a warning.
     localizer:
       device: "cpu"               # cpu | cuda | cuda:0
-      extractor: ""               # "" = the map's
-      fine_long_edge: 0           # 0 = the map's
-      max_keypoints: 2048
-      min_sparse_inliers: 12
-      heading_candidates: 4       # canonical-heading maps, no pose prior: north-up rotations tried (360/n apart)
-      prior_heading_min_inlier_ratio: 0.3  # a pose prior's heading explaining fewer matches -> heading search
-      num_dense_iterations: 3
-      gate_rotation_deg: 20.0
-      min_dense_inliers: 20
-      max_scale_ratio: 4.0
+      features:
+        extractor: ""             # "" = the map's
+        fine_long_edge: 0         # 0 = the map's
+        max_scale_ratio: 4.0
+      sparse:
+        max_keypoints: 2048
+        min_inliers: 12
+        heading_candidates: 4     # canonical-heading maps, no pose prior: north-up rotations tried (360/n apart)
+        prior_heading_min_inlier_ratio: 0.3  # a pose prior's heading explaining fewer matches -> heading search
+      dense:
+        num_iterations: 3
+        min_inliers: 20
+      photometric:
+        enabled: true
+      gate:
+        rotation_deg: 20.0
 
 map_server:
   ros__parameters:

@@ -27,14 +27,17 @@ sparse_localizer:
       prior: "/hi2gsloc/prior"
       prior_fix: "/hi2gsloc/prior_fix"
       diagnostics: "/diagnostics"
-    # localize.pipeline.LocalizerConfig (every field is a localizer.<name> parameter; unlisted ones keep defaults)
+    # localize.config.LocalizerConfig (every field is a localizer.<section>.<field> parameter; unlisted ones keep
+    # their defaults)
     localizer:
       device: "cpu"               # cpu | cuda | cuda:0
-      extractor: ""               # "" = the map's
-      fine_long_edge: 0           # 0 = the map's
-      max_keypoints: 2048
-      min_sparse_inliers: 12
-      heading_candidates: 4       # canonical-heading maps, no pose prior: north-up rotations tried (360/n apart)
-      prior_heading_min_inlier_ratio: 0.3  # a pose prior's heading explaining fewer matches -> heading search
-      sparse_ransac_threshold_px: 12.0
-      max_scale_ratio: 4.0
+      features:
+        extractor: ""             # "" = the map's
+        fine_long_edge: 0         # 0 = the map's
+        max_scale_ratio: 4.0
+      sparse:
+        max_keypoints: 2048
+        min_inliers: 12
+        heading_candidates: 4     # canonical-heading maps, no pose prior: north-up rotations tried (360/n apart)
+        prior_heading_min_inlier_ratio: 0.3  # a pose prior's heading explaining fewer matches -> heading search
+        ransac_threshold_px: 12.0

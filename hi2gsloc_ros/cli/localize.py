@@ -239,7 +239,7 @@ def run(args) -> int:
     config = read_config(Path(args.config) if args.config else None, args.device)
     priors = {}
     if args.prior:
-        radius = args.prior_radius if args.prior_radius is not None else (config.prior_radius_m or 100.0)
+        radius = args.prior_radius if args.prior_radius is not None else (config.sparse.prior_radius_m or 100.0)
         if not radius > 0:
             raise InputError(f"--prior-radius must be > 0, got {radius}")
         priors = read_priors(Path(args.prior), radius)

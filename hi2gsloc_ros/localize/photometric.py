@@ -36,6 +36,7 @@ from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.geometry.poses import invert_pose, pose_errors
 from hi2gsloc_ros.localize.pnp import reprojection_errors, solve_pnp_ransac
 from hi2gsloc_ros.localize.result import StageEstimate
+from hi2gsloc_ros.render.rasterizer import render_cloud
 
 # render_fn(T_cam_world [4, 4]) -> (rgb [H, W, 3] float in [0, 1] or uint8, depth [H, W], alpha [H, W])
 RenderFn = Callable[[np.ndarray], tuple]
@@ -53,6 +54,14 @@ class PhotometricError(ValueError):
 class PhotometricConfig:
     """Parameters of the photometric stage (pixels of the image the camera describes)."""
 
+    # --- the stage in the localizer (PhotometricStage) ---
+    enabled: bool = True  # run after the dense iterations (the localizer's ``photometric.enabled``)
+    # A jump the flow cannot have produced from a near-correct pose means it locked onto something else: beyond
+    # these limits the stage keeps the dense pose. Shift in fine-grid pixels at the scene depth (the coarser of
+    # the query's and the map's fine pixels, see PhotometricStage).
+    max_shift_gsd: float = 8.0
+    max_deg: float = 3.0
+    # --- the flow and PnP ---
     # "lk" (pyramidal Lucas-Kanade on the grid points) or "dis" (dense inverse search + variational refinement).
     # Measured on the synthetic scene: same pose accuracy (0.02-0.07 GSD self-consistent, both robust from 15 GSD /
     # 4° off with 3 rounds), LK has the tighter per-vector tail (pure shift p99 0.16-0.19 px vs 0.37-0.51 px for
@@ -473,3 +482,50 @@ def _finish(info: dict, t_start: float, T0: np.ndarray, T: np.ndarray | None) ->
         dt, dr = pose_errors(T, T0)
         info["delta_t_m"], info["delta_deg"] = dt, dr
     return info
+
+
+class PhotometricStage:
+    """The photometric stage of the localizer: ``refine_pose_photometric`` against the map's RGB render at the
+    fine grid, with a jump limit (a jump the flow cannot have produced from a near-correct pose means it locked
+    onto something else; the stage then gives no pose and the caller keeps the dense pose).
+
+    map_store: anything with ``gaussians_for_view(camera, T_cam_world)``; gsd_fn(T_cam_world, camera) -> metres
+    per fine pixel at the scene below the camera (the jump limit is in those pixels).
+    """
+
+    def __init__(self, map_store, config: PhotometricConfig, render_backend: str, device,
+                 gsd_fn: Callable[[np.ndarray, PinholeCamera], float]) -> None:
+        self.map_store = map_store
+        self.config = config
+        self.render_backend = render_backend
+        self.device = device
+        self.gsd_fn = gsd_fn
+
+    def run(self, image_fine: np.ndarray, camera: PinholeCamera, T_cam_world: np.ndarray,
+            query_valid: np.ndarray | None = None) -> tuple[StageEstimate, np.ndarray | None, np.ndarray | None]:
+        """image_fine [Hf, Wf, 3] uint8 on the fine grid of ``camera``. -> (StageEstimate "photometric",
+        inlier 2D [M, 2], 3D [M, 3]); the estimate has no pose (and a reason) when it fails or jumps too far."""
+        cfg = self.config
+
+        def render_rgb(T):
+            cloud = self.map_store.gaussians_for_view(camera, T)
+            if cloud is None or len(cloud) == 0:
+                raise ValueError("no map Gaussians in view")
+            out = render_cloud(cloud, camera, T, with_rgb=True, with_features=False, device=self.device,
+                               backend=self.render_backend)
+            return out.rgb.cpu().numpy(), out.depth.cpu().numpy(), out.alpha.cpu().numpy()
+
+        try:
+            st, info = refine_pose_photometric(image_fine, camera, T_cam_world, render_fn=render_rgb, config=cfg,
+                                               query_valid=query_valid)
+        except (ValueError, RuntimeError, PhotometricError) as e:  # never let this stage end the query
+            return StageEstimate("photometric", None, 0, 0, f"{type(e).__name__}: {e}"), None, None
+        if st.T_cam_world is None:
+            return st, None, None
+        gsd = self.gsd_fn(T_cam_world, camera)
+        if info["delta_t_m"] > cfg.max_shift_gsd * gsd or info["delta_deg"] > cfg.max_deg:
+            return StageEstimate("photometric", None, st.num_matches, st.num_inliers,
+                                 f"photometric moved {info['delta_t_m']:.2f} m / {info['delta_deg']:.2f} deg "
+                                 f"(limits {cfg.max_shift_gsd * gsd:.2f} m / {cfg.max_deg} deg): "
+                                 f"kept the dense pose"), None, None
+        return st, info["inlier_points2d"], info["inlier_points3d"]

@@ -36,7 +36,8 @@ import torch
 
 from hi2gsloc_ros import __version__
 from hi2gsloc_ros.geometry.camera import CameraModelError, PinholeCamera
-from hi2gsloc_ros.localize.detector import DetectorTrainConfig, detect_keypoints, keypoint_recall, landmark_target, train_detector
+from hi2gsloc_ros.localize.detector import detect_keypoints
+from hi2gsloc_ros.mapping.detector_training import DetectorTrainConfig, keypoint_recall, landmark_target, train_detector
 from hi2gsloc_ros.localize.features import (EXTRACTORS, DenseFeatureExtractor, FeatureExtractorError, create_extractor,
                              heading_rotation_deg)
 from hi2gsloc_ros.map.gaussians import GaussianCloud, GaussianFormatError, read_ply

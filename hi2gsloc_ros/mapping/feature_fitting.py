@@ -32,8 +32,8 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Iterable
 
 import numpy as np
 import scipy.sparse as sp
@@ -41,6 +41,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.settings import settings_from_dict
 
 log = logging.getLogger(__name__)
 
@@ -71,12 +72,9 @@ class FeatureFitConfig:
     prior: str = "splat"
 
     @classmethod
-    def from_dict(cls, d: dict | None) -> "FeatureFitConfig":
-        d = dict(d or {})
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise FeatureFittingError(f"unknown feature fitting option(s) {sorted(unknown)}")
-        return cls(**d)
+    def from_dict(cls, d: dict | None) -> FeatureFitConfig:
+        """Defaults overridden by ``d`` (hi2gsloc_ros.settings: unknown keys and wrong types are errors)."""
+        return settings_from_dict(cls, d, FeatureFittingError, "feature fitting option")
 
 
 @dataclass
@@ -115,7 +113,8 @@ class NormalEquations:
         Returns the number of pixels used."""
         H, W = int(weights.height), int(weights.width)
         if target.ndim != 3 or target.shape[0] != self.dim or tuple(target.shape[1:]) != (H, W):
-            raise FeatureFittingError(f"target must be [{self.dim}, {H}, {W}] to match the render, got {tuple(target.shape)}")
+            raise FeatureFittingError(f"target must be [{self.dim}, {H}, {W}] to match the render, "
+                                      f"got {tuple(target.shape)}")
         pix = weights.pixel.detach().cpu().numpy().astype(np.int64)
         gid = weights.gaussian.detach().cpu().numpy().astype(np.int64)
         w = weights.weight.detach().cpu().numpy().astype(np.float64)
@@ -329,7 +328,7 @@ def rendered_feature_cosine(weights, features: np.ndarray | torch.Tensor, target
                             min_alpha: float = 0.05) -> float:
     """Mean per-pixel cosine between the rendered (Σ w f, then L2-normalised) and target [D, H, W] features, over
     the pixels with alpha >= min_alpha (all rendered pixels when alpha is None)."""
-    f = torch.as_tensor(np.asarray(features, np.float32) if not isinstance(features, torch.Tensor) else features).float()
+    f = torch.as_tensor(features if isinstance(features, torch.Tensor) else np.asarray(features, np.float32)).float()
     rendered = weights.apply(f.to(weights.weight.device)).cpu()  # [H, W, D]
     tgt = target.detach().cpu().float().permute(1, 2, 0)
     cos = torch.nn.functional.cosine_similarity(rendered, tgt, dim=-1, eps=1e-8)

@@ -21,8 +21,8 @@ Q defaults to 16,384 (the paper) and is clamped to the number of eligible Gaussi
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable
 
 import numpy as np
 import torch
@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.localize.features import sample_features
+from hi2gsloc_ros.settings import settings_from_dict
 
 METHODS = ("cras", "random")
 
@@ -48,12 +49,9 @@ class LandmarkSamplingConfig:
     near: float = 0.01  # Gaussians closer than this to the camera plane are not scored (matches the rasterizer)
 
     @classmethod
-    def from_dict(cls, d: dict | None) -> "LandmarkSamplingConfig":
-        d = dict(d or {})
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise LandmarkError(f"unknown landmark sampling option(s) {sorted(unknown)}")
-        return cls(**d)
+    def from_dict(cls, d: dict | None) -> LandmarkSamplingConfig:
+        """Defaults overridden by ``d`` (hi2gsloc_ros.settings: unknown keys and wrong types are errors)."""
+        return settings_from_dict(cls, d, LandmarkError, "landmark sampling option")
 
 
 class SignificanceAccumulator:

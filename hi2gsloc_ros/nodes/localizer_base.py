@@ -1,10 +1,9 @@
 """What sparse_localizer and dense_refiner have in common: the map + Localizer they use (shared in the stack, their
-own when standalone), the ``localizer.*`` parameters mirrored from localize.pipeline.LocalizerConfig, and camera
+own when standalone), the ``localizer.*`` parameters mirrored from localize.config.LocalizerConfig, and camera
 info handling (pairing, validation, conversion cached per calibration)."""
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
@@ -20,10 +19,9 @@ _SCALARS = (bool, int, float, str)
 
 def localizer_config_defaults() -> dict[str, Any]:
     """LocalizerConfig().to_dict(), flattened to dotted names (nested dicts) — the ``localizer.*`` parameters."""
-    from hi2gsloc_ros.localize.pipeline import LocalizerConfig
+    from hi2gsloc_ros.localize.config import LocalizerConfig
 
-    cfg = LocalizerConfig()
-    d = cfg.to_dict() if hasattr(cfg, "to_dict") else dataclasses.asdict(cfg)
+    d = LocalizerConfig().to_dict()
     flat: dict[str, Any] = {}
 
     def walk(prefix: str, v: Any) -> None:
@@ -61,31 +59,58 @@ def localizer_params() -> tuple[list[Param], list[str]]:
     try:
         defaults = localizer_config_defaults()
     except ImportError as e:  # reported again, as a configure failure, by acquire_localizer
-        return [], [f"(localize.pipeline unavailable: {e})"]
+        return [], [f"(localize.config unavailable: {e})"]
     for k, v in defaults.items():
         pv = _ros_param_value(v)
         if pv is None:
             skipped.append(k)
             continue
-        params.append(Param(f"localizer.{k}", pv, f"localize.pipeline.LocalizerConfig.{k} (see its docstring)"))
+        params.append(Param(f"localizer.{k}", pv, f"localize.config.LocalizerConfig.{k} (see its docstring)"))
     return params, skipped
 
 
-def localizer_config_from_params(values: dict[str, Any]):
-    """LocalizerConfig from the declared ``localizer.*`` parameter values (nested dicts rebuilt)."""
-    from hi2gsloc_ros.localize.pipeline import LocalizerConfig
+def legacy_localizer_params(overrides: Any) -> list[Param]:
+    """Params for the flat ``localizer.<name>`` keys of earlier releases that the user actually set (present in
+    the node's parameter overrides): declared so that old parameter files keep working; each maps onto its
+    ``localizer.<section>.<field>`` (localize.config.LEGACY_FLAT_KEYS) and wins over it, with a warning."""
+    from hi2gsloc_ros.localize.config import LEGACY_FLAT_KEYS, LocalizerConfig
 
+    defaults = LocalizerConfig()
+    out = []
+    for old, (section, name) in LEGACY_FLAT_KEYS.items():
+        if f"localizer.{old}" in overrides:
+            default = getattr(getattr(defaults, section), name)
+            out.append(Param(f"localizer.{old}", default, f"deprecated: use localizer.{section}.{name}"))
+    if "localizer.photometric" in overrides:
+        out.append(Param("localizer.photometric", True, "deprecated: use localizer.photometric.enabled"))
+    return out
+
+
+def localizer_config_from_params(values: dict[str, Any], logger: Any = None):
+    """LocalizerConfig from the declared ``localizer.*`` parameter values (nested dicts rebuilt; a legacy flat
+    name replaces the nested field it stands for)."""
+    from hi2gsloc_ros.localize.config import LEGACY_FLAT_KEYS, LocalizerConfig
+
+    legacy = {f"localizer.{old}": where for old, where in LEGACY_FLAT_KEYS.items()}
+    legacy["localizer.photometric"] = ("photometric", "enabled")
     nested: dict[str, Any] = {}
-    for name, v in values.items():
-        if not name.startswith("localizer."):
-            continue
-        keys = name[len("localizer."):].split(".")
+
+    def put(keys: list[str], v: Any) -> None:
         d = nested
         for k in keys[:-1]:
             d = d.setdefault(k, {})
         # ROS array parameters come back as array.array / lists: hand plain lists to the config.
         d[keys[-1]] = list(v) if isinstance(v, (list, tuple)) or hasattr(v, "tolist") else v
-    return LocalizerConfig.from_dict(nested) if hasattr(LocalizerConfig, "from_dict") else LocalizerConfig(**nested)
+
+    for name, v in values.items():
+        if name.startswith("localizer.") and name not in legacy:
+            put(name[len("localizer."):].split("."), v)
+    for name, (section, field_name) in legacy.items():
+        if name in values:
+            if logger is not None:
+                logger.warning(f"parameter {name} is deprecated: use localizer.{section}.{field_name}")
+            put([section, field_name], values[name])
+    return LocalizerConfig.from_dict(nested)
 
 
 def common_localizing_params() -> list[Param]:
@@ -112,6 +137,8 @@ class LocalizingNode(ReleasingLifecycleNode):
     def __init__(self, extra_params: list[Param], shared: SharedResources | None = None, **kwargs: Any):
         super().__init__(self.node_name, **kwargs)
         lp, self._skipped_localizer_params = localizer_params()
+        # rclpy keeps the --params-file / -p / stack overrides in _parameter_overrides (no public accessor)
+        lp += legacy_localizer_params(self._parameter_overrides)
         self.p = declare_params(self, common_localizing_params() + extra_params + lp)
         self.shared = shared
         self.map_store = None
@@ -134,7 +161,7 @@ class LocalizingNode(ReleasingLifecycleNode):
             from hi2gsloc_ros.localize.pipeline import Localizer
 
             # The torch device is the localizer.device parameter (LocalizerConfig.device).
-            return Localizer(store, localizer_config_from_params(self.p))
+            return Localizer(store, localizer_config_from_params(self.p, self.get_logger()))
 
         try:
             if self.shared is not None:

@@ -27,7 +27,7 @@ def setup(tmp_path_factory):
         cv2.imwrite(str(images / name), img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 98])
     (images / "broken.png").write_bytes(b"not an image at all")
     (root / "cameras.txt").write_text("# one camera for all\n" + CAM_LINE)
-    (root / "fast.yaml").write_text("localizer:\n  detector: xfeat\n  num_dense_iterations: 1\n")
+    (root / "fast.yaml").write_text("localizer:\n  sparse:\n    detector: xfeat\n  dense:\n    num_iterations: 1\n")
     return root, tm, images, poses
 
 

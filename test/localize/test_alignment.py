@@ -69,11 +69,13 @@ def test_xfeat_fine_map_is_rotation_consistent_about_the_pixel_centre_convention
             assert S.max() > 0.85, (deg, S.max())  # the rotated view is still recognisably the same content
             assert 0 < i < len(grid) - 1 and 0 < j < len(grid) - 1, (deg, i, j)  # peak inside the search window
 
-            def vertex(sm, s0, sp):  # parabola through three samples: the peak is flat, the grid alone is too coarse
+            # Parabola through three samples, in grid steps: the peak is flat, the grid alone is too coarse.
+            def vertex(sm, s0, sp):
                 den = sm - 2 * s0 + sp
-                return 0.0 if den >= 0 else 0.5 * (sm - sp) / den * step
+                return 0.0 if den >= 0 else 0.5 * (sm - sp) / den
 
-            t = (grid[j] + vertex(S[i, j - 1], S[i, j], S[i, j + 1]), grid[i] + vertex(S[i - 1, j], S[i, j], S[i + 1, j]))
+            t = (grid[j] + step * vertex(S[i, j - 1], S[i, j], S[i, j + 1]),
+                 grid[i] + step * vertex(S[i - 1, j], S[i, j], S[i + 1, j]))
             rows.append(R - np.eye(2))
             rhs.append(t)
         d = np.linalg.lstsq(np.concatenate(rows), np.concatenate(rhs), rcond=None)[0]

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from hi2gsloc_ros.geometry.camera import PinholeCamera
-from hi2gsloc_ros.localize.gate import consistency_gate, pose_confidence, pose_covariance, reprojection_jacobian
 from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, camera_center, invert_pose, look_at, make_pose
+from hi2gsloc_ros.localize.gate import consistency_gate, pose_confidence, pose_covariance, reprojection_jacobian
 from hi2gsloc_ros.localize.pnp import solve_pnp_ransac
 from hi2gsloc_ros.localize.result import StageEstimate
 
@@ -95,7 +95,7 @@ def test_jacobian_matches_finite_differences():
     R_wc = T[:3, :3].T
     h = 1e-6
     for k in range(6):
-        def proj(sign):
+        def proj(sign, k=k):  # called within this iteration; k bound explicitly
             dc = np.zeros(3)
             dth = np.zeros(3)
             (dc if k < 3 else dth)[k % 3] = sign * h
@@ -119,7 +119,8 @@ def test_covariance_matches_monte_carlo():
         r = solve_pnp_ransac(noisy, X, CAM, 6.0, 200, 20)
         assert r.success
         centers.append(camera_center(r.T_cam_world))
-        covs.append(pose_covariance(r.T_cam_world, noisy, X, CAM, position_sigma_floor_m=1e-4, rotation_sigma_floor_deg=1e-4))
+        covs.append(pose_covariance(r.T_cam_world, noisy, X, CAM, position_sigma_floor_m=1e-4,
+                                    rotation_sigma_floor_deg=1e-4))
     emp = np.cov(np.array(centers).T)
     pred = np.mean(covs, axis=0)[:3, :3]
     # Standard deviations per axis agree within 35 % (60 samples: the empirical std itself is ±10 %).

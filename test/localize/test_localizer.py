@@ -17,6 +17,8 @@ import torch
 from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
 from hi2gsloc_ros.localize.detector import LandmarkDetector
 from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, camera_center, make_pose, pose_errors
+from hi2gsloc_ros.localize.config import LEGACY_FLAT_KEYS, DenseConfig, SparseConfig
+from hi2gsloc_ros.localize.photometric import PhotometricError
 from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig, LocalizerError, PosePrior
 from hi2gsloc_ros.map.store import MapStore
 
@@ -29,7 +31,7 @@ torch.set_num_threads(2)
 def tiny(tmp_path_factory):
     tm = build_tiny_map(tmp_path_factory.mktemp("tiny") / "map")
     store = MapStore(tm.map_dir)
-    return tm, store, Localizer(store, LocalizerConfig(detector="xfeat"))
+    return tm, store, Localizer(store, LocalizerConfig(sparse=SparseConfig(detector="xfeat")))
 
 
 def _queries(n, seed=7):
@@ -39,22 +41,46 @@ def _queries(n, seed=7):
 
 # ------------------------------------------------------------------------------------------ config (no map)
 def test_config_from_dict_and_errors():
-    cfg = LocalizerConfig.from_dict({"num_dense_iterations": 2, "temperature": 1, "matcher": "mnn", "top_k": 3.0})
-    assert cfg.num_dense_iterations == 2 and cfg.temperature == 1.0 and isinstance(cfg.temperature, float)
-    assert cfg.top_k == 3 and isinstance(cfg.top_k, int)
+    cfg = LocalizerConfig.from_dict({"dense": {"num_iterations": 2, "temperature": 1, "matcher": "mnn"},
+                                     "sparse": {"top_k": 3.0}})
+    assert cfg.dense.num_iterations == 2 and cfg.dense.temperature == 1.0 and isinstance(cfg.dense.temperature, float)
+    assert cfg.sparse.top_k == 3 and isinstance(cfg.sparse.top_k, int)
     assert LocalizerConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(LocalizerError, match=r"unknown LocalizerConfig key\(s\) \['bogus'\]"):
         LocalizerConfig.from_dict({"bogus": 1})
+    with pytest.raises(LocalizerError, match=r"unknown LocalizerConfig.dense key\(s\) \['bogus'\]"):
+        LocalizerConfig.from_dict({"dense": {"bogus": 1}})
+    with pytest.raises(LocalizerError, match="LocalizerConfig.dense is a section"):
+        LocalizerConfig.from_dict({"dense": 3})
     with pytest.raises(LocalizerError, match="matcher must be one of"):
-        LocalizerConfig(matcher="nn")
-    with pytest.raises(LocalizerError, match="top_k must be a int"):
-        LocalizerConfig.from_dict({"top_k": 1.5})
+        DenseConfig(matcher="nn")
+    with pytest.raises(LocalizerError, match="LocalizerConfig.sparse.top_k must be a int"):
+        LocalizerConfig.from_dict({"sparse": {"top_k": 1.5}})
     with pytest.raises(LocalizerError, match="temperature must be > 0"):
-        LocalizerConfig(temperature=0.0)
+        DenseConfig(temperature=0.0)
     with pytest.raises(LocalizerError, match="detector must be a str"):
-        LocalizerConfig.from_dict({"detector": 3})
-    # Every field is a scalar: the ROS nodes expose each one as a parameter.
-    assert all(isinstance(v, (bool, int, float, str)) for v in LocalizerConfig().to_dict().values())
+        LocalizerConfig.from_dict({"sparse": {"detector": 3}})
+    with pytest.raises(PhotometricError, match="max_flow_px must be finite and > 0"):
+        LocalizerConfig.from_dict({"photometric": {"max_flow_px": 0.0}})
+    # Every leaf is a scalar: the ROS nodes expose each one as a parameter localizer.<section>.<field>.
+    def leaves(d):
+        return [x for v in d.values() for x in (leaves(v) if isinstance(v, dict) else [v])]
+    assert all(isinstance(v, (bool, int, float, str)) for v in leaves(LocalizerConfig().to_dict()))
+
+
+def test_config_legacy_flat_keys(caplog):
+    """The flat keys of earlier releases (config files in the field) still work and map onto their sections."""
+    cfg = LocalizerConfig.from_dict({"num_dense_iterations": 2, "min_sparse_inliers": 15, "gate_rotation_deg": 10,
+                                     "photometric": False, "photometric_iterations": 3, "detector": "xfeat"})
+    assert cfg.dense.num_iterations == 2 and cfg.sparse.min_inliers == 15 and cfg.gate.rotation_deg == 10.0
+    assert cfg.photometric.enabled is False and cfg.photometric.max_iterations == 3 and cfg.sparse.detector == "xfeat"
+    assert "'num_dense_iterations' is now 'dense.num_iterations'" in caplog.text
+    with pytest.raises(LocalizerError, match="'num_dense_iterations' and its new name 'dense.num_iterations'"):
+        LocalizerConfig.from_dict({"num_dense_iterations": 2, "dense": {"num_iterations": 3}})
+    # every legacy key names a real field
+    d = LocalizerConfig().to_dict()
+    for old, (section, name) in LEGACY_FLAT_KEYS.items():
+        assert name in d[section], old
 
 
 def test_pose_prior_validation():
@@ -163,7 +189,7 @@ def test_scale_mismatch_and_bad_input_are_refused_with_reasons(tiny):
 
 def test_prior_radius_restricts_landmarks(tiny):
     tm, store, _ = tiny
-    loc = Localizer(store, LocalizerConfig(detector="xfeat", num_dense_iterations=1))
+    loc = Localizer(store, LocalizerConfig(sparse=SparseConfig(detector="xfeat"), dense=DenseConfig(num_iterations=1)))
     T = view_pose(5.0, 5.0, 40.0)
     img = render_rgb(tm.cloud, TRAIN_CAM, T)
     r = loc.localize(img, TRAIN_CAM, PosePrior(position=camera_center(T), radius_m=30.0))
@@ -187,7 +213,7 @@ def test_dense_keeps_pose_when_render_is_empty(tiny):
 def test_lgd_detector_path_and_missing_detector(tiny):
     tm, store, _ = tiny
     # The tiny map has no detector: "lgd" falls back to XFeat keypoints, with the choice recorded.
-    loc = Localizer(store, LocalizerConfig(detector="lgd"))
+    loc = Localizer(store, LocalizerConfig(sparse=SparseConfig(detector="lgd")))
     assert loc.detector is None and loc.detector_name == "xfeat"
     # A map with an (untrained) L-G.D detector: the detector's score map drives the keypoints. The store is
     # wrapped rather than rebuilt (a second map build would double this file's run time).
@@ -200,7 +226,7 @@ def test_lgd_detector_path_and_missing_detector(tiny):
         def detector_state(self):
             return state
 
-    loc2 = Localizer(WithDetector(), LocalizerConfig(detector="lgd", num_dense_iterations=1))
+    loc2 = Localizer(WithDetector(), LocalizerConfig(sparse=SparseConfig(detector="lgd"), dense=DenseConfig(num_iterations=1)))
     assert loc2.detector is not None and loc2.detector_name == "lgd"
     img = render_rgb(tm.cloud, TRAIN_CAM, view_pose(0.0, 0.0, 40.0))
     feats, _, reason, _ = loc2.extract(img, TRAIN_CAM)
@@ -218,7 +244,7 @@ def test_lgd_detector_path_and_missing_detector(tiny):
             return state32
 
     with pytest.raises(LocalizerError, match="detector takes 32-D"):
-        Localizer(Wrong(), LocalizerConfig(detector="lgd"))
+        Localizer(Wrong(), LocalizerConfig(sparse=SparseConfig(detector="lgd")))
 
 
 def test_map_without_landmarks_is_an_error(tiny):
@@ -237,4 +263,4 @@ def test_map_without_landmarks_is_an_error(tiny):
             return None
 
     with pytest.raises(LocalizerError, match="no usable landmarks"):
-        Localizer(NoLandmarks(), LocalizerConfig(detector="xfeat"))
+        Localizer(NoLandmarks(), LocalizerConfig(sparse=SparseConfig(detector="xfeat")))

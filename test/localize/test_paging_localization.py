@@ -3,8 +3,9 @@ and the real Localizer still localizes a flight that crosses the cells, with res
 every step.
 
 The map: ``tiny_scene``'s feature Gaussians (64 m × 64 m terrain, a 3 × 3 grid of training views at 40 m),
-partitioned with ``mapping.partition`` (VastGaussian plan over the training cameras, 3 × 2 cells; each cell keeps the Gaussians
-of its owned rectangle, so the cells tile the map without duplicates) and written cell by cell with the real
+partitioned with ``mapping.partition`` (VastGaussian plan over the training cameras, 3 × 2 cells; each cell keeps
+the Gaussians of its owned rectangle, so the cells tile the map without duplicates) and written cell by cell with
+the real
 ``MapWriter``; landmarks point into their cell's rows. Queries are rendered along a diagonal flight line from the
 south-west to the north-east corner, so the first and the last views need different cells (each needs a
 cell the other does not).
@@ -19,12 +20,11 @@ import numpy as np
 import pytest
 import torch
 
-from hi2gsloc_ros.geometry.poses import pose_errors
-from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
-from hi2gsloc_ros.map.store import Landmarks, MapStore, MapWriter
 from hi2gsloc_ros.formats.colmap import ColmapImage, ColmapModel, Point3D
 from hi2gsloc_ros.geometry.camera import CameraModel
-from hi2gsloc_ros.geometry.poses import qvec_tvec_from_pose
+from hi2gsloc_ros.geometry.poses import pose_errors, qvec_tvec_from_pose
+from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
+from hi2gsloc_ros.map.store import Landmarks, MapStore, MapWriter
 from hi2gsloc_ros.mapping.partition import merge_cells, owner_of, plan_partition
 
 from .tiny_scene import ALTITUDE, GSD, TRAIN_CAM, build_tiny_map, render_rgb, view_pose

@@ -25,12 +25,13 @@ import torch
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, invert_pose, pose_errors
 from hi2gsloc_ros.localize.photometric import (
-    PhotometricConfig, PhotometricError, photometric_correspondences, refine_pose_photometric,
+    PhotometricConfig,
+    PhotometricError,
+    photometric_correspondences,
+    refine_pose_photometric,
 )
 from hi2gsloc_ros.render.rasterizer import numba_available, render_cloud
-from hi2gsloc_ros.synthetic import Photometric
-from hi2gsloc_ros.synthetic import SceneConfig
-from hi2gsloc_ros.synthetic import build_world
+from hi2gsloc_ros.synthetic import Photometric, SceneConfig, build_world
 from hi2gsloc_ros.synthetic.flight import view_pose
 from hi2gsloc_ros.synthetic.surface import sample_surface_gaussians
 

@@ -6,8 +6,8 @@ noise plus a few saturated blocks (buildings). Training views: a 3 x 3 grid of s
 blending weights (mapping.feature_fitting, the map builder's method) to the XFeat fine maps of the training views.
 Training views share one heading (±5°) by default: XFeat descriptors are not rotation invariant, and
 view-independent Gaussian features average over headings; ``survey_headings`` flies the rows in alternating
-directions as a survey does, and ``canonical_heading`` extracts north-up features as build_map does. Landmarks = 3000 random visible Gaussians. Written with the real
-MapWriter, read with the real MapStore. Query images are rendered from the same Gaussians (RGB).
+directions as a survey does, and ``canonical_heading`` extracts north-up features as build_map does.
+Landmarks = 3000 random visible Gaussians. Written with the real MapWriter, read with the real MapStore. Query images are rendered from the same Gaussians (RGB).
 """
 
 from __future__ import annotations
@@ -20,11 +20,11 @@ import numpy as np
 import torch
 
 from hi2gsloc_ros.geometry.camera import PinholeCamera
-from hi2gsloc_ros.localize.features import create_extractor, heading_rotation_deg
-from hi2gsloc_ros.mapping.feature_fitting import FeatureFitConfig, FitView, fit_features
-from hi2gsloc_ros.map.gaussians import GaussianCloud
 from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, look_at, make_pose
+from hi2gsloc_ros.localize.features import create_extractor, heading_rotation_deg
+from hi2gsloc_ros.map.gaussians import GaussianCloud
 from hi2gsloc_ros.map.store import Landmarks, MapWriter
+from hi2gsloc_ros.mapping.feature_fitting import FeatureFitConfig, FitView, fit_features
 from hi2gsloc_ros.render.rasterizer import render
 from hi2gsloc_ros.synthetic.noise import fbm
 
@@ -47,7 +47,8 @@ def make_cloud(seed: int = 0) -> GaussianCloud:
     n = x.size
     z = terrain_height(x, y)
     grey = 0.5 + 0.35 * fbm(x, y, 12.0, 4, seed=seed + 1)
-    rgb = np.stack([grey + 0.1 * fbm(x, y, 20.0, 2, seed=seed + 2), grey, grey - 0.1 * fbm(x, y, 20.0, 2, seed=seed + 3)], 1)
+    rgb = np.stack([grey + 0.1 * fbm(x, y, 20.0, 2, seed=seed + 2), grey,
+                    grey - 0.1 * fbm(x, y, 20.0, 2, seed=seed + 3)], 1)
     rng = np.random.default_rng(seed)
     for _ in range(24):  # "buildings": saturated rectangles give distinctive texture
         cx, cy = rng.uniform(-SIZE / 2, SIZE / 2, 2)

@@ -121,7 +121,7 @@ def test_parameter_ranges_are_declared(ctx):
         assert d.integer_range[0].from_value == 1 and d.integer_range[0].to_value == 1000
         d = node.describe_parameter("rotation_sigma_floor_deg")
         assert d.floating_point_range[0].to_value == 180.0
-        assert node.describe_parameter("localizer.num_dense_iterations").description.startswith(
-            "localize.pipeline.LocalizerConfig")
+        assert node.describe_parameter("localizer.dense.num_iterations").description.startswith(
+            "localize.config.LocalizerConfig")
     finally:
         node.destroy_node()

@@ -86,7 +86,7 @@ def test_flight_bag_through_the_stack(graph, scene_and_map):
     stack = Stack(None, context=graph.ctx, params={
         "nodes": ["map_server", "sparse_localizer", "dense_refiner"],
         "/**": {"map_dir": str(map_dir), "diagnostics_period_s": 0.5,
-                "localizer": {"num_dense_iterations": DENSE_ITERATIONS}},
+                "localizer": {"dense": {"num_iterations": DENSE_ITERATIONS}}},
     })
     try:
         t0 = time.perf_counter()
@@ -145,11 +145,12 @@ def test_flight_bag_through_the_stack(graph, scene_and_map):
         # The nodes add nothing: the first image localized directly with the core Localizer (same map, same
         # config, seeded RANSAC) gives the same pose as the graph published.
         from hi2gsloc_ros.formats.image_codec import decode_image
+        from hi2gsloc_ros.localize.config import DenseConfig
         from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
         from hi2gsloc_ros.nodes.conversions import camera_from_camera_info
 
         first = images[0]
-        direct = Localizer(nodes["map_server"].store, LocalizerConfig(num_dense_iterations=DENSE_ITERATIONS)).localize(
+        direct = Localizer(nodes["map_server"].store, LocalizerConfig(dense=DenseConfig(num_iterations=DENSE_ITERATIONS))).localize(
             decode_image(first.encoding, first.width, first.height, first.step, first.data),
             camera_from_camera_info(next(m for t, m in msgs if t == "/camera/camera_info")))
         rec0 = next(r for r in recs if r["stamp_ns"] == stamp_to_ns(first.header.stamp))
@@ -214,6 +215,7 @@ def test_separate_nodes_without_sharing_recompute_and_agree(graph, scene_and_map
     the refiner pairs the initial pose with its buffered image and recomputes the features): the same validity
     and pose as the one-process stack path (the direct Localizer call)."""
     from hi2gsloc_ros.formats.image_codec import decode_image
+    from hi2gsloc_ros.localize.config import DenseConfig
     from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
     from hi2gsloc_ros.nodes.conversions import camera_from_camera_info
     from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
@@ -226,7 +228,7 @@ def test_separate_nodes_without_sharing_recompute_and_agree(graph, scene_and_map
     image = next(m for t, m in msgs if t == "/camera/image_raw")
     cam_info = next(m for t, m in msgs if t == "/camera/camera_info")
     ov = [Parameter("map_dir", value=str(map_dir)),
-          Parameter("localizer.num_dense_iterations", value=DENSE_ITERATIONS)]
+          Parameter("localizer.dense.num_iterations", value=DENSE_ITERATIONS)]
     sparse = graph.add(SparseLocalizerNode(context=graph.ctx, parameter_overrides=ov))
     dense = graph.add(DenseRefinerNode(context=graph.ctx, parameter_overrides=ov))
     for n in (sparse, dense):
@@ -246,7 +248,7 @@ def test_separate_nodes_without_sharing_recompute_and_agree(graph, scene_and_map
     graph.wait_for(lambda: len(validity) >= 1, timeout=60, what="validity")
     rec = parse_validity(validity[0])
     assert rec["stamp_ns"] == stamp_to_ns(image.header.stamp)
-    direct = Localizer(sparse.map_store, LocalizerConfig(num_dense_iterations=DENSE_ITERATIONS)).localize(
+    direct = Localizer(sparse.map_store, LocalizerConfig(dense=DenseConfig(num_iterations=DENSE_ITERATIONS))).localize(
         decode_image(image.encoding, image.width, image.height, image.step, image.data),
         camera_from_camera_info(cam_info))
     assert rec["status"] == direct.status, (rec["reason"], rec["stage"], direct.reason)

@@ -7,16 +7,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from hi2gsloc_ros.localize.detector import (
-    DetectorError,
+from hi2gsloc_ros.localize.detector import DetectorError, LandmarkDetector, detect_keypoints, load_detector, max_pool_nms, save_detector
+from hi2gsloc_ros.mapping.detector_training import (
     DetectorTrainConfig,
-    LandmarkDetector,
-    detect_keypoints,
     keypoint_recall,
     landmark_target,
-    load_detector,
-    max_pool_nms,
-    save_detector,
     train_detector,
 )
 
@@ -92,7 +87,7 @@ def test_detector_learns_landmark_pixels(caplog):
     # steps (with STDLoc's unweighted BCE at lr 1e-3 a toy like this needs ~500).
     cfg = DetectorTrainConfig(iterations=80, lr=3e-3, lr_min=1.5e-3, pos_weight=10.0, crop=None, grad_accum=2,
                               log_every=50)
-    with caplog.at_level(logging.INFO, logger="hi2gsloc_ros.localize.detector"):
+    with caplog.at_level(logging.INFO, logger="hi2gsloc_ros.mapping.detector_training"):
         res = train_detector([v[0] for v in views], [v[1] for v in views], config=cfg)
     first, last = np.mean(res.losses[:5]), np.mean(res.losses[-5:])
     assert last < 0.3 * first, (first, last)

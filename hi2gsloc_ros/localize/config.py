@@ -1,0 +1,231 @@
+"""Settings of the localizer, one section per stage (hloc-style: each stage owns its small config).
+
+``LocalizerConfig.from_dict`` is the one way to build it from a dict, a YAML file (``hi2gsloc-localize --config``)
+or the ROS parameters (``localizer.<section>.<field>``, e.g. ``localizer.dense.num_iterations``). Defaults follow
+METHOD.md (STDLoc / Hi²-GSLoc settings) unless noted.
+
+The flat keys of earlier releases (``num_dense_iterations``, ``min_sparse_inliers``, ...; ``LEGACY_FLAT_KEYS``)
+are still accepted by ``from_dict`` and as ROS parameters, with a warning naming the new key.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+from hi2gsloc_ros.localize.matching import MATCHERS, SUBPIXEL_METHODS
+from hi2gsloc_ros.localize.photometric import PhotometricConfig
+from hi2gsloc_ros.localize.pnp import BACKENDS as PNP_BACKENDS
+from hi2gsloc_ros.settings import settings_from_dict, settings_to_dict
+
+log = logging.getLogger(__name__)
+
+DETECTORS = ("lgd", "xfeat")
+COARSE_SOURCES = ("pool", "extractor")
+RENDER_BACKENDS = ("auto", "cpu", "torch", "numba", "gsplat")
+
+
+class LocalizerError(ValueError):
+    """The localizer cannot be set up (bad configuration or an unusable map); the message names the cause."""
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise LocalizerError(message)
+
+
+@dataclass
+class FeaturesConfig:
+    """The query's dense features (``localize.features``) and the scale check against the map."""
+
+    extractor: str = ""  # dense extractor name; "" = the one the map was built with (manifest)
+    fine_long_edge: int = 0  # fine-grid long edge in px (matching/render resolution); 0 = the map's (else 640)
+    # refuse queries whose fine-pixel angular size differs more than this (either way) from the map's
+    max_scale_ratio: float = 4.0
+
+    def __post_init__(self) -> None:
+        _check(self.fine_long_edge >= 0, f"features.fine_long_edge must be >= 0, got {self.fine_long_edge}")
+        _check(self.max_scale_ratio >= 1, f"features.max_scale_ratio must be >= 1, got {self.max_scale_ratio}")
+
+
+@dataclass
+class SparseConfig:
+    """Keypoints, landmark matching and PnP for the initial pose (``localize.sparse``)."""
+
+    detector: str = "lgd"  # "lgd" (the map's landmark-guided detector) or "xfeat" (XFeat keypoints, ablation)
+    nms_radius: int = 4
+    score_threshold: float = 0.0  # keep NMS maxima with score > this; 0 relies on max_keypoints (STDLoc)
+    max_keypoints: int = 2048
+    keypoint_border_px: int = 4  # no keypoints this close to the fine-grid border
+    top_k: int = 1  # landmark candidates per keypoint (each one a correspondence for RANSAC)
+    match_min_similarity: float = 0.0  # drop keypoint-landmark pairs with a lower cosine
+    match_ratio: float = 1.0  # Lowe ratio on descriptor distance; 1.0 = off
+    prior_radius_m: float = 0.0  # default radius of a PosePrior without its own radius; 0 = no restriction
+    min_prior_landmarks: int = 16  # fewer landmarks within the prior radius -> failed (the prior is wrong)
+    ransac_threshold_px: float = 12.0
+    ransac_confidence: float = 0.99999
+    ransac_min_iterations: int = 1000
+    ransac_max_iterations: int = 100000
+    min_inliers: int = 12
+    # Maps built with canonical_heading (features of north-up views): without a full-pose prior the query's
+    # heading is unknown, so the sparse stage tries this many north-up rotations (360°/n apart; XFeat matches
+    # well within ±45°) and keeps the one with the most PnP inliers; the dense stage then uses that heading.
+    heading_candidates: int = 4
+    # RANSAC iterations per heading candidate while ranking them: the right heading's inlier ratio is high (RANSAC
+    # stops early), a wrong one's is near 0 and would otherwise run to ransac_max_iterations.
+    heading_screen_ransac_iterations: int = 5000
+    # A full-pose prior's heading is trusted only if its sparse PnP explains at least this share of the matches
+    # (the right heading explains most, a heading 90° or more off very few); below it, the heading search runs as
+    # without a prior. A wrong compass must not turn into a failed or wrong pose.
+    prior_heading_min_inlier_ratio: float = 0.3
+
+    def __post_init__(self) -> None:
+        _check(self.detector in DETECTORS, f"sparse.detector must be one of {DETECTORS}, got {self.detector!r}")
+        for name in ("ransac_threshold_px", "max_keypoints", "top_k", "ransac_max_iterations"):
+            _check(getattr(self, name) > 0, f"sparse.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("nms_radius", "keypoint_border_px", "prior_radius_m", "min_inliers"):
+            _check(getattr(self, name) >= 0, f"sparse.{name} must be >= 0, got {getattr(self, name)!r}")
+        _check(0 < self.ransac_confidence < 1, f"sparse.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
+        _check(0.0 <= self.prior_heading_min_inlier_ratio <= 1.0,
+               f"sparse.prior_heading_min_inlier_ratio must be in [0, 1], got {self.prior_heading_min_inlier_ratio}")
+        _check(self.heading_candidates >= 1 and self.heading_screen_ransac_iterations >= 1,
+               f"sparse.heading_candidates and sparse.heading_screen_ransac_iterations must be >= 1, got "
+               f"{self.heading_candidates}, {self.heading_screen_ransac_iterations}")
+
+
+@dataclass
+class DenseConfig:
+    """Render-and-match iterations (``localize.dense``)."""
+
+    num_iterations: int = 3
+    matcher: str = "pmm"  # "pmm" (probabilistic mutual matching) or "mnn" (plain mutual NN, ablation)
+    temperature: float = 0.1  # PMM softmax temperature τ
+    coarse_threshold: float = 0.0  # min PMM probability (or min cosine for "mnn") of a coarse match
+    fine_threshold: float = 0.0  # the same inside the fine windows
+    subpixel: str = "gauss_newton"  # query-side sub-pixel refinement, see matching._refine_subpixel
+    fine_margin_px: int = 4  # rendered-side fine window = the matched 8×8 cell grown by this (see matching)
+    coarse_source: str = "pool"  # query coarse map: "pool" (8×8 pool of the fine map, like the render) or "extractor"
+    max_matches: int = 8000  # best-scored fine matches kept for PnP (bounds RANSAC cost)
+    min_render_alpha: float = 0.5  # rendered pixels with less accumulated opacity are not matched
+    min_render_valid_fraction: float = 0.02  # fewer valid rendered pixels -> the render counts as empty
+    min_matches: int = 12  # fewer fine matches -> keep the previous pose (STDLoc: 3)
+    ransac_threshold_px: float = 8.0
+    ransac_confidence: float = 0.9999
+    ransac_min_iterations: int = 100
+    ransac_max_iterations: int = 1000
+    min_inliers: int = 20
+
+    def __post_init__(self) -> None:
+        _check(self.matcher in MATCHERS, f"dense.matcher must be one of {MATCHERS}, got {self.matcher!r}")
+        _check(self.subpixel in SUBPIXEL_METHODS, f"dense.subpixel must be one of {SUBPIXEL_METHODS}, got {self.subpixel!r}")
+        _check(self.coarse_source in COARSE_SOURCES,
+               f"dense.coarse_source must be one of {COARSE_SOURCES}, got {self.coarse_source!r}")
+        for name in ("temperature", "ransac_threshold_px", "ransac_max_iterations", "max_matches"):
+            _check(getattr(self, name) > 0, f"dense.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("num_iterations", "min_inliers", "min_matches", "fine_margin_px"):
+            _check(getattr(self, name) >= 0, f"dense.{name} must be >= 0, got {getattr(self, name)!r}")
+        _check(0 < self.ransac_confidence < 1, f"dense.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
+        _check(0 <= self.min_render_alpha < 1, f"dense.min_render_alpha must be in [0, 1), got {self.min_render_alpha}")
+
+
+@dataclass
+class GateConfig:
+    """Consistency gate, confidence and covariance (``localize.gate``)."""
+
+    rotation_deg: float = 20.0  # Hi²-GSLoc's consistency threshold between consecutive iterates
+    translation_m: float = 0.0  # optional camera-centre jump threshold; 0 = off (the paper uses rotation only)
+    min_dense_inlier_ratio: float = 0.3  # the last dense iterate's inliers / matches below this -> unreliable
+    pixel_sigma_floor: float = 0.5  # px, floor of the residual std used for the covariance
+    position_sigma_floor_m: float = 0.05
+    rotation_sigma_floor_deg: float = 0.02
+    confidence_count_scale: float = 50.0  # see gate.pose_confidence
+
+    def __post_init__(self) -> None:
+        _check(0 < self.rotation_deg <= 180, f"gate.rotation_deg must be in (0, 180], got {self.rotation_deg}")
+        _check(self.translation_m >= 0, f"gate.translation_m must be >= 0, got {self.translation_m}")
+
+
+@dataclass
+class LocalizerConfig:
+    """All settings of the Localizer: shared ones at the top, one section per stage."""
+
+    device: str = "cpu"  # torch device; Localizer(device=...) overrides
+    render_backend: str = "auto"  # rasterizer backend: "auto" (gsplat / numba / torch), "cpu", "numba", "gsplat"
+    pnp_backend: str = "auto"  # "auto" (poselib, OpenCV fallback), "poselib", "opencv"
+    seed: int = 0  # RANSAC seed (reproducible results)
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    sparse: SparseConfig = field(default_factory=SparseConfig)
+    dense: DenseConfig = field(default_factory=DenseConfig)
+    photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
+    gate: GateConfig = field(default_factory=GateConfig)
+
+    def __post_init__(self) -> None:
+        _check(self.pnp_backend in PNP_BACKENDS, f"pnp_backend must be one of {PNP_BACKENDS}, got {self.pnp_backend!r}")
+        _check(self.render_backend in RENDER_BACKENDS,
+               f"render_backend must be one of {RENDER_BACKENDS}, got {self.render_backend!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "LocalizerConfig":
+        """Defaults overridden by ``d`` (nested sections; the legacy flat keys are accepted with a warning);
+        unknown keys are an error naming the known ones."""
+        return settings_from_dict(cls, nest_legacy_keys(d), LocalizerError)
+
+    def to_dict(self) -> dict:
+        return settings_to_dict(self)
+
+
+# The flat keys of earlier releases -> (section, field) of the nested config.
+LEGACY_FLAT_KEYS: dict[str, tuple[str, str]] = {
+    "extractor": ("features", "extractor"),
+    "fine_long_edge": ("features", "fine_long_edge"),
+    "max_scale_ratio": ("features", "max_scale_ratio"),
+    **{k: ("sparse", k) for k in ("detector", "nms_radius", "score_threshold", "max_keypoints", "keypoint_border_px",
+                                  "top_k", "match_min_similarity", "match_ratio", "prior_radius_m",
+                                  "min_prior_landmarks", "heading_candidates", "heading_screen_ransac_iterations",
+                                  "prior_heading_min_inlier_ratio")},
+    "sparse_ransac_threshold_px": ("sparse", "ransac_threshold_px"),
+    "sparse_ransac_confidence": ("sparse", "ransac_confidence"),
+    "sparse_ransac_min_iterations": ("sparse", "ransac_min_iterations"),
+    "sparse_ransac_max_iterations": ("sparse", "ransac_max_iterations"),
+    "min_sparse_inliers": ("sparse", "min_inliers"),
+    "num_dense_iterations": ("dense", "num_iterations"),
+    **{k: ("dense", k) for k in ("matcher", "temperature", "coarse_threshold", "fine_threshold", "subpixel",
+                                 "fine_margin_px", "coarse_source", "min_render_alpha", "min_render_valid_fraction")},
+    "max_dense_matches": ("dense", "max_matches"),
+    "min_dense_matches": ("dense", "min_matches"),
+    "dense_ransac_threshold_px": ("dense", "ransac_threshold_px"),
+    "dense_ransac_confidence": ("dense", "ransac_confidence"),
+    "dense_ransac_min_iterations": ("dense", "ransac_min_iterations"),
+    "dense_ransac_max_iterations": ("dense", "ransac_max_iterations"),
+    "min_dense_inliers": ("dense", "min_inliers"),
+    "min_dense_inlier_ratio": ("gate", "min_dense_inlier_ratio"),
+    "photometric_iterations": ("photometric", "max_iterations"),
+    "photometric_max_shift_gsd": ("photometric", "max_shift_gsd"),
+    "photometric_max_deg": ("photometric", "max_deg"),
+    "gate_rotation_deg": ("gate", "rotation_deg"),
+    "gate_translation_m": ("gate", "translation_m"),
+    **{k: ("gate", k) for k in ("pixel_sigma_floor", "position_sigma_floor_m", "rotation_sigma_floor_deg",
+                                "confidence_count_scale")},
+}
+
+
+def nest_legacy_keys(d: dict | None) -> dict | None:
+    """``d`` with legacy flat keys moved into their sections (a warning per key). ``photometric: true/false``
+    (the old on/off switch) becomes ``photometric.enabled``. A key given both ways is an error."""
+    if not isinstance(d, dict):
+        return d
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in d.items()}
+    if isinstance(out.get("photometric"), bool):
+        out["photometric"] = {"enabled": out["photometric"]}
+        log.warning("localizer setting 'photometric' (on/off) is now 'photometric.enabled'")
+    for old, (section, name) in LEGACY_FLAT_KEYS.items():
+        if old not in out:
+            continue
+        sec = out.setdefault(section, {})
+        if not isinstance(sec, dict):
+            continue  # settings_from_dict reports the malformed section
+        if name in sec:
+            raise LocalizerError(f"localizer setting {old!r} and its new name '{section}.{name}' are both given")
+        sec[name] = out.pop(old)
+        log.warning("localizer setting %r is now '%s.%s'", old, section, name)
+    return out
