@@ -35,8 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hi2gsloc_ros.geometry.camera import PinholeCamera  # noqa: E402
-from hi2gsloc_ros.render.rasterizer import render  # noqa: E402
 from hi2gsloc_ros.render.backend_torch import generate_pairs, project_gaussians  # noqa: E402
+from hi2gsloc_ros.render.rasterizer import render  # noqa: E402
 
 ALTITUDE = 100.0
 OVERLAP = 20.0

@@ -18,9 +18,9 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from hi2gsloc_ros.formats.colmap import ColmapModel
 from hi2gsloc_ros.geometry.camera import CameraModel
 from hi2gsloc_ros.localize.pnp import solve_pnp_ransac
-from hi2gsloc_ros.formats.colmap import ColmapModel
 
 
 @dataclass

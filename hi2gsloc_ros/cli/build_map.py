@@ -22,17 +22,21 @@ def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG,
         description="Build a Hi2-GSLoc feature Gaussian map from a COLMAP model and its images (training the RGB "
-        "Gaussians, or keeping a given Inria 3DGS PLY): fits a 64-D XFeat feature per Gaussian, samples C.R-A.S landmarks, trains the "
-        "L-G.D detector and writes a partitioned map directory.",
+        "Gaussians, or keeping a given Inria 3DGS PLY): fits a 64-D XFeat feature per Gaussian, samples C.R-A.S "
+        "landmarks, trains the L-G.D detector and writes a partitioned map directory.",
     )
-    p.add_argument("--gaussians", metavar="SCENE.ply", help="Inria-format 3DGS PLY in the COLMAP model's frame; without it the Gaussians are trained from the images")
+    p.add_argument("--gaussians", metavar="SCENE.ply",
+                   help="Inria-format 3DGS PLY in the COLMAP model's frame; without it the Gaussians are trained "
+                   "from the images")
     p.add_argument("--colmap", required=True, metavar="SPARSE_DIR", help="COLMAP model folder (text or binary)")
     p.add_argument("--images", required=True, metavar="IMAGE_DIR", help="folder with the model's images (by name)")
     p.add_argument("--out", required=True, metavar="MAP_DIR", help="map directory to write")
     p.add_argument("--extractor", default="xfeat", help="dense feature extractor (default: xfeat)")
-    p.add_argument("--fine-long-edge", type=int, default=640, help="long edge of the fine feature grid in px (default 640)")
+    p.add_argument("--fine-long-edge", type=int, default=640,
+                   help="long edge of the fine feature grid in px (default 640)")
     p.add_argument("--num-landmarks", type=int, default=16384, help="landmarks to sample (default 16384)")
-    p.add_argument("--landmark-sampling", choices=("cras", "random"), default="cras", help="C.R-A.S or random (ablation)")
+    p.add_argument("--landmark-sampling", choices=("cras", "random"), default="cras",
+                   help="C.R-A.S or random (ablation)")
     p.add_argument("--no-canonical-heading", action="store_true",
                    help="extract features as the images are, not north-up (ablation; the localizer follows the map)")
     p.add_argument("--detector-iterations", type=int, default=300, help="L-G.D optimizer steps (default 300)")
@@ -40,11 +44,15 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda")
     p.add_argument("--seed", type=int, default=0, help="random seed (landmarks, detector)")
     p.add_argument("--geo-origin", metavar="LAT,LON,ALT", help="geodetic position of the map origin (optional)")
-    p.add_argument("--holdout-every", type=int, default=0, metavar="K", help="keep every K-th image out, to evaluate the fit")
+    p.add_argument("--holdout-every", type=int, default=0, metavar="K",
+                   help="keep every K-th image out, to evaluate the fit")
     p.add_argument("--fit-pixel-stride", type=int, default=1, metavar="S", help="fit features on every S-th fine pixel")
-    p.add_argument("--train-iterations", type=int, default=600, help="Gaussian training iterations without --gaussians (default 600)")
-    p.add_argument("--train-long-edge", type=int, default=256, help="training resolution, long image edge in px (default 256)")
-    p.add_argument("--train-max-gaussians", type=int, default=200_000, help="cap on the trained Gaussians (default 200000)")
+    p.add_argument("--train-iterations", type=int, default=600,
+                   help="Gaussian training iterations without --gaussians (default 600)")
+    p.add_argument("--train-long-edge", type=int, default=256,
+                   help="training resolution, long image edge in px (default 256)")
+    p.add_argument("--train-max-gaussians", type=int, default=200_000,
+                   help="cap on the trained Gaussians (default 200000)")
     p.add_argument("--train-workers", type=int, default=1, help="worker processes for partitioned training (default 1)")
     p.add_argument("--force", action="store_true", help="replace MAP_DIR if it exists")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -293,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     state = _load_state(out)
     timings: dict[str, float] = {}
     try:
-        with _Step(1, 3, "generate the procedural aerial scene and flight (seed %d)" % SEED) as s:
+        with _Step(1, 3, f"generate the procedural aerial scene and flight (seed {SEED})") as s:
             scene_dir = make_scene(out, state, args.fresh)
         timings["scene"] = s.seconds
         with _Step(2, 3, "build the feature Gaussian map") as s:

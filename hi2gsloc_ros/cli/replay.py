@@ -62,8 +62,8 @@ def _error(msg: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from hi2gsloc_ros.formats.bags import BagError
     from hi2gsloc_ros.evaluation.replay import ReplayConfig, ReplayError, run_replay
+    from hi2gsloc_ros.formats.bags import BagError
 
     try:
         loc_cfg = None

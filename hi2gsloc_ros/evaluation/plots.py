@@ -14,9 +14,9 @@ matplotlib.use("Agg")  # headless: the replay runs on companion computers and CI
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from hi2gsloc_ros.evaluation.metrics import FrameEval, frame_errors  # noqa: E402
 from hi2gsloc_ros.geometry.poses import camera_center  # noqa: E402
 from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID  # noqa: E402
-from hi2gsloc_ros.evaluation.metrics import FrameEval, frame_errors  # noqa: E402
 
 STATUS_STYLE = {
     VALID: dict(color="tab:blue", marker="o", label="valid"),

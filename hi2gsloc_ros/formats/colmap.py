@@ -104,7 +104,7 @@ class ColmapModel:
     def camera_of(self, image: ColmapImage) -> CameraModel:
         return self.cameras[image.camera_id]
 
-    def undistorted(self) -> "ColmapModel":
+    def undistorted(self) -> ColmapModel:
         """The same model with every camera replaced by its undistorted PINHOLE camera (same K) and keypoints
         moved accordingly: what matches images undistorted with ``CameraModel.undistort_image``."""
         cameras = {cid: CameraModel.from_pinhole(cam.pinhole()) for cid, cam in self.cameras.items()}
@@ -415,7 +415,8 @@ class _Cursor:
 
     def finish(self) -> None:
         if self.pos != len(self.data):
-            raise ColmapError(f"{self.path}: {len(self.data) - self.pos} unexpected trailing bytes after byte {self.pos}")
+            raise ColmapError(f"{self.path}: {len(self.data) - self.pos} unexpected trailing bytes after byte "
+                              f"{self.pos}")
 
 
 def read_cameras_binary(path: str | os.PathLike) -> dict[int, CameraModel]:

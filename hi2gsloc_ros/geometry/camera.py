@@ -24,7 +24,8 @@ class PinholeCamera:
     def __post_init__(self) -> None:
         vals = (self.fx, self.fy, self.cx, self.cy)
         if not all(np.isfinite(v) for v in vals):
-            raise ValueError(f"camera intrinsics must be finite, got fx={self.fx} fy={self.fy} cx={self.cx} cy={self.cy}")
+            raise ValueError(f"camera intrinsics must be finite, got fx={self.fx} fy={self.fy} cx={self.cx} "
+                             f"cy={self.cy}")
         if self.fx <= 0 or self.fy <= 0:
             raise ValueError(f"focal lengths must be positive, got fx={self.fx} fy={self.fy}")
         if int(self.width) <= 0 or int(self.height) <= 0:
@@ -36,11 +37,11 @@ class PinholeCamera:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     @classmethod
-    def from_K(cls, K: np.ndarray, width: int, height: int) -> "PinholeCamera":
+    def from_K(cls, K: np.ndarray, width: int, height: int) -> PinholeCamera:
         K = np.asarray(K, dtype=np.float64)
         return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
 
-    def scaled(self, width: int, height: int) -> "PinholeCamera":
+    def scaled(self, width: int, height: int) -> PinholeCamera:
         """The same camera resampled to width x height (scales the pixel grid, corner-aligned)."""
         sx = width / self.width
         sy = height / self.height
@@ -50,7 +51,7 @@ class PinholeCamera:
         return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PinholeCamera":
+    def from_dict(cls, d: dict) -> PinholeCamera:
         return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
 
 
@@ -106,7 +107,8 @@ class CameraModel:
             if isinstance(model, str) and model.upper() in COLMAP_UNSUPPORTED_MODELS:
                 raise CameraModelError(f"model: COLMAP camera model {model} is not supported "
                                        f"(supported: {', '.join(COLMAP_CAMERA_MODELS)})")
-            raise CameraModelError(f"model: unknown camera model {model!r} (supported: {', '.join(COLMAP_CAMERA_MODELS)})")
+            raise CameraModelError(f"model: unknown camera model {model!r} "
+                                   f"(supported: {', '.join(COLMAP_CAMERA_MODELS)})")
         self.model = model.upper()
         names = COLMAP_CAMERA_MODELS[self.model][1]
         try:
@@ -136,11 +138,11 @@ class CameraModel:
 
     # --- construction ---------------------------------------------------------------------------------------
     @classmethod
-    def from_pinhole(cls, camera: PinholeCamera) -> "CameraModel":
+    def from_pinhole(cls, camera: PinholeCamera) -> CameraModel:
         return cls("PINHOLE", camera.width, camera.height, [camera.fx, camera.fy, camera.cx, camera.cy])
 
     @classmethod
-    def from_camera_info(cls, width: int, height: int, distortion_model: str, d, k) -> "CameraModel":
+    def from_camera_info(cls, width: int, height: int, distortion_model: str, d, k) -> CameraModel:
         """From ROS sensor_msgs/CameraInfo fields: k = row-major 3x3 K (9 values), d = distortion coefficients.
 
         plumb_bob d = (k1, k2, t1, t2, k3) -> OPENCV (k3 == 0) or FULL_OPENCV; rational_polynomial d =
@@ -194,7 +196,7 @@ class CameraModel:
         return "rational_polynomial", [float(v) for v in c], k
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CameraModel":
+    def from_dict(cls, d: dict) -> CameraModel:
         try:
             return cls(d["model"], d["width"], d["height"], d["params"])
         except KeyError as e:
@@ -254,7 +256,7 @@ class CameraModel:
         """The undistorted target camera: same K and size, no distortion."""
         return PinholeCamera(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
 
-    def scaled(self, width: int, height: int) -> "CameraModel":
+    def scaled(self, width: int, height: int) -> CameraModel:
         """The same lens on an image resampled to width x height (corner-aligned, like PinholeCamera.scaled).
 
         Distortion lives in normalised coordinates, so only fx, fy, cx, cy change. A one-focal model scaled

@@ -16,9 +16,9 @@ from __future__ import annotations
 import os
 import re
 import tempfile
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 from plyfile import PlyData, PlyElement
@@ -110,7 +110,7 @@ class GaussianCloud:
         return np.clip(0.5 + SH_C0 * self.sh[:, 0, :], 0.0, 1.0)
 
     # --- construction ---------------------------------------------------------------------------------------
-    def subset(self, idx: np.ndarray | Sequence[int] | slice) -> "GaussianCloud":
+    def subset(self, idx: np.ndarray | Sequence[int] | slice) -> GaussianCloud:
         """The Gaussians selected by idx (index array, boolean mask [N] or slice), as copies."""
         if not isinstance(idx, slice):
             idx = np.asarray(idx)
@@ -126,7 +126,7 @@ class GaussianCloud:
         )
 
     @classmethod
-    def empty(cls, sh_degree: int = 0, feature_dim: int | None = None, feature_dtype=np.float32) -> "GaussianCloud":
+    def empty(cls, sh_degree: int = 0, feature_dim: int | None = None, feature_dtype=np.float32) -> GaussianCloud:
         """A cloud with no Gaussians (e.g. the Gaussians of an empty view)."""
         if sh_degree not in (0, 1, 2, 3):
             raise GaussianFormatError(f"sh_degree must be 0..3, got {sh_degree}")
@@ -141,7 +141,7 @@ class GaussianCloud:
         )
 
     @staticmethod
-    def concat(clouds: Iterable["GaussianCloud"]) -> "GaussianCloud":
+    def concat(clouds: Iterable[GaussianCloud]) -> GaussianCloud:
         """Concatenate clouds of the same SH degree and feature dimension (all with or all without features)."""
         clouds = list(clouds)
         if not clouds:

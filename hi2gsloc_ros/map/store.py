@@ -37,9 +37,10 @@ import tempfile
 import threading
 import warnings
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import yaml
@@ -100,7 +101,7 @@ class Landmarks:
     def dim(self) -> int:
         return int(self.features.shape[1])
 
-    def subset(self, idx) -> "Landmarks":
+    def subset(self, idx) -> Landmarks:
         return Landmarks(self.positions[idx], self.features[idx], self.gaussian_ids[idx], self.cell_ids[idx],
                          self.scores[idx])
 
@@ -198,7 +199,7 @@ class MapWriter:
         self._detector: dict | None = None
         self._done = False
 
-    def __enter__(self) -> "MapWriter":
+    def __enter__(self) -> MapWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -423,7 +424,8 @@ class MapStore:
             try:
                 PinholeCamera.from_dict(c)
             except (KeyError, TypeError, ValueError) as e:
-                raise MapError(f"{path}: cameras[{i}] is not a valid pinhole camera ({type(e).__name__}: {e})") from None
+                raise MapError(f"{path}: cameras[{i}] is not a valid pinhole camera "
+                               f"({type(e).__name__}: {e})") from None
         part = m["partition"]
         if not isinstance(part, dict) or "cells" not in part or "grid" not in part:
             raise MapError(f"{path}: manifest key 'partition' needs 'grid' and 'cells'")
@@ -479,7 +481,8 @@ class MapStore:
                 raise MapError(f"{f}: size {size} bytes, manifest records {entry['bytes']} (truncated or replaced?)")
             digest = sha256_file(f)
             if digest != entry["sha256"]:
-                raise MapError(f"{f}: SHA-256 mismatch (file {digest[:12]}..., manifest {str(entry['sha256'])[:12]}...)")
+                raise MapError(f"{f}: SHA-256 mismatch (file {digest[:12]}..., "
+                               f"manifest {str(entry['sha256'])[:12]}...)")
             self._verified.add(key)
         return f
 

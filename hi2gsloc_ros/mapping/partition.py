@@ -39,16 +39,16 @@ from __future__ import annotations
 import logging
 import math
 import os
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
+from hi2gsloc_ros.formats.colmap import ColmapImage, ColmapModel, Point3D
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.map.gaussians import GaussianCloud
-from hi2gsloc_ros.formats.colmap import ColmapImage, ColmapModel, Point3D
 
 log = logging.getLogger(__name__)
 
@@ -178,6 +178,11 @@ def box_coverage(camera: PinholeCamera, T_cam_world: np.ndarray, box_min, box_ma
     return float(max(area, 0.0)) / float(camera.width * camera.height)
 
 
+def _inside_xy(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Mask [N] of the points p [N, >=2] whose x, y lie in the closed rectangle lo[:2]..hi[:2]."""
+    return (p[:, 0] >= lo[0]) & (p[:, 0] <= hi[0]) & (p[:, 1] >= lo[1]) & (p[:, 1] <= hi[1])
+
+
 def plan_partition(
     model: ColmapModel,
     grid: Sequence[int] = (2, 2),
@@ -236,18 +241,15 @@ def plan_partition(
             grown_min = np.array([*(box_min[:2] - growth * size), z_lo])
             grown_max = np.array([*(box_max[:2] + growth * size), z_hi])
 
-            def inside_grown(p):
-                return ((p[:, 0] >= grown_min[0]) & (p[:, 0] <= grown_max[0])
-                        & (p[:, 1] >= grown_min[1]) & (p[:, 1] <= grown_max[1]))
-
-            cams = set(image_ids[inside_grown(centres)].tolist())
+            cams = set(image_ids[_inside_xy(centres, grown_min, grown_max)].tolist())
             added = []
-            outside = [] if visibility_threshold is None else image_ids[~inside_grown(centres)].tolist()
+            outside = ([] if visibility_threshold is None
+                       else image_ids[~_inside_xy(centres, grown_min, grown_max)].tolist())
             for iid in outside:
                 cam, T = _pinhole_and_pose(model, model.images[iid])
                 if box_coverage(cam, T, grown_min, grown_max) >= visibility_threshold:
                     added.append(iid)
-            pts = set(point_ids[inside_grown(xyz)].tolist())
+            pts = set(point_ids[_inside_xy(xyz, grown_min, grown_max)].tolist())
             for iid in added:
                 seen = model.images[iid].point3D_ids
                 pts.update(int(p) for p in seen[seen >= 0] if int(p) in model.points3D)
@@ -364,8 +366,8 @@ def train_cell(plan: CellPlan, config: CellTrainConfig) -> str:
     """
     import torch
 
-    from hi2gsloc_ros.map.gaussians import write_ply
     from hi2gsloc_ros.formats.colmap import read_model
+    from hi2gsloc_ros.map.gaussians import write_ply
     from hi2gsloc_ros.mapping.train_gaussians import TrainConfig, train
 
     out = cell_ply_path(config, plan)

@@ -44,19 +44,19 @@ import logging
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
 
+from hi2gsloc_ros.formats.colmap import ColmapModel
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.map.gaussians import GaussianCloud
+from hi2gsloc_ros.mapping.ssim import psnr, ssim, ssim_map
 from hi2gsloc_ros.render.rasterizer import render, sh_to_rgb
 from hi2gsloc_ros.render.types import SH_C0
-from hi2gsloc_ros.formats.colmap import ColmapModel
-from hi2gsloc_ros.mapping.ssim import psnr, ssim, ssim_map
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +93,8 @@ class TrainConfig:
     percent_dense: float = 0.01  # clone below / split above this fraction of the extent
     prune_opacity: float = 0.005
     prune_scale: float = 0.1  # prune Gaussians larger than this fraction of the extent
-    prune_big_from: int | None = None  # first iteration of that size pruning; None = after the first opacity reset (3DGS)
+    # First iteration of that size pruning; None = after the first opacity reset (3DGS).
+    prune_big_from: int | None = None
     opacity_reset_every: int = 3000
     max_gaussians: int = 200_000
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -120,11 +121,11 @@ class TrainConfig:
         if self.stop_after is not None and self.stop_after < 0:
             raise TrainError(f"TrainConfig.stop_after must be >= 0 or None, got {self.stop_after}")
 
-    def replace(self, **changes) -> "TrainConfig":
+    def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)
 
     @classmethod
-    def for_budget(cls, iterations: int, **overrides) -> "TrainConfig":
+    def for_budget(cls, iterations: int, **overrides) -> TrainConfig:
         """3DGS's schedule compressed into ``iterations`` (a CPU budget of a few hundred): densify from 1/6 to
         7/10 of the run in ~15 steps, no opacity reset (a reset needs thousands of iterations to recover),
         isolated SfM points dropped, initial scales capped at 3 × the median kNN distance and oversized
@@ -541,7 +542,8 @@ def train(model: ColmapModel, image_dir: str | os.PathLike, config: TrainConfig 
                        train_psnr=train_psnr, extent=extent, history=history)
 
 
-def train_gaussians(model: ColmapModel, image_dir: str | os.PathLike, config: TrainConfig | None = None) -> GaussianCloud:
+def train_gaussians(model: ColmapModel, image_dir: str | os.PathLike,
+                    config: TrainConfig | None = None) -> GaussianCloud:
     """Train and return the RGB Gaussian cloud (features None). See ``train`` for the full result."""
     return train(model, image_dir, config).cloud
 

@@ -20,14 +20,14 @@ All raise ``InputValidationError`` (a ValueError) with a single-line message nam
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
+from hi2gsloc_ros.formats.colmap import ColmapError, ColmapModel, read_model
 from hi2gsloc_ros.geometry.camera import COLMAP_CAMERA_MODELS
 from hi2gsloc_ros.map.gaussians import GaussianCloud, GaussianFormatError, read_ply
-from hi2gsloc_ros.formats.colmap import ColmapError, ColmapModel, read_model
 
 SUPPORTED_CAMERA_MODELS = tuple(COLMAP_CAMERA_MODELS)
 

@@ -33,8 +33,8 @@ def render_gsplat(means, quats, scales, opacities, *, camera, viewmat, colors, f
                   blend_weights, near_plane, far_plane, eps2d, antialiased, background):
     import gsplat  # lazily: the import compiles or loads CUDA kernels
 
-    from hi2gsloc_ros.render.types import BlendWeights, RenderOutput
     from hi2gsloc_ros.render.backend_torch import render_torch
+    from hi2gsloc_ros.render.types import BlendWeights, RenderOutput
 
     dev_in = means.device
     dev = target_device(dev_in)

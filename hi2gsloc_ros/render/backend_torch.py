@@ -495,7 +495,7 @@ def render_torch(
     fx: float, fy: float, cx: float, cy: float, width: int, height: int,
     depth: bool, near_plane: float, far_plane: float, eps2d: float, antialiased: bool,
 ) -> TorchRender:
-    device, dtype = means.device, means.dtype
+    device = means.device
     n_pix = width * height
     if n_pix >= 2**31:
         raise ValueError(f"image of {width}x{height} pixels is too large for int32 pixel ids")

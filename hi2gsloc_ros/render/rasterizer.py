@@ -22,7 +22,6 @@ accumulated alpha is 0. With frozen geometry, a rendered channel is linear in th
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np

@@ -5,7 +5,15 @@
 """
 
 from hi2gsloc_ros.synthetic.render import Photometric, RenderResult, render_view
-from hi2gsloc_ros.synthetic.scene import SceneConfig, SceneError, SceneInfo, SceneWorld, build_world, generate_scene, load_scene
+from hi2gsloc_ros.synthetic.scene import (
+    SceneConfig,
+    SceneError,
+    SceneInfo,
+    SceneWorld,
+    build_world,
+    generate_scene,
+    load_scene,
+)
 
 __all__ = [
     "Photometric", "RenderResult", "SceneConfig", "SceneError", "SceneInfo", "SceneWorld", "build_world",

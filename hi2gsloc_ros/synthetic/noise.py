@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+
 def _hash01(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
     """Integer lattice coordinates (int64 arrays, any shape) -> uniform values in [0, 1) (float32).
 

@@ -57,7 +57,7 @@ class Photometric:
         return values == (1, 1, 0, 0, 0, 0)
 
     @classmethod
-    def random(cls, rng: np.random.Generator, strength: float = 1.0) -> "Photometric":
+    def random(cls, rng: np.random.Generator, strength: float = 1.0) -> Photometric:
         """A plausible different-day / different-camera change: +-30 % exposure, gamma 0.8-1.25, light haze,
         vignetting, slight defocus and sensor noise (all scaled by ``strength``)."""
         s = float(strength)

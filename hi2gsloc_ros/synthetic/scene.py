@@ -29,12 +29,19 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from hi2gsloc_ros.formats.bags import (
+    CAMERA_INFO_TOPIC,
+    GT_TOPIC,
+    IMAGE_TOPIC,
+    PRIOR_TOPIC,
+    FlightFrame,
+    PriorPose,
+    write_flight_bag,
+)
+from hi2gsloc_ros.formats.colmap import ColmapImage, ColmapModel, Point3D, read_model, write_model_text
 from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
 from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, invert_pose, make_pose, qvec_tvec_from_pose
 from hi2gsloc_ros.map.gaussians import write_ply
-from hi2gsloc_ros.formats.bags import CAMERA_INFO_TOPIC, GT_TOPIC, IMAGE_TOPIC, PRIOR_TOPIC, FlightFrame, PriorPose
-from hi2gsloc_ros.formats.bags import write_flight_bag
-from hi2gsloc_ros.formats.colmap import ColmapImage, ColmapModel, Point3D, read_model, write_model_text
 from hi2gsloc_ros.synthetic.flight import FlightError, View, lawnmower_overlap, lawnmower_views, query_views
 from hi2gsloc_ros.synthetic.layout import generate_layout
 from hi2gsloc_ros.synthetic.render import Photometric, render_view

@@ -4,13 +4,18 @@ import math
 import numpy as np
 import pytest
 
-from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, invert_pose, look_at, make_pose, pose_errors
-from hi2gsloc_ros.evaluation.metrics import (FrameEval, MetricsConfig, compute_metrics, match_stamps, percentiles,
-                                             threshold_key)
+from hi2gsloc_ros.evaluation.metrics import (
+    FrameEval,
+    MetricsConfig,
+    compute_metrics,
+    match_stamps,
+    percentiles,
+    threshold_key,
+)
 from hi2gsloc_ros.evaluation.plots import write_plots
 from hi2gsloc_ros.evaluation.report import summary_text, write_report_md
-from hi2gsloc_ros.formats.tum import (TumError, format_stamp_ns, parse_stamp_ns, read_tum, tum_line,
-                                         write_tum)
+from hi2gsloc_ros.formats.tum import TumError, format_stamp_ns, parse_stamp_ns, read_tum, tum_line, write_tum
+from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, invert_pose, look_at, make_pose, pose_errors
 
 GT = look_at(np.array([0.0, 0.0, 50.0]), np.array([0.0, 0.0, 0.0]), up=(0.0, 1.0, 0.0))
 

@@ -9,10 +9,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hi2gsloc_ros.formats.bags import (
+    BagError,
+    FlightFrame,
+    PriorPose,
+    StampedPose,
+    camera_info_from_camera,
+    camera_model_from_info,
+    open_bag,
+    write_flight_bag,
+    write_pose_bag,
+)
 from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
 from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, make_pose
-from hi2gsloc_ros.formats.bags import (BagError, FlightFrame, PriorPose, StampedPose, camera_info_from_camera,
-                                          camera_model_from_info, open_bag, write_flight_bag, write_pose_bag)
 
 W, H = 40, 30
 T0 = 1_700_000_000 * 1_000_000_000

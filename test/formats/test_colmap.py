@@ -1,11 +1,8 @@
-import shutil
 import struct
 
 import numpy as np
 import pytest
 
-from hi2gsloc_ros.geometry.camera import CameraModel
-from hi2gsloc_ros.geometry.poses import look_at, qvec_tvec_from_pose
 from hi2gsloc_ros.formats.colmap import (
     ColmapError,
     ColmapImage,
@@ -17,6 +14,8 @@ from hi2gsloc_ros.formats.colmap import (
     write_model_binary,
     write_model_text,
 )
+from hi2gsloc_ros.geometry.camera import CameraModel
+from hi2gsloc_ros.geometry.poses import look_at, qvec_tvec_from_pose
 
 
 def small_model():
@@ -169,13 +168,16 @@ def test_missing_files(tmp_path):
     "which, text, match",
     [
         ("cameras", "# c\n1 PINHOLE 100 80 50 50 40\n", r"cameras\.txt:2: camera 1: params: PINHOLE takes 4"),
-        ("cameras", "1 OPENCV_FISHEYE 100 80 1 1 1 1 0 0 0 0\n", r"cameras\.txt:1: camera 1: model: COLMAP camera model OPENCV_FISHEYE is not supported"),
+        ("cameras", "1 OPENCV_FISHEYE 100 80 1 1 1 1 0 0 0 0\n",
+         r"cameras\.txt:1: camera 1: model: COLMAP camera model OPENCV_FISHEYE is not supported"),
         ("cameras", "1 PINHOLE 100 eighty 50 50 40 40\n", r"cameras\.txt:1: malformed camera width/height"),
-        ("images", "# h\n# h\n5 1 0 0 0 0 0 0 1 a.jpg\n1.0 2.0\n", r"images\.txt:4: POINTS2D line of image 5 has 2 values"),
+        ("images", "# h\n# h\n5 1 0 0 0 0 0 0 1 a.jpg\n1.0 2.0\n",
+         r"images\.txt:4: POINTS2D line of image 5 has 2 values"),
         ("images", "5 1 0 0 0 0 0 1 a.jpg\n\n", r"images\.txt:1: image line needs"),
         ("images", "5 1 0 0 x 0 0 0 1 a.jpg\n\n", r"images\.txt:1: malformed image pose"),
         ("points", "7 0.1 0.2 0.3 255 0 10 0.5 5\n", r"points3D\.txt:1: point line needs"),
-        ("points", "7 0.1 0.2 0.3 256 0 10 0.5 5 0\n", r"points3D\.txt:1: point 7 colour \[256, 0, 10\] is outside 0\.\.255"),
+        ("points", "7 0.1 0.2 0.3 256 0 10 0.5 5 0\n",
+         r"points3D\.txt:1: point 7 colour \[256, 0, 10\] is outside 0\.\.255"),
     ],
 )
 def test_malformed_text(tmp_path, which, text, match):
@@ -210,7 +212,8 @@ def test_binary_errors(tmp_path):
         read_model(tmp_path)
     (tmp_path / "images.bin").write_bytes(data)
     (tmp_path / "cameras.bin").write_bytes(struct.pack("<Q", 1) + struct.pack("<iiQQ", 1, 5, 10, 10) + bytes(64))
-    with pytest.raises(ColmapError, match=r"cameras\.bin: camera 1: COLMAP camera model OPENCV_FISHEYE is not supported"):
+    with pytest.raises(ColmapError,
+                       match=r"cameras\.bin: camera 1: COLMAP camera model OPENCV_FISHEYE is not supported"):
         read_model(tmp_path)
     (tmp_path / "cameras.bin").write_bytes(struct.pack("<Q", 1) + struct.pack("<iiQQ", 1, 77, 10, 10))
     with pytest.raises(ColmapError, match=r"cameras\.bin: camera 1 has unknown model id 77"):

@@ -150,7 +150,8 @@ def test_camera_model_validation(args, match):
         ("plumb_bob", [0] * 5, [0.0] * 9, r"k\[0\]: .*uncalibrated"),
         ("plumb_bob", [0] * 5, [100, 0, 50, 0, 100, 50, 0, 0], r"k: CameraInfo K must have 9 values, got 8"),
         ("plumb_bob", [0.1, 0, 0], [100, 0, 50, 0, 100, 50, 0, 0, 1], r"d: plumb_bob takes 5 coefficients, got 3"),
-        ("equidistant", [0.1] * 4, [100, 0, 50, 0, 100, 50, 0, 0, 1], r"distortion_model: 'equidistant' is not supported"),
+        ("equidistant", [0.1] * 4, [100, 0, 50, 0, 100, 50, 0, 0, 1],
+         r"distortion_model: 'equidistant' is not supported"),
         ("plumb_bob", [np.nan] * 5, [100, 0, 50, 0, 100, 50, 0, 0, 1], r"d: CameraInfo distortion must be finite"),
         ("plumb_bob", [0] * 5, [100, 0, np.inf, 0, 100, 50, 0, 0, 1], r"k: CameraInfo K must be finite"),
     ],
@@ -192,7 +193,8 @@ def test_undistorted_image_matches_pinhole_projection(model):
     gu, gv = np.meshgrid(np.linspace(15, W - 15, 7), np.linspace(15, H - 15, 5))
     uv_pin = np.column_stack([gu.ravel(), gv.ravel()])
     Z = 2.0
-    pts = np.column_stack([(uv_pin[:, 0] - pin.cx) / pin.fx * Z, (uv_pin[:, 1] - pin.cy) / pin.fy * Z, np.full(len(uv_pin), Z)])
+    pts = np.column_stack([(uv_pin[:, 0] - pin.cx) / pin.fx * Z, (uv_pin[:, 1] - pin.cy) / pin.fy * Z,
+                           np.full(len(uv_pin), Z)])
     distorted = render_blobs(cam.project(pts)).astype(np.float32)
     undistorted, out_cam = cam.undistort_image(distorted)
     assert out_cam == pin and undistorted.shape == (H, W) and undistorted.dtype == np.float32

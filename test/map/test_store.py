@@ -6,8 +6,8 @@ import torch
 import yaml
 
 from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
-from hi2gsloc_ros.map.gaussians import GaussianCloud, read_ply
 from hi2gsloc_ros.geometry.poses import look_at
+from hi2gsloc_ros.map.gaussians import GaussianCloud, read_ply
 from hi2gsloc_ros.map.store import (
     Landmarks,
     MapBudgetWarning,
@@ -208,7 +208,8 @@ def test_cells_in_view_never_misses_a_visible_gaussian(map_dir):
     for _ in range(200):
         eye = rng.uniform([-10, -10, 2], [30, 30, 15])
         target = np.append(rng.uniform(-5, 25, 2), 0.0)
-        pose = look_at(eye, target, up=[0, 1, 0]) if abs(eye[0] - target[0]) + abs(eye[1] - target[1]) > 1e-3 else nadir(*eye)
+        oblique = abs(eye[0] - target[0]) + abs(eye[1] - target[1]) > 1e-3
+        pose = look_at(eye, target, up=[0, 1, 0]) if oblique else nadir(*eye)
         view = set(store.cells_in_view(CAM, pose, margin_px=0.0))
         for cid, cloud in clouds.items():
             pc = cloud.means @ pose[:3, :3].T + pose[:3, 3]
@@ -285,11 +286,14 @@ def edit_manifest(path, fn):
     [
         (lambda m: m.pop("extractor"), r"map\.yaml: manifest key 'extractor' is missing"),
         (lambda m: m["extractor"].pop("dim"), r"map\.yaml: manifest key 'extractor\.dim' is missing"),
-        (lambda m: m["partition"]["cells"][1].pop("features"), r"manifest key 'partition\.cells\[1\]\.features' is missing"),
+        (lambda m: m["partition"]["cells"][1].pop("features"),
+         r"manifest key 'partition\.cells\[1\]\.features' is missing"),
         (lambda m: m.update(format_version=2), r"map\.yaml: unsupported format_version 2 \(this reader supports 1\)"),
         (lambda m: m["frame"].update(convention="NED"), r"map\.yaml: frame must be local ENU in metres"),
-        (lambda m: m["partition"]["cells"][0]["ply"].update(file="../x.ply"), r"must be a path inside the map directory"),
-        (lambda m: m["frame"].update(geo_origin={"latitude": 95, "longitude": 0, "altitude": 0}), r"latitude/longitude out of range"),
+        (lambda m: m["partition"]["cells"][0]["ply"].update(file="../x.ply"),
+         r"must be a path inside the map directory"),
+        (lambda m: m["frame"].update(geo_origin={"latitude": 95, "longitude": 0, "altitude": 0}),
+         r"latitude/longitude out of range"),
         (lambda m: m.update(cameras=[{"fx": 1}]), r"cameras\[0\] is not a valid pinhole camera"),
     ],
 )

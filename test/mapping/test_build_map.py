@@ -52,7 +52,8 @@ def test_build_map_end_to_end(scene, tmp_path):
     assert m["frame"]["geo_origin"] == {"latitude": 47.4, "longitude": 8.5, "altitude": 400.0}
     assert m["partition"]["grid"] == [2, 1] and len(store.cell_ids) == 2
     assert m["built_by"]["tool"] == "hi2gsloc-build-map"
-    assert {"features", "render_weights", "fit_solve", "landmarks", "detector", "total"} <= set(m["built_by"]["timings_s"])
+    stages = {"features", "render_weights", "fit_solve", "landmarks", "detector", "total"}
+    assert stages <= set(m["built_by"]["timings_s"])
     assert m["extra"]["heldout_images"] == ["train_0004.png"] and len(m["extra"]["training_images"]) == 4
 
     clouds = [store.load_cell(c) for c in store.cell_ids]

@@ -6,9 +6,8 @@ import pytest
 import torch
 
 from hi2gsloc_ros.geometry.camera import PinholeCamera
-from hi2gsloc_ros.map.gaussians import GaussianCloud
 from hi2gsloc_ros.geometry.poses import look_at
-from hi2gsloc_ros.render.rasterizer import BlendWeights, render
+from hi2gsloc_ros.map.gaussians import GaussianCloud
 from hi2gsloc_ros.mapping.feature_fitting import (
     FeatureFitConfig,
     FeatureFittingError,
@@ -18,6 +17,7 @@ from hi2gsloc_ros.mapping.feature_fitting import (
     render_weights,
     rendered_feature_cosine,
 )
+from hi2gsloc_ros.render.rasterizer import BlendWeights, render
 
 torch.set_num_threads(1)  # 2 threads on this oversubscribed box spin-wait: 10x slower
 CAM = PinholeCamera(60.0, 60.0, 41.0, 29.0, 80, 60)  # off-centre principal point

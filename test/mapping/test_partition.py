@@ -3,10 +3,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
-from hi2gsloc_ros.map.gaussians import GaussianCloud
-from hi2gsloc_ros.geometry.poses import look_at, qvec_tvec_from_pose
 from hi2gsloc_ros.formats.colmap import ColmapImage, ColmapModel, Point3D
+from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
+from hi2gsloc_ros.geometry.poses import look_at, qvec_tvec_from_pose
+from hi2gsloc_ros.map.gaussians import GaussianCloud
 from hi2gsloc_ros.mapping.partition import (
     PartitionError,
     box_coverage,
@@ -62,7 +62,8 @@ def test_split_equal_counts_midpoints_and_open_ends():
         split_equal_counts(np.array([1.0, 2.0]), 3)
     # Ties (a grid flight): the cut moves to the nearest change of value.
     np.testing.assert_allclose(split_equal_counts(np.array([0.0, 0, 0, 1, 1, 1, 2, 2, 2]), 2), [-np.inf, 0.5, np.inf])
-    np.testing.assert_allclose(split_equal_counts(np.array([0.0, 0, 0, 1, 1, 1, 2, 2, 2]), 3), [-np.inf, 0.5, 1.5, np.inf])
+    np.testing.assert_allclose(split_equal_counts(np.array([0.0, 0, 0, 1, 1, 1, 2, 2, 2]), 3),
+                               [-np.inf, 0.5, 1.5, np.inf])
     with pytest.raises(PartitionError, match="too many share the same coordinate"):
         split_equal_counts(np.array([1.0, 2.0, 2.0, 2.0]), 3)
 
@@ -70,7 +71,8 @@ def test_split_equal_counts_midpoints_and_open_ends():
 def test_plan_equal_counts_x_then_y():
     model = grid_model(nx=6, ny=4)  # 24 cameras
     plans = plan_partition(model, (2, 3), visibility_threshold=None)  # no visibility additions
-    assert [p.id for p in plans] == list(range(6)) and [p.index for p in plans] == [(i, j) for i in range(2) for j in range(3)]
+    assert [p.id for p in plans] == list(range(6))
+    assert [p.index for p in plans] == [(i, j) for i in range(2) for j in range(3)]
     centres = np.array([im.center for im in model.images.values()])
     ids = np.array(list(model.images))
     owner = owner_of(centres[:, :2], plans)

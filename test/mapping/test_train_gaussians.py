@@ -7,12 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from hi2gsloc_ros.geometry.camera import CameraModel
-from hi2gsloc_ros.map.gaussians import GaussianCloud
-from hi2gsloc_ros.geometry.poses import look_at, qvec_tvec_from_pose
-from hi2gsloc_ros.render.rasterizer import render, sh_to_rgb
-from hi2gsloc_ros.render.types import SH_C0
 from hi2gsloc_ros.formats.colmap import ColmapImage, ColmapModel, Point3D, write_model_text
+from hi2gsloc_ros.geometry.camera import CameraModel
+from hi2gsloc_ros.geometry.poses import look_at, qvec_tvec_from_pose
+from hi2gsloc_ros.map.gaussians import GaussianCloud
 from hi2gsloc_ros.mapping.train_gaussians import (
     GaussianParams,
     TrainConfig,
@@ -24,6 +22,8 @@ from hi2gsloc_ros.mapping.train_gaussians import (
     scene_extent,
     train,
 )
+from hi2gsloc_ros.render.rasterizer import render, sh_to_rgb
+from hi2gsloc_ros.render.types import SH_C0
 
 torch.set_num_threads(2)
 CAMERA = CameraModel("SIMPLE_RADIAL", 64, 48, [56.0, 32.5, 23.5, -0.02])
@@ -75,7 +75,8 @@ def write_training_scene(root: Path, n_views=6, seed=0, num_points=300):
     for iid, im in images.items():
         pc = xyz @ im.T_cam_world[:3, :3].T + im.T_cam_world[:3, 3]
         uv = CAMERA.distort_points(pc[:, :2] / pc[:, 2:] * [CAMERA.fx, CAMERA.fy] + [CAMERA.cx, CAMERA.cy])
-        inside = np.flatnonzero((uv[:, 0] >= 0) & (uv[:, 0] < CAMERA.width) & (uv[:, 1] >= 0) & (uv[:, 1] < CAMERA.height))
+        inside = np.flatnonzero((uv[:, 0] >= 0) & (uv[:, 0] < CAMERA.width)
+                                & (uv[:, 1] >= 0) & (uv[:, 1] < CAMERA.height))
         images[iid] = ColmapImage(iid, im.qvec, im.tvec, 1, im.name, uv[inside], inside + 1)
         for idx, j in enumerate(inside):
             tracks[int(j) + 1].append((iid, idx))
@@ -94,7 +95,8 @@ def _distort_maps(cam: CameraModel):
     v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
     uv = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)
     und = cam.undistort_points(uv) - 0.5  # OpenCV grid: pixel centres at integers
-    return und[:, 0].reshape(cam.height, cam.width).astype(np.float32), und[:, 1].reshape(cam.height, cam.width).astype(np.float32)
+    shape = (cam.height, cam.width)
+    return und[:, 0].reshape(shape).astype(np.float32), und[:, 1].reshape(shape).astype(np.float32)
 
 
 @pytest.fixture(scope="module")

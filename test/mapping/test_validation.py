@@ -2,9 +2,9 @@ import cv2
 import numpy as np
 import pytest
 
+from hi2gsloc_ros.formats.colmap import ColmapModel, write_model_text
 from hi2gsloc_ros.geometry.camera import CameraModel
 from hi2gsloc_ros.map.gaussians import GaussianCloud, write_ply
-from hi2gsloc_ros.formats.colmap import ColmapModel, write_model_text
 from hi2gsloc_ros.mapping.validation import (
     InputValidationError,
     check_camera_models,

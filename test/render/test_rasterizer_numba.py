@@ -20,10 +20,10 @@ import torch
 
 pytest.importorskip("numba")
 
-from hi2gsloc_ros.render import rasterizer as rz  # noqa: E402
-from hi2gsloc_ros.render import backend_numba as rn  # noqa: E402
 from hi2gsloc_ros.geometry.camera import PinholeCamera  # noqa: E402
 from hi2gsloc_ros.geometry.poses import look_at  # noqa: E402
+from hi2gsloc_ros.render import backend_numba as rn  # noqa: E402
+from hi2gsloc_ros.render import rasterizer as rz  # noqa: E402
 from hi2gsloc_ros.render.rasterizer import RasterizerError, render, render_cloud, resolve_backend  # noqa: E402
 
 from .test_rasterizer import CAM, EYE4, F64, _cloud, one_gaussian, random_scene, reference_render  # noqa: E402

@@ -10,8 +10,15 @@ import pytest
 
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.geometry.poses import camera_center
-from hi2gsloc_ros.synthetic.flight import (FlightError, footprint_offsets, lawnmower_overlap, lawnmower_views,
-                                           query_views, random_waypoint_views, view_pose)
+from hi2gsloc_ros.synthetic.flight import (
+    FlightError,
+    footprint_offsets,
+    lawnmower_overlap,
+    lawnmower_views,
+    query_views,
+    random_waypoint_views,
+    view_pose,
+)
 from hi2gsloc_ros.synthetic.terrain import flat_terrain
 
 CAM = PinholeCamera(128.0, 128.0, 80.0, 60.0, 160, 120)

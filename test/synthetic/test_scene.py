@@ -174,7 +174,7 @@ def test_query_ground_truth_files(tiny) -> None:
     assert [im["name"] for im in qimgs.values()] == [f"query_{i:04d}.png" for i in range(4)]
     train = parse_images(info.paths["sparse"] / "images.txt")
     train_centres = np.array([camera_centre(im) for im in train.values()])
-    for im, (name, T, _) in zip(qimgs.values(), info.queries):
+    for im, (_name, T, _) in zip(qimgs.values(), info.queries):
         np.testing.assert_allclose(_T_cam_world(im["q"], im["t"]), T, atol=1e-9)
         # Held out: no training view within 2 m of a query position.
         assert np.min(np.linalg.norm(train_centres - camera_centre(im), axis=1)) > 2.0
