@@ -467,7 +467,7 @@ def read_points3D_binary(path: str | os.PathLike) -> dict[int, Point3D]:
         vals = cur.unpack("Q3d3BdQ", f"point {i}")
         pid, xyz, rgb, err, n_track = vals[0], vals[1:4], vals[4:7], vals[7], vals[8]
         track = cur.array(_TRACK_DTYPE, n_track, f"the track of point {pid}")
-        points[pid] = Point3D(pid, xyz, rgb, err, track["image_id"], track["point2D_idx"])
+        points[pid] = Point3D(pid, np.array(xyz), np.array(rgb), err, track["image_id"], track["point2D_idx"])
     cur.finish()
     return points
 

@@ -62,8 +62,8 @@ def decode_image(encoding: str, width: int, height: int, step: int, data: bytes,
         px = rows[:, :row_bytes].reshape(height, width, channels)
     else:
         dtype = np.dtype(">u2" if is_bigendian else "<u2")
-        rows = np.frombuffer(buf, dtype=dtype).reshape(height, step // bpc)
-        px16 = rows[:, : width * channels].reshape(height, width, channels).astype(np.uint32)
+        rows16 = np.frombuffer(buf, dtype=dtype).reshape(height, step // bpc)
+        px16 = rows16[:, : width * channels].reshape(height, width, channels).astype(np.uint32)
         px = ((px16 * 255 + 32767) // 65535).astype(np.uint8)
 
     if enc in ("rgb8", "rgba8"):

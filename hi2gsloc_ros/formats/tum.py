@@ -89,5 +89,5 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         if not all(np.isfinite([tx, ty, tz])):
             raise TumError(f"{path}:{lineno}: translation must be finite")
         stamps.append(stamp)
-        poses.append(make_pose(R, [tx, ty, tz]))
+        poses.append(make_pose(R, np.array([tx, ty, tz])))
     return np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4)

@@ -134,7 +134,7 @@ class CameraModel:
         self.width, self.height = w, h
         p.setflags(write=False)
         self.params = p
-        self._maps = None  # cached (map_x, map_y) for undistort_image
+        self._maps: tuple[np.ndarray, np.ndarray] | None = None  # cached (map_x, map_y) for undistort_image
 
     # --- construction ---------------------------------------------------------------------------------------
     @classmethod

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
@@ -151,7 +152,7 @@ def pose_errors(T_est_cam_world: np.ndarray, T_gt_cam_world: np.ndarray) -> tupl
     return te, ae
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> np.ndarray:
     """World-to-camera pose [4, 4] (OpenCV optical axes: x right, y down, z forward) looking from eye to target.
 
     ``up`` is the world direction that should appear towards the top of the image; for a nadir view pass the

@@ -392,7 +392,7 @@ class _BlendPairs(torch.autograd.Function):
                   for v, g in zip(values, g_outs)]
         need_w = ctx.needs_input_grad[1]
         need_vals = ctx.needs_input_grad[2:]
-        g_vals = [None] * len(values)
+        g_vals: list[torch.Tensor | None] = [None] * len(values)
         if any(need_vals):
             w_t = torch.empty_like(w).scatter_(0, L.perm, w)  # transposed (Gaussian-major) = generation order
             W_t = _csr(L.crow_t, L.col_t, w_t, (M, L.n_pix))
@@ -443,12 +443,15 @@ def _sampled_dot(g: torch.Tensor, v: torch.Tensor, L: PairLayout, col: torch.Ten
     if C <= 4:
         return (g.index_select(0, L.pix) * v.index_select(0, col)).sum(1)
     pattern = _csr(L.crow, col, torch.zeros(L.pix.shape[0], dtype=g.dtype, device=g.device), (L.n_pix, n_cols))
-    out = None
-    for i in range(0, C, CHANNEL_CHUNK):
-        part = torch.sparse.sampled_addmm(
+
+    def chunk(i: int) -> torch.Tensor:
+        return torch.sparse.sampled_addmm(
             pattern, g[:, i:i + CHANNEL_CHUNK].contiguous(), v[:, i:i + CHANNEL_CHUNK].T.contiguous()
         ).values()
-        out = part if out is None else out + part
+
+    out = chunk(0)
+    for i in range(CHANNEL_CHUNK, C, CHANNEL_CHUNK):
+        out = out + chunk(i)
     return out
 
 

@@ -238,7 +238,8 @@ def _render_cpu(means, quats, scales, opacities, *, camera, viewmat, colors, fea
     )
     alpha = r.alpha.reshape(H, W)
     images = list(r.images)
-    rgb = feats = None
+    rgb: torch.Tensor | None = None
+    feats: torch.Tensor | None = None
     if colors is not None:
         rgb = images.pop(0).reshape(H, W, 3)
         if background is not None:
@@ -247,6 +248,7 @@ def _render_cpu(means, quats, scales, opacities, *, camera, viewmat, colors, fea
         feats = images.pop(0).reshape(H, W, features.shape[1])
     depth_img = None
     if depth:
+        assert r.depth_sum is not None  # render_torch returns it whenever depth is asked for
         # gsplat "ED": Σ w z / max(Σ w, 1e-10), which is 0 where nothing was blended.
         depth_img = (r.depth_sum / torch.clamp(r.alpha, min=1e-10)).reshape(H, W)
     visible = weights = None

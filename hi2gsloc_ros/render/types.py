@@ -77,6 +77,8 @@ def sh_to_rgb(sh: torch.Tensor, dirs: torch.Tensor | None, degree: int) -> torch
         raise RasterizerError(f"SH degree {degree} needs {(degree + 1) ** 2} coefficients, sh has {sh.shape[1]}")
     rgb = SH_C0 * sh[:, 0]
     if degree > 0:
+        if dirs is None:
+            raise RasterizerError(f"SH degree {degree} needs the viewing directions, dirs is None")
         d = dirs / dirs.norm(dim=-1, keepdim=True).clamp(min=1e-12)
         x, y, z = (d[:, i:i + 1] for i in range(3))
         rgb = rgb - _SH_C1 * y * sh[:, 1] + _SH_C1 * z * sh[:, 2] - _SH_C1 * x * sh[:, 3]

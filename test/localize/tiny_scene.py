@@ -7,7 +7,8 @@ blending weights (mapping.feature_fitting, the map builder's method) to the XFea
 Training views share one heading (±5°) by default: XFeat descriptors are not rotation invariant, and
 view-independent Gaussian features average over headings; ``survey_headings`` flies the rows in alternating
 directions as a survey does, and ``canonical_heading`` extracts north-up features as build_map does.
-Landmarks = 3000 random visible Gaussians. Written with the real MapWriter, read with the real MapStore. Query images are rendered from the same Gaussians (RGB).
+Landmarks = 3000 random visible Gaussians. Written with the real MapWriter, read with the real MapStore. Query
+images are rendered from the same Gaussians (RGB).
 """
 
 from __future__ import annotations
