@@ -11,6 +11,7 @@ are still accepted by ``from_dict`` and as ROS parameters, with a warning naming
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 from hi2gsloc_ros.localize.matching import MATCHERS, SUBPIXEL_METHODS
@@ -146,6 +147,40 @@ class GateConfig:
 
 
 @dataclass
+class TrackingConfig:
+    """Tracking between cold relocalizations (``localize.tracking``)."""
+
+    enabled: bool = True  # track between cold relocalizations (False: every frame is a cold relocalization)
+    rounds: int = 2  # photometric render -> flow -> PnP rounds from the prediction
+    dense_fallback: bool = True  # one dense iteration from the prediction when the photometric stage fails
+    min_coverage: float = 0.5  # share of the fine grid the map's render covers at the prediction
+    min_inliers: int = 40
+    min_inlier_ratio: float = 0.3
+    correction_gsd: float = 10.0  # allowed correction of the prediction, in ground pixels at the scene depth ...
+    speed_error_mps: float = 5.0  # ... plus this error of the predicted velocity times the time since the last pose
+    correction_deg: float = 3.0
+    rate_error_dps: float = 30.0
+    max_prediction_s: float = 2.0  # a last pose older than this is not tracked from (LOST)
+    lost_after: int = 3  # consecutive failed frames -> LOST
+    warmup_frames: int = 2  # frames after a (re)start whose confidence is halved
+    # Independent verification: a cold relocalization of a tracked frame every verify_period_s; a valid cold
+    # pose farther than verify_max_gsd ground pixels / verify_max_deg from the tracked one resets the tracker.
+    verify_period_s: float = 5.0
+    verify_max_gsd: float = 10.0
+    verify_max_deg: float = 3.0
+
+    def __post_init__(self) -> None:
+        for name in ("rounds", "lost_after", "min_inliers"):
+            _check(getattr(self, name) >= 1, f"tracking.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("min_coverage", "min_inlier_ratio"):
+            _check(0.0 <= getattr(self, name) <= 1.0, f"tracking.{name} must be in [0, 1], got {getattr(self, name)}")
+        for name in ("correction_gsd", "speed_error_mps", "correction_deg", "rate_error_dps", "max_prediction_s",
+                     "verify_period_s", "verify_max_gsd", "verify_max_deg"):
+            v = float(getattr(self, name))
+            _check(math.isfinite(v) and v >= 0, f"tracking.{name} must be finite and >= 0, got {v}")
+
+
+@dataclass
 class LocalizerConfig:
     """All settings of the Localizer: shared ones at the top, one section per stage."""
 
@@ -158,6 +193,7 @@ class LocalizerConfig:
     dense: DenseConfig = field(default_factory=DenseConfig)
     photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
     gate: GateConfig = field(default_factory=GateConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
     def __post_init__(self) -> None:
         _check(self.pnp_backend in PNP_BACKENDS, f"pnp_backend must be one of {PNP_BACKENDS}, got {self.pnp_backend!r}")

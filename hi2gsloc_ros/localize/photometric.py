@@ -25,6 +25,7 @@ The lift is X_cam = K⁻¹ [u + 0.5, v + 0.5, 1] · z, X_world = inverse(T_cam_w
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -502,18 +503,31 @@ class PhotometricStage:
         self.gsd_fn = gsd_fn
 
     def run(self, image_fine: np.ndarray, camera: PinholeCamera, T_cam_world: np.ndarray,
-            query_valid: np.ndarray | None = None) -> tuple[StageEstimate, np.ndarray | None, np.ndarray | None]:
+            query_valid: np.ndarray | None = None, *, max_iterations: int | None = None,
+            max_shift_m: float | None = None, max_deg: float | None = None, coverage_out: list | None = None,
+            ) -> tuple[StageEstimate, np.ndarray | None, np.ndarray | None]:
         """image_fine [Hf, Wf, 3] uint8 on the fine grid of ``camera``. -> (StageEstimate "photometric",
-        inlier 2D [M, 2], 3D [M, 3]); the estimate has no pose (and a reason) when it fails or jumps too far."""
+        inlier 2D [M, 2], 3D [M, 3]); the estimate has no pose (and a reason) when it fails or jumps too far.
+
+        The tracker overrides the rounds (``max_iterations``) and the jump limits (``max_shift_m``, ``max_deg``:
+        what the motion since the last pose allows); ``coverage_out``: gets the share of pixels the first
+        render covers (alpha > 0.5) appended."""
         cfg = self.config
+        if max_iterations is not None:
+            cfg = dataclasses.replace(cfg, max_iterations=int(max_iterations))
 
         def render_rgb(T):
             cloud = self.map_store.gaussians_for_view(camera, T)
             if cloud is None or len(cloud) == 0:
+                if coverage_out is not None and not coverage_out:
+                    coverage_out.append(0.0)
                 raise ValueError("no map Gaussians in view")
             out = render_cloud(cloud, camera, T, with_rgb=True, with_features=False, device=self.device,
                                backend=self.render_backend)
-            return out.rgb.cpu().numpy(), out.depth.cpu().numpy(), out.alpha.cpu().numpy()
+            alpha = out.alpha.cpu().numpy()
+            if coverage_out is not None and not coverage_out:
+                coverage_out.append(float((alpha > 0.5).mean()))
+            return out.rgb.cpu().numpy(), out.depth.cpu().numpy(), alpha
 
         try:
             st, info = refine_pose_photometric(image_fine, camera, T_cam_world, render_fn=render_rgb, config=cfg,
@@ -522,10 +536,10 @@ class PhotometricStage:
             return StageEstimate("photometric", None, 0, 0, f"{type(e).__name__}: {e}"), None, None
         if st.T_cam_world is None:
             return st, None, None
-        gsd = self.gsd_fn(T_cam_world, camera)
-        if info["delta_t_m"] > cfg.max_shift_gsd * gsd or info["delta_deg"] > cfg.max_deg:
+        limit_m = cfg.max_shift_gsd * self.gsd_fn(T_cam_world, camera) if max_shift_m is None else max_shift_m
+        limit_deg = cfg.max_deg if max_deg is None else max_deg
+        if info["delta_t_m"] > limit_m or info["delta_deg"] > limit_deg:
             return StageEstimate("photometric", None, st.num_matches, st.num_inliers,
                                  f"photometric moved {info['delta_t_m']:.2f} m / {info['delta_deg']:.2f} deg "
-                                 f"(limits {cfg.max_shift_gsd * gsd:.2f} m / {cfg.max_deg} deg): "
-                                 f"kept the dense pose"), None, None
+                                 f"(limits {limit_m:.2f} m / {limit_deg:.2f} deg): kept the previous pose"), None, None
         return st, info["inlier_points2d"], info["inlier_points3d"]

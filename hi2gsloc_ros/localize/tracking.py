@@ -1,0 +1,379 @@
+"""Tracking at camera rate: align each frame to the map from a predicted pose; cold relocalization only to start.
+
+A cold relocalization (heading search, sparse PnP, dense iterations, photometric stage) costs seconds on a CPU;
+an autopilot's EKF needs poses at ≥ 4–5 Hz. Once a frame has a valid pose, the next frame's pose is predicted
+(``MotionModel``: constant velocity from the last valid poses, or the vehicle's own odometry) and the frame is
+aligned to the map's RGB render at the prediction (the photometric stage: optical flow → lift with the rendered
+depth → PnP, ``tracking.rounds`` times). When that fails, one dense iteration from the prediction (features
+rendered and matched coarse-to-fine over the whole image, robust to a prediction tens of pixels off) and the
+photometric stage from its pose.
+
+The tracking gate has the promise of the consistency gate — never a wrong pose marked valid:
+- the map is visible at the prediction (rendered coverage ≥ ``min_coverage``);
+- the final PnP has ≥ ``min_inliers`` inliers explaining ≥ ``min_inlier_ratio`` of its matches;
+- the correction from the prediction is what the motion allows: ≤ ``correction_gsd`` ground pixels +
+  ``speed_error_mps`` · dt in position and ≤ ``correction_deg`` + ``rate_error_dps`` · dt in rotation, dt the
+  time since the last valid pose (a prediction 30 m / 20° off is refused, not "corrected").
+Failing it the frame is ``unreliable`` with the reason; ``lost_after`` failures in a row → LOST.
+
+States: INITIALIZING (no pose yet) → TRACKING → LOST (→ INITIALIZING on the next cold attempt). Every (re)start
+from a cold pose increments ``reset_counter`` (MAVLink's reset_counter: the EKF resets to the new pose instead of
+rejecting the jump). ``Tracker.verify`` compares an independent cold relocalization of a tracked frame with the
+tracked pose; a disagreement beyond the gate resets the tracker (one locked onto the wrong place must not
+survive).
+
+Confidence of a tracked pose = inlier support (``gate.pose_confidence``) × agreement with the prediction
+(exp(−½ (correction / limit)²) for position and rotation) × a state factor (the first frames after a (re)start
+count less until the motion model has two poses).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from hi2gsloc_ros.geometry.poses import camera_center, invert_pose, pose_errors
+from hi2gsloc_ros.localize.config import TrackingConfig
+from hi2gsloc_ros.localize.features import fine_camera, to_rgb_fine
+from hi2gsloc_ros.localize.gate import pose_confidence, pose_covariance
+from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID, LocalizationResult, StageEstimate
+
+INITIALIZING = "initializing"
+TRACKING = "tracking"
+LOST = "lost"
+STATES = (INITIALIZING, TRACKING, LOST)
+
+
+def _so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation [3, 3] -> axis-angle vector [3] (radians)."""
+    c = float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+    angle = math.acos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-9:
+        return 0.5 * w
+    if math.pi - angle < 1e-6:  # near 180°: the axis from the symmetric part
+        axis = np.sqrt(np.clip((np.diag(R) + 1.0) / 2.0, 0.0, None))
+        axis *= np.sign(w + (w == 0))
+        return angle * axis / max(np.linalg.norm(axis), 1e-12)
+    return angle / (2.0 * math.sin(angle)) * w
+
+
+def _so3_exp(w: np.ndarray) -> np.ndarray:
+    """Axis-angle vector [3] -> rotation [3, 3] (Rodrigues)."""
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = w / angle
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
+
+
+class MotionModel:
+    """Predicts the camera pose at a stamp from the last valid poses (constant linear and angular velocity of the
+    camera in the map frame), or from vehicle odometry when the caller gives it.
+
+    Poses are ``T_cam_world`` [4, 4]; stamps are integer nanoseconds.
+    """
+
+    def __init__(self, max_prediction_s: float = 2.0) -> None:
+        self.max_prediction_s = max_prediction_s
+        self._poses: list[tuple[int, np.ndarray]] = []  # (stamp_ns, T_world_cam), the last two
+
+    def reset(self) -> None:
+        self._poses.clear()
+
+    def update(self, stamp_ns: int, T_cam_world: np.ndarray) -> None:
+        T_wc = invert_pose(np.asarray(T_cam_world, dtype=np.float64))
+        if self._poses and stamp_ns <= self._poses[-1][0]:
+            return  # an older pose (a late cold result) does not move the model backwards
+        self._poses = (self._poses + [(int(stamp_ns), T_wc)])[-2:]
+
+    @property
+    def last_stamp_ns(self) -> int | None:
+        return self._poses[-1][0] if self._poses else None
+
+    @property
+    def num_poses(self) -> int:
+        return len(self._poses)
+
+    def velocity(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(linear m/s [3], angular rad/s [3]) in the map frame, or None with fewer than two poses."""
+        if len(self._poses) < 2:
+            return None
+        (t0, A), (t1, B) = self._poses
+        dt = (t1 - t0) * 1e-9
+        if dt <= 0 or dt > self.max_prediction_s:
+            return None
+        return (B[:3, 3] - A[:3, 3]) / dt, _so3_log(B[:3, :3] @ A[:3, :3].T) / dt
+
+    def predict(self, stamp_ns: int, odometry: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
+        """T_cam_world [4, 4] predicted at ``stamp_ns``, or None when there is no pose or it is older than
+        ``max_prediction_s``. odometry: (T_odom_cam at the last pose's stamp, T_odom_cam at ``stamp_ns``), the
+        camera's poses in any odometry frame (e.g. the autopilot's local frame composed with the extrinsics):
+        their relative motion replaces the constant-velocity model."""
+        if not self._poses:
+            return None
+        t1, T_wc = self._poses[-1]
+        dt = (stamp_ns - t1) * 1e-9
+        if dt > self.max_prediction_s:
+            return None
+        if odometry is not None:
+            O_last, O_now = (np.asarray(o, dtype=np.float64) for o in odometry)
+            return invert_pose(T_wc @ invert_pose(O_last) @ O_now)
+        vel = self.velocity()
+        P = T_wc.copy()
+        if vel is not None and dt > 0:
+            v, w = vel
+            P[:3, :3] = _so3_exp(w * dt) @ T_wc[:3, :3]
+            P[:3, 3] = T_wc[:3, 3] + v * dt
+        return invert_pose(P)
+
+
+@dataclass
+class TrackedFrame:
+    """What the tracker made of one frame. result: the LocalizationResult (its sparse estimate is the prediction,
+    named "prediction", for tracked frames); state: the tracker state after this frame; mode: "track" or "cold";
+    reset_counter: incremented on every (re)start from a cold pose; correction_m / correction_deg: tracked pose vs
+    prediction (None for cold frames)."""
+
+    result: LocalizationResult
+    state: str
+    mode: str
+    reset_counter: int
+    correction_m: float | None = None
+    correction_deg: float | None = None
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000.0
+
+
+def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt_s: float
+                ) -> tuple[LocalizationResult, float | None, float | None]:
+    """Align one frame to the map from the predicted pose ``T_pred`` [4, 4] (``dt_s`` since the last valid pose)
+    and apply the tracking gate. -> (result, correction_m, correction_deg); never raises for bad data."""
+    cfg = localizer.config
+    tc: TrackingConfig = cfg.tracking
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    prediction = StageEstimate("prediction", np.asarray(T_pred, dtype=np.float64).copy(), 0, 0)
+
+    def out(status, reason, T=None, dense=(), photo=None, conf=0.0, cov=None):
+        timings["total"] = _ms(t0)
+        return LocalizationResult(status, reason, T, prediction, list(dense), timings, conf, cov, photo)
+
+    query, reason = localizer.query_input.prepare(image_rgb, camera)
+    if query is None:
+        return out(FAILED, reason), None, None
+    if query.image.ndim != 3:
+        return out(FAILED, "tracking needs an RGB image (the photometric stage aligns colour)"), None, None
+    grid = localizer.extractor.fine_grid(query.camera.width, query.camera.height)
+    cam = fine_camera(query.camera, grid)
+    image_fine = to_rgb_fine(query.image, grid)
+    qvalid = None if query.valid_fine is None else query.valid_fine.cpu().numpy()
+    timings["features"] = _ms(t0)
+
+    gsd = localizer._gsd_at(T_pred, cam)
+    limit_m = tc.correction_gsd * gsd + tc.speed_error_mps * max(dt_s, 0.0)
+    limit_deg = tc.correction_deg + tc.rate_error_dps * max(dt_s, 0.0)
+    coverage: list[float] = []
+
+    def run_photometric(T_from):
+        tp = time.perf_counter()
+        st, p2, p3 = localizer.photometric.run(image_fine, cam, T_from, qvalid, max_iterations=tc.rounds,
+                                               max_shift_m=limit_m, max_deg=limit_deg, coverage_out=coverage)
+        timings["photometric"] = timings.get("photometric", 0.0) + _ms(tp)
+        return st, p2, p3
+
+    photo, p2, p3 = run_photometric(T_pred)
+    if coverage and coverage[0] < tc.min_coverage:
+        return out(UNRELIABLE, f"map not visible at the prediction: {100 * coverage[0]:.0f} % of the image covered "
+                               f"< {100 * tc.min_coverage:.0f} %", photo=photo), None, None
+    dense: list[StageEstimate] = []
+    if photo.T_cam_world is None and tc.dense_fallback:
+        td = time.perf_counter()
+        feats, qv, reason, t_feat = localizer.extract(image_rgb, camera, T_pred)
+        timings["features"] += t_feat
+        if feats is not None:
+            try:
+                st, q2, q3 = localizer.dense.iteration(feats, T_pred, "dense_1", qv)
+            except (ValueError, RuntimeError) as e:  # a render/matching error fails this frame, not the process
+                st = StageEstimate("dense_1", None, 0, 0, f"{type(e).__name__}: {e}")
+            dense.append(st)
+            timings["dense"] = _ms(td) - t_feat
+            if st.T_cam_world is not None:
+                photo, q2b, q3b = run_photometric(st.T_cam_world)
+                p2, p3 = (q2b, q3b) if photo.T_cam_world is not None else (q2, q3)
+    final = photo if photo.T_cam_world is not None else (dense[-1] if dense and dense[-1].T_cam_world is not None else None)
+    if final is None:
+        why = photo.reason or "photometric stage produced no pose"
+        if dense:
+            why += f"; dense fallback: {dense[-1].reason or 'no pose'}"
+        return out(UNRELIABLE, f"tracking failed: {why}", dense=dense, photo=photo), None, None
+    T = final.T_cam_world
+    dt_m, dr_deg = pose_errors(T, T_pred)
+    dt_m, dr_deg = float(dt_m), float(dr_deg)
+    if dt_m > limit_m or dr_deg > limit_deg:
+        return out(UNRELIABLE, f"tracking gate: moved {dt_m:.2f} m / {dr_deg:.2f} deg from the prediction (motion "
+                               f"allows {limit_m:.2f} m / {limit_deg:.2f} deg)", dense=dense, photo=photo), dt_m, dr_deg
+    min_inl = max(tc.min_inliers, 4)
+    ratio = final.num_inliers / max(final.num_matches, 1)
+    if final.num_inliers < min_inl or ratio < tc.min_inlier_ratio:
+        return out(UNRELIABLE, f"tracking gate: {final.num_inliers} inliers of {final.num_matches} matches (need "
+                               f"{min_inl} and {100 * tc.min_inlier_ratio:.0f} %)", dense=dense, photo=photo), dt_m, dr_deg
+    g = cfg.gate
+    cov = None
+    if p2 is not None and len(p2) >= 4:
+        cov = pose_covariance(T, p2, p3, cam, pixel_sigma_floor=g.pixel_sigma_floor,
+                              position_sigma_floor_m=g.position_sigma_floor_m,
+                              rotation_sigma_floor_deg=g.rotation_sigma_floor_deg)
+    conf = pose_confidence(final.num_inliers, final.num_matches, min_inl, g.confidence_count_scale)
+    conf *= math.exp(-0.5 * (dt_m / max(limit_m, 1e-6)) ** 2) * math.exp(-0.5 * (dr_deg / max(limit_deg, 1e-6)) ** 2)
+    reason = (f"tracked: {final.name} {final.num_inliers}/{final.num_matches} inliers, corrected the prediction by "
+              f"{dt_m:.2f} m / {dr_deg:.2f} deg")
+    return out(VALID, reason, T, dense, photo, float(conf), cov), dt_m, dr_deg
+
+
+class Tracker:
+    """The state machine around one Localizer (see the module docstring). Thread-safe: ``track`` and
+    ``relocalize`` may run in different threads (the node runs the cold path beside the tracking path).
+
+    Frame by frame, synchronously: ``process(image, camera, stamp_ns)``. The pieces, for callers that run the
+    cold path elsewhere: ``predict`` → ``track`` while TRACKING; ``relocalize`` (cold) otherwise; ``verify``
+    with a cold result of a frame that was tracked.
+    """
+
+    def __init__(self, localizer) -> None:
+        self.localizer = localizer
+        self.config: TrackingConfig = localizer.config.tracking
+        self.motion = MotionModel(self.config.max_prediction_s)
+        self.state = INITIALIZING
+        self.reset_counter = 0
+        self.failures = 0
+        self.frames_since_reset = 0
+        self.transitions: list[tuple[int, str, str]] = []  # (stamp_ns, new state, why)
+        self._lock = threading.RLock()
+        self._last_verify_request_ns: int | None = None
+        self._tracked: dict[int, np.ndarray] = {}  # stamp -> tracked pose, for verification (bounded)
+
+    # ------------------------------------------------------------------------------------------------ state
+    def _set_state(self, stamp_ns: int, state: str, why: str) -> None:
+        if state != self.state:
+            self.state = state
+            self.transitions.append((int(stamp_ns), state, why))
+            del self.transitions[:-100]
+
+    def reset(self, stamp_ns: int, why: str) -> None:
+        """Forget the pose (LOST): the next frames go to cold relocalization."""
+        with self._lock:
+            self.motion.reset()
+            self.failures = 0
+            self._tracked.clear()
+            self._set_state(stamp_ns, LOST, why)
+
+    def predict(self, stamp_ns: int, odometry=None) -> np.ndarray | None:
+        """The predicted pose at ``stamp_ns`` while TRACKING, else None (see MotionModel.predict)."""
+        with self._lock:
+            if self.state != TRACKING:
+                return None
+            T = self.motion.predict(stamp_ns, odometry)
+            if T is None:
+                self._set_state(stamp_ns, LOST, f"last pose older than {self.config.max_prediction_s:g} s")
+            return T
+
+    # --------------------------------------------------------------------------------------------- tracking
+    def track(self, image_rgb: np.ndarray, camera, stamp_ns: int, T_pred: np.ndarray) -> TrackedFrame:
+        """Track one frame from ``T_pred`` (from ``predict``) and update the state."""
+        last = self.motion.last_stamp_ns
+        dt = 0.0 if last is None else max(0.0, (stamp_ns - last) * 1e-9)
+        result, dm, dd = track_frame(self.localizer, image_rgb, camera, T_pred, dt)
+        with self._lock:
+            if self.state != TRACKING:  # reset by the verifier while this frame was being tracked
+                result = LocalizationResult(UNRELIABLE, f"tracker reset while tracking this frame: "
+                                            f"{self.transitions[-1][2] if self.transitions else ''}",
+                                            result.T_cam_world, result.sparse, result.dense, result.timings_ms,
+                                            0.0, result.covariance, result.photometric)
+            elif result.status == VALID:
+                self.failures = 0
+                self.frames_since_reset += 1
+                if self.frames_since_reset <= self.config.warmup_frames:
+                    result.confidence *= 0.5
+                self.motion.update(stamp_ns, result.T_cam_world)
+                self._tracked[int(stamp_ns)] = result.T_cam_world.copy()
+                while len(self._tracked) > 64:
+                    self._tracked.pop(next(iter(self._tracked)))
+            else:
+                self.failures += 1
+                if self.failures >= self.config.lost_after:
+                    self.motion.reset()
+                    self._set_state(stamp_ns, LOST, f"{self.failures} frames failed tracking: {result.reason}")
+            return TrackedFrame(result, self.state, "track", self.reset_counter, dm, dd)
+
+    def relocalize(self, image_rgb: np.ndarray, camera, stamp_ns: int, prior=None) -> TrackedFrame:
+        """Cold relocalization of one frame; a valid pose (re)starts tracking from it."""
+        with self._lock:
+            if self.state == LOST:
+                self._set_state(stamp_ns, INITIALIZING, "cold relocalization")
+        result = self.localizer.localize(image_rgb, camera, prior)
+        with self._lock:
+            started = False
+            if result.status == VALID and self.state != TRACKING:
+                newer = self.motion.last_stamp_ns
+                if newer is None or stamp_ns > newer:
+                    self.motion.reset()
+                    self.motion.update(stamp_ns, result.T_cam_world)
+                    self.reset_counter += 1
+                    self.failures = 0
+                    self.frames_since_reset = 0
+                    self._set_state(stamp_ns, TRACKING, "cold relocalization valid")
+                    started = True
+            if started:
+                result.confidence *= 0.5  # one pose, no motion yet: the first poses count less
+            return TrackedFrame(result, self.state, "cold", self.reset_counter)
+
+    def process(self, image_rgb: np.ndarray, camera, stamp_ns: int, prior=None, odometry=None) -> TrackedFrame:
+        """One frame, synchronously: tracked while TRACKING, cold otherwise (a frame whose tracking fails is not
+        relocalized cold in the same call; the next frames are, once LOST)."""
+        T_pred = self.predict(stamp_ns, odometry)
+        if T_pred is not None:
+            return self.track(image_rgb, camera, stamp_ns, T_pred)
+        return self.relocalize(image_rgb, camera, stamp_ns, prior)
+
+    # ----------------------------------------------------------------------------------------- verification
+    def wants_verification(self, stamp_ns: int) -> bool:
+        """True when a tracked frame at ``stamp_ns`` should be verified by a cold relocalization now."""
+        with self._lock:
+            if self.state != TRACKING or int(stamp_ns) not in self._tracked:
+                return False
+            last = self._last_verify_request_ns
+            if last is not None and (stamp_ns - last) * 1e-9 < self.config.verify_period_s:
+                return False
+            self._last_verify_request_ns = int(stamp_ns)
+            return True
+
+    def verify(self, stamp_ns: int, cold: LocalizationResult) -> str:
+        """Compare a cold relocalization of the tracked frame ``stamp_ns`` with its tracked pose. -> "" when they
+        agree (or the cold pose is not valid: no evidence), else the reason the tracker was reset."""
+        with self._lock:
+            T_tr = self._tracked.get(int(stamp_ns))
+            if T_tr is None or cold.status != VALID or self.state != TRACKING:
+                return ""
+            cam_c = camera_center(T_tr)
+            ground = float(np.median(self.localizer.landmark_positions[:, 2]))
+            fx = self.localizer.map_fine_fx or 1.0
+            gsd = max(abs(cam_c[2] - ground), 1.0) / fx
+            dt_m, dr_deg = (float(x) for x in pose_errors(cold.T_cam_world, T_tr))
+            if dt_m <= self.config.verify_max_gsd * gsd and dr_deg <= self.config.verify_max_deg:
+                return ""
+            why = (f"verifier: the cold relocalization is {dt_m:.2f} m / {dr_deg:.2f} deg from the tracked pose "
+                   f"(limits {self.config.verify_max_gsd * gsd:.2f} m / {self.config.verify_max_deg} deg)")
+            self.reset(stamp_ns, why)
+            return why
+
+
+__all__ = ["INITIALIZING", "LOST", "STATES", "TRACKING", "MotionModel", "TrackedFrame", "Tracker", "TrackingConfig",
+           "track_frame"]

@@ -1,0 +1,162 @@
+"""Tracking (localize.tracking): the motion model, the tracker's states, its gate against a wrong prediction, the
+LOST -> re-initialization path and the verifier, on the tiny feature-Gaussian map (queries rendered from it)."""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import pytest
+
+from hi2gsloc_ros.geometry.poses import camera_center, invert_pose, pose_errors
+from hi2gsloc_ros.localize.config import LocalizerConfig, LocalizerError, TrackingConfig
+from hi2gsloc_ros.localize.pipeline import Localizer
+from hi2gsloc_ros.localize.result import VALID
+from hi2gsloc_ros.localize.tracking import INITIALIZING, LOST, TRACKING, MotionModel, Tracker, track_frame
+from hi2gsloc_ros.map.store import MapStore
+
+from .tiny_scene import ALTITUDE, GSD, TRAIN_CAM, build_tiny_map, render_rgb, view_pose
+
+NS = 1_000_000_000
+
+
+def _T(x, y, yaw_deg, z=ALTITUDE):
+    return view_pose(x, y, z, yaw_deg)
+
+
+def _nadir(x, y, yaw_deg, z=ALTITUDE):
+    """A nadir camera at (x, y, z) (no terrain following: exact constant-velocity motion)."""
+    yaw = math.radians(yaw_deg)
+    R_wc = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]]) @ np.diag([1.0, -1.0, -1.0])
+    T_wc = np.eye(4)
+    T_wc[:3, :3], T_wc[:3, 3] = R_wc, [x, y, z]
+    return invert_pose(T_wc)
+
+
+# ------------------------------------------------------------------------------------------- motion model
+def test_motion_model_constant_velocity_and_odometry():
+    mm = MotionModel(max_prediction_s=1.0)
+    assert mm.predict(0) is None and mm.velocity() is None
+    mm.update(0, _nadir(0.0, 0.0, 10.0))
+    np.testing.assert_allclose(mm.predict(NS // 10), _nadir(0.0, 0.0, 10.0), atol=1e-12)  # one pose: stay
+    mm.update(NS // 10, _nadir(0.5, 0.2, 12.0))  # 5 m/s east, 2 m/s north, 20 deg/s yaw
+    pred = mm.predict(3 * NS // 10)
+    dt, dr = pose_errors(pred, _nadir(1.5, 0.6, 16.0))
+    assert dt < 1e-6 and dr < 1e-6
+    v, w = mm.velocity()
+    np.testing.assert_allclose(v, [5.0, 2.0, 0.0], atol=1e-6)
+    assert abs(np.linalg.norm(w) - math.radians(20.0)) < 1e-6
+    assert mm.predict(NS // 10 + int(1.5 * NS)) is None  # older than max_prediction_s: no prediction
+    mm.update(0, _nadir(9.0, 9.0, 0.0))  # an older pose (a late cold result) is ignored
+    assert mm.last_stamp_ns == NS // 10
+    # odometry: the camera's motion in the odometry frame replaces the constant velocity
+    O_last = np.eye(4)  # T_odom_cam at the last pose
+    O_now = np.eye(4)
+    O_now[:3, 3] = [0.0, 0.0, 3.0]  # then 3 m along the camera's optical axis (down for this nadir camera)
+    pred = mm.predict(2 * NS // 10, odometry=(O_last, O_now))
+    c_last, c_pred = camera_center(_nadir(0.5, 0.2, 12.0)), camera_center(pred)
+    np.testing.assert_allclose(c_pred - c_last, [0.0, 0.0, -3.0], atol=1e-9)
+
+
+def test_tracking_config_errors():
+    with pytest.raises(LocalizerError, match="tracking.min_coverage must be in"):
+        TrackingConfig(min_coverage=1.5)
+    with pytest.raises(LocalizerError, match="tracking.rounds must be >= 1"):
+        LocalizerConfig.from_dict({"tracking": {"rounds": 0}})
+
+
+# --------------------------------------------------------------------------------------------- the tracker
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    tm = build_tiny_map(tmp_path_factory.mktemp("tracking") / "map")
+    store = MapStore(tm.map_dir)
+    return tm, Localizer(store, LocalizerConfig.from_dict({"sparse": {"detector": "xfeat"}}))
+
+
+def _frame(tm, T):
+    return render_rgb(tm.cloud, TRAIN_CAM, T)
+
+
+def test_tracker_starts_cold_then_tracks(tiny):
+    tm, loc = tiny
+    tracker = Tracker(loc)
+    assert tracker.state == INITIALIZING
+    errs, modes = [], []
+    for k in range(6):  # 10 Hz, 3 m/s east, 15 deg/s yaw
+        t = k * NS // 10
+        T_gt = _T(-4.0 + 0.3 * k, 2.0, 5.0 + 1.5 * k)
+        f = tracker.process(_frame(tm, T_gt), TRAIN_CAM, t)
+        modes.append(f.mode)
+        assert f.result.status == VALID, (k, f.result.reason)
+        errs.append(pose_errors(f.result.T_cam_world, T_gt))
+        assert 0.0 < f.result.confidence <= 1.0
+    assert modes == ["cold"] + ["track"] * 5
+    assert tracker.state == TRACKING and tracker.reset_counter == 1
+    # as accurate as cold relocalization on this map (whose near-nadir rotation/translation ambiguity gives the
+    # cold pose ~2 GSD, see test_localizer): tracking does not drift from it over the frames
+    assert max(e[0] for e in errs[1:]) < 3.0 * GSD and max(e[1] for e in errs[1:]) < 0.8, errs
+    # the tracked frames skipped the sparse stage and the heading search: their "sparse" is the prediction
+    assert f.result.sparse.name == "prediction" and "sparse" not in f.result.timings_ms
+
+
+def test_tracking_gate_rejects_a_wrong_prediction(tiny):
+    """A prediction 30 m / 20 deg off must not come back as a valid pose (whatever the alignment finds)."""
+    tm, loc = tiny
+    T_gt = _T(2.0, -3.0, 30.0)
+    image = _frame(tm, T_gt)
+    ok, _, _ = track_frame(loc, image, TRAIN_CAM, _T(2.4, -3.1, 31.0), dt_s=0.1)
+    assert ok.status == VALID  # the same frame from a good prediction tracks
+    wrong = _T(2.0 + 30.0 * math.cos(0.3), -3.0 + 30.0 * math.sin(0.3), 50.0)
+    bad, _, _ = track_frame(loc, image, TRAIN_CAM, wrong, dt_s=0.1)
+    assert bad.status != VALID and bad.confidence == 0.0
+    assert ("tracking gate" in bad.reason or "tracking failed" in bad.reason or "not visible" in bad.reason), bad.reason
+
+
+def test_lost_then_reinitialized(tiny):
+    """Frames that cannot be tracked (the flight jumped off the map) -> LOST after lost_after frames; the next
+    frame over the map is relocalized cold and tracking restarts with reset_counter incremented."""
+    tm, loc = tiny
+    tracker = Tracker(loc)
+    t = 0
+    for k in range(2):
+        f = tracker.process(_frame(tm, _T(0.3 * k, 0.0, 0.0)), TRAIN_CAM, t)
+        assert f.result.status == VALID
+        t += NS // 10
+    assert tracker.state == TRACKING and tracker.reset_counter == 1
+    blank = np.full((TRAIN_CAM.height, TRAIN_CAM.width, 3), 128, np.uint8)  # over-exposed / nothing of the map
+    states = []
+    for _ in range(tracker.config.lost_after):
+        f = tracker.process(blank, TRAIN_CAM, t)
+        assert f.result.status != VALID
+        states.append(f.state)
+        t += NS // 10
+    assert states[-1] == LOST and states[:-1] == [TRACKING] * (tracker.config.lost_after - 1)
+    f = tracker.process(_frame(tm, _T(6.0, -5.0, 5.0)), TRAIN_CAM, t)  # back over the map, elsewhere
+    assert f.mode == "cold" and f.result.status == VALID, f.result.reason
+    assert tracker.state == TRACKING and tracker.reset_counter == 2
+    assert [s for _, s, _ in tracker.transitions] == [TRACKING, LOST, INITIALIZING, TRACKING]
+
+
+def test_verifier_resets_a_tracker_on_the_wrong_place(tiny):
+    tm, loc = tiny
+    tracker = Tracker(loc)
+    T_gt = _T(-2.0, 4.0, 0.0)
+    image = _frame(tm, T_gt)
+    f = tracker.process(image, TRAIN_CAM, 0)
+    assert f.state == TRACKING
+    # The tracker is locked onto a place 4 m (26 ground pixels) off: what it tracked at t = 0.1 s.
+    T_wrong = _T(2.0, 4.0, 0.0)
+    tracker.motion.update(NS // 10, T_wrong)
+    tracker._tracked[NS // 10] = T_wrong
+    assert tracker.wants_verification(NS // 10)
+    assert not tracker.wants_verification(NS // 10 + 1)  # one verification per verify_period_s
+    cold = loc.localize(image, TRAIN_CAM)  # the independent cold relocalization of that frame
+    assert cold.status == VALID
+    why = tracker.verify(NS // 10, cold)
+    assert re.match(r"verifier: the cold relocalization is 4\.\d\d m / ", why) and tracker.state == LOST, why
+    # agreeing poses keep tracking
+    tracker2 = Tracker(loc)
+    tracker2.process(image, TRAIN_CAM, 0)
+    tracker2._tracked[0] = tracker2.motion.predict(0)
+    assert tracker2.verify(0, cold) == "" and tracker2.state == TRACKING
