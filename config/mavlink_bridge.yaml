@@ -46,6 +46,7 @@ mavlink_bridge:
     geo_origin_lat_deg: 0.0
     geo_origin_lon_deg: 0.0
     geo_origin_alt_m: 0.0      # AMSL
+    geoid_separation_m: 0.0    # N = ellipsoidal - AMSL height at the origin; 0 = not known (heights taken as equal)
     origin_period_s: 2.0
     origin_max_sends: 10
     gps_input: false           # also send GPS_INPUT (ArduPilot GPS_TYPE = 14)
@@ -55,3 +56,7 @@ mavlink_bridge:
     poll_period_s: 0.05
     map_frame: "map"
     autostart: true
+    topics:                    # remappable like every node's (docs/NODES.md)
+      pose: "/hi2gsloc/pose"
+      validity: "/hi2gsloc/validity"
+      diagnostics: "/diagnostics"

@@ -33,21 +33,31 @@ import shutil
 import statistics
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import yaml
 
-from hi2gsloc_ros.geometry.poses import invert_pose, rotmat_to_quat
-from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID, LocalizationResult
-from hi2gsloc_ros.formats.bags import (CAMERA_INFO_TOPIC, GT_TOPIC, IMAGE_TOPIC, POSE_TOPIC, BagError, FlightBag, camera_model_from_info,
-                   open_bag)
 from hi2gsloc_ros.evaluation.metrics import FrameEval, MetricsConfig, compute_metrics, match_stamps
 from hi2gsloc_ros.evaluation.plots import write_plots
 from hi2gsloc_ros.evaluation.report import summary_text, write_report_md
+from hi2gsloc_ros.formats.bags import (
+    CAMERA_INFO_TOPIC,
+    GT_TOPIC,
+    IMAGE_TOPIC,
+    POSE_TOPIC,
+    BagError,
+    FlightBag,
+    camera_model_from_info,
+    open_bag,
+)
+from hi2gsloc_ros.formats.stamps import header_stamp_ns, sec_nanosec
 from hi2gsloc_ros.formats.tum import TumError, format_stamp_ns, read_tum, write_tum
+from hi2gsloc_ros.formats.validity_record import ValidityRecord, ValidityRecordError, level_of_status
+from hi2gsloc_ros.geometry.poses import invert_pose, rotmat_to_quat
+from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID, LocalizationResult
 
 VALIDITY_TOPIC = "/hi2gsloc/validity"
 MAP_INFO_TOPIC = "/hi2gsloc/map_info"
@@ -352,10 +362,10 @@ class _GraphReplayer:
 
     def __init__(self, cfg: ReplayConfig, stack_factory: Callable | None):
         import rclpy
-        from rclpy.executors import MultiThreadedExecutor
-        from rclpy.qos import (DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data)
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseWithCovarianceStamped
+        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
         from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import CameraInfo, Image
         from std_msgs.msg import String
@@ -376,7 +386,7 @@ class _GraphReplayer:
             self.info_pub = self.node.create_publisher(CameraInfo, cfg.camera_info_topic, qos_profile_sensor_data)
             self.clock_pub = self.node.create_publisher(Clock, CLOCK_TOPIC, 10)
             self.cond = threading.Condition()
-            self.validity: dict[int, tuple[dict, float]] = {}  # stamp -> (parsed record, receive time)
+            self.validity: dict[int, tuple[ValidityRecord, float]] = {}  # stamp -> (decoded record, receive time)
             self.poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # stamp -> (T_cam_world, covariance 6x6)
             self.map_info: str | None = None
             self.callback_errors: list[str] = []
@@ -416,22 +426,17 @@ class _GraphReplayer:
                 self.callback_errors.append(f"{type(e).__name__}: {e}")
 
     def _on_validity(self, msg) -> None:
-        from hi2gsloc_ros.nodes.conversions import parse_validity
+        from hi2gsloc_ros.nodes.conversions import stamp_to_ns, validity_record_from_msg
 
-        rec = parse_validity(msg)
-        # Rejected frames carry no /hi2gsloc/pose; when the graph adds the estimate to the validity record
-        # (qvec/tvec, COLMAP world-to-camera, like poses.jsonl) the unfiltered metrics can use it.
-        vals = {kv.key: kv.value for kv in msg.status[0].values} if msg.status else {}
-        if "qvec" in vals and "tvec" in vals:
-            try:
-                from hi2gsloc_ros.geometry.poses import pose_from_qvec_tvec
-
-                rec["T_cam_world"] = pose_from_qvec_tvec(np.array(json.loads(vals["qvec"]), dtype=np.float64),
-                                                         np.array(json.loads(vals["tvec"]), dtype=np.float64))
-            except (ValueError, TypeError):
-                pass  # a malformed optional field: treat the frame as pose-less
+        # Rejected frames carry no /hi2gsloc/pose; the estimate in their record (qvec/tvec, COLMAP
+        # world-to-camera, like poses.jsonl) lets the unfiltered metrics score them.
+        try:
+            rec = validity_record_from_msg(msg)
+        except ValidityRecordError as e:
+            # The frame is then reported failed with the reason, rather than timing out.
+            rec = ValidityRecord(FAILED, f"malformed validity record from the ROS graph: {e}")
         with self.cond:
-            self.validity[rec["stamp_ns"]] = (rec, time.perf_counter())
+            self.validity[stamp_to_ns(msg.header.stamp)] = (rec, time.perf_counter())
             self.cond.notify_all()
 
     def _on_pose(self, msg) -> None:
@@ -491,7 +496,7 @@ class _GraphReplayer:
     def wait_result(self, stamp_ns: int, timeout_s: float) -> bool:
         with self.cond:
             ok = self.cond.wait_for(lambda: stamp_ns in self.validity, timeout=timeout_s)
-            if ok and self.validity[stamp_ns][0]["status"] == VALID:
+            if ok and self.validity[stamp_ns][0].status == VALID:
                 # The pose and its validity record travel on two topics; give the pose a moment to catch up.
                 self.cond.wait_for(lambda: stamp_ns in self.poses, timeout=2.0)
             return ok
@@ -509,10 +514,6 @@ class _GraphReplayer:
             self._thread.join(timeout=5.0)
 
 
-def _msg_stamp_ns(msg) -> int:
-    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-
-
 def _bag_to_rclpy(ts, msg, msgtype: str, rclpy_type):
     """A rosbags message -> the rclpy message of the same type, through CDR bytes (exact, no re-encoding)."""
     from rclpy.serialization import deserialize_message
@@ -527,7 +528,7 @@ def _run_through_ros(cfg: ReplayConfig, bag: FlightBag, gt_lookup: Callable, tot
     ts = get_typestore(Stores.ROS2_JAZZY)
     try:
         # The camera infos as messages (not parsed), so the graph gets exactly what the bag recorded.
-        infos = [(_msg_stamp_ns(m), m) for _, _, _, m in bag.messages([cfg.camera_info_topic])]
+        infos = [(header_stamp_ns(m.header), m) for _, _, _, m in bag.messages([cfg.camera_info_topic])]
     except BagError as e:
         raise ReplayError(str(e)) from None
     infos.sort(key=lambda r: r[0])
@@ -545,7 +546,7 @@ def _run_through_ros(cfg: ReplayConfig, bag: FlightBag, gt_lookup: Callable, tot
         for i, (_, _, _, msg) in enumerate(bag.messages([cfg.image_topic])):
             if i >= total:
                 break
-            stamp = _msg_stamp_ns(msg)
+            stamp = header_stamp_ns(msg.header)
             info_msg = None
             if infos:
                 j = max(int(np.searchsorted(info_stamps, stamp, side="right")) - 1, 0)
@@ -591,16 +592,16 @@ def _frame_from_graph(g: _GraphReplayer, stamp: int, t_pub: float, gt_lookup: Ca
     rec, t_recv = v
     pose = g.poses.get(stamp)
     T = pose[0] if pose is not None else None
-    status = rec["status"]
+    status = rec.status
     if T is None and status != VALID:
-        T = rec.get("T_cam_world")
-    reason = rec["reason"]
+        T = rec.T_cam_world
+    reason = rec.reason
     if status == VALID and T is None:
         # A valid record whose pose never arrived: keep the status honest rather than invent a pose.
         status, reason = FAILED, "validity said valid but no pose arrived on " + POSE_TOPIC
-    timings = {k: float(v) for k, v in rec.get("timings_ms", {}).items()}
+    timings = {k: float(v) for k, v in rec.timings_ms.items()}
     timings["end_to_end"] = (t_recv - t_pub) * 1e3
-    res = LocalizationResult(status, reason, T, timings_ms=timings, confidence=float(rec.get("confidence", 0.0)),
+    res = LocalizationResult(status, reason, T, timings_ms=timings, confidence=rec.confidence or 0.0,
                              covariance=pose[1] if pose is not None else None)
     return FrameEval(stamp, status, reason, T, gt_lookup(stamp), timings), res
 
@@ -617,12 +618,11 @@ def _write_estimates_bag(path: Path, results: list[tuple[FrameEval, Localization
 
     ts = get_typestore(Stores.ROS2_JAZZY)
     T_ = ts.types
-    level = {VALID: 0, "unreliable": 1, FAILED: 2}
 
     def header(stamp: int, frame_id: str):
-        return T_["std_msgs/msg/Header"](
-            stamp=T_["builtin_interfaces/msg/Time"](sec=stamp // 1_000_000_000, nanosec=stamp % 1_000_000_000),
-            frame_id=frame_id)
+        sec, nanosec = sec_nanosec(stamp)
+        return T_["std_msgs/msg/Header"](stamp=T_["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
+                                         frame_id=frame_id)
 
     def pose(T_cam_world: np.ndarray):
         T = invert_pose(T_cam_world)
@@ -662,7 +662,7 @@ def _write_estimates_bag(path: Path, results: list[tuple[FrameEval, Localization
             if e is not None:
                 values += [kv(key="te_m", value=f"{e[0]:.6g}"), kv(key="ae_deg", value=f"{e[1]:.6g}")]
             st = T_["diagnostic_msgs/msg/DiagnosticStatus"](
-                level=level[f.status], name="hi2gsloc: validity", message=f.reason or f.status,
+                level=level_of_status(f.status), name="hi2gsloc: validity", message=f.reason or f.status,
                 hardware_id="camera_optical", values=values)
             put("validity", s, T_["diagnostic_msgs/msg/DiagnosticArray"](header=header(s, "camera_optical"),
                                                                           status=[st]))

@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from hi2gsloc_ros.formats.stamps import header_stamp_ns, sec_nanosec
 from hi2gsloc_ros.geometry.camera import CameraModel, CameraModelError, PinholeCamera
 from hi2gsloc_ros.geometry.poses import make_pose, quat_to_rotmat, rotmat_to_quat
 
@@ -189,11 +190,8 @@ def _header(ts, stamp_ns: int, frame_id: str):
     stamp_ns = int(stamp_ns)
     if stamp_ns < 0:
         raise BagError(f"stamps must be non-negative nanoseconds, got {stamp_ns}")
-    return Header(stamp=Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000), frame_id=frame_id)
-
-
-def _stamp_ns(header) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+    sec, nanosec = sec_nanosec(stamp_ns)
+    return Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id)
 
 
 def _covariance(cov: np.ndarray | None) -> np.ndarray:
@@ -275,7 +273,7 @@ class _AtomicBagWriter:
         self.writer = Writer(self.tmp, version=9, storage_plugin=_storage_plugin(storage))
         self.conns: dict[str, object] = {}
 
-    def __enter__(self) -> "_AtomicBagWriter":
+    def __enter__(self) -> _AtomicBagWriter:
         self.writer.open()
         return self
 
@@ -410,15 +408,15 @@ def _decode_image(msg) -> np.ndarray:
         return decode_image(msg.encoding, int(msg.width), int(msg.height), int(msg.step),
                             np.asarray(msg.data, dtype=np.uint8).tobytes(), int(msg.is_bigendian))
     except ImageDecodeError as e:
-        raise BagError(f"image at stamp {_stamp_ns(msg.header)}: {e}") from e
+        raise BagError(f"image at stamp {header_stamp_ns(msg.header)}: {e}") from e
 
 
 def _pose_record(msgtype: str, msg) -> StampedPose:
     if msgtype == POSE_STAMPED_TYPE:
-        return StampedPose(_stamp_ns(msg.header), _pose_from_msg(msg.pose), None, msg.header.frame_id)
+        return StampedPose(header_stamp_ns(msg.header), _pose_from_msg(msg.pose), None, msg.header.frame_id)
     if msgtype in (POSE_COV_TYPE, ODOMETRY_TYPE):
         cov = np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)
-        return StampedPose(_stamp_ns(msg.header), _pose_from_msg(msg.pose.pose), cov, msg.header.frame_id)
+        return StampedPose(header_stamp_ns(msg.header), _pose_from_msg(msg.pose.pose), cov, msg.header.frame_id)
     raise BagError(f"topic type {msgtype} is not a pose type (expected one of {POSE_TYPES})")
 
 
@@ -461,7 +459,7 @@ class FlightBag:
     def close(self) -> None:
         self._reader.close()
 
-    def __enter__(self) -> "FlightBag":
+    def __enter__(self) -> FlightBag:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -504,7 +502,7 @@ class FlightBag:
 
     def camera_infos(self, topic: str = CAMERA_INFO_TOPIC) -> list[tuple[int, CameraInfoFields]]:
         self._check_topic(topic, (CAMERA_INFO_TYPE,))
-        out = [(_stamp_ns(m.header), _info_fields(m)) for _, _, _, m in self.messages([topic])]
+        out = [(header_stamp_ns(m.header), _info_fields(m)) for _, _, _, m in self.messages([topic])]
         out.sort(key=lambda r: r[0])
         return out
 
@@ -528,7 +526,7 @@ class FlightBag:
         priors = self.poses(prior_topic) if prior_topic else []
         info_stamps = np.array([s for s, _ in infos], dtype=np.int64)
         for _, _, _, msg in self.messages([image_topic]):
-            stamp = _stamp_ns(msg.header)
+            stamp = header_stamp_ns(msg.header)
             info = None
             if infos:
                 i = int(np.searchsorted(info_stamps, stamp, side="right")) - 1

@@ -24,11 +24,12 @@ import collections
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
+from hi2gsloc_ros.geometry.geodesy import GeoOrigin
 from hi2gsloc_ros.geometry.poses import rotation_angle_deg
 from hi2gsloc_ros.localize.result import FAILED, STATUSES, VALID
 from hi2gsloc_ros.mavlink.frames import extrinsics_T_body_cam
@@ -36,12 +37,12 @@ from hi2gsloc_ros.mavlink.link import LinkConfig, LinkStatus, MavlinkLink
 from hi2gsloc_ros.mavlink.messages import (
     MESSAGE_TYPES,
     PROFILES,
-    GeoOrigin,
     MavlinkConfigError,
     frame_ids,
     gps_input_message,
     make_vehicle_estimate,
     odometry_message,
+    origin_e7,
     quality_from_confidence,
     set_gps_global_origin_message,
     vision_position_estimate_message,
@@ -369,9 +370,10 @@ class MavlinkBridge:
         """Runs on the link thread."""
         if msg.get_type() != "GPS_GLOBAL_ORIGIN" or self.config.geo_origin is None:
             return
-        o = self.config.geo_origin
+        lat_e7, lon_e7, alt_mm = origin_e7(self.config.geo_origin)
         with self._lock:
-            if abs(msg.latitude - o.lat_e7) <= 1 and abs(msg.longitude - o.lon_e7) <= 1 and abs(msg.altitude - o.alt_mm) <= 10:
+            same = abs(msg.latitude - lat_e7) <= 1 and abs(msg.longitude - lon_e7) <= 1
+            if same and abs(msg.altitude - alt_mm) <= 10:
                 self._origin_acked = True
                 self._origin_note = "autopilot reports our origin"
             else:

@@ -99,7 +99,8 @@ def extrinsics_T_body_cam(preset: str, xyz=(0.0, 0.0, 0.0), quat_wxyz=None) -> n
             raise ExtrinsicsError("extrinsics preset 'custom' needs a quaternion (w, x, y, z)")
         q = np.asarray(quat_wxyz, dtype=np.float64).reshape(-1)
         if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
-            raise ExtrinsicsError(f"extrinsics quaternion must be 4 finite numbers (w, x, y, z), not zero; got {list(q)}")
+            raise ExtrinsicsError(
+                f"extrinsics quaternion must be 4 finite numbers (w, x, y, z), not zero; got {list(q)}")
         R = quat_to_rotmat(q)
     else:
         raise ExtrinsicsError(f"unknown extrinsics preset {preset!r}; expected one of {EXTRINSICS_PRESETS}")

@@ -25,8 +25,8 @@ import select
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 # mavutil picks the MAVLink 1 or 2 dialect from this variable at import time and again in set_dialect().
 os.environ.setdefault("MAVLINK20", "1")
@@ -371,7 +371,8 @@ class MavlinkLink:
                 probe.bind((spec.host, spec.port))
             except OSError as e:
                 if e.errno == errno.EADDRINUSE:
-                    raise OSError(e.errno, f"UDP port {spec.host}:{spec.port} is already in use by another program") from e
+                    raise OSError(e.errno,
+                                  f"UDP port {spec.host}:{spec.port} is already in use by another program") from e
                 raise
             finally:
                 probe.close()

@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -25,6 +24,8 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
+from hi2gsloc_ros.geometry.geodesy import GeoOrigin, enu_to_gps_input_lla  # noqa: E402
+from hi2gsloc_ros.geometry.poses import quat_to_rotmat  # noqa: E402
 from hi2gsloc_ros.mavlink.frames import (  # noqa: E402
     body_pose_from_camera,
     camera_covariance_to_body,
@@ -34,7 +35,6 @@ from hi2gsloc_ros.mavlink.frames import (  # noqa: E402
     pose_enu_flu_to_ned_frd,
     rotmat_to_euler_zyx,
 )
-from hi2gsloc_ros.geometry.poses import quat_to_rotmat  # noqa: E402
 
 PROFILES = ("px4", "ardupilot")
 MESSAGE_TYPES = ("odometry", "vision_position_estimate")
@@ -59,13 +59,8 @@ GPS_UERE_M = 1.0
 GPS_EPOCH_UNIX_S = 315964800  # 1980-01-06T00:00:00Z
 GPS_LEAP_SECONDS = 18  # GPS - UTC since 2017-01-01
 
-# WGS84
-WGS84_A = 6378137.0
-WGS84_E2 = 6.69437999014e-3
-
-
 class MavlinkConfigError(ValueError):
-    """A bad bridge setting (profile, message type, geo origin); the message names it."""
+    """A bad bridge setting (profile, message type, geo origin source); the message names it."""
 
 
 def frame_ids(profile: str, map_north_aligned: bool) -> tuple[int, int]:
@@ -190,61 +185,22 @@ def odometry_message(
     )
 
 
-def vision_position_estimate_message(est: VehicleEstimate, *, reset_counter: int) -> mavlink2.MAVLink_vision_position_estimate_message:
+def vision_position_estimate_message(est: VehicleEstimate, *,
+                                     reset_counter: int) -> mavlink2.MAVLink_vision_position_estimate_message:
     """VISION_POSITION_ESTIMATE (#102): NED position and Euler angles (PX4 always reads it as NED)."""
     roll, pitch, yaw = est.euler_ned
     x, y, z = (float(v) for v in est.position_ned)
     return mavlink2.MAVLink_vision_position_estimate_message(
-        est.time_usec, x, y, z, roll, pitch, yaw, pack_covariance_upper_triangle(est.covariance_ned), reset_counter & 0xFF
+        est.time_usec, x, y, z, roll, pitch, yaw, pack_covariance_upper_triangle(est.covariance_ned),
+        reset_counter & 0xFF
     )
 
 
-@dataclass(frozen=True)
-class GeoOrigin:
-    """Geodetic position of the map origin: latitude/longitude in degrees (WGS84), altitude in metres AMSL."""
-
-    lat_deg: float
-    lon_deg: float
-    alt_m: float
-
-    def __post_init__(self) -> None:
-        for name, v in (("lat_deg", self.lat_deg), ("lon_deg", self.lon_deg), ("alt_m", self.alt_m)):
-            if not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise MavlinkConfigError(f"geo origin {name} must be a finite number, got {v!r}")
-        if not -90.0 <= self.lat_deg <= 90.0:
-            raise MavlinkConfigError(f"geo origin latitude {self.lat_deg} is outside [-90, 90] degrees")
-        if not -180.0 <= self.lon_deg <= 180.0:
-            raise MavlinkConfigError(f"geo origin longitude {self.lon_deg} is outside [-180, 180] degrees")
-
-    @property
-    def lat_e7(self) -> int:
-        return int(round(self.lat_deg * 1e7))
-
-    @property
-    def lon_e7(self) -> int:
-        return int(round(self.lon_deg * 1e7))
-
-    @property
-    def alt_mm(self) -> int:
-        return int(round(self.alt_m * 1000.0))
-
-
-def enu_to_geodetic(origin: GeoOrigin, enu) -> tuple[float, float, float]:
-    """Local tangent plane: ENU offset (m) from ``origin`` -> (lat deg, lon deg, alt m AMSL).
-
-    Uses the WGS84 meridian and prime-vertical radii at the origin's latitude and height. The error grows with the square
-    of the distance (about 1 cm at 300 m, 0.1 m at 1 km from the origin), well below the localizer's accuracy for
-    maps of a few hundred metres; the altitude ignores the earth's curvature (d²/2R: 7 mm at 300 m).
-    """
-    e, n, u = (float(v) for v in np.asarray(enu, dtype=np.float64).reshape(3))
-    phi = math.radians(origin.lat_deg)
-    s2 = math.sin(phi) ** 2
-    r_meridian = WGS84_A * (1 - WGS84_E2) / (1 - WGS84_E2 * s2) ** 1.5
-    r_normal = WGS84_A / math.sqrt(1 - WGS84_E2 * s2)
-    # Radii at the origin's height: at 500 m AMSL ignoring it would cost 1.6 cm per 200 m.
-    lat = origin.lat_deg + math.degrees(n / (r_meridian + origin.alt_m))
-    lon = origin.lon_deg + math.degrees(e / ((r_normal + origin.alt_m) * math.cos(phi)))
-    return lat, lon, origin.alt_m + u
+def origin_e7(origin: GeoOrigin) -> tuple[int, int, int]:
+    """(latitude degE7, longitude degE7, altitude mm AMSL) of the map origin, as SET_GPS_GLOBAL_ORIGIN carries it and
+    GPS_GLOBAL_ORIGIN reports it back."""
+    return (int(round(origin.lat_deg * 1e7)), int(round(origin.lon_deg * 1e7)),
+            int(round(origin.amsl_alt_m * 1000.0)))
 
 
 def gps_week_and_ms(time_usec: int) -> tuple[int, int]:
@@ -258,20 +214,22 @@ def gps_week_and_ms(time_usec: int) -> tuple[int, int]:
 
 
 def set_gps_global_origin_message(origin: GeoOrigin, target_system: int, time_usec: int = 0):
-    """SET_GPS_GLOBAL_ORIGIN (#48): the EKF origin (ArduPilot needs one before it uses external navigation)."""
-    return mavlink2.MAVLink_set_gps_global_origin_message(
-        int(target_system), origin.lat_e7, origin.lon_e7, origin.alt_mm, int(time_usec)
-    )
+    """SET_GPS_GLOBAL_ORIGIN (#48): the EKF origin (ArduPilot needs one before it uses external navigation); its
+    altitude is AMSL."""
+    lat_e7, lon_e7, alt_mm = origin_e7(origin)
+    return mavlink2.MAVLink_set_gps_global_origin_message(int(target_system), lat_e7, lon_e7, alt_mm, int(time_usec))
 
 
-def gps_input_message(est: VehicleEstimate, origin: GeoOrigin, *, satellites_visible: int = GPS_INPUT_SATELLITES_VISIBLE):
+def gps_input_message(est: VehicleEstimate, origin: GeoOrigin, *,
+                      satellites_visible: int = GPS_INPUT_SATELLITES_VISIBLE):
     """GPS_INPUT (#232) for GNSS-denied flight: the vehicle position as a 3D fix.
 
-    horiz_accuracy = sqrt(σe² + σn²) (DRMS), vert_accuracy = σu, from the body position covariance; hdop/vdop =
-    accuracy / 1 m; velocities ignored (ignore_flags); yaw = heading in cdeg (36000 = north, 0 would mean "no
-    yaw").
+    lat/lon from the body's ENU position, exact WGS84 (``geometry.geodesy.enu_to_gps_input_lla``), alt in metres
+    AMSL (the origin's N, geoid separation, taken as constant over the map); horiz_accuracy = sqrt(σe² + σn²)
+    (DRMS), vert_accuracy = σu, from the body position covariance; hdop/vdop = accuracy / 1 m; velocities ignored
+    (ignore_flags); yaw = heading in cdeg (36000 = north, 0 would mean "no yaw").
     """
-    lat, lon, alt = enu_to_geodetic(origin, est.T_map_body[:3, 3])
+    lat, lon, alt = (float(v) for v in enu_to_gps_input_lla(est.T_map_body[:3, 3], origin))
     C = est.covariance_ned
     horiz = math.sqrt(max(C[0, 0], 0.0) + max(C[1, 1], 0.0))
     vert = math.sqrt(max(C[2, 2], 0.0))
@@ -301,54 +259,3 @@ def gps_input_message(est: VehicleEstimate, origin: GeoOrigin, *, satellites_vis
         int(satellites_visible),
         yaw_cd,
     )
-
-
-def _origin_from_mapping(d) -> GeoOrigin | None:
-    if d is None:
-        return None
-    if isinstance(d, (list, tuple)) and len(d) == 3:
-        return GeoOrigin(float(d[0]), float(d[1]), float(d[2]))
-    if isinstance(d, dict):
-        def pick(*names):
-            for k in names:
-                if k in d and d[k] is not None:
-                    return float(d[k])
-            return None
-
-        lat = pick("lat", "latitude", "lat_deg")
-        lon = pick("lon", "longitude", "lon_deg", "lng")
-        alt = pick("alt", "altitude", "alt_m", "altitude_m")
-        if lat is None and lon is None:
-            return None
-        if lat is None or lon is None:
-            raise MavlinkConfigError(f"geo origin needs both latitude and longitude, got {d!r}")
-        return GeoOrigin(lat, lon, 0.0 if alt is None else alt)
-    raise MavlinkConfigError(f"geo origin must be a mapping lat/lon/alt or a [lat, lon, alt] list, got {d!r}")
-
-
-def read_geo_origin(map_dir: str | os.PathLike) -> GeoOrigin | None:
-    """The optional geo origin of a map directory's manifest (``map.yaml``), or None when it has none.
-
-    Looks at ``frame.geo_origin`` (DESIGN.md §4) and, for tolerance, a top-level ``geo_origin``; keys
-    lat/lon/alt (or latitude/longitude/altitude), or a [lat, lon, alt] list. Raises MavlinkConfigError naming
-    the file when it cannot be read.
-    """
-    import yaml
-
-    path = Path(map_dir) / "map.yaml"
-    try:
-        manifest = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise MavlinkConfigError(f"cannot read the map manifest {path}: {e}") from e
-    except yaml.YAMLError as e:
-        raise MavlinkConfigError(f"map manifest {path} is not valid YAML: {e}") from e
-    if not isinstance(manifest, dict):
-        raise MavlinkConfigError(f"map manifest {path} is not a mapping")
-    frame = manifest.get("frame")
-    candidate = frame.get("geo_origin") if isinstance(frame, dict) else None
-    if candidate is None:
-        candidate = manifest.get("geo_origin")
-    try:
-        return _origin_from_mapping(candidate)
-    except (TypeError, ValueError) as e:
-        raise MavlinkConfigError(f"bad geo_origin in {path}: {e}") from e

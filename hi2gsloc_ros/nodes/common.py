@@ -12,15 +12,15 @@ import collections
 import math
 import threading
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Generic, Iterable, TypeVar
+from typing import Any, Generic, TypeVar
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
-                       qos_profile_sensor_data)
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 from hi2gsloc_ros.nodes.conversions import OK, camera_info_key, diagnostic_status, stamp_to_ns
 
@@ -285,7 +285,8 @@ class StageStats:
     def __init__(self, window_s: float = 10.0, max_samples: int = 512):
         self.window_s = float(window_s)
         self.counts: collections.Counter = collections.Counter()
-        self._events: dict[str, collections.deque] = collections.defaultdict(lambda: collections.deque(maxlen=max_samples))
+        self._events: dict[str, collections.deque] = collections.defaultdict(
+            lambda: collections.deque(maxlen=max_samples))
         self._lat: dict[str, collections.deque] = collections.defaultdict(lambda: collections.deque(maxlen=max_samples))
         self._lock = threading.Lock()
         self.last_status = ""
@@ -328,10 +329,13 @@ class StageStats:
 class DiagnosticsReporter:
     """Publishes /diagnostics at ``period_s`` (about 1 Hz) with one status per registered check, named
     "<node>: <check>". A check is a callable returning (level, message, values dict). Created with a plain
-    (unmanaged) publisher so an unconfigured or failed lifecycle node still reports why."""
+    (unmanaged) publisher so an unconfigured or failed lifecycle node still reports why. ``hardware_id``: a
+    callable giving the statuses' hardware_id (the MAVLink bridge names its connection); default the node name."""
 
-    def __init__(self, node, period_s: float = 1.0, topic: str = "/diagnostics"):
+    def __init__(self, node, period_s: float = 1.0, topic: str = "/diagnostics",
+                 hardware_id: Callable[[], str] | None = None):
         self._node = node
+        self._hardware_id = hardware_id or node.get_name
         self._checks: dict[str, Callable[[], tuple[bytes, str, dict]]] = {}
         self._pub = node.create_publisher(DiagnosticArray, topic, DIAGNOSTICS_QOS)
         self._timer = node.create_timer(period_s, self.publish_now)
@@ -348,7 +352,7 @@ class DiagnosticsReporter:
                 level, message, values = fn()
             except Exception as e:  # noqa: BLE001 - a broken check must not silence the others
                 level, message, values = DiagnosticStatus.ERROR, f"diagnostic check failed: {e}", {}
-            out.append(diagnostic_status(name, level, message, values, hardware_id=self._node.get_name()))
+            out.append(diagnostic_status(name, level, message, values, hardware_id=str(self._hardware_id())))
         return out
 
     def publish_now(self) -> None:

@@ -10,24 +10,29 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, Iterable, Mapping
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Pose, PoseWithCovarianceStamped, TransformStamped
 
+from hi2gsloc_ros.formats import stamps
+from hi2gsloc_ros.formats.validity_record import LEVEL_OF_STATUS as _RECORD_LEVELS
+from hi2gsloc_ros.formats.validity_record import ValidityRecord, ValidityRecordError
+from hi2gsloc_ros.geometry import geodesy
 from hi2gsloc_ros.geometry.camera import PinholeCamera
-from hi2gsloc_ros.geometry.poses import invert_pose, make_pose, quat_to_rotmat, qvec_tvec_from_pose, rotmat_to_quat
-from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID, LocalizationResult
+from hi2gsloc_ros.geometry.poses import invert_pose, make_pose, quat_to_rotmat, rotmat_to_quat
+from hi2gsloc_ros.localize.result import LocalizationResult
 
 OK = DiagnosticStatus.OK
 WARN = DiagnosticStatus.WARN
 ERROR = DiagnosticStatus.ERROR
 STALE = DiagnosticStatus.STALE
 
-# Validity level per result status (INTERFACES.md topic table).
-LEVEL_OF_STATUS = {VALID: OK, UNRELIABLE: WARN, FAILED: ERROR}
+# Validity level per result status (INTERFACES.md topic table), as the DiagnosticStatus byte.
+LEVEL_OF_STATUS = {status: bytes([level]) for status, level in _RECORD_LEVELS.items()}
 STATUS_OF_LEVEL = {v: k for k, v in LEVEL_OF_STATUS.items()}
 
 
@@ -37,12 +42,13 @@ class CameraInfoError(ValueError):
 
 # ---------------------------------------------------------------------------------------------------- stamps
 def stamp_to_ns(stamp: Time) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    """builtin_interfaces/Time -> integer nanoseconds (formats.stamps does the arithmetic)."""
+    return stamps.stamp_ns(stamp.sec, stamp.nanosec)
 
 
 def ns_to_stamp(ns: int) -> Time:
-    ns = int(ns)
-    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+    sec, nanosec = stamps.sec_nanosec(ns)
+    return Time(sec=sec, nanosec=nanosec)
 
 
 # ----------------------------------------------------------------------------------------------------- poses
@@ -185,56 +191,25 @@ def camera_info_key(msg: Any) -> tuple:
 
 
 # --------------------------------------------------------------------------------------------------- geodesy
-_WGS84_A = 6378137.0
-_WGS84_E2 = 6.69437999014e-3
-
-
-def _geodetic_to_ecef(lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
-    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
-    n = _WGS84_A / math.sqrt(1 - _WGS84_E2 * math.sin(lat) ** 2)
-    return np.array([
-        (n + alt_m) * math.cos(lat) * math.cos(lon),
-        (n + alt_m) * math.cos(lat) * math.sin(lon),
-        (n * (1 - _WGS84_E2) + alt_m) * math.sin(lat),
-    ])
-
-
+# The numbers and the datums are geometry.geodesy's; these two keep the tuple-shaped calls of map_info and the
+# NavSatFix prior.
 def geodetic_to_enu(lat_deg: float, lon_deg: float, alt_m: float,
                     origin_lat_deg: float, origin_lon_deg: float, origin_alt_m: float) -> np.ndarray:
-    """WGS84 latitude/longitude/ellipsoid altitude -> local ENU metres about the origin (exact, via ECEF)."""
+    """WGS84 latitude/longitude/altitude -> local ENU metres [3] about the origin (exact, via ECEF). Both altitudes
+    must be in the same datum (e.g. a NavSatFix altitude, ellipsoidal, with an ellipsoidal origin); with a
+    GeoOrigin of a stated datum use geodesy.navsatfix_lla_to_enu / gps_input_lla_to_enu instead."""
     vals = (lat_deg, lon_deg, alt_m, origin_lat_deg, origin_lon_deg, origin_alt_m)
     if not all(math.isfinite(float(v)) for v in vals):
         raise ValueError(f"geodetic coordinates must be finite, got {vals}")
-    d = _geodetic_to_ecef(lat_deg, lon_deg, alt_m) - _geodetic_to_ecef(origin_lat_deg, origin_lon_deg, origin_alt_m)
-    lat0, lon0 = math.radians(origin_lat_deg), math.radians(origin_lon_deg)
-    R = np.array([
-        [-math.sin(lon0), math.cos(lon0), 0.0],
-        [-math.sin(lat0) * math.cos(lon0), -math.sin(lat0) * math.sin(lon0), math.cos(lat0)],
-        [math.cos(lat0) * math.cos(lon0), math.cos(lat0) * math.sin(lon0), math.sin(lat0)],
-    ])
-    return R @ d
+    origin = geodesy.GeoOrigin(origin_lat_deg, origin_lon_deg, origin_alt_m, geodesy.ELLIPSOID)
+    return geodesy.geodetic_to_enu([lat_deg, lon_deg, alt_m], origin)
 
 
 def geo_origin_from_manifest(manifest: Mapping) -> tuple[float, float, float] | None:
-    """(lat, lon, alt) of the map's optional geo origin, or None. Accepts the manifest's ``frame.geo_origin``
-    as a mapping with lat/lon/alt (or latitude/longitude/altitude) or a 3-list."""
-    frame = manifest.get("frame") or {}
-    g = frame.get("geo_origin") if isinstance(frame, Mapping) else None
-    if g is None:
-        g = manifest.get("geo_origin")
-    if g is None:
-        return None
-    if isinstance(g, Mapping):
-        lat = g.get("lat", g.get("latitude"))
-        lon = g.get("lon", g.get("longitude"))
-        alt = g.get("alt", g.get("altitude", 0.0))
-        if lat is None or lon is None:
-            return None
-        return float(lat), float(lon), float(alt or 0.0)
-    g = list(g)
-    if len(g) < 2:
-        return None
-    return float(g[0]), float(g[1]), float(g[2]) if len(g) > 2 else 0.0
+    """(lat, lon, alt) of the map's optional geo origin in the manifest's altitude datum (AMSL unless it states
+    ``altitude_datum``), or None; geodesy.geo_origin_from_manifest reads it (and gives the datum)."""
+    g = geodesy.geo_origin_from_manifest(manifest)
+    return None if g is None else (g.lat_deg, g.lon_deg, g.alt_m)
 
 
 # ----------------------------------------------------------------------------------------- validity records
@@ -246,69 +221,74 @@ def _kv(key: str, value: Any) -> KeyValue:
     return KeyValue(key=key, value=str(value))
 
 
-def validity_msg(stamp: Time, frame_id: str, name: str, status: str, reason: str, *, confidence: float = 0.0,
-                 inliers: int = 0, matches: int = 0, timings_ms: Mapping[str, float] | None = None,
-                 stage: str = "", T_cam_world: np.ndarray | None = None) -> DiagnosticArray:
-    """The per-image validity record of /hi2gsloc/validity (INTERFACES.md).
+def _level_int(level: Any) -> int:
+    # rclpy gives DiagnosticStatus.level as one byte
+    return level[0] if isinstance(level, (bytes, bytearray)) else int(level)
 
-    header.stamp = image stamp; status[0].level OK/WARN/ERROR for valid/unreliable/failed; message = reason;
-    values: status, confidence, inliers, matches, timings_ms (JSON object), stage (which step decided), and
-    qvec / tvec (JSON lists, COLMAP world-to-camera in `map`) whenever a pose exists, also for unreliable results,
-    so evaluation can score rejected frames; such a pose is never published on /hi2gsloc/pose.
-    """
-    if status not in LEVEL_OF_STATUS:
-        raise ValueError(f"unknown status {status!r}")
+
+def validity_array(stamp: Time, frame_id: str, name: str, record: ValidityRecord) -> DiagnosticArray:
+    """A ValidityRecord as the /hi2gsloc/validity message: header.stamp = image stamp, one DiagnosticStatus with
+    the record's level, message and key values (formats.validity_record defines the record)."""
     arr = DiagnosticArray()
     arr.header.stamp = stamp
     arr.header.frame_id = frame_id
     st = DiagnosticStatus()
-    st.level = LEVEL_OF_STATUS[status]
+    st.level = bytes([record.level])
     st.name = name
-    st.message = reason or status
+    st.message = record.message
     st.hardware_id = frame_id
-    st.values = [
-        _kv("status", status),
-        _kv("confidence", float(confidence)),
-        _kv("inliers", int(inliers)),
-        _kv("matches", int(matches)),
-        _kv("timings_ms", {k: round(float(v), 3) for k, v in (timings_ms or {}).items()}),
-        _kv("stage", stage),
-    ]
-    if T_cam_world is not None:
-        q, t = qvec_tvec_from_pose(T_cam_world)
-        st.values += [_kv("qvec", [float(v) for v in q]), _kv("tvec", [float(v) for v in t])]
+    st.values = [KeyValue(key=k, value=v) for k, v in record.to_key_values()]
     arr.status = [st]
     return arr
 
 
+def validity_msg(stamp: Time, frame_id: str, name: str, status: str, reason: str, *, confidence: float = 0.0,
+                 inliers: int = 0, matches: int = 0, timings_ms: Mapping[str, float] | None = None,
+                 stage: str = "", T_cam_world: np.ndarray | None = None) -> DiagnosticArray:
+    """The per-image validity record of /hi2gsloc/validity (INTERFACES.md; layout in formats.validity_record).
+
+    qvec / tvec (COLMAP world-to-camera in `map`) are included whenever a pose exists, also for unreliable
+    results, so evaluation can score rejected frames; such a pose is never published on /hi2gsloc/pose. Raises
+    ValidityRecordError (a ValueError) on an unknown status.
+    """
+    record = ValidityRecord.with_pose(status, reason, T_cam_world=T_cam_world, confidence=float(confidence),
+                                      inliers=int(inliers), matches=int(matches), timings_ms=dict(timings_ms or {}),
+                                      stage=stage)
+    return validity_array(stamp, frame_id, name, record)
+
+
 def validity_from_result(stamp: Time, frame_id: str, name: str, result: LocalizationResult,
-                         extra_timings: Mapping[str, float] | None = None) -> DiagnosticArray:
-    last = result.dense[-1] if result.dense else result.sparse
-    inliers = last.num_inliers if last is not None else 0
-    matches = last.num_matches if last is not None else 0
-    timings = dict(result.timings_ms)
-    timings.update(extra_timings or {})
-    return validity_msg(stamp, frame_id, name, result.status, result.reason, confidence=result.confidence,
-                        inliers=inliers, matches=matches, timings_ms=timings, stage="dense",
-                        T_cam_world=result.T_cam_world)
+                         extra_timings: Mapping[str, float] | None = None, *, stage: str = "dense",
+                         tracking_state: str = "", reset_counter: int | None = None) -> DiagnosticArray:
+    return validity_array(stamp, frame_id, name, ValidityRecord.from_result(
+        result, extra_timings, stage=stage, tracking_state=tracking_state, reset_counter=reset_counter))
+
+
+def validity_record_from_msg(msg: DiagnosticArray) -> ValidityRecord:
+    """Decode a /hi2gsloc/validity message (its first status); raises ValidityRecordError naming what is wrong.
+    The stamp and frame are the header's (``stamp_to_ns(msg.header.stamp)``)."""
+    if not msg.status:
+        raise ValidityRecordError("the DiagnosticArray carries no status")
+    st = msg.status[0]
+    return ValidityRecord.from_key_values(((kv.key, kv.value) for kv in st.values), message=st.message,
+                                          level=_level_int(st.level))
 
 
 def parse_validity(msg: DiagnosticArray) -> dict:
-    """A validity record back as a dict (stamp_ns, level, status, reason, confidence, inliers, matches,
-    timings_ms, stage) — for the replay, the bridge and tests."""
-    st = msg.status[0]
-    vals = {kv.key: kv.value for kv in st.values}
+    """A validity record back as a dict (stamp_ns, frame_id, level, status, reason, confidence, inliers, matches,
+    timings_ms, stage) — for tests and logs; code that acts on records uses validity_record_from_msg."""
+    rec = validity_record_from_msg(msg)
     return {
         "stamp_ns": stamp_to_ns(msg.header.stamp),
         "frame_id": msg.header.frame_id,
-        "level": st.level,
-        "status": vals.get("status", STATUS_OF_LEVEL.get(st.level, FAILED)),
-        "reason": st.message,
-        "confidence": float(vals.get("confidence", 0.0)),
-        "inliers": int(vals.get("inliers", 0)),
-        "matches": int(vals.get("matches", 0)),
-        "timings_ms": json.loads(vals.get("timings_ms", "{}")),
-        "stage": vals.get("stage", ""),
+        "level": msg.status[0].level,
+        "status": rec.status,
+        "reason": rec.reason,
+        "confidence": 0.0 if rec.confidence is None else rec.confidence,
+        "inliers": rec.inliers,
+        "matches": rec.matches,
+        "timings_ms": dict(rec.timings_ms),
+        "stage": rec.stage,
     }
 
 

@@ -18,13 +18,18 @@ import numpy as np
 import pytest
 import yaml
 
-from hi2gsloc_ros.geometry.camera import PinholeCamera
-from hi2gsloc_ros.geometry.poses import (axis_angle_to_rotmat, invert_pose, look_at, make_pose, pose_errors,
-                                        qvec_tvec_from_pose)
-from hi2gsloc_ros.localize.result import LocalizationResult, StageEstimate
-from hi2gsloc_ros.formats.bags import FlightFrame, write_flight_bag
 from hi2gsloc_ros.evaluation.replay import REPORT_FILES, ReplayConfig, ReplayError, run_replay
+from hi2gsloc_ros.formats.bags import FlightFrame, write_flight_bag
 from hi2gsloc_ros.formats.tum import read_tum, write_tum
+from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.geometry.poses import (
+    axis_angle_to_rotmat,
+    invert_pose,
+    look_at,
+    make_pose,
+    pose_errors,
+)
+from hi2gsloc_ros.localize.result import LocalizationResult, StageEstimate
 
 DOMAIN_ID = 73  # this file's own DDS domain (tests of other modules use others)
 CAMERA = PinholeCamera(40.0, 40.0, 16.0, 12.0, 32, 24)
@@ -84,13 +89,12 @@ class ScriptedGraph:
     /hi2gsloc/pose out (the stack's topics, QoS and message layouts, via nodes.conversions)."""
 
     def __init__(self, cfg, context):
-        from diagnostic_msgs.msg import KeyValue
+        from rclpy.node import Node
         from sensor_msgs.msg import CameraInfo, Image
 
         from hi2gsloc_ros.formats.image_codec import decode_image
         from hi2gsloc_ros.nodes import common
         from hi2gsloc_ros.nodes import conversions as cv
-        from rclpy.node import Node
 
         self.localizer = ScriptedLocalizer()
         self.answer = True
@@ -112,12 +116,8 @@ class ScriptedGraph:
             img = decode_image(msg.encoding, msg.width, msg.height, msg.step, bytes(msg.data), msg.is_bigendian)
             cam = cv.camera_from_camera_info(self.info)
             res = self.localizer.localize(img, cam)
+            # The record carries qvec/tvec whenever a pose exists: the replay scores rejected frames with it.
             arr = cv.validity_from_result(msg.header.stamp, msg.header.frame_id, "scripted", res)
-            if res.T_cam_world is not None and res.status != "valid":
-                # What the replay reads to evaluate rejected frames unfiltered (see the report's request).
-                q, t = qvec_tvec_from_pose(res.T_cam_world)
-                arr.status[0].values += [KeyValue(key="qvec", value=json.dumps(q.tolist())),
-                                         KeyValue(key="tvec", value=json.dumps(t.tolist()))]
             if res.status == "valid":
                 pose_pub.publish(cv.pose_with_covariance_msg(res.T_cam_world, [0.01] * 36, msg.header.stamp, "map"))
             validity_pub.publish(arr)
@@ -135,7 +135,8 @@ class ScriptedGraph:
             n.destroy_node()
 
 
-def write_bag(path: Path, storage="mcap", with_gt=True, n=len(PLAN)) -> Path:
+def write_bag(path: Path, storage="mcap", with_gt=True, n: int | None = None) -> Path:
+    n = len(PLAN) if n is None else n
     frames = [FlightFrame(STAMP0 + i * DT, image_for(i), CAMERA, invert_pose(gt_T_cam_world(i)) if with_gt else None)
               for i in range(n)]
     return write_flight_bag(path, frames, storage=storage)
@@ -366,8 +367,7 @@ REAL_LOCALIZER = {"num_dense_iterations": 2}
 @pytest.fixture(scope="module")
 def real_scene(tmp_path_factory):
     from hi2gsloc_ros.mapping.build_map import BuildConfig, build_map
-    from hi2gsloc_ros.synthetic import SceneConfig
-    from hi2gsloc_ros.synthetic import generate_scene
+    from hi2gsloc_ros.synthetic import SceneConfig, generate_scene
 
     root = tmp_path_factory.mktemp("real")
     cfg = SceneConfig(seed=3, area=60.0, altitude=40.0, width=160, height=120, num_train=9, num_query=3,
@@ -385,8 +385,8 @@ def _poses_by_stamp(out: Path) -> dict[int, dict]:
 
 
 def test_real_stack_matches_in_process(real_scene, tmp_path):
-    from hi2gsloc_ros.geometry.poses import pose_from_qvec_tvec
     from hi2gsloc_ros.formats.bags import open_bag
+    from hi2gsloc_ros.geometry.poses import pose_from_qvec_tvec
 
     info, map_dir, bag = real_scene
     a = run_replay(cfg_for(map_dir, bag, tmp_path / "inproc", localizer_config=REAL_LOCALIZER))
@@ -422,7 +422,8 @@ def test_real_stack_matches_in_process(real_scene, tmp_path):
     with open_bag(bag) as fb:
         node_cam = camera_from_camera_info(fb.camera_infos()[0][1])
     # the node graph must read CameraInfo with the same pixel convention as the in-process path
-    assert node_cam.cx == pytest.approx(info.pinhole.cx, abs=1e-9) and node_cam.cy == pytest.approx(info.pinhole.cy, abs=1e-9)
+    assert node_cam.cx == pytest.approx(info.pinhole.cx, abs=1e-9)
+    assert node_cam.cy == pytest.approx(info.pinhole.cy, abs=1e-9)
     assert statuses[0] == statuses[1]
     status_counts = ("frames", "valid", "unreliable", "failed", "with_ground_truth")
     assert {k: ma["counts"][k] for k in status_counts} == {k: mb["counts"][k] for k in status_counts}

@@ -8,11 +8,12 @@ import time
 import numpy as np
 import pytest
 
+from hi2gsloc_ros.geometry.geodesy import GeoOrigin
 from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID
 from hi2gsloc_ros.mavlink.bridge import BridgeConfig, MavlinkBridge
 from hi2gsloc_ros.mavlink.frames import extrinsics_T_body_cam
 from hi2gsloc_ros.mavlink.link import LinkConfig
-from hi2gsloc_ros.mavlink.messages import GeoOrigin, MavlinkConfigError
+from hi2gsloc_ros.mavlink.messages import MavlinkConfigError
 
 from .helpers import FakeAutopilot, euler_zyx_from_wxyz, free_udp_port, mavlink2, yaw_pose
 from .test_frames import _enu_to_geodetic_via_ecef
@@ -121,7 +122,8 @@ def test_reset_counter_after_invalid_gap_and_jump(make_bridge, autopilot):
     feed(bridge, s(0.4), yaw_pose(0.6, 0, 10, 0), status=FAILED, with_pose=False)
     feed(bridge, s(0.8), yaw_pose(0.6, 0, 10, 0), status=UNRELIABLE)  # a pose that its record then rejects
     feed(bridge, s(1.0), yaw_pose(0.6, 0, 10, 0), status=FAILED, with_pose=False)
-    feed(bridge, s(1.5), yaw_pose(0.8, 0, 10, 0), validity_first=True)  # 1.3 s after the last sent one, invalid in between: 1
+    # 1.3 s after the last sent one, invalid in between: 1
+    feed(bridge, s(1.5), yaw_pose(0.8, 0, 10, 0), validity_first=True)
     feed(bridge, s(1.7), yaw_pose(4.0, 0, 10, 0))  # 3.2 m jump: 2
     feed(bridge, s(1.9), yaw_pose(4.1, 0, 10, 25.0))  # 25° turn: 3
     feed(bridge, s(2.1), yaw_pose(4.2, 0, 10, 25.0))  # nothing special: 3
@@ -139,7 +141,8 @@ def test_invalid_results_send_nothing(make_bridge, autopilot):
     bridge = make_bridge()
     now = time.time_ns()
     assert feed(bridge, now, yaw_pose(0, 0, 5, 0), status=FAILED) == "dropped:not_valid"
-    assert feed(bridge, now + 100_000_000, yaw_pose(0, 0, 5, 0), status=UNRELIABLE, validity_first=True) == "dropped:not_valid"
+    got = feed(bridge, now + 100_000_000, yaw_pose(0, 0, 5, 0), status=UNRELIABLE, validity_first=True)
+    assert got == "dropped:not_valid"
     bridge.on_validity(now + 200_000_000, FAILED, 0.0)  # a failed image without any pose
     assert autopilot.collect(0.6, types=POSE_TYPES) == []
     assert bridge.stats().poses_sent == 0

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from hi2gsloc_ros.geometry.geodesy import GeoOrigin, GeoOriginError, enu_to_gps_input_lla
 from hi2gsloc_ros.geometry.poses import invert_pose, look_at, make_pose, quat_to_rotmat, rotmat_to_quat
 from hi2gsloc_ros.mavlink import frames
 from hi2gsloc_ros.mavlink.frames import (
@@ -19,13 +20,11 @@ from hi2gsloc_ros.mavlink.frames import (
     unpack_covariance_upper_triangle,
 )
 from hi2gsloc_ros.mavlink.messages import (
-    GeoOrigin,
-    MavlinkConfigError,
-    enu_to_geodetic,
     gps_week_and_ms,
     make_vehicle_estimate,
+    origin_e7,
     quality_from_confidence,
-    read_geo_origin,
+    set_gps_global_origin_message,
 )
 
 from .helpers import euler_zyx_from_wxyz, yaw_pose
@@ -107,7 +106,8 @@ def test_extrinsics_translation_moves_the_body_not_the_camera():
 
 def test_custom_extrinsics_and_errors():
     q = rotmat_to_quat(frames.R_BODY_CAM_NADIR)
-    np.testing.assert_allclose(extrinsics_T_body_cam("custom", quat_wxyz=q)[:3, :3], frames.R_BODY_CAM_NADIR, atol=1e-12)
+    np.testing.assert_allclose(extrinsics_T_body_cam("custom", quat_wxyz=q)[:3, :3], frames.R_BODY_CAM_NADIR,
+                               atol=1e-12)
     with pytest.raises(ExtrinsicsError, match="unknown extrinsics preset 'down'"):
         extrinsics_T_body_cam("down")
     with pytest.raises(ExtrinsicsError, match="needs a quaternion"):
@@ -193,17 +193,21 @@ def _enu_to_geodetic_via_ecef(lat0, lon0, alt0, e, n, u):
     return math.degrees(lat), math.degrees(lon), h
 
 
-def test_local_tangent_plane_matches_ecef_route():
-    origin = GeoOrigin(47.397742, 8.545594, 488.0)
-    lat, lon, alt = enu_to_geodetic(origin, [100.0, 200.0, 10.0])
-    lat_r, lon_r, alt_r = _enu_to_geodetic_via_ecef(47.397742, 8.545594, 488.0, 100.0, 200.0, 10.0)
-    # Flat-plane error at ~220 m from the origin is a few mm (second-order terms); allow 1 cm.
+@pytest.mark.parametrize("enu", [(100.0, 200.0, 10.0), (-2500.0, 1800.0, -40.0)])
+def test_gps_input_position_matches_an_independent_ecef_route(enu):
+    origin = GeoOrigin(47.397742, 8.545594, 488.0)  # AMSL, geoid separation not given: heights taken as equal
+    lat, lon, alt = enu_to_gps_input_lla(enu, origin)
+    lat_r, lon_r, alt_r = _enu_to_geodetic_via_ecef(47.397742, 8.545594, 488.0, *enu)
     m_per_deg = 111_320.0
-    assert abs(lat - lat_r) * m_per_deg < 0.01
-    assert abs(lon - lon_r) * m_per_deg * math.cos(math.radians(lat)) < 0.01
-    assert alt == pytest.approx(alt_r, abs=0.01)
+    assert abs(lat - lat_r) * m_per_deg < 1e-4  # both exact: 0.1 mm, far inside a degE7 (1 cm)
+    assert abs(lon - lon_r) * m_per_deg * math.cos(math.radians(lat)) < 1e-4
+    assert alt == pytest.approx(alt_r, abs=1e-4)
     # And the scale is right at all: 200 m north is about 0.0018 degrees at this latitude.
-    assert lat - 47.397742 == pytest.approx(200.0 / 111_180.0, rel=2e-3)
+    if enu[1] == 200.0:
+        assert lat - 47.397742 == pytest.approx(200.0 / 111_180.0, rel=2e-3)
+    # With a geoid separation the AMSL height of the same point is lower by it, the position is the same.
+    lat2, lon2, alt2 = enu_to_gps_input_lla(enu, GeoOrigin(47.397742, 8.545594, 488.0, "amsl", 48.0))
+    assert alt2 == pytest.approx(alt, abs=1e-3) and abs(lat2 - lat) * m_per_deg < 0.02
 
 
 def test_gps_week():
@@ -216,15 +220,12 @@ def test_gps_week():
     assert gps_week_and_ms(5_000_000) == (0, 0)  # simulated clock near 0
 
 
-def test_geo_origin_validation_and_manifest(tmp_path):
-    with pytest.raises(MavlinkConfigError, match="latitude 95"):
+def test_set_gps_global_origin_carries_the_amsl_altitude():
+    with pytest.raises(GeoOriginError, match="latitude 95"):
         GeoOrigin(95.0, 0.0, 0.0)
-    (tmp_path / "map.yaml").write_text("format_version: 1\nframe: {type: local_enu, geo_origin: {lat: 47.1, lon: 8.2, alt: 400.5}}\n")
-    assert read_geo_origin(tmp_path) == GeoOrigin(47.1, 8.2, 400.5)
-    (tmp_path / "map.yaml").write_text("format_version: 1\nframe: {type: local_enu}\n")
-    assert read_geo_origin(tmp_path) is None
-    (tmp_path / "map.yaml").write_text("frame: {geo_origin: {lat: 47.1}}\n")
-    with pytest.raises(MavlinkConfigError, match="both latitude and longitude"):
-        read_geo_origin(tmp_path)
-    with pytest.raises(MavlinkConfigError, match="cannot read the map manifest"):
-        read_geo_origin(tmp_path / "missing")
+    amsl = GeoOrigin(47.397742, 8.545594, 488.25)
+    assert origin_e7(amsl) == (473977420, 85455940, 488250)
+    # An origin given as an ellipsoidal height is sent as h - N.
+    ellipsoidal = GeoOrigin(47.397742, 8.545594, 536.25, "ellipsoid", geoid_separation_m=48.0)
+    m = set_gps_global_origin_message(ellipsoidal, 1, 5)
+    assert (m.target_system, m.latitude, m.longitude, m.altitude, m.time_usec) == (1, 473977420, 85455940, 488250, 5)

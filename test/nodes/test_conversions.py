@@ -11,11 +11,25 @@ from builtin_interfaces.msg import Time
 from hi2gsloc_ros.geometry.poses import look_at
 from hi2gsloc_ros.localize.result import LocalizationResult, StageEstimate
 from hi2gsloc_ros.nodes.common import CameraInfoCache, LatestOnlyWorker, StampBuffer
-from hi2gsloc_ros.nodes.conversions import (ERROR, OK, WARN, CameraInfoError, T_base_cam_from_params,
-                                            T_cam_world_from_pose_msg, T_map_base, camera_from_camera_info,
-                                            covariance_with_floor, geo_origin_from_manifest, geodetic_to_enu,
-                                            ns_to_stamp, parse_validity, pose_with_covariance_msg, stamp_to_ns,
-                                            validity_from_result, validity_msg)
+from hi2gsloc_ros.nodes.conversions import (
+    ERROR,
+    OK,
+    WARN,
+    CameraInfoError,
+    T_base_cam_from_params,
+    T_cam_world_from_pose_msg,
+    T_map_base,
+    camera_from_camera_info,
+    covariance_with_floor,
+    geo_origin_from_manifest,
+    geodetic_to_enu,
+    ns_to_stamp,
+    parse_validity,
+    pose_with_covariance_msg,
+    stamp_to_ns,
+    validity_from_result,
+    validity_msg,
+)
 
 from ._harness import TINY_CAMERA, camera_info_msg
 
@@ -83,7 +97,8 @@ def test_geodetic_to_enu_and_manifest_origin():
     assert abs(e[1]) < 0.01 and abs(e[2]) < 0.01
     n = geodetic_to_enu(47.001, 8.0, 410.0, 47.0, 8.0, 400.0)
     assert n[1] == pytest.approx(111.19, rel=2e-3) and n[2] == pytest.approx(10.0, abs=0.01)
-    assert geo_origin_from_manifest({"frame": {"geo_origin": {"latitude": 1, "longitude": 2, "altitude": 3}}}) == (1, 2, 3)
+    manifest = {"frame": {"geo_origin": {"latitude": 1, "longitude": 2, "altitude": 3}}}
+    assert geo_origin_from_manifest(manifest) == (1, 2, 3)
     assert geo_origin_from_manifest({"frame": {"geo_origin": None}}) is None
     with pytest.raises(ValueError, match="finite"):
         geodetic_to_enu(float("nan"), 0, 0, 0, 0, 0)

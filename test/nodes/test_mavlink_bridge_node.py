@@ -14,10 +14,12 @@ from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
+from hi2gsloc_ros.geometry.geodesy import GeoOrigin
 from hi2gsloc_ros.geometry.poses import rotmat_to_quat
 from hi2gsloc_ros.mavlink.frames import extrinsics_T_body_cam
-from hi2gsloc_ros.nodes.conversions import ns_to_stamp
-from hi2gsloc_ros.nodes.mavlink_bridge import MavlinkBridgeNode, main
+from hi2gsloc_ros.mavlink.messages import MavlinkConfigError
+from hi2gsloc_ros.nodes.conversions import ns_to_stamp, validity_msg
+from hi2gsloc_ros.nodes.mavlink_bridge import MavlinkBridgeNode, main, mavlink_bridge_params, read_map_geo_origin
 from test.mavlink.helpers import FakeAutopilot, euler_zyx_from_wxyz, mavlink2, yaw_pose
 
 from ._harness import Graph
@@ -57,23 +59,19 @@ def pose_msg(stamp_ns: int, T_map_cam: np.ndarray, cov_diag=(0.01, 0.04, 0.09, 1
 
 
 def validity(stamp_ns: int, level: bytes, confidence: float):
-    arr = DiagnosticArray()
-    arr.header.stamp = ns_to_stamp(stamp_ns)
-    arr.header.frame_id = "camera_optical"
+    """The record the dense refiner publishes (the one encoder, nodes.conversions.validity_msg)."""
     status = {b"\x00": "valid", b"\x01": "unreliable", b"\x02": "failed"}[level]
-    arr.status = [DiagnosticStatus(level=level, name="dense_refiner: validity", message=status,
-                                   values=[KeyValue(key="status", value=status),
-                                           KeyValue(key="confidence", value=f"{confidence:.3f}")])]
-    return arr
+    return validity_msg(ns_to_stamp(stamp_ns), "camera_optical", "dense_refiner: validity", status, "",
+                        confidence=confidence)
 
 
-def start_bridge(graph, **params):
+def start_bridge(graph, pose_topic="/hi2gsloc/pose", validity_topic="/hi2gsloc/validity", cli_args=None, **params):
     node = graph.add(MavlinkBridgeNode(
-        context=graph.ctx, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()]))
+        context=graph.ctx, cli_args=cli_args, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()]))
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
     assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
-    pose_pub = graph.publisher(PoseWithCovarianceStamped, "/hi2gsloc/pose", RELIABLE10)
-    val_pub = graph.publisher(DiagnosticArray, "/hi2gsloc/validity", RELIABLE50)
+    pose_pub = graph.publisher(PoseWithCovarianceStamped, pose_topic, RELIABLE10)
+    val_pub = graph.publisher(DiagnosticArray, validity_topic, RELIABLE50)
     graph.wait_matched(pose_pub)
     graph.wait_matched(val_pub)
     return node, pose_pub, val_pub
@@ -223,14 +221,15 @@ def test_main_help_lists_the_parameters(capsys):
 def test_config_yaml_matches_the_declared_parameters(graph):
     import yaml
 
-    from hi2gsloc_ros.nodes.mavlink_bridge import PARAMETERS
+    from hi2gsloc_ros.nodes.stack import _flatten
     from test.conftest import REPO_ROOT
 
+    declared = {p.name: p.default for p in mavlink_bridge_params()}
     path = REPO_ROOT / "config" / "mavlink_bridge.yaml"
-    params = yaml.safe_load(path.read_text())["mavlink_bridge"]["ros__parameters"]
-    assert set(params) == set(PARAMETERS)
+    params = _flatten(yaml.safe_load(path.read_text())["mavlink_bridge"]["ros__parameters"])
+    assert set(params) == set(declared)
     for name, value in params.items():
-        assert value == PARAMETERS[name][0], f"{name}: YAML {value!r} != declared default {PARAMETERS[name][0]!r}"
+        assert value == declared[name], f"{name}: YAML {value!r} != declared default {declared[name]!r}"
     # And ROS accepts the file as a params file for this node (types and ranges).
     node = graph.add(MavlinkBridgeNode(context=graph.ctx, cli_args=["--ros-args", "--params-file", str(path)]))
     assert node.get_parameter("connection").value == "udpout:127.0.0.1:14540"
@@ -241,3 +240,61 @@ def test_main_exits_with_the_reason_on_a_bad_parameter(capsys, monkeypatch):
     monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN_ID))  # main() uses the default context: keep off the suite domain
     assert main(["mavlink_bridge", "--ros-args", "-p", "profile:=inav"]) == 1
     assert "profile must be one of" in capsys.readouterr().err
+
+
+def test_topics_are_parameters_and_remappable(graph, autopilot):
+    """Like every node's: topics.* parameters, and ROS remapping rules on the defaults."""
+    node, pose_pub, val_pub = start_bridge(graph, connection=autopilot.url, pose_topic="/drone/pose",
+                                           validity_topic="/remapped/validity",
+                                           cli_args=["--ros-args", "-r", "/hi2gsloc/validity:=/remapped/validity"],
+                                           **{"topics.pose": "/drone/pose"})
+    assert node.get_parameter("topics.validity").value == "/hi2gsloc/validity"  # the default, remapped
+    autopilot.wait_for_peer()
+    stamp = node.get_clock().now().nanoseconds
+    pose_pub.publish(pose_msg(stamp, yaw_pose(1.0, 2.0, 3.0, 0.0) @ extrinsics_T_body_cam("nadir")))
+    val_pub.publish(validity(stamp, b"\x00", 0.9))
+    got = autopilot.collect(3.0, types=POSE_TYPES, until=bool)
+    assert len(got) == 1 and got[0].time_usec == stamp // 1000
+
+
+def test_malformed_validity_record_drops_its_pose(graph, autopilot):
+    diags = graph.collect(DiagnosticArray, "/diagnostics", RELIABLE10)
+    node, pose_pub, val_pub = start_bridge(graph, connection=autopilot.url, require_validity=False,
+                                           validity_timeout_s=0.1, diagnostics_period_s=0.2)
+    autopilot.wait_for_peer()
+    stamp = node.get_clock().now().nanoseconds
+    bad = validity(stamp, b"\x00", 0.9)
+    bad.status[0].values[1] = KeyValue(key="confidence", value="high")
+    val_pub.publish(bad)
+    pose_pub.publish(pose_msg(stamp, yaw_pose(1.0, 2.0, 3.0, 0.0) @ extrinsics_T_body_cam("nadir")))
+    # Not sent, not even with quality 0 once the validity timeout passed: the record was there but unreadable.
+    assert autopilot.collect(0.8, types=POSE_TYPES) == []
+
+    def counted():
+        _, vals = diag_values(graph.snapshot(diags), "mavlink_bridge: pose feed")
+        return vals.get("dropped_bad_message") == "1" and vals.get("dropped_not_valid") == "1"
+
+    graph.wait_for(counted, timeout=5.0, what="the unreadable record counted and its pose dropped")
+    st, _ = diag_values(graph.snapshot(diags), "mavlink_bridge: link")
+    assert st.hardware_id == autopilot.url
+
+
+def test_map_geo_origin_reader(tmp_path):
+    (tmp_path / "map.yaml").write_text(
+        "format_version: 1\nframe: {type: local_enu, geo_origin: {lat: 47.1, lon: 8.2, alt: 400.5}}\n")
+    assert read_map_geo_origin(tmp_path) == GeoOrigin(47.1, 8.2, 400.5, "amsl")  # no datum stated: AMSL
+    assert read_map_geo_origin(tmp_path, 48.0).geoid_separation_m == 48.0
+    (tmp_path / "map.yaml").write_text("frame: {geo_origin: {latitude: 47.1, longitude: 8.2, altitude: 450.0, "
+                                       "altitude_datum: ellipsoid, geoid_separation_m: 49.5}}\n")
+    o = read_map_geo_origin(tmp_path, 48.0)
+    assert (o.alt_datum, o.geoid_separation_m, o.amsl_alt_m) == ("ellipsoid", 49.5, 400.5)  # the manifest's N wins
+    (tmp_path / "map.yaml").write_text("format_version: 1\nframe: {type: local_enu}\n")
+    assert read_map_geo_origin(tmp_path) is None
+    (tmp_path / "map.yaml").write_text("frame: {geo_origin: {lat: 47.1}}\n")
+    with pytest.raises(MavlinkConfigError, match=r"map.yaml geo_origin: needs both latitude and longitude"):
+        read_map_geo_origin(tmp_path)
+    (tmp_path / "map.yaml").write_text("frame: {geo_origin: {lat: 47.1, lon: 8, altitude_datum: wgs84}}\n")
+    with pytest.raises(MavlinkConfigError, match="altitude datum must be one of"):
+        read_map_geo_origin(tmp_path)
+    with pytest.raises(MavlinkConfigError, match="cannot read the map manifest"):
+        read_map_geo_origin(tmp_path / "missing")
