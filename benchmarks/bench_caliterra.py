@@ -41,17 +41,17 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from hi2gsloc_ros.map.gaussians import GaussianCloud, read_ply  # noqa: E402
-from hi2gsloc_ros.geometry.poses import pose_errors  # noqa: E402
+import sift_baseline  # noqa: E402
 from hi2gsloc_ros.formats.colmap import read_model, write_model_text  # noqa: E402
+from hi2gsloc_ros.geometry.poses import pose_errors  # noqa: E402
+from hi2gsloc_ros.map.gaussians import GaussianCloud, read_ply  # noqa: E402
 from hi2gsloc_ros.mapping.partition import subset_model  # noqa: E402
 from hi2gsloc_ros.mapping.train_gaussians import TrainConfig, evaluate_views, init_from_points  # noqa: E402
 from hi2gsloc_ros.mapping.validation import check_images_present, check_ply_matches_model  # noqa: E402
 
-import sift_baseline  # noqa: E402
-
 THRESHOLDS = ((0.25, 0.5), (0.5, 1.0), (1.0, 2.0), (5.0, 10.0))
-GT_NOISE = "SfM ground truth is good to ~0.18 m / 0.19° (median vs. a full-resolution reconstruction): errors below that are noise."
+GT_NOISE = ("SfM ground truth is good to ~0.18 m / 0.19° (median vs. a full-resolution reconstruction): errors "
+            "below that are noise.")
 
 
 def split(model):
@@ -66,8 +66,8 @@ def depth_check(cloud, model, query_ids, long_edge=480) -> dict:
 
     The dense stage lifts rendered pixels with this depth, so a bias here becomes a pose error there.
     Returns the median and 90th percentile of the ratio over all queries' points."""
-    from hi2gsloc_ros.render.rasterizer import render
     from hi2gsloc_ros.mapping.train_gaussians import training_size
+    from hi2gsloc_ros.render.rasterizer import render
 
     ratios = []
     for iid in query_ids:
@@ -195,7 +195,6 @@ def main(argv=None):
                           "heldout_psnr_init": ev_init["psnr"], "heldout_ssim_init": ev_init["ssim"]}
     print(f"training: {train_info['seconds']:.0f} s, {len(cloud)} Gaussians, held-out PSNR {ev['psnr']:.2f} dB "
           f"(SfM initialisation {ev_init['psnr']:.2f}), SSIM {ev['ssim']:.3f}", flush=True)
-    camera = model.cameras[model.images[query_ids[0]].camera_id]
     queries = []
     for iid in query_ids:
         im = model.images[iid]
@@ -297,7 +296,8 @@ def write_markdown(path: Path, rep: dict, args) -> None:
         f"--num-landmarks {args.num_landmarks} --detector-iterations {args.detector_iterations} "
         f"--dense-iterations {args.dense_iterations}{' --skip-localizer' if args.skip_localizer else ''}"
         f"{' --skip-sift' if args.skip_sift else ''}"
-        f"{'' if args.partition_grid == '1x1' else f' --partition-grid {args.partition_grid} --train-workers {args.train_workers}'}`"
+        f"{'' if args.partition_grid == '1x1' else f' --partition-grid {args.partition_grid}'}"
+        f"{'' if args.partition_grid == '1x1' else f' --train-workers {args.train_workers}'}`"
         f"; the map: `{rep['build_command']}`",
         f"- Split: {rep['train_images']} training images, {len(rep['queries'])} queries (every 6th by name: "
         f"{', '.join(rep['queries'])}); held-out images and their observations removed from the COLMAP model "
@@ -309,7 +309,8 @@ def write_markdown(path: Path, rep: dict, args) -> None:
         f"- {tr['config']['iterations']} iterations at long edge {tr['config']['long_edge']} px, max "
         f"{tr['config']['max_gaussians']} Gaussians, SH degree {tr['config']['sh_degree']}; "
         f"{tr['seconds']:.0f} s; {tr['num_gaussians']} Gaussians.",
-        f"- Held-out renders (10 query poses, long edge {tr['config']['long_edge']} px): PSNR {tr['heldout_psnr']:.2f} dB, "
+        f"- Held-out renders (10 query poses, long edge {tr['config']['long_edge']} px): "
+        f"PSNR {tr['heldout_psnr']:.2f} dB, "
         f"SSIM {tr['heldout_ssim']:.3f} (SfM-point initialisation before training: {tr['heldout_psnr_init']:.2f} dB, "
         f"{tr['heldout_ssim_init']:.3f}).",
         f"- Rendered depth / SfM depth at the query poses ({tr['depth_check']['num_points']} observed SfM points, "

@@ -51,19 +51,19 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 import torch
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from hi2gsloc_ros.geometry.camera import PinholeCamera  # noqa: E402
-from hi2gsloc_ros.localize.gate import consistency_gate  # noqa: E402
 from hi2gsloc_ros.geometry.poses import pose_errors  # noqa: E402
 from hi2gsloc_ros.localize.config import DenseConfig, FeaturesConfig, PhotometricConfig, SparseConfig  # noqa: E402
+from hi2gsloc_ros.localize.gate import consistency_gate  # noqa: E402
 from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig  # noqa: E402
-from hi2gsloc_ros.map.store import MapStore  # noqa: E402
 from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID  # noqa: E402
+from hi2gsloc_ros.map.store import MapStore  # noqa: E402
 
 WIDTH, HEIGHT = 320, 240
 NUM_TRAIN = 16
@@ -165,9 +165,11 @@ def get_map(work: Path, spec: dict, info, sampling: str = "cras") -> tuple[Path,
     scene_text = (info.out_dir / "scene.yaml").read_text()
     if (d / "map.yaml").is_file() and poses_file.is_file() and scene_file.is_file():
         old = np.load(poses_file)
-        built_canonical = bool(yaml.safe_load((d / "map.yaml").read_text())["extractor"].get("canonical_heading", False))
+        extractor = yaml.safe_load((d / "map.yaml").read_text())["extractor"]
+        built_canonical = bool(extractor.get("canonical_heading", False))
         same_scene = _map_inputs(scene_file.read_text()) == _map_inputs(scene_text)
-        if old.shape == train.shape and np.allclose(old, train, atol=1e-9) and built_canonical == canonical and same_scene:
+        same_poses = old.shape == train.shape and np.allclose(old, train, atol=1e-9)
+        if same_poses and built_canonical == canonical and same_scene:
             return d, 0.0, {}
         log(f"{d.name}: training poses, scene or canonical_heading changed, rebuilding the map")
     d.parent.mkdir(parents=True, exist_ok=True)
@@ -283,7 +285,9 @@ def run_queries(localizer, queries, camera, gsd, variants=None, warmup=True, fro
     for name, img, T_gt, photometric in queries:
         w0, c0 = time.perf_counter(), time.process_time()
         if from_gt:
-            res = localizer.refine_dense(localizer.sparse_output_from_pose(img, camera, T_gt, name="gt_start", num_matches=1000, num_inliers=1000))
+            start = localizer.sparse_output_from_pose(img, camera, T_gt, name="gt_start", num_matches=1000,
+                                                      num_inliers=1000)
+            res = localizer.refine_dense(start)
         else:
             res = localizer.localize(img, camera)
         wall_ms, cpu_ms = (time.perf_counter() - w0) * 1e3, (time.process_time() - c0) * 1e3
@@ -358,8 +362,9 @@ def summarize(records: list[dict]) -> dict:
     keys = sorted({k for r in records for k in r["timings_ms"]}, key=lambda k: (k != "features", k != "sparse", k))
     lat = {k: {"median_ms": _pct([r["timings_ms"].get(k) for r in records], 50),
                "p90_ms": _pct([r["timings_ms"].get(k) for r in records], 90)} for k in keys}
-    lat["wall"] = {"median_ms": _pct([r["wall_ms"] for r in records], 50), "p90_ms": _pct([r["wall_ms"] for r in records], 90)}
-    lat["cpu"] = {"median_ms": _pct([r["cpu_ms"] for r in records], 50), "p90_ms": _pct([r["cpu_ms"] for r in records], 90)}
+    for key in ("wall", "cpu"):
+        ms = [r[f"{key}_ms"] for r in records]
+        lat[key] = {"median_ms": _pct(ms, 50), "p90_ms": _pct(ms, 90)}
     out["latency"] = lat
     sp, fi = out["stages"]["sparse"].get("median_te_m"), out["stages"]["final_ungated"].get("median_te_m")
     out["dense_over_sparse_te"] = (fi / sp) if sp and fi is not None else None
@@ -382,7 +387,8 @@ def render_md(doc: dict) -> str:
           f"Recorded {doc['started_utc']} – {doc.get('updated_utc', '')} UTC with `{doc['command']}`.", "",
           f"Machine: {m['cpu_model']}, nproc {m['nproc']}, torch {m['torch']} with {m['torch_threads']} threads, "
           f"OMP_WAIT_POLICY={m['omp_wait_policy']}, Python {m['python']}. Load average (1/5/15 min) at start "
-          f"{m['load_start']}, at the end {m.get('load_now', '')}: the 2 cores are shared with other engineers' work, so "
+          f"{m['load_start']}, at the end {m.get('load_now', '')}: the 2 cores are shared with other engineers' "
+          "work, so "
           f"wall times are under contention; CPU time (process_time, all threads of this process) is given beside "
           f"them.", "",
           "Sizes: " + doc["sizes"], "",
@@ -404,7 +410,7 @@ def render_md(doc: dict) -> str:
           "| scene | GSD m | queries | valid / unrel / failed | VBW | med TE m | med TE GSD | med AE ° | "
           "5GSD/1° | 2GSD/0.5° | 1GSD/0.2° | 500cm/10° | 200cm/5° | 5cm/5° | 2cm/2° | dense/sparse TE | "
           "total ms p50 / p90 | CPU ms p50 |", "|" + "---|" * 18]
-    for key, run in doc["runs"].items():
+    for run in doc["runs"].values():
         if run.get("variant") != "main":
             continue
         s = run["summary"]
@@ -424,7 +430,7 @@ def render_md(doc: dict) -> str:
     L += ["## Per stage", "",
           "| scene | stage | posed | gave up | med TE m | med TE GSD | med AE ° | 5GSD/1° | 2GSD/0.5° | 1GSD/0.2° | "
           "500cm/10° | 200cm/5° | 5cm/5° | 2cm/2° | ms p50 / p90 |", "|" + "---|" * 15]
-    for key, run in doc["runs"].items():
+    for run in doc["runs"].values():
         if run.get("variant") != "main" or not run["summary"].get("n"):
             continue
         s = run["summary"]
@@ -443,19 +449,20 @@ def render_md(doc: dict) -> str:
     L += ["## Latency per stage (ms, median / p90)", ""]
     keys = ["features", "sparse", "dense_1", "dense_2", "dense_3", "gate", "total", "wall", "cpu"]
     L += ["| scene | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
-    for key, run in doc["runs"].items():
+    for run in doc["runs"].values():
         if run.get("variant") != "main" or not run["summary"].get("n"):
             continue
         lat = run["summary"]["latency"]
         L.append(f"| {run['scene']} | " + " | ".join(
-            f"{f(lat.get(k, {}).get('median_ms'), '{:.0f}')} / {f(lat.get(k, {}).get('p90_ms'), '{:.0f}')}" for k in keys) + " |")
+            f"{f(lat.get(k, {}).get('median_ms'), '{:.0f}')} / {f(lat.get(k, {}).get('p90_ms'), '{:.0f}')}"
+            for k in keys) + " |")
     L += ["", "(wall = wall-clock of the whole localize() call, cpu = process CPU time of it, both threads.)", ""]
 
     # Photometric split
     L += ["## Clean vs photometric queries (final, valid only)", "",
           "| scene | clean n | clean med TE GSD | clean 5GSD/1° | photo n | photo med TE GSD | photo 5GSD/1° |",
           "|---|---|---|---|---|---|---|"]
-    for key, run in doc["runs"].items():
+    for run in doc["runs"].values():
         if run.get("variant") != "main" or not run["summary"].get("n"):
             continue
         s = run["summary"]
@@ -469,7 +476,8 @@ def render_md(doc: dict) -> str:
     abl = [(k, r) for k, r in doc["runs"].items() if r.get("variant") != "main" and r["scene"] == ABLATION_SCENE]
     if abl:
         L += [f"## Ablations ({ABLATION_SCENE}; all rows on the same queries)", "",
-              "| variant | queries | valid / unrel / failed | VBW | sparse med TE GSD | sparse 5GSD/1° | final med TE GSD | "
+              "| variant | queries | valid / unrel / failed | VBW | sparse med TE GSD | sparse 5GSD/1° | "
+              "final med TE GSD | "
               "final med AE ° | final 5GSD/1° | final 1GSD/0.2° | total ms p50 |", "|" + "---|" * 11]
         order = ["cras_lgd_pmm_dense3", "landmarks_random", "detector_xfeat", "matcher_mnn"] + \
                 [f"dense_iterations_{k}" for k in range(6)] + ["dense_from_gt"]
@@ -488,7 +496,8 @@ def render_md(doc: dict) -> str:
             if not s.get("n"):
                 continue
             c, sp, fs = s["counts"], s["stages"]["sparse"], s["stages"]["final"]
-            L.append(f"| {label} | {s['n']} | {c['valid']} / {c['unreliable']} / {c['failed']} | {c['valid_but_wrong']} | "
+            L.append(f"| {label} | {s['n']} | {c['valid']} / {c['unreliable']} / {c['failed']} | "
+                     f"{c['valid_but_wrong']} | "
                      f"{f(sp.get('median_te_gsd'))} | {pc(sp['recall']['5gsd_1deg'])} | {f(fs.get('median_te_gsd'))} | "
                      f"{f(fs.get('median_ae_deg'), '{:.3f}')} | {pc(fs['recall']['5gsd_1deg'])} | "
                      f"{pc(fs['recall']['1gsd_0.2deg'])} | {f(s['latency']['total']['median_ms'], '{:.0f}')} |")
@@ -501,7 +510,8 @@ def render_md(doc: dict) -> str:
     t6 = doc.get("timing_640")
     if t6:
         L += ["## 640x480 end-to-end timing", "", t6["note"], "",
-              "| queries | Gaussians in map | features | sparse | dense (3 it.) | total p50 / p90 | wall p50 | CPU p50 | "
+              "| queries | Gaussians in map | features | sparse | dense (3 it.) | total p50 / p90 | wall p50 | "
+              "CPU p50 | "
               "final med TE GSD(640) | valid |", "|" + "---|" * 10]
         lat = t6["summary"]["latency"]
         s = t6["summary"]
@@ -566,8 +576,8 @@ def targets(doc: dict) -> list[dict]:
 # ------------------------------------------------------------------------------------------------ main
 def machine_info() -> dict:
     try:
-        model = [ln.split(":", 1)[1].strip() for ln in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()
-                 if ln.startswith("Model name")][0]
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()
+        model = [ln.split(":", 1)[1].strip() for ln in lscpu if ln.startswith("Model name")][0]
     except Exception:  # noqa: BLE001
         model = platform.processor() or "unknown"
     return {"cpu_model": model, "nproc": os.cpu_count(), "torch": torch.__version__,
@@ -579,7 +589,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/hi2gsloc_bench"))
     ap.add_argument("--queries", type=int, default=12, help="queries per scene in the first pass over all 12 scenes")
-    ap.add_argument("--extend-to", type=int, default=50, help="then re-run scenes with this many queries while time is left")
+    ap.add_argument("--extend-to", type=int, default=50,
+                    help="then re-run scenes with this many queries while time is left")
     ap.add_argument("--ablation-queries", type=int, default=20)
     ap.add_argument("--timing-640", type=int, default=5, help="640x480 queries to time (0: skip)")
     ap.add_argument("--deadline", default=None, help="UTC HH:MM after which no new step starts")
@@ -613,17 +624,21 @@ def main(argv=None) -> int:
     runs_dir = a.work / "runs"
     runs_dir.mkdir(exist_ok=True)
     doc = {"started_utc": now.strftime("%Y-%m-%d %H:%M"),
-           "command": "cd /work/main && " + " ".join(shlex.quote(x) for x in [".venv/bin/python", "benchmarks/bench_localizer.py", *(argv if argv is not None else sys.argv[1:])]),
+           "command": "cd /work/main && " + " ".join(shlex.quote(x) for x in [
+               ".venv/bin/python", "benchmarks/bench_localizer.py", *(argv if argv is not None else sys.argv[1:])]),
            "machine": machine_info(),
-           "localizer_sha256": __import__("hashlib").sha256(b"".join(f.read_bytes() for f in sorted((REPO / "hi2gsloc_ros" / "localize").glob("*.py")))).hexdigest(),
-           "sizes": (f"images {WIDTH}x{HEIGHT} (fx = 0.8·W = {0.8 * WIDTH:g} px, centred principal point), fine grid 320 px "
-                     f"(the map's), {NUM_TRAIN} training views per map (lawnmower), area side {AREA_PER_ALTITUDE:g}× altitude "
-                     f"(200 m at 80 m, 375 m at 150 m; orthomosaics: longer side), ~{TARGET_GAUSSIANS // 1000}k Gaussians per "
-                     f"scene, {BUILD['num_landmarks']} C.R-A.S landmarks, L-G.D {BUILD['detector_iterations']} iterations, "
-                     f"seed {SEED}; queries between the survey lines at the survey altitude/tilt (±5 % altitude, ±8° yaw jitter), "
-                     f"2×2 supersampled ray casts; odd-numbered queries photometric. Localizer: LocalizerConfig() defaults "
-                     f"(3 dense iterations, PMM, L-G.D, gate 20°), no pose prior. Where the generator cannot place 16 views "
-                     f"over >= 90 % real orthomosaic imagery (Seneca at 30° tilt) the scene is made with min_opaque 0.75."),
+           "localizer_sha256": __import__("hashlib").sha256(b"".join(
+               f.read_bytes() for f in sorted((REPO / "hi2gsloc_ros" / "localize").glob("*.py")))).hexdigest(),
+           "sizes": (f"images {WIDTH}x{HEIGHT} (fx = 0.8·W = {0.8 * WIDTH:g} px, centred principal point), "
+                     f"fine grid 320 px (the map's), {NUM_TRAIN} training views per map (lawnmower), "
+                     f"area side {AREA_PER_ALTITUDE:g}× altitude (200 m at 80 m, 375 m at 150 m; orthomosaics: "
+                     f"longer side), ~{TARGET_GAUSSIANS // 1000}k Gaussians per scene, {BUILD['num_landmarks']} "
+                     f"C.R-A.S landmarks, L-G.D {BUILD['detector_iterations']} iterations, seed {SEED}; queries "
+                     "between the survey lines at the survey altitude/tilt (±5 % altitude, ±8° yaw jitter), 2×2 "
+                     "supersampled ray casts; odd-numbered queries photometric. Localizer: LocalizerConfig() defaults "
+                     "(3 dense iterations, PMM, L-G.D, gate 20°), no pose prior. Where the generator cannot place 16 "
+                     "views over >= 90 % real orthomosaic imagery (Seneca at 30° tilt) the scene is made with "
+                     "min_opaque 0.75."),
            "runs": {}, "build_times": {}, "skipped": {}, "errors": {}}
     out_json, out_md = a.out.with_suffix(".json"), a.out.with_suffix(".md")
     if a.merge_previous and out_json.is_file():
@@ -695,8 +710,9 @@ def main(argv=None) -> int:
         for v in vnames:
             rs = [recs[v][n] for n in names]
             key_variant = variant if v == "main" else v
-            doc["runs"][f"{spec['name']}::{key_variant}"] = {"scene": spec["name"], "variant": key_variant,
-                                                             "queries": len(rs), "summary": summarize(rs), "records": rs}
+            doc["runs"][f"{spec['name']}::{key_variant}"] = {
+                "scene": spec["name"], "variant": key_variant, "queries": len(rs), "summary": summarize(rs),
+                "records": rs}
         save()
 
     def guarded(label, fn, *args, **kw):
@@ -721,9 +737,11 @@ def main(argv=None) -> int:
         nq = a.ablation_queries
         variants = {f"dense_iterations_{k}": k for k in range(6)}
         guarded(f"{ABLATION_SCENE} dense sweep", do_run, abl, nq, "dense_iterations_5",
-                LocalizerConfig(dense=DenseConfig(num_iterations=5), photometric=PhotometricConfig(enabled=False)), variants=variants)
+                LocalizerConfig(dense=DenseConfig(num_iterations=5), photometric=PhotometricConfig(enabled=False)),
+                variants=variants)
         if time_left():
-            guarded("detector_xfeat", do_run, abl, nq, "detector_xfeat", LocalizerConfig(sparse=SparseConfig(detector="xfeat")))
+            guarded("detector_xfeat", do_run, abl, nq, "detector_xfeat",
+                    LocalizerConfig(sparse=SparseConfig(detector="xfeat")))
         if time_left():
             guarded("matcher_mnn", do_run, abl, nq, "matcher_mnn", LocalizerConfig(dense=DenseConfig(matcher="mnn")))
         if time_left():
@@ -756,7 +774,8 @@ def main(argv=None) -> int:
 
 def timing_640(a, spec, doc, save, nq_gen) -> None:
     """A handful of 640x480 queries (fx 512, the same field of view) against the ablation scene's map, localized
-    on a 640 px fine grid (LocalizerConfig(features=FeaturesConfig(fine_long_edge=640))): the latency of the ≤ 1 s target."""
+    on a 640 px fine grid (LocalizerConfig(features=FeaturesConfig(fine_long_edge=640))): the latency of the ≤ 1 s
+    target."""
     from hi2gsloc_ros.synthetic.render import render_view
     from hi2gsloc_ros.synthetic.scene import build_world
 
@@ -769,7 +788,8 @@ def timing_640(a, spec, doc, save, nq_gen) -> None:
         recs = json.loads(cache.read_text())
     else:
         world = build_world(info.config)
-        cam = PinholeCamera(0.8 * T640_WIDTH, 0.8 * T640_WIDTH, T640_WIDTH / 2, T640_HEIGHT / 2, T640_WIDTH, T640_HEIGHT)
+        cam = PinholeCamera(0.8 * T640_WIDTH, 0.8 * T640_WIDTH, T640_WIDTH / 2, T640_HEIGHT / 2, T640_WIDTH,
+                            T640_HEIGHT)
         qs = []
         idx = np.round(np.linspace(0, len(info.queries) - 1, a.timing_640)).astype(int)
         for name, T, _ in [info.queries[i] for i in idx]:
@@ -781,7 +801,8 @@ def timing_640(a, spec, doc, save, nq_gen) -> None:
         cache.write_text(json.dumps(recs, default=_json_default))
     doc["timing_640"] = {
         "note": (f"{a.timing_640} queries of {spec['name']} re-rendered at 640x480 (fx 512), localized against its map "
-                 f"(built from 320x240 views) with LocalizerConfig(features=FeaturesConfig(fine_long_edge=640)): features, matching and the "
+                 "(built from 320x240 views) with LocalizerConfig(features=FeaturesConfig(fine_long_edge=640)): "
+                 "features, matching and the "
                  f"dense renders all run at 640x480 / 640x480 fine grid. Accuracy here is secondary (map features were "
                  f"fitted at 320 px); GSD(640) = altitude / 512."),
         "num_gaussians": n_g, "summary": summarize(recs["main"]), "records": recs["main"]}

@@ -54,10 +54,13 @@ def make_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--map", required=True, metavar="MAP_DIR", help="map directory (hi2gsloc-build-map output)")
     p.add_argument("--images", required=True, metavar="IMAGE_DIR", help="folder of query images (searched recursively)")
-    p.add_argument("--cameras", required=True, metavar="CAMERAS_TXT", help="COLMAP cameras.txt (one camera, or one per image)")
+    p.add_argument("--cameras", required=True, metavar="CAMERAS_TXT",
+                   help="COLMAP cameras.txt (one camera, or one per image)")
     p.add_argument("--out", required=True, metavar="RESULTS.jsonl", help="JSON lines output file")
-    p.add_argument("--image-cameras", metavar="FILE", help="image -> camera: COLMAP images.txt or 'NAME CAMERA_ID' lines")
-    p.add_argument("--prior", metavar="PRIORS.txt", help="per-image priors: 'NAME X Y Z' or 'NAME QW QX QY QZ TX TY TZ'")
+    p.add_argument("--image-cameras", metavar="FILE",
+                   help="image -> camera: COLMAP images.txt or 'NAME CAMERA_ID' lines")
+    p.add_argument("--prior", metavar="PRIORS.txt",
+                   help="per-image priors: 'NAME X Y Z' or 'NAME QW QX QY QZ TX TY TZ'")
     p.add_argument("--prior-radius", type=float, metavar="R", help="landmark radius around a prior in metres "
                    "(default: the config's prior_radius_m, else 100)")
     p.add_argument("--config", metavar="overrides.yaml", help="LocalizerConfig overrides (YAML mapping)")
@@ -169,7 +172,8 @@ def read_priors(path: Path, radius: float | None):
                     raise InputError(f"--prior {path}:{lineno}: {e}") from None
                 break
         else:
-            raise InputError(f"--prior {path}:{lineno}: expected 'NAME X Y Z' or 'NAME QW QX QY QZ TX TY TZ', got {line!r}")
+            raise InputError(f"--prior {path}:{lineno}: expected 'NAME X Y Z' or 'NAME QW QX QY QZ TX TY TZ', "
+                             f"got {line!r}")
     return priors
 
 

@@ -26,9 +26,10 @@ import datetime as _dt
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -37,13 +38,23 @@ import torch
 from hi2gsloc_ros import __version__
 from hi2gsloc_ros.geometry.camera import CameraModelError, PinholeCamera
 from hi2gsloc_ros.localize.detector import detect_keypoints
-from hi2gsloc_ros.mapping.detector_training import DetectorTrainConfig, keypoint_recall, landmark_target, train_detector
-from hi2gsloc_ros.localize.features import (EXTRACTORS, DenseFeatureExtractor, FeatureExtractorError, create_extractor,
-                             heading_rotation_deg)
+from hi2gsloc_ros.localize.features import (
+    EXTRACTORS,
+    DenseFeatureExtractor,
+    FeatureExtractorError,
+    create_extractor,
+    heading_rotation_deg,
+)
 from hi2gsloc_ros.map.gaussians import GaussianCloud, GaussianFormatError, read_ply
-from hi2gsloc_ros.mapping.landmarks import METHODS, LandmarkSamplingConfig, ViewForScoring, sample_landmarks
 from hi2gsloc_ros.map.store import MapWriter
-from hi2gsloc_ros.mapping.feature_fitting import FeatureFitConfig, NormalEquations, render_weights, rendered_feature_cosine
+from hi2gsloc_ros.mapping.detector_training import DetectorTrainConfig, keypoint_recall, landmark_target, train_detector
+from hi2gsloc_ros.mapping.feature_fitting import (
+    FeatureFitConfig,
+    NormalEquations,
+    render_weights,
+    rendered_feature_cosine,
+)
+from hi2gsloc_ros.mapping.landmarks import METHODS, LandmarkSamplingConfig, ViewForScoring, sample_landmarks
 
 log = logging.getLogger(__name__)
 TOOL = "hi2gsloc-build-map"
@@ -101,7 +112,7 @@ class BuildConfig:
         self.partition_grid = tuple(int(g) for g in self.partition_grid)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "BuildConfig":
+    def from_dict(cls, d: dict) -> BuildConfig:
         unknown = set(d) - {f.name for f in fields(cls)}
         if unknown:
             raise BuildError(f"unknown build option(s) {sorted(unknown)}")
@@ -599,12 +610,14 @@ def _evaluate_fit(cfg, cloud, features, views, holdout, source, extractor, min_a
     """Mean per-pixel cosine, rendered (normalised) vs extracted fine features, on a few training views and on
     the held-out views."""
     res: dict = {"train_views": [], "heldout_views": []}
-    idx = np.linspace(0, len(views) - 1, min(cfg.eval_views, len(views))).round().astype(int) if cfg.eval_views > 0 else []
+    n_eval = min(cfg.eval_views, len(views))
+    idx = np.linspace(0, len(views) - 1, n_eval).round().astype(int) if cfg.eval_views > 0 else []
     for i in sorted(set(int(j) for j in idx)):
         fine = source[i]
         out = render_weights(cloud, source.cameras_fine[i], views[i].T_cam_world, cfg.render_backend)
         res["train_views"].append(
-            {"name": views[i].name, "cosine": rendered_feature_cosine(out.weights, features, fine, out.alpha, min_alpha)}
+            {"name": views[i].name,
+             "cosine": rendered_feature_cosine(out.weights, features, fine, out.alpha, min_alpha)}
         )
     for v in holdout:
         img, cam = load_undistorted(v)

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -132,7 +132,8 @@ def train_detector(
             f, t = feature_maps[i], target_maps[i]
             if f.ndim != 3 or f.shape[0] != dim or tuple(t.shape) != tuple(f.shape[1:]):
                 raise DetectorError(
-                    f"view {i}: features must be [{dim}, H, W] with target [H, W], got {tuple(f.shape)} and {tuple(t.shape)}"
+                    f"view {i}: features must be [{dim}, H, W] with target [H, W], got {tuple(f.shape)} and "
+                    f"{tuple(t.shape)}"
                 )
             if i not in positives:
                 positives[i] = torch.nonzero(t > 0.5)

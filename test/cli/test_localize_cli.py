@@ -1,7 +1,6 @@
 import json
 
 import cv2
-import numpy as np
 import pytest
 import torch
 
@@ -21,7 +20,8 @@ def setup(tmp_path_factory):
     tm = build_tiny_map(root / "map")
     images = root / "images"
     (images / "sub").mkdir(parents=True)
-    poses = {"a.png": view_pose(2.0, -3.0, 40.0, 2.0, (1.0, -2.0)), "sub/b.jpg": view_pose(-6.0, 4.0, 39.0, -3.0, (0.0, 3.0))}
+    poses = {"a.png": view_pose(2.0, -3.0, 40.0, 2.0, (1.0, -2.0)),
+             "sub/b.jpg": view_pose(-6.0, 4.0, 39.0, -3.0, (0.0, 3.0))}
     for name, T in poses.items():
         img = render_rgb(tm.cloud, TRAIN_CAM, T)
         cv2.imwrite(str(images / name), img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 98])

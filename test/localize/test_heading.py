@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from hi2gsloc_ros.geometry.camera import PinholeCamera
-from hi2gsloc_ros.localize.features import create_extractor, heading_rotation_deg
 from hi2gsloc_ros.geometry.poses import pose_errors
 from hi2gsloc_ros.localize.config import PhotometricConfig, SparseConfig
+from hi2gsloc_ros.localize.features import create_extractor, heading_rotation_deg
 from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig, PosePrior
 from hi2gsloc_ros.map.store import MapStore
 
@@ -84,7 +84,8 @@ def test_canonical_map_localizes_a_heading_the_survey_never_flew(survey_maps):
     tm = survey_maps[True]
     store = MapStore(tm.map_dir)
     assert store.extractor_info["canonical_heading"] is True
-    loc = Localizer(store, LocalizerConfig(sparse=SparseConfig(detector="xfeat"), photometric=PhotometricConfig(enabled=False)))
+    loc = Localizer(store, LocalizerConfig(sparse=SparseConfig(detector="xfeat"),
+                                           photometric=PhotometricConfig(enabled=False)))
     assert loc.canonical_heading
     for yaw in (90.0, 225.0):
         T_gt = view_pose(6.0, -4.0, ALTITUDE, yaw, (2.0, -3.0))
@@ -102,7 +103,8 @@ def test_canonical_map_has_more_sparse_inliers_than_plain_features(survey_maps):
     img = render_rgb(make_cloud(0), TRAIN_CAM, T_gt)
     inliers = {}
     for canonical, tm in survey_maps.items():
-        loc = Localizer(MapStore(tm.map_dir), LocalizerConfig(sparse=SparseConfig(detector="xfeat"), photometric=PhotometricConfig(enabled=False)))
+        loc = Localizer(MapStore(tm.map_dir), LocalizerConfig(sparse=SparseConfig(detector="xfeat"),
+                                                              photometric=PhotometricConfig(enabled=False)))
         inliers[canonical] = loc.localize_sparse(img, TRAIN_CAM).estimate.num_inliers
     assert inliers[True] > 2 * max(inliers[False], 1), inliers
 
@@ -122,7 +124,8 @@ def test_heading_screening_runs_the_detector_once(survey_maps):
         def detector_state(self):
             return state
 
-    loc = Localizer(WithDetector(), LocalizerConfig(sparse=SparseConfig(detector="lgd", heading_candidates=4), photometric=PhotometricConfig(enabled=False)))
+    loc = Localizer(WithDetector(), LocalizerConfig(sparse=SparseConfig(detector="lgd", heading_candidates=4),
+                                                    photometric=PhotometricConfig(enabled=False)))
     calls = []
     score_map = loc.detector.score_map
     loc.detector.score_map = lambda fine: calls.append(1) or score_map(fine)
@@ -146,7 +149,9 @@ def test_heading_options_are_validated():
 def test_full_pose_prior_gives_the_heading_and_a_wrong_one_falls_back_to_the_search(survey_maps):
     """A right prior heading: one extraction for the sparse stage. A prior heading 180° off (a bad compass): its
     PnP explains few matches, the heading search runs and the pose is still right."""
-    loc = Localizer(MapStore(survey_maps[True].map_dir), LocalizerConfig(sparse=SparseConfig(detector="xfeat"), photometric=PhotometricConfig(enabled=False)))
+    loc = Localizer(MapStore(survey_maps[True].map_dir),
+                    LocalizerConfig(sparse=SparseConfig(detector="xfeat"),
+                                    photometric=PhotometricConfig(enabled=False)))
     rotations = []
     extract = loc.extractor.extract
     loc.extractor.extract = lambda img, cam, rotation=None: rotations.append(rotation) or extract(img, cam, rotation)

@@ -3,11 +3,11 @@
 Measured on this scene (6 queries at 36–44 m, tilts ≤ 6°, /tmp measurement in the report): sparse median
 0.61 m / 0.82°, after 3 dense iterations 0.28 m / 0.35° (≈ 1.8 GSD). The test uses the same 6 queries; 2 of
 them end worse after dense refinement than after sparse (0.43 -> 0.66 m, 0.67 -> 0.98 m, sliding along the
-rotation/translation ambiguity of a near-nadir view), so the assertions are on medians. The floor of ~1–2 GSD comes from the features, not the solver: rendering at the ground-truth
-pose and matching gives 0.16–0.4 m already (1/8-resolution XFeat descriptors, see the report).
+rotation/translation ambiguity of a near-nadir view), so the assertions are on medians. The floor of ~1–2 GSD
+comes from the features, not the solver: rendering at the ground-truth pose and matching gives 0.16–0.4 m already
+(1/8-resolution XFeat descriptors, see the report).
 """
 
-import math
 
 import cv2
 import numpy as np
@@ -15,9 +15,9 @@ import pytest
 import torch
 
 from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
-from hi2gsloc_ros.localize.detector import LandmarkDetector
 from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, camera_center, make_pose, pose_errors
 from hi2gsloc_ros.localize.config import LEGACY_FLAT_KEYS, DenseConfig, SparseConfig
+from hi2gsloc_ros.localize.detector import LandmarkDetector
 from hi2gsloc_ros.localize.photometric import PhotometricError
 from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig, LocalizerError, PosePrior
 from hi2gsloc_ros.map.store import MapStore
@@ -36,7 +36,8 @@ def tiny(tmp_path_factory):
 
 def _queries(n, seed=7):
     rng = np.random.default_rng(seed)
-    return [view_pose(*rng.uniform(-15, 15, 2), rng.uniform(36, 44), rng.uniform(-10, 10), rng.uniform(-6, 6, 2)) for _ in range(n)]
+    return [view_pose(*rng.uniform(-15, 15, 2), rng.uniform(36, 44), rng.uniform(-10, 10), rng.uniform(-6, 6, 2))
+            for _ in range(n)]
 
 
 # ------------------------------------------------------------------------------------------ config (no map)
@@ -226,7 +227,8 @@ def test_lgd_detector_path_and_missing_detector(tiny):
         def detector_state(self):
             return state
 
-    loc2 = Localizer(WithDetector(), LocalizerConfig(sparse=SparseConfig(detector="lgd"), dense=DenseConfig(num_iterations=1)))
+    loc2 = Localizer(WithDetector(),
+                     LocalizerConfig(sparse=SparseConfig(detector="lgd"), dense=DenseConfig(num_iterations=1)))
     assert loc2.detector is not None and loc2.detector_name == "lgd"
     img = render_rgb(tm.cloud, TRAIN_CAM, view_pose(0.0, 0.0, 40.0))
     feats, _, reason, _ = loc2.extract(img, TRAIN_CAM)

@@ -7,7 +7,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from hi2gsloc_ros.localize.detector import DetectorError, LandmarkDetector, detect_keypoints, load_detector, max_pool_nms, save_detector
+from hi2gsloc_ros.localize.detector import (
+    DetectorError,
+    LandmarkDetector,
+    detect_keypoints,
+    load_detector,
+    max_pool_nms,
+    save_detector,
+)
 from hi2gsloc_ros.mapping.detector_training import (
     DetectorTrainConfig,
     keypoint_recall,
