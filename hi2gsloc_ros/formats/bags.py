@@ -25,12 +25,16 @@ import shutil
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from hi2gsloc_ros.formats.stamps import header_stamp_ns, sec_nanosec
 from hi2gsloc_ros.geometry.camera import CameraModel, CameraModelError, PinholeCamera
 from hi2gsloc_ros.geometry.poses import make_pose, quat_to_rotmat, rotmat_to_quat
+
+if TYPE_CHECKING:
+    from rosbags.interfaces import Connection
 
 IMAGE_TOPIC = "/camera/image_raw"
 CAMERA_INFO_TOPIC = "/camera/camera_info"
@@ -271,7 +275,7 @@ class _AtomicBagWriter:
         self.tmp = self.stage / self.path.name
         self.ts = _typestore()
         self.writer = Writer(self.tmp, version=9, storage_plugin=_storage_plugin(storage))
-        self.conns: dict[str, object] = {}
+        self.conns: dict[str, Connection] = {}
 
     def __enter__(self) -> _AtomicBagWriter:
         self.writer.open()
@@ -479,8 +483,9 @@ class FlightBag:
             raise BagError(f"bag {self.path}: topic {topic} has type {msgtype}, expected one of {list(types)}")
         return msgtype
 
-    def messages(self, topics: Sequence[str]) -> Iterator[tuple[str, str, int, object]]:
-        """Yield (topic, msgtype, log_time_ns, deserialized message) in log-time order."""
+    def messages(self, topics: Sequence[str]) -> Iterator[tuple[str, str, int, Any]]:
+        """Yield (topic, msgtype, log_time_ns, deserialized message) in log-time order (the messages are rosbags'
+        dataclasses, one class per msgtype, hence Any)."""
         for t in topics:
             self._check_topic(t)
         conns = [c for c in self._reader.connections if c.topic in set(topics)]
