@@ -1,3 +1,4 @@
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -255,8 +256,14 @@ def test_train_partitioned_engine_errors(tmp_path):
         train_partitioned([], cfg, engine="dask")
     with pytest.raises(PartitionError, match="max_workers must be >= 1"):
         train_partitioned([], cfg, max_workers=0)
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        with pytest.raises(PartitionError, match="needs the ray package"):
-            train_partitioned([], cfg, engine="ray")
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is not None,
+                    reason="ray is installed: the error for a missing ray cannot be made here")
+def test_train_partitioned_ray_engine_without_ray_names_the_package(tmp_path):
+    # ray is optional (not in requirements-dev.txt): without it the "ray" engine must say what is missing
+    from hi2gsloc_ros.mapping.partition import CellTrainConfig, train_partitioned
+
+    cfg = CellTrainConfig(sparse_dir=".", image_dir=".", out_dir=str(tmp_path))
+    with pytest.raises(PartitionError, match="needs the ray package"):
+        train_partitioned([], cfg, engine="ray")

@@ -8,17 +8,18 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import rclpy
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.qos import QoSProfile
 
+from hi2gsloc_ros.formats.image_codec import encode_image_rgb8
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.geometry.poses import look_at
-from hi2gsloc_ros.formats.image_codec import encode_image_rgb8
 from hi2gsloc_ros.localize.result import UNRELIABLE, VALID, LocalizationResult, StageEstimate
 from hi2gsloc_ros.nodes.conversions import ns_to_stamp
 
@@ -139,8 +140,32 @@ TINY_CAMERA = PinholeCamera(40.0, 40.0, 16.0, 12.0, 32, 24)
 
 
 def fake_pose(x: float) -> np.ndarray:
-    """The pose the fake localizer reports for an image tagged with x: camera at (x, 0, 50) looking down."""
+    """The sparse pose the fake localizer reports for an image tagged with x: camera at (x, 0, 50) looking down."""
     return look_at(np.array([x, 0.0, 50.0]), np.array([x, 0.0, 0.0]), up=np.array([0.0, 1.0, 0.0]))
+
+
+# The fake dense stage moves the pose it starts from by this world-frame step, so a node that published its
+# initial (sparse) pose instead of the refined one is caught.
+DENSE_STEP_M = np.array([0.25, -0.5, 0.125])
+
+
+def fake_refined(T_cam_world: np.ndarray) -> np.ndarray:
+    """[4, 4] -> [4, 4]: the pose the fake dense stage returns when it starts from T_cam_world (camera centre
+    moved by DENSE_STEP_M, orientation kept)."""
+    T = np.asarray(T_cam_world, float).copy()
+    T[:3, 3] -= T[:3, :3] @ DENSE_STEP_M  # t = -R c, so c + step gives t - R step
+    return T
+
+
+def fake_sparse_counts(x: float) -> tuple[int, int]:
+    """(matches, inliers) of the fake sparse stage for an image tagged with x: they differ per image, so a record
+    carrying another image's counts is caught."""
+    return 300 + int(x), 100 + int(x)
+
+
+def fake_dense_counts(x: float) -> tuple[int, int]:
+    """(matches, inliers) of the fake dense stage for an image tagged with x."""
+    return 900 + int(x), 800 + int(x)
 
 
 def tagged_image(kind: str, x: int = 10, cam: PinholeCamera = TINY_CAMERA) -> np.ndarray:
@@ -179,7 +204,11 @@ class FakeMapStore:
 
 class FakeLocalizer:
     """Deterministic stand-in for localize.pipeline.Localizer, driven by tagged_image(); ``delay_s`` simulates a
-    slow localizer so the newest-only queue drops images. Records the priors it was given."""
+    slow localizer so the newest-only queue drops images. Records the priors it was given.
+
+    Its outputs depend on the image (pose and counts follow the tag x) and the dense pose differs from the pose
+    it starts from (fake_refined), so the node tests can check that each published value is the one the
+    localizer returned for that image, not merely a constant of this fake."""
 
     def __init__(self, delay_s: float = 0.0):
         self.delay_s = delay_s
@@ -202,7 +231,7 @@ class FakeLocalizer:
         if kind == 0:
             est = StageEstimate("sparse", None, 7, 2, "too few inliers (2 < 12)")
         else:
-            est = StageEstimate("sparse", fake_pose(x), 300, 120)
+            est = StageEstimate("sparse", fake_pose(x), *fake_sparse_counts(x))
         return FakeSparseOutput(est, {"kind": kind, "x": x}, camera)
 
     def sparse_output_from_pose(self, image, camera, T_cam_world, name="sparse", num_matches=0, num_inliers=0):
@@ -218,9 +247,9 @@ class FakeLocalizer:
             self.dense_calls += 1
         if self.dense_delay_s:
             time.sleep(self.dense_delay_s)
-        kind = sparse.features["kind"]
-        T = sparse.estimate.T_cam_world.copy()
-        dense = [StageEstimate("dense_1", T, 900, 800)]
+        kind, x = sparse.features["kind"], sparse.features["x"]
+        T = fake_refined(sparse.estimate.T_cam_world)
+        dense = [StageEstimate("dense_1", T, *fake_dense_counts(x))]
         cov = None if self.no_covariance else np.diag([0.04, 0.04, 0.09, 1e-6, 1e-6, 1e-6])  # rot. below the floor
         if kind == 1:
             return LocalizationResult(UNRELIABLE, "dense iterates disagree by 3.1 m", T, sparse.estimate, dense,

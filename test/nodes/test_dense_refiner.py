@@ -1,6 +1,7 @@
 """dense_refiner standalone in-process; the sparse localizer and the camera are faked by real publishers (and the
 in-process handoff), the MAVLink bridge by a real subscriber; the localizer is the deterministic FakeLocalizer."""
 
+import importlib.util
 import math
 import time
 
@@ -16,13 +17,33 @@ from hi2gsloc_ros.geometry.poses import invert_pose
 from hi2gsloc_ros.localize.result import StageEstimate
 from hi2gsloc_ros.nodes import dense_refiner as dense_mod
 from hi2gsloc_ros.nodes.common import POSE_QOS, SENSOR_QOS, VALIDITY_QOS, SharedResources
-from hi2gsloc_ros.nodes.conversions import (ERROR, OK, WARN, T_world_frame_from_pose_msg, covariance_with_floor,
-                                            ns_to_stamp, parse_validity, pose_with_covariance_msg, sparse_status_msg,
-                                            stamp_to_ns)
+from hi2gsloc_ros.nodes.conversions import (
+    ERROR,
+    OK,
+    WARN,
+    T_world_frame_from_pose_msg,
+    covariance_with_floor,
+    ns_to_stamp,
+    parse_validity,
+    pose_with_covariance_msg,
+    sparse_status_msg,
+    stamp_to_ns,
+)
 from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
 
-from ._harness import (TINY_CAMERA, FakeLocalizer, FakeMapStore, FakeSparseOutput, Graph, camera_info_msg,
-                       fake_pose, image_msg, tagged_image)
+from ._harness import (
+    TINY_CAMERA,
+    FakeLocalizer,
+    FakeMapStore,
+    FakeSparseOutput,
+    Graph,
+    camera_info_msg,
+    fake_dense_counts,
+    fake_pose,
+    fake_refined,
+    image_msg,
+    tagged_image,
+)
 
 DOMAIN = 62
 T0 = 1_700_000_100_000_000_000
@@ -62,34 +83,50 @@ def _handoff(shared, stamp, kind, x=10.0):
     return pose_with_covariance_msg(fake_pose(x), COV, ns_to_stamp(stamp), "map")
 
 
+def _assert_refined_pose(msg, stamp, T_start):
+    """msg is the pose the fake dense stage returns when it starts from T_start, stamped with the image stamp."""
+    assert stamp_to_ns(msg.header.stamp) == stamp and msg.header.frame_id == "map"
+    np.testing.assert_allclose(T_world_frame_from_pose_msg(msg.pose.pose), invert_pose(fake_refined(T_start)),
+                               atol=1e-9)
+
+
+def _sentinel(graph, shared, io, stamp):
+    """Send one valid initial pose (handed off) and wait for its pose. /hi2gsloc/pose has one reliable writer,
+    whose samples arrive in order: once this pose is here, a pose for any earlier initial pose would be too."""
+    io["initial"].publish(_handoff(shared, stamp, "valid", x=99.0))
+    graph.wait_for(lambda: any(stamp_to_ns(p.header.stamp) == stamp for p in graph.snapshot(io["pose"])),
+                   what="the sentinel's pose")
+
+
 def test_valid_result_publishes_pose_and_ok_record_with_floored_covariance(graph):
     node, shared, io = _setup(graph)
-    stamp = T0 + 42
-    io["initial"].publish(_handoff(shared, stamp, "valid", x=33.0))
-    graph.wait_for(lambda: len(io["pose"]) == 1 and len(io["validity"]) == 1, what="pose + record")
-    p = io["pose"][0]
-    assert stamp_to_ns(p.header.stamp) == stamp and p.header.frame_id == "map"
-    np.testing.assert_allclose(T_world_frame_from_pose_msg(p.pose.pose), invert_pose(fake_pose(33.0)), atol=1e-9)
-    cov = np.array(p.pose.covariance).reshape(6, 6)
-    np.testing.assert_allclose(np.diag(cov)[:3], [0.04, 0.04, 0.09])
-    # the result's 1e-6 rad² rotation variance is raised to the 0.1° floor
-    np.testing.assert_allclose(np.diag(cov)[3:], math.radians(0.1) ** 2)
-    v = parse_validity(io["validity"][0])
-    assert v["stamp_ns"] == stamp and v["level"] == OK and v["status"] == "valid"
-    assert v["frame_id"] == "camera_optical" and v["inliers"] == 800 and v["matches"] == 900
-    assert v["confidence"] == pytest.approx(0.9) and v["timings_ms"]["dense"] == 5.0
-    assert "dense_node" in v["timings_ms"]
-    assert shared.localizer.recomputed == 0 and node.stats.counts["handoff_hits"] == 1
+    for k, x in enumerate((33.0, 34.0)):  # two images: each pose and record must be the one of its own image
+        stamp = T0 + 42 + k
+        io["initial"].publish(_handoff(shared, stamp, "valid", x=x))
+        graph.wait_for(lambda k=k: len(io["pose"]) == k + 1 and len(io["validity"]) == k + 1, what="pose + record")
+        p = io["pose"][k]
+        _assert_refined_pose(p, stamp, fake_pose(x))  # the refined pose, not the initial one
+        cov = np.array(p.pose.covariance).reshape(6, 6)
+        np.testing.assert_allclose(np.diag(cov)[:3], [0.04, 0.04, 0.09])
+        # the result's 1e-6 rad² rotation variance is raised to the 0.1° floor
+        np.testing.assert_allclose(np.diag(cov)[3:], math.radians(0.1) ** 2)
+        v = parse_validity(io["validity"][k])
+        assert v["stamp_ns"] == stamp and v["level"] == OK and v["status"] == "valid"
+        assert v["frame_id"] == "camera_optical" and (v["matches"], v["inliers"]) == fake_dense_counts(x)
+        assert v["confidence"] == pytest.approx(0.9) and v["timings_ms"]["dense"] == 5.0
+        assert "dense_node" in v["timings_ms"]
+    assert shared.localizer.recomputed == 0 and node.stats.counts["handoff_hits"] == 2
 
 
 def test_unreliable_result_gets_warn_record_and_no_pose(graph):
     node, shared, io = _setup(graph)
-    io["initial"].publish(_handoff(shared, T0 + 1, "unreliable"))
+    io["initial"].publish(_handoff(shared, T0 + 1, "unreliable", x=12.0))
     graph.wait_for(lambda: len(io["validity"]) == 1, what="record")
     v = parse_validity(io["validity"][0])
-    assert v["level"] == WARN and v["status"] == "unreliable" and "disagree" in v["reason"]
-    time.sleep(0.3)
-    assert io["pose"] == []
+    assert v["stamp_ns"] == T0 + 1 and v["level"] == WARN and v["status"] == "unreliable"
+    assert v["reason"] == "dense iterates disagree by 3.1 m" and (v["matches"], v["inliers"]) == fake_dense_counts(12)
+    _sentinel(graph, shared, io, T0 + 2)
+    assert [stamp_to_ns(p.header.stamp) for p in graph.snapshot(io["pose"])] == [T0 + 2]
 
 
 def test_across_processes_pairs_with_buffered_image_and_recomputes(graph):
@@ -99,14 +136,20 @@ def test_across_processes_pairs_with_buffered_image_and_recomputes(graph):
     shared.localizer.no_covariance = True  # -> the documented default sigmas, never zeros
     io["info"].publish(camera_info_msg(TINY_CAMERA, T0))
     stamps = [T0 + k * 50_000_000 for k in range(3)]
-    for s in stamps:
-        io["image"].publish(image_msg(tagged_image("valid", x=5), s))
+    tags = [4, 5, 6]  # each buffered image is told apart by its tag (the fake's counts follow it)
+    for s, x in zip(stamps, tags):
+        io["image"].publish(image_msg(tagged_image("valid", x=x), s))
     graph.wait_for(lambda: len(node._images) == 3, what="images buffered")
     io["status"].publish(sparse_status_msg(ns_to_stamp(stamps[1]), "camera_optical", "sparse_localizer: sparse",
                                            True, "", inliers=77, matches=200))
-    io["initial"].publish(pose_with_covariance_msg(fake_pose(5.0), COV, ns_to_stamp(stamps[1]), "map"))
-    graph.wait_for(lambda: len(io["pose"]) == 1, what="pose")
-    assert stamp_to_ns(io["pose"][0].header.stamp) == stamps[1]
+    # The initial pose differs from every image's own fake pose: refinement must start from the received pose.
+    T_initial = fake_pose(7.0)
+    io["initial"].publish(pose_with_covariance_msg(T_initial, COV, ns_to_stamp(stamps[1]), "map"))
+    graph.wait_for(lambda: len(io["pose"]) == 1 and len(io["validity"]) == 1, what="pose + record")
+    _assert_refined_pose(io["pose"][0], stamps[1], T_initial)
+    v = parse_validity(io["validity"][0])
+    assert v["stamp_ns"] == stamps[1] and v["frame_id"] == "camera_optical" and v["status"] == "valid"
+    assert (v["matches"], v["inliers"]) == fake_dense_counts(tags[1])  # refined with the image of that stamp
     assert shared.localizer.recomputed == 1
     assert shared.localizer.recomputed_counts == [(77, 200)]  # the sparse counts reach the gate
     cov = np.diag(np.array(io["pose"][0].pose.covariance).reshape(6, 6))
@@ -124,7 +167,10 @@ def test_across_processes_pairs_with_buffered_image_and_recomputes(graph):
     io["initial"].publish(pose_with_covariance_msg(fake_pose(5.0), COV, ns_to_stamp(T0 + 5 * 10**9), "map"))
     graph.wait_for(lambda: len(io["validity"]) == 3, what="no-status record")
     v = parse_validity(io["validity"][2])
-    assert v["status"] == "failed" and "no /hi2gsloc/sparse_status record" in v["reason"]
+    assert v["status"] == "failed" and v["stamp_ns"] == T0 + 5 * 10**9
+    assert "no /hi2gsloc/sparse_status record" in v["reason"]
+    _sentinel(graph, shared, io, T0 + 6 * 10**9)
+    assert [stamp_to_ns(p.header.stamp) for p in graph.snapshot(io["pose"])] == [stamps[1], T0 + 6 * 10**9]
 
 
 def test_bad_buffered_image_gives_failed_record(graph):
@@ -135,8 +181,9 @@ def test_bad_buffered_image_gives_failed_record(graph):
     io["initial"].publish(pose_with_covariance_msg(fake_pose(5.0), COV, ns_to_stamp(T0 + 7), "map"))
     graph.wait_for(lambda: len(io["validity"]) == 1, what="record")
     v = parse_validity(io["validity"][0])
-    assert v["level"] == ERROR and "differs from camera info 64x48" in v["reason"]
-    assert io["pose"] == []
+    assert v["stamp_ns"] == T0 + 7 and v["level"] == ERROR and "differs from camera info 64x48" in v["reason"]
+    _sentinel(graph, shared, io, T0 + 8)
+    assert [stamp_to_ns(p.header.stamp) for p in graph.snapshot(io["pose"])] == [T0 + 8]
 
 
 def test_flood_of_initial_poses_one_record_each_newest_kept(graph):
@@ -144,26 +191,56 @@ def test_flood_of_initial_poses_one_record_each_newest_kept(graph):
     shared.localizer.dense_delay_s = 0.1
     n = 30
     stamps = [T0 + k * 33_333_333 for k in range(n)]
+    tag = {s: float(k) for k, s in enumerate(stamps)}  # every initial pose its own fake pose
     for s in stamps:
-        io["initial"].publish(_handoff(shared, s, "valid"))
+        io["initial"].publish(_handoff(shared, s, "valid", x=tag[s]))
         time.sleep(1 / 30)
     graph.wait_for(lambda: len(io["validity"]) >= n, timeout=15, what="one record per initial pose")
-    time.sleep(0.3)
     recs = [parse_validity(m) for m in graph.snapshot(io["validity"])]
     assert sorted(r["stamp_ns"] for r in recs) == stamps
     dropped = [r for r in recs if r["reason"].startswith("dropped")]
     valid = [r for r in recs if r["status"] == "valid"]
     assert len(dropped) + len(valid) == n and len(dropped) > 0
-    assert sorted(stamp_to_ns(p.header.stamp) for p in graph.snapshot(io["pose"])) == sorted(r["stamp_ns"] for r in valid)
+    # A valid result's record is published before its pose: all records are in, so wait for the poses.
+    graph.wait_for(lambda: len(io["pose"]) >= len(valid), what="the poses of the valid records")
+    poses = graph.snapshot(io["pose"])
+    assert sorted(stamp_to_ns(p.header.stamp) for p in poses) == sorted(r["stamp_ns"] for r in valid)
+    for p in poses:  # each pose is the refinement of its own initial pose, never a neighbour's
+        s = stamp_to_ns(p.header.stamp)
+        _assert_refined_pose(p, s, fake_pose(tag[s]))
+    for r in valid:
+        assert (r["matches"], r["inliers"]) == fake_dense_counts(tag[r["stamp_ns"]])
     assert valid[-1]["stamp_ns"] == stamps[-1]
     assert len(shared.handoff) <= 4  # dropped handoff entries do not pile up
 
 
-def test_publish_tf_without_tf2_msgs_is_skipped_and_said(graph):
+def test_publish_tf_without_tf2_msgs_is_skipped(graph, monkeypatch):
+    """tf2_msgs has no Jazzy wheel on PyPI (it is not in requirements-dev.txt): the node imports it optionally
+    and sets TFMessage to None without it. That case is made here whether or not tf2_msgs is installed."""
+    monkeypatch.setattr(dense_mod, "TFMessage", None)
     node, shared, io = _setup(graph, overrides=[Parameter("publish_tf", value=True)])
-    if dense_mod.TFMessage is None:
-        assert node._tf_pub is None  # skipped (warning logged), everything else works
-    else:  # pragma: no cover - only with a full ROS install
-        assert node._tf_pub is not None
-    io["initial"].publish(_handoff(shared, T0 + 3, "valid"))
+    assert node._tf_pub is None  # skipped (warning logged), everything else works
+    io["initial"].publish(_handoff(shared, T0 + 3, "valid", x=3.0))
     graph.wait_for(lambda: len(io["pose"]) == 1, what="pose with publish_tf")
+    _assert_refined_pose(io["pose"][0], T0 + 3, fake_pose(3.0))
+
+
+@pytest.mark.skipif(importlib.util.find_spec("tf2_msgs") is None,
+                    reason="tf2_msgs is not installed (no Jazzy wheel on PyPI, not in requirements-dev.txt; a "
+                           "colcon install has it): the TF output cannot be checked here")
+def test_publish_tf_with_tf2_msgs_sends_map_to_base_link(graph):  # pragma: no cover - only with a full ROS install
+    from tf2_msgs.msg import TFMessage
+
+    tf = graph.collect(TFMessage, "/tf", POSE_QOS)
+    # the camera optical frame at the base_link origin: base_link's origin in map is the camera centre
+    node, shared, io = _setup(graph, overrides=[Parameter("publish_tf", value=True),
+                                                Parameter("camera_to_base_xyz", value=[0.0, 0.0, 0.0])])
+    assert node._tf_pub is not None
+    graph.wait_for(lambda: node._tf_pub.get_subscription_count() >= 1, what="/tf matched")
+    io["initial"].publish(_handoff(shared, T0 + 3, "valid", x=3.0))
+    graph.wait_for(lambda: len(tf) >= 1, what="map -> base_link on /tf")
+    t = tf[0].transforms[0]
+    assert stamp_to_ns(t.header.stamp) == T0 + 3 and t.header.frame_id == "map" and t.child_frame_id == "base_link"
+    centre = invert_pose(fake_refined(fake_pose(3.0)))[:3, 3]
+    np.testing.assert_allclose([t.transform.translation.x, t.transform.translation.y, t.transform.translation.z],
+                               centre, atol=1e-9)

@@ -54,8 +54,6 @@ def test_launch_file_names_real_executables():
         assert n["name"] == n["executable"]  # the node name the config sections use
         target = scripts[n["executable"]]
         mod, func = target.split(":")
-        if n["executable"] == "mavlink_bridge" and importlib.util.find_spec(mod) is None:
-            continue  # developed separately; the stack reports it missing
         assert callable(getattr(importlib.import_module(mod), func)), target
         assert n["_parameters"] is not None  # every node gets the parameters file
     assert "hi2gsloc-stack" in scripts and scripts["hi2gsloc-stack"] == "hi2gsloc_ros.nodes.stack:main"
@@ -96,14 +94,13 @@ def test_node_config_files_load_through_params_file(ctx, name, cls, fname):
 @pytest.mark.parametrize("name, cls", [(n, c) for n, c, _ in NODE_FILES] + [("mavlink_bridge", None)])
 def test_stack_config_sections_are_declared_parameters(ctx, name, cls):
     cls = cls or _bridge_class()
-    if cls is None:
-        pytest.skip("hi2gsloc_ros.nodes.mavlink_bridge is not available")
+    assert cls is not None, "the stack does not find the MAVLink bridge node class"  # part of the package
     doc = yaml.safe_load((ROOT / "config" / "hi2gsloc.yaml").read_text())
     path = str(ROOT / "config" / "hi2gsloc.yaml")
     node = cls(context=ctx, cli_args=["--ros-args", "--params-file", path])
     try:
         own = _flatten(doc[name]["ros__parameters"])
-        for key, value in own.items():
+        for key in own:
             assert node.has_parameter(key), f"hi2gsloc.yaml {name}.{key} is not a parameter of {name}"
         # /** keys reach the nodes that declare them (map_dir, localizer.* for the localizing nodes)
         common = _flatten(doc["/**"]["ros__parameters"])

@@ -145,7 +145,7 @@ def test_budget_keeps_resident_memory_bounded(graph, map_dir):
         m.pose.pose.position.x, m.pose.pose.position.y = float(x), float(y)
         m.pose.pose.orientation.w = 1.0
         pose_pub.publish(m)
-        graph.wait_for(lambda: node2.stats.counts["poses"] == k and node2._worker.idle(), what=f"pose {k}")
+        graph.wait_for(lambda k=k: node2.stats.counts["poses"] == k and node2._worker.idle(), what=f"pose {k}")
         assert node2.store.resident_bytes <= 1.5 * one
         assert len(node2.store.loaded_cell_ids) == 1
     assert node2.stats.counts["paging_changes"] == 4

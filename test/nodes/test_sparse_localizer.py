@@ -11,17 +11,34 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
-from rclpy.parameter import Parameter
 from rclpy.lifecycle import TransitionCallbackReturn
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image, NavSatFix
 
 from hi2gsloc_ros.geometry.poses import invert_pose, look_at
 from hi2gsloc_ros.nodes.common import POSE_QOS, SENSOR_QOS, VALIDITY_QOS, SharedResources
-from hi2gsloc_ros.nodes.conversions import ERROR, OK, WARN, T_world_frame_from_pose_msg, ns_to_stamp, parse_validity, stamp_to_ns
+from hi2gsloc_ros.nodes.conversions import (
+    ERROR,
+    OK,
+    WARN,
+    T_world_frame_from_pose_msg,
+    ns_to_stamp,
+    parse_validity,
+    stamp_to_ns,
+)
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode
 
-from ._harness import (TINY_CAMERA, FakeLocalizer, FakeMapStore, Graph, camera_info_msg, fake_pose, image_msg,
-                       tagged_image)
+from ._harness import (
+    TINY_CAMERA,
+    FakeLocalizer,
+    FakeMapStore,
+    Graph,
+    camera_info_msg,
+    fake_pose,
+    fake_sparse_counts,
+    image_msg,
+    tagged_image,
+)
 
 DOMAIN = 61
 T0 = 1_700_000_000_000_000_000
@@ -66,27 +83,39 @@ def _diag_status(graph, diag, check="processing"):
     return None
 
 
+def _assert_initial_pose(msg, stamp, x):
+    """msg is the fake's sparse pose for the image tagged x, stamped with the image stamp, in the map frame."""
+    assert stamp_to_ns(msg.header.stamp) == stamp and msg.header.frame_id == "map"
+    # camera optical pose in map = inv(T_cam_world)
+    np.testing.assert_allclose(T_world_frame_from_pose_msg(msg.pose.pose), invert_pose(fake_pose(x)), atol=1e-9)
+
+
 def test_good_image_gives_initial_pose_with_image_stamp(graph):
     node, shared, io = _setup(graph)
     io["info"].publish(camera_info_msg(TINY_CAMERA, T0))
     time.sleep(0.1)
-    stamp = T0 + 123_456_789
-    io["image"].publish(image_msg(tagged_image("valid", x=17), stamp))
-    graph.wait_for(lambda: len(io["initial"]) == 1 and len(io["sparse"]) == 1, what="initial pose")
-    m = io["initial"][0]
-    assert stamp_to_ns(m.header.stamp) == stamp and m.header.frame_id == "map"
-    # camera optical pose in map = inv(T_cam_world)
-    np.testing.assert_allclose(T_world_frame_from_pose_msg(m.pose.pose), invert_pose(fake_pose(17.0)), atol=1e-9)
-    cov = np.array(m.pose.covariance).reshape(6, 6)
-    assert np.allclose(np.diag(cov)[:3], 1.0) and np.allclose(np.diag(cov)[3:], math.radians(2.0) ** 2)
-    st = io["sparse"][0].status[0]
-    assert st.level == OK and stamp_to_ns(io["sparse"][0].header.stamp) == stamp
-    vals = {kv.key: kv.value for kv in st.values}
-    assert vals["inliers"] == "120" and vals["matches"] == "300"
-    # in-process: the SparseOutput is left for the dense refiner under the image stamp
-    hand = shared.handoff.take(stamp)
-    assert hand is not None and hand[1] == "camera_optical"
-    assert io["validity"] == []  # valid sparse poses get their validity record from the dense refiner
+    for k, x in enumerate((17, 18)):  # two images: each output must be the one of its own image
+        stamp = T0 + 123_456_789 + k
+        io["image"].publish(image_msg(tagged_image("valid", x=x), stamp))
+        graph.wait_for(lambda k=k: len(io["initial"]) == k + 1 and len(io["sparse"]) == k + 1, what="initial pose")
+        m = io["initial"][k]
+        _assert_initial_pose(m, stamp, x)
+        cov = np.array(m.pose.covariance).reshape(6, 6)
+        assert np.allclose(np.diag(cov)[:3], 1.0) and np.allclose(np.diag(cov)[3:], math.radians(2.0) ** 2)
+        st = io["sparse"][k].status[0]
+        assert st.level == OK and stamp_to_ns(io["sparse"][k].header.stamp) == stamp
+        assert io["sparse"][k].header.frame_id == "camera_optical"
+        vals = {kv.key: kv.value for kv in st.values}
+        assert (int(vals["matches"]), int(vals["inliers"])) == fake_sparse_counts(x)
+        # in-process: the SparseOutput is left for the dense refiner under the image stamp
+        hand = shared.handoff.take(stamp)
+        assert hand is not None and hand[1] == "camera_optical"
+        assert hand[0].features["x"] == x
+    # Valid sparse poses get their validity record from the dense refiner, none from here: a failing image's
+    # record comes from the same writer, in order, so once it is here an earlier record would be too.
+    io["image"].publish(image_msg(tagged_image("sparse_fail"), T0 + 2 * 10**9))
+    graph.wait_for(lambda: len(io["validity"]) >= 1, what="the failing image's record")
+    assert [parse_validity(v)["stamp_ns"] for v in graph.snapshot(io["validity"])] == [T0 + 2 * 10**9]
 
 
 def test_sparse_failure_gives_failed_validity_and_no_pose(graph):
@@ -99,8 +128,12 @@ def test_sparse_failure_gives_failed_validity_and_no_pose(graph):
     assert v["stamp_ns"] == T0 + 5 and v["status"] == "failed" and v["level"] == ERROR
     assert "too few inliers" in v["reason"] and v["inliers"] == 2 and v["matches"] == 7 and v["stage"] == "sparse"
     assert io["sparse"][0].status[0].level == ERROR
-    time.sleep(0.2)
-    assert io["initial"] == []
+    # No initial pose for it: /hi2gsloc/initial_pose has one reliable writer, in order, so once a later good
+    # image's pose is here a pose for the failed image would be too.
+    io["image"].publish(image_msg(tagged_image("valid", x=6), T0 + 6))
+    graph.wait_for(lambda: len(io["initial"]) >= 1, what="the later image's pose")
+    assert len(io["initial"]) == 1
+    _assert_initial_pose(io["initial"][0], T0 + 6, 6)
 
 
 def _bad_image(kind):
@@ -162,7 +195,7 @@ def test_bad_messages_give_reasoned_failed_records_and_diagnostics(graph):
         m.header.stamp = ns_to_stamp(T0 + i * 1000)
         n = len(io["validity"])
         io["image"].publish(m)
-        graph.wait_for(lambda: len(io["validity"]) == n + 1, what=f"record for {img_kind}/{info_kind}")
+        graph.wait_for(lambda n=n: len(io["validity"]) == n + 1, what=f"record for {img_kind}/{info_kind}")
         v = parse_validity(io["validity"][-1])
         assert v["stamp_ns"] == T0 + i * 1000, (img_kind, info_kind)
         assert v["status"] == "failed" and v["level"] == ERROR
@@ -172,13 +205,15 @@ def test_bad_messages_give_reasoned_failed_records_and_diagnostics(graph):
     st = _diag_status(graph, io["diag"])
     vals = {kv.key: kv.value for kv in st.values}
     assert int(vals["rejected_images"]) == len(BAD) + 1
-    assert io["initial"] == []
 
-    # Still alive: a good calibration and image localize.
+    # Still alive: a good calibration and image localize; its pose is the only one (the initial_pose topic has
+    # one reliable writer, in order: a pose for any bad image would have come before it).
     io["info"].publish(camera_info_msg(TINY_CAMERA, T0 + 10**9))
     time.sleep(0.05)
-    io["image"].publish(image_msg(tagged_image("valid"), T0 + 10**9))
-    graph.wait_for(lambda: len(io["initial"]) == 1, what="pose after bad inputs")
+    io["image"].publish(image_msg(tagged_image("valid", x=21), T0 + 10**9))
+    graph.wait_for(lambda: len(io["initial"]) >= 1, what="pose after bad inputs")
+    assert len(io["initial"]) == 1
+    _assert_initial_pose(io["initial"][0], T0 + 10**9, 21)
 
 
 def test_camera_info_once_is_reused_and_changed_info_pairs_by_stamp(graph):
@@ -187,7 +222,8 @@ def test_camera_info_once_is_reused_and_changed_info_pairs_by_stamp(graph):
     time.sleep(0.1)
     for k in range(3):
         io["image"].publish(image_msg(tagged_image("valid", x=k), T0 + (k + 1) * 10**9))
-        graph.wait_for(lambda: len(io["initial"]) == k + 1, what=f"pose {k}")
+        graph.wait_for(lambda k=k: len(io["initial"]) == k + 1, what=f"pose {k}")
+        _assert_initial_pose(io["initial"][k], T0 + (k + 1) * 10**9, k)
     # A changed calibration (different size) at a later stamp: images stamped after it pair with it.
     big = camera_info_msg(TINY_CAMERA.scaled(64, 48), T0 + 10 * 10**9)
     io["info"].publish(big)
@@ -198,6 +234,7 @@ def test_camera_info_once_is_reused_and_changed_info_pairs_by_stamp(graph):
     # An image stamped before the change still pairs with the old calibration (sample and hold).
     io["image"].publish(image_msg(tagged_image("valid", x=9), T0 + 5 * 10**9))
     graph.wait_for(lambda: len(io["initial"]) == 4, what="pose for the older image")
+    _assert_initial_pose(io["initial"][3], T0 + 5 * 10**9, 9)
 
 
 def test_flood_at_30hz_keeps_newest_drops_stale_and_memory_is_bounded(graph):
@@ -247,6 +284,9 @@ def test_flood_at_30hz_keeps_newest_drops_stale_and_memory_is_bounded(graph):
     assert len(records) >= received // 2 and 5 <= len(poses) <= max_poses, (len(poses), max_poses, t_flood)
     # the newest image is always processed: the last one sent must have a pose
     assert stamp_to_ns(poses[-1].header.stamp) == T0 + (n_images - 1) * 33_333_333
+    for p in poses:  # each pose is the one of its own image (image k is tagged k), never a neighbour's
+        s = stamp_to_ns(p.header.stamp)
+        _assert_initial_pose(p, s, (s - T0) // 33_333_333)
     assert node.stats.counts["dropped_stale"] == len(records)
     # Memory: the traced growth after warm-up stays far below what queuing 50 images (~115 kB each as decoded
     # arrays + messages) would cost; RSS does not grow by more than a few MB.
@@ -258,7 +298,6 @@ def test_flood_at_30hz_keeps_newest_drops_stale_and_memory_is_bounded(graph):
 
 
 def test_navsatfix_prior_is_converted_with_the_map_geo_origin(graph):
-    pytest.importorskip("hi2gsloc_ros.localize.pipeline", reason="PosePrior comes from localize.pipeline")
     node, shared, io = _setup(graph, overrides=[Parameter("prior_radius_m", value=20.0)])
     fix_pub = graph.publisher(NavSatFix, "/hi2gsloc/prior_fix", SENSOR_QOS)
     graph.wait_matched(fix_pub)
@@ -304,9 +343,9 @@ def test_pose_prior_with_known_yaw_is_a_full_pose_prior(graph):
         cov = np.diag([4.0, 4.0, 4.0, 0.01, 0.01, yaw_var])
         msg.pose.covariance = [float(v) for v in cov.ravel()]
         pub.publish(msg)
-        graph.wait_for(lambda: node.stats.counts["priors"] == k + 1, what=f"prior {k}")
+        graph.wait_for(lambda k=k: node.stats.counts["priors"] == k + 1, what=f"prior {k}")
         io["image"].publish(image_msg(tagged_image("valid"), T0 + k * 10**9 + 10**7))
-        graph.wait_for(lambda: len(io["initial"]) == k + 1, what=f"pose {k}")
+        graph.wait_for(lambda k=k: len(io["initial"]) == k + 1, what=f"pose {k}")
         prior = shared.localizer.priors[-1]
         np.testing.assert_allclose(prior.center(), [30.0, -20.0, 100.0], atol=1e-6)
         if full:

@@ -3,6 +3,7 @@
 collects poses and validity records and they are checked against the bag's ground truth."""
 
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -10,14 +11,13 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
 
 from hi2gsloc_ros.geometry.poses import invert_pose, pose_errors
 from hi2gsloc_ros.nodes.common import LATCHED_QOS, POSE_QOS, SENSOR_QOS, VALIDITY_QOS
-from hi2gsloc_ros.nodes.conversions import (T_cam_world_from_pose_msg, ns_to_stamp, parse_validity,
-                                            stamp_to_ns)
+from hi2gsloc_ros.nodes.conversions import T_cam_world_from_pose_msg, ns_to_stamp, parse_validity, stamp_to_ns
 from hi2gsloc_ros.nodes.stack import Stack, StackError
 
 from ._harness import Graph
@@ -25,18 +25,25 @@ from ._harness import Graph
 DOMAIN = 64
 # Ground-truth tolerance for the tiny 160 x 120 scene at 40 m (built in seconds, weak detector): the localizer
 # itself reaches 0.5-6 m / 0.6-8 deg there (errors along the nadir tilt/translation ambiguity, measured with
-# the core Localizer directly). The nodes must add nothing, which is checked exactly against a direct
-# Localizer.localize() call below; this bound catches frame/convention errors (an inverted or optical-vs-body
+# the core Localizer directly). The nodes must add nothing, which is checked exactly against direct
+# Localizer.localize() calls below; this bound catches frame/convention errors (an inverted or optical-vs-body
 # pose is tens of metres / tens of degrees off).
 MAX_TE_M = 10.0
 MAX_AE_DEG = 15.0
-DENSE_ITERATIONS = 2  # fewer than the default 3: keeps the module within its time budget on a 2-core CPU
+# The localizer settings of this module, for the stack's parameters and the direct Localizer alike:
+# - 2 dense iterations (default 3) keep the module within its time budget on a 2-core CPU;
+# - the torch CPU rasterizer: with the numba backend the first localization of a process differs from later
+#   ones of the same image by ~2 cm / 0.03 deg (last-bit differences of its multi-threaded kernels, amplified by
+#   the dense and photometric stages; NUMBA_NUM_THREADS=1 removes it), which would make "the same pose"
+#   unverifiable. The CPU backend repeats exactly and is as fast on this tiny scene.
+LOCALIZER = {"dense": {"num_iterations": 2}, "render_backend": "cpu"}
 
 
 @pytest.fixture(scope="module")
 def scene_and_map(tmp_path_factory):
-    scene_mod = pytest.importorskip("hi2gsloc_ros.synthetic.scene", reason="synthetic scene generator missing")
-    build_mod = pytest.importorskip("hi2gsloc_ros.mapping.build_map", reason="map builder missing")
+    from hi2gsloc_ros.mapping import build_map as build_mod
+    from hi2gsloc_ros.synthetic import scene as scene_mod
+
     root = tmp_path_factory.mktemp("stack")
     cfg = scene_mod.SceneConfig(seed=3, area=60.0, altitude=40.0, width=160, height=120, num_train=9, num_query=3,
                                 rate_hz=2.0, spacing=0.5, supersample=1, texture_resolution=0.25,
@@ -76,17 +83,58 @@ def graph():
     g.close()
 
 
+def _direct(store, image_msg, cam_info):
+    """The core Localizer on one image message, with this module's settings (the reference the graph must
+    reproduce). It runs in a new thread, as the nodes' workers do: torch's intra-op thread count is per thread
+    (the map build in the fixture raised this one's to 2, a new thread starts at OMP_NUM_THREADS), and the
+    localizer's result moves by centimetres with the rounding of a different thread split."""
+    from hi2gsloc_ros.formats.image_codec import decode_image
+    from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
+    from hi2gsloc_ros.nodes.conversions import camera_from_camera_info
+
+    m = image_msg
+    out: dict = {}
+
+    def run():
+        try:
+            out["result"] = Localizer(store, LocalizerConfig.from_dict(LOCALIZER)).localize(
+                decode_image(m.encoding, m.width, m.height, m.step, m.data), camera_from_camera_info(cam_info))
+        except BaseException as e:  # noqa: BLE001 - re-raised in the test's thread
+            out["error"] = e
+
+    t = threading.Thread(target=run, name="direct_localizer")
+    t.start()
+    t.join()
+    if "error" in out:
+        raise out["error"]
+    return out["result"]
+
+
+def _restamped_info(msg: CameraInfo, stamp_ns: int) -> CameraInfo:
+    out = deserialize_message(serialize_message(msg), CameraInfo)
+    out.header.stamp = ns_to_stamp(stamp_ns)
+    return out
+
+
+def _restamped(msg: Image, stamp_ns: int) -> Image:
+    out = Image(height=msg.height, width=msg.width, encoding=msg.encoding, is_bigendian=msg.is_bigendian,
+                step=msg.step, data=bytes(msg.data))
+    out.header.stamp = ns_to_stamp(stamp_ns)
+    out.header.frame_id = msg.header.frame_id
+    return out
+
+
 def test_flight_bag_through_the_stack(graph, scene_and_map):
     info, map_dir, bag_dir = scene_and_map
     msgs = _bag_messages(bag_dir)
     gt = _ground_truth(bag_dir)
     images = [m for t, m in msgs if t == "/camera/image_raw"]
+    cam_info = next(m for t, m in msgs if t == "/camera/camera_info")
     assert len(images) == len(gt) >= 3
 
     stack = Stack(None, context=graph.ctx, params={
         "nodes": ["map_server", "sparse_localizer", "dense_refiner"],
-        "/**": {"map_dir": str(map_dir), "diagnostics_period_s": 0.5,
-                "localizer": {"dense": {"num_iterations": DENSE_ITERATIONS}}},
+        "/**": {"map_dir": str(map_dir), "diagnostics_period_s": 0.5, "localizer": LOCALIZER},
     })
     try:
         t0 = time.perf_counter()
@@ -119,46 +167,81 @@ def test_flight_bag_through_the_stack(graph, scene_and_map):
             # wait once the image and its camera info (same stamp, either order in the bag) are out
             nxt = msgs[i + 1][1] if i + 1 < len(msgs) else None
             if n_img and (nxt is None or nxt.header.stamp != m.header.stamp):
-                graph.wait_for(lambda: len(validity) >= n_img, timeout=60, what=f"validity for image {n_img}")
+                graph.wait_for(lambda n_img=n_img: len(validity) >= n_img, timeout=60,
+                               what=f"validity for image {n_img}")
         per_image_s = (time.perf_counter() - t_play) / n_img
-        time.sleep(0.3)
-
-        recs = [parse_validity(v) for v in graph.snapshot(validity)]
         stamps = [stamp_to_ns(m.header.stamp) for m in images]
-        assert sorted(r["stamp_ns"] for r in recs) == sorted(stamps)  # one record per image, stamps preserved
-        valid_stamps = {r["stamp_ns"] for r in recs if r["status"] == "valid"}
-        got = graph.snapshot(poses)
-        assert {stamp_to_ns(p.header.stamp) for p in got} == valid_stamps  # only valid poses on /hi2gsloc/pose
-        assert len(got) == len(valid_stamps)
-        assert len(valid_stamps) >= 1, recs
+
+        # An out-of-map view (featureless grey sky): the localizer's own failure, compared below like the bag's
+        # images; and a corrupt image: the node's input check.
+        grey = Image(height=120, width=160, encoding="rgb8", step=480, data=bytes([128]) * (160 * 120 * 3))
+        grey.header.stamp = ns_to_stamp(stamps[-1] + 10**9)
+        grey.header.frame_id = "camera_optical"
+        img_pub.publish(grey)
+        graph.wait_for(lambda: len(validity) >= n_img + 1, timeout=30, what="record for the grey image")
+        bad = Image(height=120, width=160, encoding="rgb8", step=480, data=bytes(100))
+        bad.header.stamp = ns_to_stamp(stamps[-1] + 2 * 10**9)
+        img_pub.publish(bad)
+        graph.wait_for(lambda: len(validity) >= n_img + 2, timeout=10, what="record for the corrupt image")
+
+        # The reference: every localizable image localized directly with the core Localizer (same map, same
+        # settings, seeded RANSAC).
+        compared = images + [grey]
+        direct = {stamp_to_ns(m.header.stamp): _direct(nodes["map_server"].store, m, cam_info) for m in compared}
+        # The scenario has both outcomes, so neither branch of the comparison below can pass vacuously.
+        assert any(r.is_valid for r in direct.values()), {s: (r.status, r.reason) for s, r in direct.items()}
+        assert any(not r.is_valid for r in direct.values()), {s: (r.status, r.reason) for s, r in direct.items()}
+
+        # A sentinel: a valid image again under a later stamp. /hi2gsloc/pose has one reliable writer, whose
+        # samples arrive in order (and a valid record is published before its pose): once the sentinel's pose is
+        # here, every pose the graph published for the images before it is here too.
+        ref_img = next(m for m in images if direct[stamp_to_ns(m.header.stamp)].is_valid)
+        sentinel = stamps[-1] + 3 * 10**9
+        img_pub.publish(_restamped(ref_img, sentinel))
+        graph.wait_for(lambda: any(stamp_to_ns(p.header.stamp) == sentinel for p in graph.snapshot(poses)),
+                       timeout=60, what="the sentinel's pose")
+        direct[sentinel] = direct[stamp_to_ns(ref_img.header.stamp)]
+
+        recs = {}
+        for v in graph.snapshot(validity):
+            r = parse_validity(v)
+            assert r["stamp_ns"] not in recs, f"two validity records for stamp {r['stamp_ns']}"
+            recs[r["stamp_ns"]] = r
+        # one record per image, stamps preserved
+        assert sorted(recs) == sorted(stamps + [stamp_to_ns(grey.header.stamp), stamp_to_ns(bad.header.stamp),
+                                               sentinel])
+        got = {}
+        for p in graph.snapshot(poses):
+            s = stamp_to_ns(p.header.stamp)
+            assert s not in got, f"two poses for stamp {s}"
+            got[s] = p
+        # The nodes add nothing, in every case: a valid direct result -> the same pose on /hi2gsloc/pose; an
+        # unreliable or failed one -> no pose for that stamp and a record with the same status and reason.
+        for s, d in direct.items():
+            assert (recs[s]["status"], recs[s]["reason"]) == (d.status, d.reason), (s, recs[s], d.reason)
+            if d.is_valid:
+                assert s in got, f"valid image {s} has no pose on /hi2gsloc/pose"
+                te, ae = pose_errors(T_cam_world_from_pose_msg(got[s].pose.pose), d.T_cam_world)
+                assert te < 1e-6 and ae < 1e-4, (s, te, ae)
+            else:
+                assert s not in got, f"{d.status} image {s} has a pose on /hi2gsloc/pose"
+        r_bad = recs[stamp_to_ns(bad.header.stamp)]
+        assert r_bad["status"] == "failed" and "data has 100 bytes" in r_bad["reason"]
+        assert set(got) == {s for s, r in recs.items() if r["status"] == "valid"}  # only valid poses published
+
         errs = []
-        for p in got:
+        for s in stamps:
+            if s not in got:
+                continue
+            p = got[s]
             assert p.header.frame_id == "map"
             cov = np.diag(np.array(p.pose.covariance).reshape(6, 6))
             assert np.all(cov > 0)
-            te, ae = pose_errors(T_cam_world_from_pose_msg(p.pose.pose), gt[stamp_to_ns(p.header.stamp)])
-            errs.append((te, ae))
+            errs.append(pose_errors(T_cam_world_from_pose_msg(p.pose.pose), gt[s]))
         errs = np.array(errs)
         print(f"\nstack: startup {startup_s:.2f} s, {per_image_s:.2f} s/image, TE {errs[:, 0].round(3)} m, "
-              f"AE {errs[:, 1].round(3)} deg, timings {recs[-1]['timings_ms']}")
+              f"AE {errs[:, 1].round(3)} deg, timings {recs[stamps[-1]]['timings_ms']}")
         assert np.all(errs[:, 0] < MAX_TE_M) and np.all(errs[:, 1] < MAX_AE_DEG), errs
-        # The nodes add nothing: the first image localized directly with the core Localizer (same map, same
-        # config, seeded RANSAC) gives the same pose as the graph published.
-        from hi2gsloc_ros.formats.image_codec import decode_image
-        from hi2gsloc_ros.localize.config import DenseConfig
-        from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
-        from hi2gsloc_ros.nodes.conversions import camera_from_camera_info
-
-        first = images[0]
-        direct = Localizer(nodes["map_server"].store, LocalizerConfig(dense=DenseConfig(num_iterations=DENSE_ITERATIONS))).localize(
-            decode_image(first.encoding, first.width, first.height, first.step, first.data),
-            camera_from_camera_info(next(m for t, m in msgs if t == "/camera/camera_info")))
-        rec0 = next(r for r in recs if r["stamp_ns"] == stamp_to_ns(first.header.stamp))
-        assert direct.status == rec0["status"], (direct.status, direct.reason, [(r["status"], r["reason"]) for r in recs])
-        if direct.is_valid:
-            p0 = next(p for p in got if p.header.stamp == first.header.stamp)
-            te, ae = pose_errors(T_cam_world_from_pose_msg(p0.pose.pose), direct.T_cam_world)
-            assert te < 1e-6 and ae < 1e-4, (te, ae)
         # the handoff carried the features: nothing was recomputed
         assert nodes["dense_refiner"].stats.counts["handoff_hits"] == len(initial)
         assert nodes["dense_refiner"].stats.counts.get("recomputed_features", 0) == 0
@@ -167,24 +250,6 @@ def test_flight_bag_through_the_stack(graph, scene_and_map):
                        >= {"map_server", "sparse_localizer", "dense_refiner"}, what="diagnostics of all nodes")
         names = {s.name for a in graph.snapshot(diag) for s in a.status}
         assert {"map_server: map", "sparse_localizer: processing", "dense_refiner: processing"} <= names
-
-        # An out-of-map view (featureless grey sky) and a corrupt image: failed records with reasons, no pose.
-        n_before = len(validity)
-        grey = Image(height=120, width=160, encoding="rgb8", step=480, data=bytes([128]) * (160 * 120 * 3))
-        grey.header.stamp = ns_to_stamp(stamps[-1] + 10**9)
-        grey.header.frame_id = "camera_optical"
-        img_pub.publish(grey)
-        graph.wait_for(lambda: len(validity) >= n_before + 1, timeout=30, what="record for the grey image")
-        bad = Image(height=120, width=160, encoding="rgb8", step=480, data=bytes(100))
-        bad.header.stamp = ns_to_stamp(stamps[-1] + 2 * 10**9)
-        img_pub.publish(bad)
-        graph.wait_for(lambda: len(validity) >= n_before + 2, timeout=10, what="record for the corrupt image")
-        r_grey, r_bad = sorted((parse_validity(v) for v in graph.snapshot(validity)[n_before:]),
-                               key=lambda r: r["stamp_ns"])
-        assert r_grey["status"] == "failed" and r_grey["reason"]
-        assert r_bad["status"] == "failed" and "data has 100 bytes" in r_bad["reason"]
-        time.sleep(0.3)
-        assert len(poses) == len(got)
     finally:
         stack.stop()
 
@@ -210,25 +275,36 @@ def test_stack_rejects_unknown_parameters_and_nodes(graph):
                                                "dense_refiner": {"image_buffer_size": 0}})
 
 
+def _localizer_parameters():
+    """LOCALIZER as ROS parameter overrides (localizer.<section>.<field>)."""
+    from rclpy.parameter import Parameter
+
+    def flat(prefix, d):
+        for k, v in d.items():
+            yield from flat(f"{prefix}.{k}", v) if isinstance(v, dict) else [Parameter(f"{prefix}.{k}", value=v)]
+
+    return list(flat("localizer", LOCALIZER))
+
+
 def test_separate_nodes_without_sharing_recompute_and_agree(graph, scene_and_map):
     """sparse_localizer and dense_refiner as if in separate processes (no SharedResources: each opens the map,
     the refiner pairs the initial pose with its buffered image and recomputes the features): the same validity
-    and pose as the one-process stack path (the direct Localizer call)."""
-    from hi2gsloc_ros.formats.image_codec import decode_image
-    from hi2gsloc_ros.localize.config import DenseConfig
-    from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
-    from hi2gsloc_ros.nodes.conversions import camera_from_camera_info
-    from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
-    from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode
+    and pose as the one-process stack path (the direct Localizer call), for a failing image (grey sky: the
+    sparse stage passes, the dense stage fails) and a valid one."""
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter
+
+    from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
+    from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode
 
     info, map_dir, bag_dir = scene_and_map
     msgs = _bag_messages(bag_dir)
     image = next(m for t, m in msgs if t == "/camera/image_raw")
     cam_info = next(m for t, m in msgs if t == "/camera/camera_info")
-    ov = [Parameter("map_dir", value=str(map_dir)),
-          Parameter("localizer.dense.num_iterations", value=DENSE_ITERATIONS)]
+    grey = Image(height=120, width=160, encoding="rgb8", step=480, data=bytes([128]) * (160 * 120 * 3))
+    grey.header.stamp = ns_to_stamp(stamp_to_ns(image.header.stamp) - 10**9)
+    grey.header.frame_id = image.header.frame_id
+    ov = [Parameter("map_dir", value=str(map_dir)), *_localizer_parameters()]
     sparse = graph.add(SparseLocalizerNode(context=graph.ctx, parameter_overrides=ov))
     dense = graph.add(DenseRefinerNode(context=graph.ctx, parameter_overrides=ov))
     for n in (sparse, dense):
@@ -242,21 +318,30 @@ def test_separate_nodes_without_sharing_recompute_and_agree(graph, scene_and_map
     graph.wait_matched(img_pub, 2)
     graph.wait_matched(info_pub, 2)
     graph.wait_for(lambda: sparse._pubs["initial_pose"].get_subscription_count() >= 1, what="initial_pose link")
-    info_pub.publish(cam_info)
-    time.sleep(0.1)
-    img_pub.publish(image)
-    graph.wait_for(lambda: len(validity) >= 1, timeout=60, what="validity")
-    rec = parse_validity(validity[0])
-    assert rec["stamp_ns"] == stamp_to_ns(image.header.stamp)
-    direct = Localizer(sparse.map_store, LocalizerConfig(dense=DenseConfig(num_iterations=DENSE_ITERATIONS))).localize(
-        decode_image(image.encoding, image.width, image.height, image.step, image.data),
-        camera_from_camera_info(cam_info))
-    assert rec["status"] == direct.status, (rec["reason"], rec["stage"], direct.reason)
-    if direct.is_valid:
-        graph.wait_for(lambda: len(poses) == 1, what="pose")
-        te, ae = pose_errors(T_cam_world_from_pose_msg(poses[0].pose.pose), direct.T_cam_world)
-        assert te < 1e-3 and ae < 1e-2, (te, ae)
-    assert dense.stats.counts["recomputed_features"] == 1 and dense.stats.counts.get("handoff_hits", 0) == 0
+    grey_info = _restamped_info(cam_info, stamp_to_ns(grey.header.stamp))
+    direct = {}
+    for k, (img, inf) in enumerate(((grey, grey_info), (image, cam_info))):
+        info_pub.publish(inf)
+        time.sleep(0.1)
+        img_pub.publish(img)
+        graph.wait_for(lambda k=k: len(validity) >= k + 1, timeout=60, what=f"validity of image {k}")
+        direct[stamp_to_ns(img.header.stamp)] = _direct(sparse.map_store, img, inf)
+    d_grey, d_img = direct[stamp_to_ns(grey.header.stamp)], direct[stamp_to_ns(image.header.stamp)]
+    # the scenario has both outcomes, through the recomputing path (the grey image passes the sparse stage)
+    assert d_img.is_valid and not d_grey.is_valid, (d_img.reason, d_grey.reason)
+    assert d_grey.sparse is not None and d_grey.sparse.T_cam_world is not None, d_grey.reason
+    # valid image: its record is published before its pose; /hi2gsloc/pose has one writer, in order, so once
+    # this pose is here a pose for the grey image would be too
+    graph.wait_for(lambda: len(poses) >= 1, what="pose")
+    recs = {r["stamp_ns"]: r for r in (parse_validity(v) for v in graph.snapshot(validity))}
+    assert sorted(recs) == sorted(direct) and len(validity) == 2
+    for s, d in direct.items():
+        assert (recs[s]["status"], recs[s]["reason"]) == (d.status, d.reason), (recs[s], d.reason)
+    assert [stamp_to_ns(p.header.stamp) for p in graph.snapshot(poses)] == [stamp_to_ns(image.header.stamp)]
+    # the initial pose crossed a message (float64 quaternion): agreement to well below the localizer's accuracy
+    te, ae = pose_errors(T_cam_world_from_pose_msg(poses[0].pose.pose), d_img.T_cam_world)
+    assert te < 1e-3 and ae < 1e-2, (te, ae)
+    assert dense.stats.counts["recomputed_features"] == 2 and dense.stats.counts.get("handoff_hits", 0) == 0
 
 
 def test_full_stack_includes_the_mavlink_bridge(graph, scene_and_map):
@@ -264,8 +349,8 @@ def test_full_stack_includes_the_mavlink_bridge(graph, scene_and_map):
     pymavlink endpoint on the loopback."""
     from hi2gsloc_ros.nodes.stack import _bridge_class
 
-    if _bridge_class() is None:
-        pytest.skip("hi2gsloc_ros.nodes.mavlink_bridge is not available")
+    # the bridge is part of the package (pymavlink is in requirements-dev.txt): the stack must find it
+    assert _bridge_class() is not None, "the stack does not find the MAVLink bridge node class"
     import socket
 
     from pymavlink import mavutil
@@ -276,8 +361,6 @@ def test_full_stack_includes_the_mavlink_bridge(graph, scene_and_map):
     s.close()
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)
     _, map_dir, _ = scene_and_map
-    import threading
-
     threads_before = {t.ident for t in threading.enumerate()}
     stack = Stack(str(Path(__file__).resolve().parents[2] / "config" / "hi2gsloc.yaml"), context=graph.ctx,
                   params={"/**": {"map_dir": str(map_dir)},

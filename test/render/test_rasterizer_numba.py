@@ -18,15 +18,14 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("numba")
+# numba is part of the dev environment (requirements-dev.txt): imported unconditionally, a missing numba fails here
+from hi2gsloc_ros.geometry.camera import PinholeCamera
+from hi2gsloc_ros.geometry.poses import look_at
+from hi2gsloc_ros.render import backend_numba as rn
+from hi2gsloc_ros.render import rasterizer as rz
+from hi2gsloc_ros.render.rasterizer import RasterizerError, render, render_cloud, resolve_backend
 
-from hi2gsloc_ros.geometry.camera import PinholeCamera  # noqa: E402
-from hi2gsloc_ros.geometry.poses import look_at  # noqa: E402
-from hi2gsloc_ros.render import backend_numba as rn  # noqa: E402
-from hi2gsloc_ros.render import rasterizer as rz  # noqa: E402
-from hi2gsloc_ros.render.rasterizer import RasterizerError, render, render_cloud, resolve_backend  # noqa: E402
-
-from .test_rasterizer import CAM, EYE4, F64, _cloud, one_gaussian, random_scene, reference_render  # noqa: E402
+from .test_rasterizer import CAM, EYE4, F64, _cloud, one_gaussian, random_scene, reference_render
 
 IMG_ATOL = 1e-6  # images: float32 rounding of values (|v| <= ~4) and of the stored float32 image
 GEO_ATOL = 1e-10  # alpha / depth: float64 on both sides, different summation order
