@@ -50,6 +50,7 @@ setup(
             "map_server = hi2gsloc_ros.nodes.map_server:main",
             "sparse_localizer = hi2gsloc_ros.nodes.sparse_localizer:main",
             "dense_refiner = hi2gsloc_ros.nodes.dense_refiner:main",
+            "tracker = hi2gsloc_ros.nodes.tracker:main",
             "mavlink_bridge = hi2gsloc_ros.nodes.mavlink_bridge:main",
         ],
     },

@@ -4,7 +4,9 @@
 
 hi2gsloc_stack:                   # read by hi2gsloc-stack only: which nodes to run in the process
   ros__parameters:
-    nodes: ["map_server", "sparse_localizer", "dense_refiner", "mavlink_bridge"]
+    # tracker: camera-rate tracking with cold relocalization to (re)start (the default);
+    # or "sparse_localizer", "dense_refiner" in its place: one full relocalization per image
+    nodes: ["map_server", "tracker", "mavlink_bridge"]
 
 /**:                              # every node
   ros__parameters:
@@ -32,12 +34,33 @@ hi2gsloc_stack:                   # read by hi2gsloc-stack only: which nodes to 
         enabled: true
       gate:
         rotation_deg: 20.0
+      tracking:                   # the tracker node (localize/tracking.py)
+        rounds: 2
+        dense_fallback: true
+        lost_after: 3
+        verify_period_s: 5.0
 
 map_server:
   ros__parameters:
     memory_budget_mb: 0.0         # 0 = unlimited
     paging_radius_m: 150.0
     preload_all: false
+
+tracker:
+  ros__parameters:
+    camera_info_slop_s: 0.05
+    camera_info_transient_local: false
+    use_prior: true
+    prior_radius_m: 50.0
+    prior_max_age_s: 2.0
+    camera_info_wait_s: 0.5
+    sparse_position_sigma_m: 1.0
+    sparse_rotation_sigma_deg: 2.0
+    position_sigma_floor_m: 0.01
+    rotation_sigma_floor_deg: 0.1
+    default_position_sigma_m: 0.5
+    default_rotation_sigma_deg: 1.0
+    verify: true                  # cold re-localization of a tracked frame every localizer.tracking.verify_period_s
 
 sparse_localizer:
   ros__parameters:

@@ -2,6 +2,9 @@
 
     ros2 launch hi2gsloc_ros hi2gsloc.launch.py map_dir:=/path/to/map [params_file:=...] [use_bridge:=false]
 
+It starts the default graph of config/hi2gsloc.yaml: map_server, tracker, mavlink_bridge (the cold-only nodes
+sparse_localizer + dense_refiner are console scripts too, for graphs that relocalize every image).
+
 Every node reads the same parameters file (config/hi2gsloc.yaml by default: its /** section and its own).
 Each localizing node then opens the map itself (DDS cannot share a map between processes); for the onboard
 default with one map in memory run ``hi2gsloc-stack --params config/hi2gsloc.yaml`` instead. The lifecycle
@@ -32,9 +35,7 @@ def generate_launch_description():
         DeclareLaunchArgument("use_bridge", default_value="true", description="start the MAVLink bridge"),
         Node(package=PACKAGE, executable="map_server", name="map_server", output="screen",
              parameters=[params_file, overrides]),
-        Node(package=PACKAGE, executable="sparse_localizer", name="sparse_localizer", output="screen",
-             parameters=[params_file, overrides]),
-        Node(package=PACKAGE, executable="dense_refiner", name="dense_refiner", output="screen",
+        Node(package=PACKAGE, executable="tracker", name="tracker", output="screen",
              parameters=[params_file, overrides]),
         Node(package=PACKAGE, executable="mavlink_bridge", name="mavlink_bridge", output="screen",
              parameters=[params_file, overrides], condition=IfCondition(LaunchConfiguration("use_bridge"))),

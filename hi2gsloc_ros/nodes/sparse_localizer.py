@@ -96,8 +96,9 @@ def _prior_orientation(msg: PoseWithCovarianceStamped, cov: np.ndarray) -> np.nd
 class SparseLocalizerNode(LocalizingNode):
     node_name = NODE_NAME
 
-    def __init__(self, shared: SharedResources | None = None, **kwargs: Any):
-        super().__init__(sparse_localizer_params(), shared=shared, **kwargs)
+    def __init__(self, shared: SharedResources | None = None, params: list[Param] | None = None, **kwargs: Any):
+        """params: the node's own parameters (default sparse_localizer_params(); the tracker node adds its own)."""
+        super().__init__(sparse_localizer_params() if params is None else params, shared=shared, **kwargs)
         self._subs: list = []
         self._pubs: dict[str, Any] = {}
         self._worker: LatestOnlyWorker | None = None

@@ -2,7 +2,7 @@
 
     hi2gsloc-stack --params config/hi2gsloc.yaml [--no-bridge] [--ros-args ...]
 
-map_server, sparse_localizer, dense_refiner (and mavlink_bridge, when its module is installed and enabled) run
+map_server, tracker (or the cold-only sparse_localizer + dense_refiner) and mavlink_bridge run
 in one MultiThreadedExecutor and still talk over the same topics, so everything outside sees the same graph
 as with one process per node. What they share in memory: the MapStore (opened once by map_server), one
 Localizer (one feature extractor and detector), and the sparse -> dense handoff of features by image stamp.
@@ -32,8 +32,12 @@ from hi2gsloc_ros.nodes.common import SharedResources
 from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
 from hi2gsloc_ros.nodes.map_server import MapServer
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode
+from hi2gsloc_ros.nodes.tracker import TrackerNode
 
-DEFAULT_NODES = ("map_server", "sparse_localizer", "dense_refiner", "mavlink_bridge")
+# The nodes the stack can run; the default graph tracks at camera rate (tracker) and feeds the autopilot. The
+# cold-only graph (sparse_localizer + dense_refiner: one full relocalization per image) remains selectable.
+KNOWN_NODES = ("map_server", "sparse_localizer", "dense_refiner", "tracker", "mavlink_bridge")
+DEFAULT_NODES = ("map_server", "tracker", "mavlink_bridge")
 STACK_SECTION = "hi2gsloc_stack"
 
 
@@ -63,9 +67,9 @@ def stack_nodes_from_params(params_file: str | None) -> list[str]:
         raise StackError(f"cannot read parameters file {params_file}: {e}") from e
     section = (doc.get(STACK_SECTION) or {}).get("ros__parameters") or {}
     nodes = section.get("nodes", list(DEFAULT_NODES))
-    unknown = [n for n in nodes if n not in DEFAULT_NODES]
+    unknown = [n for n in nodes if n not in KNOWN_NODES]
     if unknown:
-        raise StackError(f"{params_file}: unknown nodes {unknown} in {STACK_SECTION}.nodes (known: {DEFAULT_NODES})")
+        raise StackError(f"{params_file}: unknown nodes {unknown} in {STACK_SECTION}.nodes (known: {KNOWN_NODES})")
     return list(nodes)
 
 
@@ -111,15 +115,18 @@ class Stack:
             names = list(params["nodes"])
         else:
             names = stack_nodes_from_params(params_file)
-        unknown = [n for n in names if n not in DEFAULT_NODES]
+        unknown = [n for n in names if n not in KNOWN_NODES]
         if unknown:
-            raise StackError(f"unknown nodes {unknown} (known: {DEFAULT_NODES})")
+            raise StackError(f"unknown nodes {unknown} (known: {KNOWN_NODES})")
+        if "tracker" in names and ({"sparse_localizer", "dense_refiner"} & set(names)):
+            raise StackError("run either tracker or sparse_localizer + dense_refiner: both publish the validity "
+                             "record of every image")
         # params_file_in_context: main() passed the file to rclpy.init with the user's --ros-args, so that a
         # command-line -p overrides the file (node-local --params-file would win over global -p).
         cli = ["--ros-args", "--params-file", str(params_file)] if params_file and not params_file_in_context else None
         self.nodes: dict[str, Any] = {}
         factories = {"map_server": MapServer, "sparse_localizer": SparseLocalizerNode,
-                     "dense_refiner": DenseRefinerNode}
+                     "dense_refiner": DenseRefinerNode, "tracker": TrackerNode}
         bridge = _bridge_class()
         self.skipped: dict[str, str] = {}
         for n in names:

@@ -69,7 +69,7 @@ def test_tracking_config_errors():
 # --------------------------------------------------------------------------------------------- the tracker
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    tm = build_tiny_map(tmp_path_factory.mktemp("tracking") / "map")
+    tm = build_tiny_map(tmp_path_factory.mktemp("tracking") / "map", fine_texture=True)
     store = MapStore(tm.map_dir)
     return tm, Localizer(store, LocalizerConfig.from_dict({"sparse": {"detector": "xfeat"}}))
 
@@ -93,9 +93,8 @@ def test_tracker_starts_cold_then_tracks(tiny):
         assert 0.0 < f.result.confidence <= 1.0
     assert modes == ["cold"] + ["track"] * 5
     assert tracker.state == TRACKING and tracker.reset_counter == 1
-    # as accurate as cold relocalization on this map (whose near-nadir rotation/translation ambiguity gives the
-    # cold pose ~2 GSD, see test_localizer): tracking does not drift from it over the frames
-    assert max(e[0] for e in errs[1:]) < 3.0 * GSD and max(e[1] for e in errs[1:]) < 0.8, errs
+    # sub-GSD on this finely textured map (measured 0.01-0.28 GSD, <= 0.06 deg), no drift over the frames
+    assert max(e[0] for e in errs[1:]) < 0.5 * GSD and max(e[1] for e in errs[1:]) < 0.15, errs
     # the tracked frames skipped the sparse stage and the heading search: their "sparse" is the prediction
     assert f.result.sparse.name == "prediction" and "sparse" not in f.result.timings_ms
 

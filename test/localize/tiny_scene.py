@@ -41,13 +41,18 @@ def terrain_height(x, y):
     return 3.0 * fbm(x, y, 40.0, 2, seed=5)
 
 
-def make_cloud(seed: int = 0) -> GaussianCloud:
+def make_cloud(seed: int = 0, fine_texture: bool = False) -> GaussianCloud:
+    """fine_texture: add texture at 1-2 m (a few pixels) and make the Gaussians nearly opaque, as a trained map
+    of real ground is: what the photometric stage (and so tracking) needs; the default map is smooth below
+    ~1.5 m and 95 % opaque, which leaves that stage almost no usable pixels."""
     xs = np.arange(-SIZE / 2, SIZE / 2, SPACING) + SPACING / 2
     X, Y = np.meshgrid(xs, xs)
     x, y = X.ravel(), Y.ravel()
     n = x.size
     z = terrain_height(x, y)
     grey = 0.5 + 0.35 * fbm(x, y, 12.0, 4, seed=seed + 1)
+    if fine_texture:
+        grey = grey + 0.25 * fbm(x, y, 2.0, 2, seed=seed + 4)
     rgb = np.stack([grey + 0.1 * fbm(x, y, 20.0, 2, seed=seed + 2), grey,
                     grey - 0.1 * fbm(x, y, 20.0, 2, seed=seed + 3)], 1)
     rng = np.random.default_rng(seed)
@@ -62,7 +67,7 @@ def make_cloud(seed: int = 0) -> GaussianCloud:
         means=np.stack([x, y, z], 1),
         quats=np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)),
         log_scales=np.log(np.tile([0.6 * SPACING, 0.6 * SPACING, 0.05], (n, 1))),
-        opacity_logits=np.full(n, 3.0),
+        opacity_logits=np.full(n, 6.0 if fine_texture else 3.0),
         sh=sh,
     )
 
@@ -95,11 +100,13 @@ class TinyMap:
 
 
 def build_tiny_map(out_dir: Path, seed: int = 0, num_landmarks: int = 3000, detector_state: dict | None = None,
-                   survey_headings: bool = False, canonical_heading: bool = False) -> TinyMap:
+                   survey_headings: bool = False, canonical_heading: bool = False,
+                   fine_texture: bool = False) -> TinyMap:
     """survey_headings: the grid's rows are flown in alternating directions (headings 0° and 180°, as a
-    lawnmower survey) instead of one; canonical_heading: features extracted north-up, as build_map does."""
+    lawnmower survey) instead of one; canonical_heading: features extracted north-up, as build_map does;
+    fine_texture: see make_cloud (the tracking tests)."""
     torch.manual_seed(seed)
-    cloud = make_cloud(seed)
+    cloud = make_cloud(seed, fine_texture)
     ext = create_extractor("xfeat", fine_long_edge=FINE_LONG_EDGE)
     poses, views = [], []
     rng = np.random.default_rng(seed + 10)

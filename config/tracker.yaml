@@ -1,0 +1,47 @@
+# tracker parameters (docs/NODES.md). Standalone it opens its own MapStore from map_dir; in
+# hi2gsloc-stack it shares map_server's.
+#   tracker --ros-args --params-file config/tracker.yaml -p map_dir:=/path/to/map
+tracker:
+  ros__parameters:
+    map_dir: ""                   # standalone only (the stack shares map_server's MapStore)
+    memory_budget_mb: 0.0         # standalone only
+    map_frame: "map"
+    camera_info_slop_s: 0.05      # image <-> camera info pairing tolerance; an unchanged calibration is reused
+    camera_info_transient_local: false  # true for a driver that latches camera_info (RELIABLE + TRANSIENT_LOCAL)
+    camera_info_wait_s: 0.5       # an image whose camera info has not arrived yet waits this long for it
+    use_prior: true
+    prior_radius_m: 50.0          # minimum search radius around a prior position
+    prior_max_age_s: 2.0
+    sparse_position_sigma_m: 1.0  # reported with /hi2gsloc/initial_pose (the sparse stage has no covariance)
+    sparse_rotation_sigma_deg: 2.0
+    position_sigma_floor_m: 0.01
+    rotation_sigma_floor_deg: 0.1
+    default_position_sigma_m: 0.5
+    default_rotation_sigma_deg: 1.0
+    verify: true                  # cold re-localization of a tracked frame every localizer.tracking.verify_period_s
+    diagnostics_period_s: 1.0
+    autostart: true
+    topics:
+      image: "/camera/image_raw"
+      camera_info: "/camera/camera_info"
+      initial_pose: "/hi2gsloc/initial_pose"
+      pose: "/hi2gsloc/pose"
+      sparse_status: "/hi2gsloc/sparse_status"
+      validity: "/hi2gsloc/validity"
+      prior: "/hi2gsloc/prior"
+      prior_fix: "/hi2gsloc/prior_fix"
+      diagnostics: "/diagnostics"
+    # localize.config.LocalizerConfig (every field is a localizer.<section>.<field> parameter; unlisted ones keep
+    # their defaults)
+    localizer:
+      device: "cpu"               # cpu | cuda | cuda:0
+      features:
+        extractor: ""             # "" = the map's
+        fine_long_edge: 0         # 0 = the map's
+        max_scale_ratio: 4.0
+      sparse:
+        max_keypoints: 2048
+        min_inliers: 12
+        heading_candidates: 4     # canonical-heading maps, no pose prior: north-up rotations tried (360/n apart)
+        prior_heading_min_inlier_ratio: 0.3  # a pose prior's heading explaining fewer matches -> heading search
+        ransac_threshold_px: 12.0

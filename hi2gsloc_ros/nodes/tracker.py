@@ -1,0 +1,218 @@
+"""tracker: camera image + camera info -> a consistency-gated camera pose for every frame, at camera rate once it
+knows where it is (lifecycle node; the stack's default in place of sparse_localizer + dense_refiner).
+
+Input handling is the sparse localizer's (decode and validate, pair with a camera info, optional priors; bad
+input gets a "failed" record). Two worker threads, each with a one-slot queue (the newest frame wins; a replaced
+frame gets a "failed"/"dropped" record):
+
+- the tracking path: while TRACKING, a frame is aligned from the predicted pose (``localize.tracking``; tens to
+  a few hundred ms); otherwise it is handed to the cold path if that is idle, or gets a "failed" record saying a
+  cold relocalization is running;
+- the cold path: full relocalization (heading search, sparse, dense, photometric, gate) of the frames handed to
+  it; a valid pose (re)starts tracking. While tracking, it also re-localizes a tracked frame every
+  ``localizer.tracking.verify_period_s`` and resets the tracker when the two disagree. The cold path never
+  blocks the tracking path (frames keep flowing while it runs).
+
+Exactly one validity record per image (stamp = image stamp) on /hi2gsloc/validity, with the tracker state,
+mode (track | cold) and reset counter; valid poses only on /hi2gsloc/pose (camera optical pose in ``map``,
+covariance floored); the sparse pose of a cold relocalization on /hi2gsloc/initial_pose; the state and its
+transitions on /diagnostics.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
+
+from hi2gsloc_ros.localize.result import VALID
+from hi2gsloc_ros.localize.tracking import Tracker, TrackedFrame
+from hi2gsloc_ros.nodes.common import POSE_QOS, LatestOnlyWorker, Param, SharedResources, ms_since, run_node_main
+from hi2gsloc_ros.nodes.conversions import (ERROR, LEVEL_OF_STATUS, OK, WARN, covariance_with_floor, ns_to_stamp,
+                                            pose_with_covariance_msg, validity_from_result)
+from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode, _Job, sparse_localizer_params
+
+NODE_NAME = "tracker"
+
+
+def tracker_params() -> list[Param]:
+    return [
+        *sparse_localizer_params(),
+        Param("topics.pose", "/hi2gsloc/pose", "topic name for pose (default /hi2gsloc/pose)"),
+        Param("default_position_sigma_m", 0.5, "position standard deviation used when a result has no "
+                                               "covariance", (1e-6, 1e4)),
+        Param("default_rotation_sigma_deg", 1.0, "rotation standard deviation used when a result has no "
+                                                 "covariance", (1e-6, 180.0)),
+        Param("verify", True, "re-localize a tracked frame cold every localizer.tracking.verify_period_s and "
+                              "reset the tracker when the poses disagree"),
+    ]
+
+
+@dataclass
+class _ColdJob:
+    job: _Job
+    verify: bool  # True: a verification of an already tracked (and recorded) frame; no record of its own
+
+
+class TrackerNode(SparseLocalizerNode):
+    node_name = NODE_NAME
+
+    def __init__(self, shared: SharedResources | None = None, **kwargs: Any):
+        super().__init__(shared=shared, params=tracker_params(), **kwargs)
+        self.tracker: Tracker | None = None
+        self._cold: LatestOnlyWorker | None = None
+        self.diagnostics.register("tracking", self._tracking_check)
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        result = super().on_configure(state)
+        if result != TransitionCallbackReturn.SUCCESS:
+            return result
+        self._pubs["pose"] = self.create_lifecycle_publisher(PoseWithCovarianceStamped, self.p["topics.pose"],
+                                                             POSE_QOS)
+        self.tracker = Tracker(self.localizer)
+        self._cold = LatestOnlyWorker(f"{NODE_NAME}_cold", self._process_cold, self._cold_error)
+        self._warm_up()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _warm_up(self) -> None:
+        """Compile the render kernels now, not on the first frame (numba JIT, gsplat's CUDA module)."""
+        t0 = time.perf_counter()
+        try:
+            from hi2gsloc_ros.render.rasterizer import resolve_backend
+
+            backend = resolve_backend(self.localizer.config.render_backend, needs_grad=False,
+                                      device=self.localizer.device)
+            if backend == "numba":
+                from hi2gsloc_ros.render.backend_numba import warm_up
+
+                warm_up()
+            self.get_logger().info(f"render backend {backend!r} ready in {ms_since(t0):.0f} ms")
+        except Exception as e:  # noqa: BLE001 - a failed warm-up is reported, the first frame retries it
+            self.get_logger().warning(f"render warm-up failed: {type(e).__name__}: {e}")
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self._cold is not None:
+            cj = self._cold.take_pending()
+            if cj is not None and not cj.verify:
+                self._fail(cj.job.stamp_ns, cj.job.frame_id, "dropped: node deactivated before relocalizing", "queue")
+        return super().on_deactivate(state)
+
+    def _stop_processing(self) -> None:
+        super()._stop_processing()  # the tracking path first: it may still hand a frame to the cold path
+        if self._cold is not None:
+            cj = self._cold.stop()
+            if cj is not None and not cj.verify:
+                self._fail(cj.job.stamp_ns, cj.job.frame_id, "dropped: node stopped before relocalizing", "queue")
+            self._cold = None
+
+    def release(self) -> None:
+        super().release()
+        self.tracker = None
+
+    # ------------------------------------------------------------------------------------------ processing
+    def _process(self, job: _Job) -> None:
+        """The tracking path (the base class's worker thread)."""
+        tracker, cold = self.tracker, self._cold
+        if tracker is None or cold is None:
+            self._fail(job.stamp_ns, job.frame_id, "tracker released before processing", "queue")
+            return
+        queue_ms = ms_since(job.t_received)
+        self.stats.latency("queue", queue_ms)
+        T_pred = tracker.predict(job.stamp_ns)
+        if T_pred is None:
+            accepted, replaced = cold.try_submit(_ColdJob(job, verify=False)) if cold.idle() else (False, None)
+            if not accepted:
+                self._fail(job.stamp_ns, job.frame_id, f"{tracker.state}: a cold relocalization of an earlier frame "
+                                                       f"is running", "tracking", count="waiting_for_cold", level=WARN)
+            elif replaced is not None and not replaced.verify:  # cannot happen while idle; kept for safety
+                self._fail(replaced.job.stamp_ns, replaced.job.frame_id, "dropped: replaced by a newer frame", "queue")
+            return
+        t0 = time.perf_counter()
+        frame = tracker.track(job.image, job.camera, job.stamp_ns, T_pred)
+        self.stats.latency("track", ms_since(t0))
+        self._publish_frame(job, frame, {"queue": queue_ms})
+        if (frame.result.status == VALID and self.p["verify"] and cold.idle()
+                and tracker.wants_verification(job.stamp_ns)):
+            cold.try_submit(_ColdJob(job, verify=True))
+
+    def _process_cold(self, cj: _ColdJob) -> None:
+        """The cold path (its own worker thread)."""
+        tracker, job = self.tracker, cj.job
+        if tracker is None:
+            if not cj.verify:
+                self._fail(job.stamp_ns, job.frame_id, "tracker released before relocalizing", "queue")
+            return
+        queue_ms = ms_since(job.t_received)
+        t0 = time.perf_counter()
+        if cj.verify:
+            result = self.localizer.localize(job.image, job.camera, job.prior)
+            self.stats.latency("verify", ms_since(t0))
+            self.stats.count("verifications")
+            why = tracker.verify(job.stamp_ns, result)
+            if why:
+                self.stats.count("verifier_resets")
+                self.stats.set_last(tracker.state, why, WARN)
+                self.get_logger().warning(why)
+            return
+        frame = tracker.relocalize(job.image, job.camera, job.stamp_ns, job.prior)
+        self.stats.latency("cold", ms_since(t0))
+        sparse = frame.result.sparse
+        if sparse is not None and sparse.T_cam_world is not None:
+            cov = covariance_with_floor(None, self.p["position_sigma_floor_m"],
+                                        math.radians(self.p["rotation_sigma_floor_deg"]),
+                                        self.p["sparse_position_sigma_m"],
+                                        math.radians(self.p["sparse_rotation_sigma_deg"]))
+            self._publish("initial_pose", pose_with_covariance_msg(sparse.T_cam_world, cov, ns_to_stamp(job.stamp_ns),
+                                                                   self.p["map_frame"]))
+        self._publish_frame(job, frame, {"queue": queue_ms})
+
+    def _cold_error(self, cj: _ColdJob, e: BaseException) -> None:
+        self.get_logger().error(f"cold relocalization failed on image {cj.job.stamp_ns}: {type(e).__name__}: {e}")
+        if not cj.verify:
+            self._fail(cj.job.stamp_ns, cj.job.frame_id, f"localizer error: {type(e).__name__}: {e}", "cold",
+                       count="errors")
+
+    # --------------------------------------------------------------------------------------------- output
+    def _publish_frame(self, job: _Job, frame: TrackedFrame, extra: dict) -> None:
+        result = frame.result
+        stamp = ns_to_stamp(job.stamp_ns)
+        extra = dict(extra, node_total=ms_since(job.t_received))
+        self._publish("validity", validity_from_result(
+            stamp, job.frame_id, f"{self.get_name()}: validity", result, extra, stage=frame.mode,
+            tracking_state=frame.state, reset_counter=frame.reset_counter))
+        self.stats.count(result.status)
+        self.stats.count(f"{frame.mode}_{result.status}")
+        self.stats.set_last(result.status, result.reason or result.status, LEVEL_OF_STATUS[result.status])
+        if result.status != VALID:
+            return
+        cov = covariance_with_floor(result.covariance, self.p["position_sigma_floor_m"],
+                                    math.radians(self.p["rotation_sigma_floor_deg"]),
+                                    self.p["default_position_sigma_m"],
+                                    math.radians(self.p["default_rotation_sigma_deg"]))
+        self._publish("pose", pose_with_covariance_msg(result.T_cam_world, cov, stamp, self.p["map_frame"]))
+        self.stats.count("poses")
+
+    def _tracking_check(self) -> tuple[bytes, str, dict]:
+        tr = self.tracker
+        if tr is None:
+            return ERROR, "not configured", {}
+        level = OK if tr.state == "tracking" else WARN
+        values = {"state": tr.state, "reset_counter": tr.reset_counter, "pose_rate_hz": f"{self.stats.rate_hz('poses'):.2f}"}
+        if tr.transitions:
+            s, state, why = tr.transitions[-1]
+            values.update(last_transition_stamp_ns=s, last_transition=f"{state}: {why}")
+        return level, tr.state, values
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node_main(lambda: TrackerNode(), args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
