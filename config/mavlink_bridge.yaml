@@ -30,7 +30,7 @@ mavlink_bridge:
     jump_threshold_m: 3.0     # keep above top speed x pose period (e.g. 10 m/s at 4 Hz = 2.5 m)
     jump_threshold_deg: 20.0
     invalid_gap_s: 1.0
-    max_age_s: 0.5            # never send a pose whose image is older than this
+    max_age_ms: 0.0           # never send a pose whose image is older (0 = profile: 300 ms px4, 250 ms ardupilot)
     validity_timeout_s: 0.3
     require_validity: true
 

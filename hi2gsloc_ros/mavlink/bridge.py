@@ -7,12 +7,15 @@ Rules (each one is tested):
   after ``validity_timeout_s`` without a record it is dropped (``require_validity``) or sent with quality 0.
 - Each pose is sent at most once and never out of order: a stamp equal to or older than the last sent one is
   dropped. Nothing is re-sent to keep the autopilot's fusion alive; with no new pose, nothing is sent.
-- A pose older than ``max_age_s`` (stamp vs. the bridge clock) is dropped, at arrival and again in the link
-  queue.
+- A pose older than ``max_age_ms`` (capture stamp vs. the bridge clock; default from the profile: 300 ms for
+  PX4's EKF2 external vision, 250 ms for ArduPilot's EKF3, whose VISO_DELAY_MS counts toward its 250 ms sensor
+  delay horizon) is dropped, at arrival and again in the link queue: the EKF could not fuse it. The
+  capture -> send latency of every sent pose is measured (``BridgeStats.latency_ms_p50`` / ``_p90``).
 - ``reset_counter`` (uint8, wraps) increments when the vehicle pose jumps more than ``jump_threshold_m`` /
   ``jump_threshold_deg`` from the last sent one, or when invalid results came in between and the time since
-  the last sent pose exceeds ``invalid_gap_s`` (a relocalization). EKF2 then resets to the vision pose instead
-  of rejecting the jump.
+  the last sent pose exceeds ``invalid_gap_s`` (a relocalization), or when the tracker's own reset counter (in
+  the validity record) changed since the last sent pose (it re-initialized from a cold relocalization). The EKF
+  then resets to the vision pose instead of rejecting the jump.
 - With a geo origin, SET_GPS_GLOBAL_ORIGIN is sent once the autopilot is heard, every ``origin_period_s`` until
   the autopilot reports the same origin in GPS_GLOBAL_ORIGIN or ``origin_max_sends`` were sent; again after the
   autopilot reappears (it may have rebooted). Optionally every pose is also sent as GPS_INPUT.
@@ -51,12 +54,15 @@ from hi2gsloc_ros.mavlink.messages import (
 # The slowest pose rate each autopilot fuses (ROS_MAVLINK.md): PX4 EKF2 wants samples < 200 ms apart,
 # ArduPilot EKF3 at least 4 Hz. Diagnostics warn below these.
 MIN_RATE_HZ = {"px4": 5.0, "ardupilot": 4.0}
+# Oldest pose worth sending: PX4 EKF2's delay compensation reaches a few hundred ms (EKF2_EV_DELAY); ArduPilot
+# EKF3 counts VISO_DELAY_MS toward a maximum sensor delay of 250 ms.
+PROFILE_MAX_AGE_MS = {"px4": 300.0, "ardupilot": 250.0}
 
 _MAX_PENDING_POSES = 64
 _MAX_VALIDITY_RECORDS = 256
 _RATE_WINDOW_S = 5.0
 
-__all__ = ["BridgeConfig", "BridgeStats", "MavlinkBridge", "MIN_RATE_HZ"]
+__all__ = ["BridgeConfig", "BridgeStats", "MavlinkBridge", "MIN_RATE_HZ", "PROFILE_MAX_AGE_MS"]
 
 
 @dataclass
@@ -70,7 +76,7 @@ class BridgeConfig:
     jump_threshold_m: float = 3.0
     jump_threshold_deg: float = 20.0
     invalid_gap_s: float = 1.0
-    max_age_s: float = 0.5
+    max_age_ms: float = 0.0  # 0 = the profile's (PROFILE_MAX_AGE_MS)
     validity_timeout_s: float = 0.3
     require_validity: bool = True
     min_position_variance: float = 1e-4  # m² (1 cm)
@@ -87,7 +93,9 @@ class BridgeConfig:
             raise MavlinkConfigError(f"profile must be one of {PROFILES}, got {self.profile!r}")
         if self.message not in MESSAGE_TYPES:
             raise MavlinkConfigError(f"message must be one of {MESSAGE_TYPES}, got {self.message!r}")
-        for name in ("jump_threshold_m", "jump_threshold_deg", "invalid_gap_s", "max_age_s", "validity_timeout_s",
+        if not (math.isfinite(self.max_age_ms) and self.max_age_ms >= 0):
+            raise MavlinkConfigError(f"max_age_ms must be >= 0 (0 = the profile's), got {self.max_age_ms!r}")
+        for name in ("jump_threshold_m", "jump_threshold_deg", "invalid_gap_s", "validity_timeout_s",
                      "min_position_variance", "min_angle_variance", "fallback_position_std_m",
                      "fallback_angle_std_deg", "origin_period_s"):
             v = getattr(self, name)
@@ -98,6 +106,11 @@ class BridgeConfig:
         if self.gps_input and self.geo_origin is None:
             raise MavlinkConfigError("gps_input needs a geo origin (geo_origin parameters or a map_dir whose "
                                      "map.yaml has frame.geo_origin)")
+
+    @property
+    def max_age_s(self) -> float:
+        """The age limit in use: ``max_age_ms``, or the profile's when it is 0."""
+        return (self.max_age_ms or PROFILE_MAX_AGE_MS[self.profile]) / 1000.0
 
     @property
     def north_aligned(self) -> bool:
@@ -122,6 +135,9 @@ class BridgeStats:
     last_sent_stamp_ns: int | None = None
     last_quality: int | None = None
     pose_rate_hz: float = 0.0  # sent poses per second over the last 5 s
+    latency_ms_p50: float | None = None  # capture stamp -> handed to the link, over the last 5 s of sent poses
+    latency_ms_p90: float | None = None
+    max_age_ms: float = 0.0  # the age limit in use
     origin_sends: int = 0
     origin_acknowledged: bool = False
     origin_note: str = ""
@@ -145,7 +161,8 @@ class MavlinkBridge:
         self._frame_id, self._child_frame_id = frame_ids(config.profile, config.north_aligned)
         self._lock = threading.RLock()
         self._pending: collections.OrderedDict[int, tuple] = collections.OrderedDict()
-        self._validity: collections.OrderedDict[int, tuple[str, float | None]] = collections.OrderedDict()
+        # stamp -> (status, confidence, the tracker's reset counter or None)
+        self._validity: collections.OrderedDict[int, tuple[str, float | None, int | None]] = collections.OrderedDict()
         self._dropped: collections.Counter = collections.Counter()
         self._counts: collections.Counter = collections.Counter()
         self._last_sent_stamp: int | None = None
@@ -154,7 +171,9 @@ class MavlinkBridge:
         self._resets = 0
         self._last_reset_reason = ""
         self._last_quality: int | None = None
+        self._last_tracker_reset: int | None = None
         self._sent_times: collections.deque = collections.deque()
+        self._latencies: collections.deque = collections.deque()  # (monotonic send time, capture->send ms)
         self._origin_epoch = 0
         self._origin_sends = 0
         self._origin_last_send: float | None = None
@@ -197,18 +216,20 @@ class MavlinkBridge:
                 return self._drop("too_old")
             record = self._validity.get(stamp_ns)
             if record is not None:
-                status, confidence = record
+                status, confidence, tracker_reset = record
                 if status != VALID:
                     return self._drop("not_valid")
-                return self._emit(stamp_ns, T, covariance, confidence)
+                return self._emit(stamp_ns, T, covariance, confidence, tracker_reset)
             self._pending[stamp_ns] = (T, covariance, time.monotonic())
             while len(self._pending) > _MAX_PENDING_POSES:
                 self._pending.popitem(last=False)
                 self._dropped["no_validity"] += 1
             return "pending"
 
-    def on_validity(self, stamp_ns: int, status: str, confidence: float | None = None) -> str:
-        """The validity record of one image (every image has one, valid or not)."""
+    def on_validity(self, stamp_ns: int, status: str, confidence: float | None = None,
+                    tracker_reset_counter: int | None = None) -> str:
+        """The validity record of one image (every image has one, valid or not); ``tracker_reset_counter``: the
+        tracker's reset counter in the record (a change between sent poses increments ours)."""
         stamp_ns = int(stamp_ns)
         if status not in STATUSES:
             status = FAILED  # e.g. a STALE diagnostic level: anything unknown is not a usable pose
@@ -216,7 +237,7 @@ class MavlinkBridge:
             self._counts["validity_received"] += 1
             if status != VALID:
                 self._counts["invalid_results"] += 1
-            self._validity[stamp_ns] = (status, confidence)
+            self._validity[stamp_ns] = (status, confidence, tracker_reset_counter)
             while len(self._validity) > _MAX_VALIDITY_RECORDS:
                 self._validity.popitem(last=False)
             pending = self._pending.pop(stamp_ns, None)
@@ -229,7 +250,7 @@ class MavlinkBridge:
                 return self._drop("out_of_order")
             if self._too_old(stamp_ns):
                 return self._drop("too_old")
-            return self._emit(stamp_ns, T, cov, confidence)
+            return self._emit(stamp_ns, T, cov, confidence, tracker_reset_counter)
 
     def poll(self) -> None:
         """Expire poses that never got a validity record; send the geo origin when due."""
@@ -253,6 +274,9 @@ class MavlinkBridge:
         with self._lock:
             while self._sent_times and now - self._sent_times[0] > _RATE_WINDOW_S:
                 self._sent_times.popleft()
+            while self._latencies and now - self._latencies[0][0] > _RATE_WINDOW_S:
+                self._latencies.popleft()
+            lat = np.array([ms for _, ms in self._latencies])
             return BridgeStats(
                 link=self.link.status(),
                 poses_received=self._counts["poses_received"],
@@ -267,6 +291,9 @@ class MavlinkBridge:
                 last_sent_stamp_ns=self._last_sent_stamp,
                 last_quality=self._last_quality,
                 pose_rate_hz=len(self._sent_times) / _RATE_WINDOW_S,
+                latency_ms_p50=float(np.percentile(lat, 50)) if len(lat) else None,
+                latency_ms_p90=float(np.percentile(lat, 90)) if len(lat) else None,
+                max_age_ms=self.config.max_age_s * 1000.0,
                 origin_sends=self._origin_sends,
                 origin_acknowledged=self._origin_acked,
                 origin_note=self._origin_note,
@@ -281,7 +308,8 @@ class MavlinkBridge:
     def _too_old(self, stamp_ns: int) -> bool:
         return (self._clock_ns() - stamp_ns) > self.config.max_age_s * 1e9
 
-    def _emit(self, stamp_ns: int, T_map_cam: np.ndarray, covariance, confidence: float | None) -> str:
+    def _emit(self, stamp_ns: int, T_map_cam: np.ndarray, covariance, confidence: float | None,
+              tracker_reset: int | None = None) -> str:
         cfg = self.config
         try:
             est = make_vehicle_estimate(
@@ -295,7 +323,7 @@ class MavlinkBridge:
             self._last_error = f"pose at stamp {stamp_ns} not convertible: {e}"
             return self._drop("bad_pose")
 
-        reason = self._reset_reason(stamp_ns, est.T_map_body)
+        reason = self._reset_reason(stamp_ns, est.T_map_body, tracker_reset)
         if reason:
             self._reset_counter = (self._reset_counter + 1) % 256
             self._resets += 1
@@ -318,26 +346,31 @@ class MavlinkBridge:
         self._last_sent_stamp = stamp_ns
         self._last_T_map_body = est.T_map_body
         self._last_quality = quality
+        self._last_tracker_reset = tracker_reset
         # Records older than this stamp can no longer matter (older poses are dropped as out of order).
         for s in [s for s in self._validity if s < stamp_ns]:
             del self._validity[s]
         if not queued:
             return self._drop("link_down")
         self._counts["poses_sent"] += 1
-        self._sent_times.append(time.monotonic())
+        now = time.monotonic()
+        self._sent_times.append(now)
+        self._latencies.append((now, (self._clock_ns() - stamp_ns) / 1e6))
         return "sent"
 
-    def _reset_reason(self, stamp_ns: int, T_map_body: np.ndarray) -> str:
+    def _reset_reason(self, stamp_ns: int, T_map_body: np.ndarray, tracker_reset: int | None = None) -> str:
         if self._last_sent_stamp is None or self._last_T_map_body is None:
             return ""
         cfg = self.config
+        if tracker_reset is not None and self._last_tracker_reset is not None and tracker_reset != self._last_tracker_reset:
+            return f"the tracker re-initialized (its reset counter {self._last_tracker_reset} -> {tracker_reset})"
         dist = float(np.linalg.norm(T_map_body[:3, 3] - self._last_T_map_body[:3, 3]))
         angle = rotation_angle_deg(T_map_body[:3, :3], self._last_T_map_body[:3, :3])
         if dist > cfg.jump_threshold_m or angle > cfg.jump_threshold_deg:
             return f"jump of {dist:.2f} m / {angle:.1f} deg from the last sent pose"
         gap_s = (stamp_ns - self._last_sent_stamp) / 1e9
         if gap_s > cfg.invalid_gap_s:
-            n_invalid = sum(1 for s, (st, _) in self._validity.items()
+            n_invalid = sum(1 for s, (st, _, _) in self._validity.items()
                             if st != VALID and self._last_sent_stamp < s < stamp_ns)
             if n_invalid:
                 return f"relocalized after {gap_s:.2f} s with {n_invalid} invalid results"

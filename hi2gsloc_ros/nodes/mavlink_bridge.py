@@ -98,8 +98,8 @@ def mavlink_bridge_params() -> list[Param]:
               "between two sent poses", (0.1, 180.0)),
         Param("invalid_gap_s", 1.0, "reset_counter increments when invalid results came in between and the last "
               "sent pose is older than this", (0.01, 3600.0)),
-        Param("max_age_s", 0.5, "poses whose image stamp is older than this are dropped, never sent",
-              (0.01, 3600.0)),
+        Param("max_age_ms", 0.0, "poses whose capture stamp is older than this when they would be sent are dropped "
+              "and counted (0 = the profile's: 300 ms px4, 250 ms ardupilot)", (0.0, 3.6e6)),
         Param("validity_timeout_s", 0.3, "how long a pose waits for its validity record", (0.01, 10.0)),
         Param("require_validity", True, "drop a pose whose validity record never came (else send it with "
               "quality 0)"),
@@ -152,7 +152,12 @@ def read_map_geo_origin(map_dir: str | Path, geoid_separation_m: float = 0.0) ->
 class MavlinkBridgeNode(ReleasingLifecycleNode):
     def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
-        self.p = declare_params(self, mavlink_bridge_params())
+        params = mavlink_bridge_params()
+        # max_age_s of earlier parameter files: declared only when given (rclpy keeps the --params-file / -p /
+        # stack overrides in _parameter_overrides; there is no public accessor)
+        if "max_age_s" in self._parameter_overrides:
+            params.append(Param("max_age_s", 0.0, "deprecated, use max_age_ms (seconds)", (0.0, 3600.0)))
+        self.p = declare_params(self, params)
         self._bridge: MavlinkBridge | None = None
         self._active = False
         self._subs: list = []
@@ -197,7 +202,7 @@ class MavlinkBridgeNode(ReleasingLifecycleNode):
             jump_threshold_m=float(p["jump_threshold_m"]),
             jump_threshold_deg=float(p["jump_threshold_deg"]),
             invalid_gap_s=float(p["invalid_gap_s"]),
-            max_age_s=float(p["max_age_s"]),
+            max_age_ms=self._max_age_ms(),
             validity_timeout_s=float(p["validity_timeout_s"]),
             require_validity=bool(p["require_validity"]),
             min_position_variance=float(p["min_position_variance"]),
@@ -305,18 +310,26 @@ class MavlinkBridgeNode(ReleasingLifecycleNode):
         stamp_ns = stamp_to_ns(msg.header.stamp)
         try:
             record = validity_record_from_msg(msg)
-            status, confidence = record.status, record.confidence
+            status, confidence, tracker_reset = record.status, record.confidence, record.reset_counter
         except ValidityRecordError as e:
             # A record that cannot be read says the image has no usable pose: its pose must not be sent, not
             # even with quality 0 after validity_timeout_s.
             self._ignored["bad_message"] += 1
             self.get_logger().warn(f"validity record not usable, its pose is dropped: {e}", throttle_duration_sec=5.0)
-            status, confidence = FAILED, None
+            status, confidence, tracker_reset = FAILED, None, None
         try:
-            bridge.on_validity(stamp_ns, status, confidence)
+            bridge.on_validity(stamp_ns, status, confidence, tracker_reset)
         except Exception as e:  # noqa: BLE001
             self._ignored["bad_message"] += 1
             self.get_logger().warn(f"validity record not usable: {e}", throttle_duration_sec=5.0)
+
+    def _max_age_ms(self) -> float:
+        """max_age_ms, or the deprecated max_age_s of an older parameter file when only that one is set."""
+        ms, s = float(self.p["max_age_ms"]), float(self.p.get("max_age_s", 0.0))
+        if s > 0 and ms == 0:
+            self.get_logger().warning(f"parameter max_age_s is deprecated: use max_age_ms ({s * 1000:g})")
+            return s * 1000.0
+        return ms
 
     def _poll(self) -> None:
         if self._bridge is not None:
@@ -385,6 +398,9 @@ class MavlinkBridgeNode(ReleasingLifecycleNode):
             "poses_sent": s.poses_sent,
             "gps_input_sent": s.gps_input_sent,
             "pose_rate_hz": round(s.pose_rate_hz, 2),
+            "latency_ms_p50": "" if s.latency_ms_p50 is None else round(s.latency_ms_p50, 1),
+            "latency_ms_p90": "" if s.latency_ms_p90 is None else round(s.latency_ms_p90, 1),
+            "max_age_ms": round(s.max_age_ms, 1),
             "dropped_total": sum(dropped.values()),
             **{f"dropped_{k}": v for k, v in sorted(dropped.items())},
             "reset_counter": s.reset_counter,

@@ -30,10 +30,18 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 
 from hi2gsloc_ros.localize.result import VALID
-from hi2gsloc_ros.localize.tracking import Tracker, TrackedFrame
+from hi2gsloc_ros.localize.tracking import TrackedFrame, Tracker
 from hi2gsloc_ros.nodes.common import POSE_QOS, LatestOnlyWorker, Param, SharedResources, ms_since, run_node_main
-from hi2gsloc_ros.nodes.conversions import (ERROR, LEVEL_OF_STATUS, OK, WARN, covariance_with_floor, ns_to_stamp,
-                                            pose_with_covariance_msg, validity_from_result)
+from hi2gsloc_ros.nodes.conversions import (
+    ERROR,
+    LEVEL_OF_STATUS,
+    OK,
+    WARN,
+    covariance_with_floor,
+    ns_to_stamp,
+    pose_with_covariance_msg,
+    validity_from_result,
+)
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode, _Job, sparse_localizer_params
 
 NODE_NAME = "tracker"

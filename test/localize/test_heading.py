@@ -142,8 +142,8 @@ def test_heading_options_are_validated():
 
     for bad in ({"heading_candidates": 0}, {"heading_screen_ransac_iterations": 0},
                 {"prior_heading_min_inlier_ratio": 1.5}):
-        with pytest.raises(LocalizerError, match="heading_"):
-            LocalizerConfig(**bad)
+        with pytest.raises(LocalizerError, match="sparse.*heading_"):
+            SparseConfig(**bad)
 
 
 def test_full_pose_prior_gives_the_heading_and_a_wrong_one_falls_back_to_the_search(survey_maps):

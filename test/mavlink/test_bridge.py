@@ -34,7 +34,7 @@ def make_bridge(autopilot):
     bridges = []
 
     def make(url=None, **cfg):
-        cfg.setdefault("max_age_s", 60.0)  # stamps in these tests lie a few seconds in the past
+        cfg.setdefault("max_age_ms", 60000.0)  # stamps in these tests lie a few seconds in the past
         b = MavlinkBridge(BridgeConfig(**cfg), LinkConfig(connection=url or autopilot.url, system_id=1,
                                                           reconnect_min_s=0.1, reconnect_max_s=0.3))
         b.start()
@@ -137,6 +137,35 @@ def test_reset_counter_after_invalid_gap_and_jump(make_bridge, autopilot):
     assert st.invalid_results == 3 and st.dropped.get("not_valid") == 1  # the UNRELIABLE one had a pose
 
 
+def test_tracker_reinitialization_increments_reset_counter(make_bridge, autopilot):
+    """A change of the tracker's reset counter (in its validity records) between two sent poses is a reset, even
+    without a jump or an invalid gap; and the EKF gets the confidence as quality."""
+    bridge = make_bridge(invalid_gap_s=10.0, jump_threshold_m=50.0)
+    t0 = time.time_ns() - 5_000_000_000
+    for k, tracker_reset in enumerate([1, 1, 2, 2]):
+        stamp = t0 + k * 100_000_000
+        bridge.on_pose(stamp, cam_pose(yaw_pose(0.1 * k, 0, 10, 0)))
+        bridge.on_validity(stamp, VALID, 0.25 * (k + 1), tracker_reset)
+    got = autopilot.collect(1.5, types=POSE_TYPES, until=lambda ms: len(ms) >= 4)
+    assert [m.reset_counter for m in got] == [0, 0, 1, 1]
+    assert [m.quality for m in got] == [26, 51, 75, 100]
+    assert "tracker re-initialized" in bridge.stats().last_reset_reason
+
+
+@pytest.mark.parametrize("profile, limit_ms", [("px4", 300.0), ("ardupilot", 250.0)])
+def test_age_limit_follows_the_profile_and_latency_is_reported(make_bridge, autopilot, profile, limit_ms):
+    bridge = make_bridge(profile=profile, max_age_ms=0.0)
+    assert bridge.config.max_age_s * 1000 == limit_ms and bridge.stats().max_age_ms == limit_ms
+    now = time.time_ns()
+    late = now - int((limit_ms + 50) * 1e6)  # just beyond what the EKF could fuse
+    assert feed(bridge, late, yaw_pose(0, 0, 10, 0), validity_first=True) == "dropped:too_old"
+    fresh = now - 100_000_000  # 100 ms old
+    assert feed(bridge, fresh, yaw_pose(0, 0, 10, 0), validity_first=True) == "sent"
+    st = bridge.stats()
+    assert 100.0 <= st.latency_ms_p50 < limit_ms and st.dropped == {"too_old": 1}
+    assert len(autopilot.collect(1.0, types=POSE_TYPES, until=bool)) == 1
+
+
 def test_invalid_results_send_nothing(make_bridge, autopilot):
     bridge = make_bridge()
     now = time.time_ns()
@@ -164,7 +193,7 @@ def test_each_pose_sent_once_never_stale(make_bridge, autopilot):
 
 
 def test_too_old_pose_is_dropped(make_bridge, autopilot):
-    bridge = make_bridge(max_age_s=0.5)
+    bridge = make_bridge(max_age_ms=500.0)
     old = time.time_ns() - 2_000_000_000
     assert bridge.on_validity(old, VALID, 0.9) == "recorded"
     assert bridge.on_pose(old, cam_pose(yaw_pose(0, 0, 5, 0))) == "dropped:too_old"
@@ -280,7 +309,7 @@ def test_no_autopilot_listening_poses_still_sent():
 def test_50hz_stream_arrives_complete_in_order_and_fast(make_bridge, autopilot):
     import threading
 
-    bridge = make_bridge(max_age_s=0.5)
+    bridge = make_bridge(max_age_ms=500.0)
     fed_at: dict[int, float] = {}
     n = 100
 

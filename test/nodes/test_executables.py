@@ -96,8 +96,8 @@ def test_stack_cli_runs_the_graph_and_stops_on_sigint(tmp_path):
         assert proc.poll() is None, proc.communicate()[1][-3000:]
         info = json.loads(infos[0].data)
         assert info["shared_in_process"] is True and info["map_dir"] == str(map_dir)
-        g.wait_for(lambda: g.probe.count_subscribers("/camera/image_raw") >= 2, timeout=30,
-                   what="both localizing nodes subscribed")
+        g.wait_for(lambda: g.probe.count_subscribers("/camera/image_raw") >= 1, timeout=30,
+                   what="the tracker subscribed")
     finally:
         g.close()
         if proc.poll() is None:
@@ -109,7 +109,7 @@ def test_stack_cli_runs_the_graph_and_stops_on_sigint(tmp_path):
             out, err = proc.communicate()
             pytest.fail(f"hi2gsloc-stack did not stop on SIGINT: {err[-2000:]}")
     assert proc.returncode == 0, err[-3000:]
-    assert "running map_server, sparse_localizer, dense_refiner" in err
+    assert "running map_server, tracker" in err
     assert "Traceback" not in err, err[-3000:]
 
 

@@ -14,6 +14,7 @@ from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
 from hi2gsloc_ros.nodes.map_server import MapServer
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode
 from hi2gsloc_ros.nodes.stack import _bridge_class, _flatten
+from hi2gsloc_ros.nodes.tracker import TrackerNode
 
 ROOT = Path(__file__).resolve().parents[2]
 DOMAIN = 65
@@ -48,7 +49,7 @@ def _launch_nodes() -> list[dict]:
 def test_launch_file_names_real_executables():
     scripts = _console_scripts()
     nodes = _launch_nodes()
-    assert {n["executable"] for n in nodes} == {"map_server", "sparse_localizer", "dense_refiner", "mavlink_bridge"}
+    assert {n["executable"] for n in nodes} == {"map_server", "tracker", "mavlink_bridge"}  # the stack's default
     for n in nodes:
         assert n["package"] == "hi2gsloc_ros"
         assert n["name"] == n["executable"]  # the node name the config sections use
@@ -73,7 +74,8 @@ def ctx():
 
 
 NODE_FILES = [("map_server", MapServer, "map_server.yaml"), ("sparse_localizer", SparseLocalizerNode,
-              "sparse_localizer.yaml"), ("dense_refiner", DenseRefinerNode, "dense_refiner.yaml")]
+              "sparse_localizer.yaml"), ("dense_refiner", DenseRefinerNode, "dense_refiner.yaml"),
+              ("tracker", TrackerNode, "tracker.yaml")]
 
 
 @pytest.mark.parametrize("name, cls, fname", NODE_FILES)
@@ -104,7 +106,7 @@ def test_stack_config_sections_are_declared_parameters(ctx, name, cls):
             assert node.has_parameter(key), f"hi2gsloc.yaml {name}.{key} is not a parameter of {name}"
         # /** keys reach the nodes that declare them (map_dir, localizer.* for the localizing nodes)
         common = _flatten(doc["/**"]["ros__parameters"])
-        if name in ("sparse_localizer", "dense_refiner"):
+        if name in ("sparse_localizer", "dense_refiner", "tracker"):
             for key, value in common.items():
                 assert node.get_parameter(key).value == value, key
     finally:

@@ -366,7 +366,7 @@ def test_full_stack_includes_the_mavlink_bridge(graph, scene_and_map):
                   params={"/**": {"map_dir": str(map_dir)},
                           "mavlink_bridge": {"connection": f"udpout:127.0.0.1:{port}"}})
     try:
-        assert list(stack.nodes) == ["map_server", "sparse_localizer", "dense_refiner", "mavlink_bridge"]
+        assert list(stack.nodes) == ["map_server", "tracker", "mavlink_bridge"]  # the shipped config's graph
         stack.start()
         hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
         assert hb is not None and hb.get_srcComponent() == 197
