@@ -47,7 +47,8 @@ LEVEL_OK, LEVEL_WARN, LEVEL_ERROR, LEVEL_STALE = 0, 1, 2, 3
 LEVEL_OF_STATUS = {VALID: LEVEL_OK, UNRELIABLE: LEVEL_WARN, FAILED: LEVEL_ERROR}
 STATUS_OF_LEVEL = {v: k for k, v in LEVEL_OF_STATUS.items()}
 
-KEYS = ("status", "confidence", "inliers", "matches", "timings_ms", "stage", "qvec", "tvec", "tracking", "reset_counter")
+KEYS = ("status", "confidence", "inliers", "matches", "timings_ms", "stage", "qvec", "tvec", "tracking",
+        "reset_counter")
 TRACKING_STATES = ("initializing", "tracking", "lost")
 
 
@@ -240,5 +241,5 @@ class ValidityRecord:
                    reset_counter=number("reset_counter", int, None))
 
 
-__all__ = ["KEYS", "TRACKING_STATES", "LEVEL_ERROR", "LEVEL_OF_STATUS", "LEVEL_OK", "LEVEL_STALE", "LEVEL_WARN", "STATUS_OF_LEVEL",
-           "ValidityRecord", "ValidityRecordError", "level_of_status"]
+__all__ = ["KEYS", "TRACKING_STATES", "LEVEL_ERROR", "LEVEL_OF_STATUS", "LEVEL_OK", "LEVEL_STALE", "LEVEL_WARN",
+           "STATUS_OF_LEVEL", "ValidityRecord", "ValidityRecordError", "level_of_status"]

@@ -86,7 +86,8 @@ class SparseConfig:
             _check(getattr(self, name) > 0, f"sparse.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("nms_radius", "keypoint_border_px", "prior_radius_m", "min_inliers"):
             _check(getattr(self, name) >= 0, f"sparse.{name} must be >= 0, got {getattr(self, name)!r}")
-        _check(0 < self.ransac_confidence < 1, f"sparse.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
+        _check(0 < self.ransac_confidence < 1,
+               f"sparse.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
         _check(0.0 <= self.prior_heading_min_inlier_ratio <= 1.0,
                f"sparse.prior_heading_min_inlier_ratio must be in [0, 1], got {self.prior_heading_min_inlier_ratio}")
         _check(self.heading_candidates >= 1 and self.heading_screen_ransac_iterations >= 1,
@@ -118,14 +119,16 @@ class DenseConfig:
 
     def __post_init__(self) -> None:
         _check(self.matcher in MATCHERS, f"dense.matcher must be one of {MATCHERS}, got {self.matcher!r}")
-        _check(self.subpixel in SUBPIXEL_METHODS, f"dense.subpixel must be one of {SUBPIXEL_METHODS}, got {self.subpixel!r}")
+        _check(self.subpixel in SUBPIXEL_METHODS,
+               f"dense.subpixel must be one of {SUBPIXEL_METHODS}, got {self.subpixel!r}")
         _check(self.coarse_source in COARSE_SOURCES,
                f"dense.coarse_source must be one of {COARSE_SOURCES}, got {self.coarse_source!r}")
         for name in ("temperature", "ransac_threshold_px", "ransac_max_iterations", "max_matches"):
             _check(getattr(self, name) > 0, f"dense.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("num_iterations", "min_inliers", "min_matches", "fine_margin_px"):
             _check(getattr(self, name) >= 0, f"dense.{name} must be >= 0, got {getattr(self, name)!r}")
-        _check(0 < self.ransac_confidence < 1, f"dense.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
+        _check(0 < self.ransac_confidence < 1,
+               f"dense.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
         _check(0 <= self.min_render_alpha < 1, f"dense.min_render_alpha must be in [0, 1), got {self.min_render_alpha}")
 
 
@@ -201,7 +204,7 @@ class LocalizerConfig:
                f"render_backend must be one of {RENDER_BACKENDS}, got {self.render_backend!r}")
 
     @classmethod
-    def from_dict(cls, d: dict | None) -> "LocalizerConfig":
+    def from_dict(cls, d: dict | None) -> LocalizerConfig:
         """Defaults overridden by ``d`` (nested sections; the legacy flat keys are accepted with a warning);
         unknown keys are an error naming the known ones."""
         return settings_from_dict(cls, nest_legacy_keys(d), LocalizerError)

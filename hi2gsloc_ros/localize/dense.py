@@ -58,6 +58,7 @@ class DenseStage:
             depth=True,
             backend=self.render_backend,
         )
+        assert out.features is not None  # rendered with features= (checked not None above), so they come back
         return out.features.permute(2, 0, 1), out.depth, out.alpha, len(cloud)
 
     def iteration(
@@ -75,7 +76,8 @@ class DenseStage:
             valid = (alpha > cfg.min_render_alpha) & (depth > 0) & torch.isfinite(depth)
             frac = float(valid.float().mean())
             if frac < cfg.min_render_valid_fraction:
-                return StageEstimate(name, None, 0, 0, f"render is empty: {100 * frac:.1f} % of pixels covered"), None, None
+                reason = f"render is empty: {100 * frac:.1f} % of pixels covered"
+                return StageEstimate(name, None, 0, 0, reason), None, None
             rf = rf / rf.norm(dim=0, keepdim=True).clamp_min(1e-12)
             rc, rvc = pool_coarse(rf, COARSE_STRIDE, valid)
             if cfg.coarse_source == "pool":
@@ -93,10 +95,12 @@ class DenseStage:
                 qi[:, 0].clamp_(0, cam.width - 1)
                 qi[:, 1].clamp_(0, cam.height - 1)
                 keep = query_valid[qi[:, 1], qi[:, 0]]
-                dm.query_uv, dm.ref_uv, dm.ref_pix, dm.score = dm.query_uv[keep], dm.ref_uv[keep], dm.ref_pix[keep], dm.score[keep]
+                dm.query_uv, dm.ref_uv = dm.query_uv[keep], dm.ref_uv[keep]
+                dm.ref_pix, dm.score = dm.ref_pix[keep], dm.score[keep]
             n = len(dm)
             if n < cfg.min_matches:
-                return StageEstimate(name, None, n, 0, f"only {n} dense matches ({dm.num_coarse} coarse) < {cfg.min_matches}"), None, None
+                reason = f"only {n} dense matches ({dm.num_coarse} coarse) < {cfg.min_matches}"
+                return StageEstimate(name, None, n, 0, reason), None, None
             z = depth[dm.ref_pix[:, 1], dm.ref_pix[:, 0]].double().cpu().numpy()
             ref_uv = dm.ref_uv.double().cpu().numpy()
             p2 = dm.query_uv.double().cpu().numpy()
@@ -111,5 +115,6 @@ class DenseStage:
         if not pnp.success:
             return StageEstimate(name, None, n, 0, pnp.reason), None, None
         if pnp.num_inliers < cfg.min_inliers:
-            return StageEstimate(name, None, n, pnp.num_inliers, f"{pnp.num_inliers} dense inliers < {cfg.min_inliers}"), None, None
+            reason = f"{pnp.num_inliers} dense inliers < {cfg.min_inliers}"
+            return StageEstimate(name, None, n, pnp.num_inliers, reason), None, None
         return StageEstimate(name, pnp.T_cam_world, n, pnp.num_inliers), p2[pnp.inliers], p3[pnp.inliers]

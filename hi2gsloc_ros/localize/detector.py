@@ -17,6 +17,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+
 class DetectorError(ValueError):
     """Bad detector input (shapes, state dict, training data); the message names what is wrong."""
 
@@ -57,7 +58,7 @@ class LandmarkDetector(nn.Module):
         return self(features[None].to(device=p.device, dtype=p.dtype))[0, 0]
 
     @classmethod
-    def from_state_dict(cls, state_dict: dict) -> "LandmarkDetector":
+    def from_state_dict(cls, state_dict: dict) -> LandmarkDetector:
         """Rebuild from a saved state dict (dimension read from the first conv), loaded strictly."""
         try:
             w = state_dict["net.0.weight"]

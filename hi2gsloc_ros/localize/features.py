@@ -26,9 +26,9 @@ from __future__ import annotations
 import importlib.util
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -186,7 +186,8 @@ class DenseFeatureExtractor(ABC):
     def __init__(self, conf: dict | None = None, device: str | torch.device = "cpu") -> None:
         unknown = set(conf or {}) - set(self.default_conf)
         if unknown:
-            raise FeatureExtractorError(f"unknown {self.name} option(s) {sorted(unknown)}; known: {sorted(self.default_conf)}")
+            raise FeatureExtractorError(
+                f"unknown {self.name} option(s) {sorted(unknown)}; known: {sorted(self.default_conf)}")
         self.conf = {**self.default_conf, **(conf or {})}
         self.device = resolve_device(device)
         self.fine_long_edge = int(self.conf["fine_long_edge"])
@@ -200,7 +201,8 @@ class DenseFeatureExtractor(ABC):
 
     def info(self, camera: PinholeCamera | None = None) -> dict:
         """The manifest's extractor record (DESIGN.md §4); input size from ``camera`` when given."""
-        d = {"name": self.name, "dim": int(self.dim), "coarse_stride": COARSE_STRIDE, "fine_long_edge": self.fine_long_edge}
+        d = {"name": self.name, "dim": int(self.dim), "coarse_stride": COARSE_STRIDE,
+             "fine_long_edge": self.fine_long_edge}
         if camera is not None:
             cf = self.fine_camera(camera)
             d.update(input_width=int(cf.width), input_height=int(cf.height))
@@ -222,13 +224,17 @@ class DenseFeatureExtractor(ABC):
         cam_f = fine_camera(camera, grid)
         grey_np = to_grey_fine(image_rgb, grid)
         if rotation_deg is None:
-            coarse, fine, kp = self._extract_grey(torch.from_numpy(grey_np).to(self.device))
+            coarse, fine_or_none, kp = self._extract_grey(torch.from_numpy(grey_np).to(self.device))
+            assert fine_or_none is not None  # _extract_grey computes the fine map unless fine=False is asked for
+            fine = fine_or_none
         else:
             coarse, fine, kp = self.extract_rotated(grey_np, float(rotation_deg))
-        return DenseFeatures(fine=fine, coarse=coarse, keypoint_scores=kp, camera_fine=cam_f, camera_coarse=coarse_camera(cam_f),
-                             image_fine=to_rgb_fine(image_rgb, grid))
+        return DenseFeatures(fine=fine, coarse=coarse, keypoint_scores=kp, camera_fine=cam_f,
+                             camera_coarse=coarse_camera(cam_f), image_fine=to_rgb_fine(image_rgb, grid))
 
-    def extract_rotated(self, grey: np.ndarray, rotation_deg: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def extract_rotated(
+        self, grey: np.ndarray, rotation_deg: float
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """grey [Hf, Wf] float32 -> (coarse [D, Hf/8, Wf/8], fine [D, Hf, Wf], keypoint_scores [Hf, Wf] | None) of
         the image rotated by ``rotation_deg``, resampled back onto the unrotated grid.
 
@@ -245,7 +251,8 @@ class DenseFeatureExtractor(ABC):
         M = cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), rotation_deg, 1.0)
         M[:, 2] += [(side - w) / 2.0, (side - h) / 2.0]
         canvas = cv2.warpAffine(grey, M, (side, side), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
-        coarse_c, fine_c, kp_c = self._extract_grey(torch.from_numpy(canvas).to(self.device), fine=not self.fine_is_upsampled_coarse)
+        coarse_c, fine_c, kp_c = self._extract_grey(torch.from_numpy(canvas).to(self.device),
+                                                    fine=not self.fine_is_upsampled_coarse)
 
         def grid_at(stride: int) -> torch.Tensor:
             # centres of the output cells of size `stride` in fine-pixel index coordinates, mapped to the canvas
@@ -263,7 +270,9 @@ class DenseFeatureExtractor(ABC):
         coarse = F.normalize(back(coarse_c, grid_at(COARSE_STRIDE)), dim=0)
         # A fine map that is the bilinearly upsampled coarse map is the coarse canvas sampled at the fine pixels:
         # one interpolation instead of two, and no [D, side, side] canvas-sized fine map.
-        fine = F.normalize(back(coarse_c if self.fine_is_upsampled_coarse else fine_c, g_fine), dim=0)
+        fine_src = coarse_c if self.fine_is_upsampled_coarse else fine_c
+        assert fine_src is not None  # fine_c was asked for (fine=True) whenever it is used
+        fine = F.normalize(back(fine_src, g_fine), dim=0)
         kp = None if kp_c is None else back(kp_c[None], g_fine)[0]
         return coarse.contiguous(), fine.contiguous(), None if kp is None else kp.contiguous()
 
@@ -272,7 +281,9 @@ class DenseFeatureExtractor(ABC):
     has_keypoint_scores: bool = False  # DenseFeatures.keypoint_scores is not None
 
     @abstractmethod
-    def _extract_grey(self, grey: torch.Tensor, fine: bool = True) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    def _extract_grey(
+        self, grey: torch.Tensor, fine: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """grey [Hf, Wf] float32 in [0, 1] -> (coarse [D, Hf/8, Wf/8], fine [D, Hf, Wf] (None when not ``fine``),
         keypoint_scores [Hf, Wf] | None)."""
 
@@ -344,7 +355,9 @@ class XFeatExtractor(DenseFeatureExtractor):
     fine_is_upsampled_coarse = True
     has_keypoint_scores = True
 
-    def _extract_grey(self, grey: torch.Tensor, fine: bool = True) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    def _extract_grey(
+        self, grey: torch.Tensor, fine: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         x = grey[None, None]  # [1, 1, Hf, Wf]
         feats, kpt_logits, _reliability = self.net(x)  # [1,64,Hc,Wc], [1,65,Hc,Wc], [1,1,Hc,Wc]
         coarse = F.normalize(feats, dim=1)

@@ -63,16 +63,19 @@ def consistency_gate(
         why = sparse.reason if sparse is not None and sparse.reason else "no sparse estimate"
         return GateDecision(FAILED, f"sparse stage produced no pose: {why}")
     if sparse.num_inliers < min_sparse_inliers:
-        return GateDecision(FAILED, f"sparse stage has {sparse.num_inliers} inliers < {min_sparse_inliers}", final_stage="sparse")
+        return GateDecision(FAILED, f"sparse stage has {sparse.num_inliers} inliers < {min_sparse_inliers}",
+                            final_stage="sparse")
 
     iterates = [sparse] + [d for d in dense if d.T_cam_world is not None]
     final = iterates[-1]
     if dense_expected and len(iterates) == 1:
         reasons = "; ".join(f"{d.name}: {d.reason}" for d in dense if d.reason) or "no dense iterations ran"
-        return GateDecision(FAILED, f"dense refinement produced no pose, sparse pose unverified ({reasons})", final_stage="sparse")
+        return GateDecision(FAILED, f"dense refinement produced no pose, sparse pose unverified ({reasons})",
+                            final_stage="sparse")
     min_final = min_dense_inliers if final is not sparse else min_sparse_inliers
     if final.num_inliers < min_final:
-        return GateDecision(FAILED, f"{final.name} has {final.num_inliers} inliers < {min_final}", final_stage=final.name)
+        return GateDecision(FAILED, f"{final.name} has {final.num_inliers} inliers < {min_final}",
+                            final_stage=final.name)
 
     # A dense iterate whose PnP explains only a small share of its matches has locked onto a wrong pose (measured:
     # a 166°-flipped pose whose iterates agreed within 17° had 10-13 % inliers; correct poses >= 34 %).
@@ -86,8 +89,10 @@ def consistency_gate(
     rot, trans = [], []
     worst_rot, worst_trans = None, None
     for a, b in zip(iterates[:-1], iterates[1:]):
-        th = rotation_angle_deg(a.T_cam_world[:3, :3], b.T_cam_world[:3, :3])
-        dt = float(np.linalg.norm(camera_center(a.T_cam_world) - camera_center(b.T_cam_world)))
+        T_a, T_b = a.T_cam_world, b.T_cam_world
+        assert T_a is not None and T_b is not None  # iterates holds only stages that produced a pose (above)
+        th = rotation_angle_deg(T_a[:3, :3], T_b[:3, :3])
+        dt = float(np.linalg.norm(camera_center(T_a) - camera_center(T_b)))
         rot.append(th)
         trans.append(dt)
         if th > max_rotation_deg and worst_rot is None:
@@ -95,15 +100,20 @@ def consistency_gate(
         if max_translation_m is not None and dt > max_translation_m and worst_trans is None:
             worst_trans = (a.name, b.name, dt)
     if worst_rot is not None:
-        a, b, th = worst_rot
-        return GateDecision(UNRELIABLE, f"rotation changed by {th:.1f} deg between {a} and {b} (> {max_rotation_deg:g} deg)", rot, trans, final.name)
+        name_a, name_b, th = worst_rot
+        return GateDecision(UNRELIABLE,
+                            f"rotation changed by {th:.1f} deg between {name_a} and {name_b} "
+                            f"(> {max_rotation_deg:g} deg)", rot, trans, final.name)
     if worst_trans is not None:
-        a, b, dt = worst_trans
-        return GateDecision(UNRELIABLE, f"camera moved {dt:.2f} m between {a} and {b} (> {max_translation_m:g} m)", rot, trans, final.name)
+        name_a, name_b, dt = worst_trans
+        return GateDecision(UNRELIABLE,
+                            f"camera moved {dt:.2f} m between {name_a} and {name_b} (> {max_translation_m:g} m)",
+                            rot, trans, final.name)
     if len(iterates) == 1:
         reason = f"sparse only ({sparse.num_inliers} inliers)"
     else:
-        reason = f"consistent: max rotation change {max(rot):.2f} deg over {len(iterates) - 1} steps, {final.name} {final.num_inliers} inliers"
+        reason = (f"consistent: max rotation change {max(rot):.2f} deg over {len(iterates) - 1} steps, "
+                  f"{final.name} {final.num_inliers} inliers")
     return GateDecision(VALID, reason, rot, trans, final.name)
 
 

@@ -64,7 +64,8 @@ def cosine_topk(
     Returns Matches with idx_a = query index, idx_b = ref index, score = cosine, ordered by query then rank.
     """
     if query.ndim != 2 or ref.ndim != 2 or query.shape[1] != ref.shape[1]:
-        raise ValueError(f"expected query [N, D] and ref [M, D] with equal D, got {tuple(query.shape)} and {tuple(ref.shape)}")
+        raise ValueError(
+            f"expected query [N, D] and ref [M, D] with equal D, got {tuple(query.shape)} and {tuple(ref.shape)}")
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
     dev = query.device
@@ -188,12 +189,14 @@ def _bilinear(fine: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Ten
     grid_sample with align_corners=False uses exactly this convention (-1 = left edge of the first pixel)."""
     _, h, w = fine.shape
     grid = torch.stack([2.0 * x / w - 1.0, 2.0 * y / h - 1.0], dim=-1)[None, None]  # [1, 1, P, 2]
-    out = torch.nn.functional.grid_sample(fine[None].float(), grid, mode="bilinear", padding_mode="border", align_corners=False)
+    out = torch.nn.functional.grid_sample(fine[None].float(), grid, mode="bilinear", padding_mode="border",
+                                          align_corners=False)
     return out[0, :, 0].T
 
 
 def _refine_subpixel(
-    query_fine: torch.Tensor, xq: torch.Tensor, yq: torch.Tensor, ref_feat: torch.Tensor, method: str, temperature: float
+    query_fine: torch.Tensor, xq: torch.Tensor, yq: torch.Tensor, ref_feat: torch.Tensor, method: str,
+    temperature: float,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Sub-pixel offsets (dx, dy) [P] of the query position (xq + 0.5, yq + 0.5) where ref_feat [P, D] fits best.
 
@@ -290,7 +293,8 @@ def coarse_to_fine_matches(
         raise ValueError(f"unknown matcher {method!r}; expected one of {MATCHERS}")
     if subpixel not in SUBPIXEL_METHODS:
         raise ValueError(f"unknown sub-pixel method {subpixel!r}; expected one of {SUBPIXEL_METHODS}")
-    for name, t in (("query_fine", query_fine), ("ref_fine", ref_fine), ("query_coarse", query_coarse), ("ref_coarse", ref_coarse)):
+    for name, t in (("query_fine", query_fine), ("ref_fine", ref_fine), ("query_coarse", query_coarse),
+                    ("ref_coarse", ref_coarse)):
         if t.ndim != 3:
             raise ValueError(f"{name} must be [D, H, W], got shape {tuple(t.shape)}")
     d, hq, wq = query_coarse.shape
@@ -355,6 +359,7 @@ def coarse_to_fine_matches(
         sim = (fq @ fr).masked_fill(~r_in[:, None, :], _MASKED_SIM)  # [B, s², side²]
         fm = mutual_matches(sim, method, temperature, fine_threshold)
         if len(fm):
+            assert fm.batch is not None  # sim is batched [B, s², side²], so the matches carry their batch index
             ok = r_in[fm.batch, fm.idx_b]
             fm = Matches(fm.idx_a[ok], fm.idx_b[ok], fm.score[ok], fm.batch[ok])
         if len(fm) == 0:
@@ -377,7 +382,9 @@ def coarse_to_fine_matches(
     return DenseMatches(query_uv, ref_uv, pr, sc, len(coarse))
 
 
-def pool_coarse(fine: torch.Tensor, factor: int = 8, valid: torch.Tensor | None = None, min_valid_fraction: float = 0.5):
+def pool_coarse(
+    fine: torch.Tensor, factor: int = 8, valid: torch.Tensor | None = None, min_valid_fraction: float = 0.5
+):
     """Coarse map by factor×factor average pooling of a fine map, renormalised per cell.
 
     fine [D, H, W] -> coarse [D, H//factor, W//factor]; with valid [H, W] bool, only valid pixels are averaged and

@@ -28,8 +28,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -156,6 +156,7 @@ def _grey(img: np.ndarray) -> np.ndarray:
     import cv2
 
     a = np.asarray(img)
+    f: np.ndarray  # float32 [H, W] or [H, W, 3]; cv2 returns its own array type
     if a.dtype == np.uint8:
         f = a.astype(np.float32)
     else:
@@ -171,7 +172,7 @@ def normalize_image(grey: np.ndarray, config: PhotometricConfig, valid: np.ndarr
     only (normalised convolution) so background does not bleed into the border of the content."""
     import cv2
 
-    g = grey.astype(np.float32)
+    g: np.ndarray = grey.astype(np.float32)  # cv2 returns its own array type
     if config.pre_blur_sigma_px > 0:
         g = cv2.GaussianBlur(g, (0, 0), config.pre_blur_sigma_px)
     if config.normalization == "none":
@@ -204,7 +205,7 @@ def _to_u8(n: np.ndarray) -> np.ndarray:
 def _dis(config: PhotometricConfig):
     import cv2
 
-    d = cv2.DISOpticalFlow_create(_DIS_PRESETS[config.dis_preset])
+    d = cv2.DISOpticalFlow_create(_DIS_PRESETS[config.dis_preset])  # type: ignore[attr-defined]  # not in cv2's stubs
     d.setFinestScale(int(config.dis_finest_scale))
     d.setPatchSize(int(config.dis_patch_size))
     d.setPatchStride(int(config.dis_patch_stride))
@@ -279,7 +280,7 @@ def photometric_correspondences(
     valid_r = covered & _depth_ok(depth, cfg.max_depth_step)
     stats["render_valid_fraction"] = float(valid_r.mean())
     if not valid_r.any():
-        return _empty("render is empty: no pixel with alpha >= %.2f and a valid depth" % cfg.min_alpha, stats)
+        return _empty(f"render is empty: no pixel with alpha >= {cfg.min_alpha:.2f} and a valid depth", stats)
     b = int(cfg.border_px)
     inner = np.zeros((H, W), bool)
     inner[b:H - b, b:W - b] = True
@@ -291,7 +292,7 @@ def photometric_correspondences(
     nr = normalize_image(gr, cfg, covered)
     # Texture: the min eigenvalue of the structure tensor of the normalised render, so "textured" means the
     # same thing in a dark and in a bright region; flat areas stay at ~0 thanks to the std floor.
-    eig = cv2.cornerMinEigenVal(nr, 3, 3)
+    eig = cv2.cornerMinEigenVal(nr, 3, ksize=3)
     textured = eig >= cfg.min_eig
 
     # --- grid of candidate render pixels ---------------------------------------------------------------------
@@ -423,7 +424,12 @@ def refine_pose_photometric(
         rinfo: dict = {}
         tr = time.perf_counter()
         try:
-            img = rendered if (k == 0 and rendered is not None) else render_fn(T)
+            if k == 0 and rendered is not None:
+                img = rendered
+            else:
+                # rendered or render_fn is given (checked above), and later rounds run only with render_fn
+                assert render_fn is not None
+                img = render_fn(T)
         except (ValueError, RuntimeError) as e:  # a render failure ends refinement, not the process
             img = None
             rinfo["reason"] = f"render failed: {type(e).__name__}: {e}"
@@ -461,6 +467,7 @@ def refine_pose_photometric(
                     _finish(info, t_start, T0, None)
             best.reason = f"round {k + 1}: {fail}; kept round {k}"
             break
+        assert pnp is not None and pnp.T_cam_world is not None  # no failure: the PnP ran and found a pose
         p2, p3 = m.query_uv[pnp.inliers], m.points3d[pnp.inliers]
         err = reprojection_errors(pnp.T_cam_world, p2, p3, camera)
         moved = _mean_motion_px(T, pnp.T_cam_world, p3, camera)
@@ -474,6 +481,8 @@ def refine_pose_photometric(
         # Converged: re-rendering would move the points by less than the flow's own noise.
         if moved < cfg.converge_px:
             break
+    # max_iterations >= 1 (PhotometricConfig checks it) and every round returns, breaks with best set, or sets it
+    assert best is not None
     return best, _finish(info, t_start, T0, best.T_cam_world)
 
 
@@ -527,6 +536,7 @@ class PhotometricStage:
             alpha = out.alpha.cpu().numpy()
             if coverage_out is not None and not coverage_out:
                 coverage_out.append(float((alpha > 0.5).mean()))
+            assert out.rgb is not None and out.depth is not None  # with_rgb=True; depth is render's default
             return out.rgb.cpu().numpy(), out.depth.cpu().numpy(), alpha
 
         try:

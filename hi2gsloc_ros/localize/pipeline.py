@@ -27,7 +27,13 @@ from hi2gsloc_ros.geometry.poses import camera_center
 from hi2gsloc_ros.localize.config import LocalizerConfig, LocalizerError
 from hi2gsloc_ros.localize.dense import DenseStage
 from hi2gsloc_ros.localize.detector import LandmarkDetector
-from hi2gsloc_ros.localize.features import DenseFeatures, create_extractor, fine_camera, fine_grid_for, heading_rotation_deg
+from hi2gsloc_ros.localize.features import (
+    DenseFeatures,
+    create_extractor,
+    fine_camera,
+    fine_grid_for,
+    heading_rotation_deg,
+)
 from hi2gsloc_ros.localize.gate import consistency_gate, pose_confidence, pose_covariance
 from hi2gsloc_ros.localize.photometric import PhotometricStage
 from hi2gsloc_ros.localize.query import QueryInput
@@ -72,7 +78,8 @@ class Localizer:
         positions = np.asarray(lm.positions, dtype=np.float64)
         if positions.ndim != 2 or positions.shape[1] != 3 or len(positions) == 0:
             raise LocalizerError(f"map has no usable landmarks (positions shape {positions.shape})")
-        feats = torch.as_tensor(np.array(lm.features, dtype=np.float32)).to(self.device)  # copy: the store shares read-only arrays
+        # copy: the store shares read-only arrays
+        feats = torch.as_tensor(np.array(lm.features, dtype=np.float32)).to(self.device)
         if feats.ndim != 2 or feats.shape[0] != len(positions):
             raise LocalizerError(f"landmark features {tuple(feats.shape)} do not match {len(positions)} positions")
         if feats.shape[1] != self.extractor.dim:
@@ -131,7 +138,9 @@ class Localizer:
         feats, reason = self.query_input.features(query, rotation)
         return feats, None if feats is None else query.valid_fine, reason, _ms(t0)
 
-    def keypoints(self, features: DenseFeatures, query_valid: torch.Tensor | None = None, extractor_keypoints: bool = False):
+    def keypoints(
+        self, features: DenseFeatures, query_valid: torch.Tensor | None = None, extractor_keypoints: bool = False
+    ):
         """See SparseStage.keypoints."""
         return self.sparse.keypoints(features, query_valid, extractor_keypoints)
 
@@ -215,9 +224,12 @@ class Localizer:
         final = ([est] + [d for d in chain if d.T_cam_world is not None])[-1]
         cov = None
         if p2 is not None and len(p2) >= 4:
+            # 2D and 3D inliers come as a pair from every stage; a SparseOutput with features has its camera
+            assert p3 is not None and sparse.camera is not None
             cov = pose_covariance(
                 T, p2, p3, sparse.camera, pixel_sigma_floor=gate.pixel_sigma_floor,
-                position_sigma_floor_m=gate.position_sigma_floor_m, rotation_sigma_floor_deg=gate.rotation_sigma_floor_deg,
+                position_sigma_floor_m=gate.position_sigma_floor_m,
+                rotation_sigma_floor_deg=gate.rotation_sigma_floor_deg,
             )
         conf = 0.0
         if decision.status == VALID:

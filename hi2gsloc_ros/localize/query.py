@@ -60,7 +60,8 @@ class QueryInput:
         if not isinstance(camera, (PinholeCamera, CameraModel)):
             return None, f"camera must be a PinholeCamera or CameraModel, got {type(camera).__name__}"
         if (camera.width, camera.height) != (w, h):
-            return None, f"image is {w}x{h} but its camera is {camera.width}x{camera.height}; pass the image's own intrinsics"
+            return None, (f"image is {w}x{h} but its camera is {camera.width}x{camera.height}; "
+                          "pass the image's own intrinsics")
         valid = None
         if isinstance(camera, CameraModel):
             if camera.is_distorted:

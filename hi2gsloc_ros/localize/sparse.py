@@ -61,7 +61,10 @@ class PosePrior:
 
     def center(self) -> np.ndarray:
         """Camera position [3] in the map frame."""
-        return self.position if self.position is not None else camera_center(self.T_cam_world)
+        if self.position is not None:
+            return self.position
+        assert self.T_cam_world is not None  # __post_init__ requires one of the two
+        return camera_center(self.T_cam_world)
 
 
 @dataclass
@@ -215,7 +218,7 @@ class SparseStage:
         qi = self.query_input
         if not qi.canonical_heading:
             feats, reason = qi.features(query, None)
-            if reason:
+            if feats is None:  # features() gives a reason exactly when it gives no features
                 return refused_output(reason, {"features": _ms(t0)})
             return self.from_features(feats, prior, query.valid_fine, {"features": _ms(t0)})
         n = self.config.heading_candidates
@@ -229,7 +232,8 @@ class SparseStage:
             log.info("prior heading rejected (%s inliers of %s matches): searching %d headings",
                      first.estimate.num_inliers, first.estimate.num_matches, n)
             out = self._at_headings(query, prior, searched, time.perf_counter())
-            out.timings_ms = {k: out.timings_ms.get(k, 0.0) + first.timings_ms.get(k, 0.0) for k in ("features", "sparse")}
+            out.timings_ms = {k: out.timings_ms.get(k, 0.0) + first.timings_ms.get(k, 0.0)
+                              for k in ("features", "sparse")}
             return out
         return self._at_headings(query, prior, searched, t0)
 
@@ -248,7 +252,7 @@ class SparseStage:
             tf = time.perf_counter()
             feats, reason = qi.features(query, rotation)
             t_feat += _ms(tf)
-            if reason:
+            if feats is None:  # features() gives a reason exactly when it gives no features
                 return refused_output(reason, {"features": t_feat})
             out = self.from_features(feats, prior, query.valid_fine, extractor_keypoints=kps,
                                      max_ransac_iterations=cfg.heading_screen_ransac_iterations if screen else None)
@@ -257,6 +261,7 @@ class SparseStage:
                 best, best_rotation = out, rotation
         assert best is not None and best_rotation is not None  # rotations is never empty
         if screen:
+            assert best.features is not None  # from_features' outputs carry the features they were given
             out = self.from_features(best.features, prior, best.query_valid)
             t_sparse += out.timings_ms["sparse"]
             if _sparse_rank(out) >= _sparse_rank(best) or best.estimate.T_cam_world is None:
@@ -273,7 +278,7 @@ class SparseStage:
         tf = time.perf_counter()
         feats, reason = qi.features(query, rotation)
         timings["features"] += _ms(tf)
-        if reason:
+        if feats is None:  # features() gives a reason exactly when it gives no features
             return refused_output(reason, timings)
         return SparseOutput(best.estimate, feats, feats.camera_fine, timings, query.valid_fine, best.inlier_points2d,
                             best.inlier_points3d)

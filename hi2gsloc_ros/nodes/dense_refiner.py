@@ -31,11 +31,33 @@ from sensor_msgs.msg import CameraInfo, Image
 
 from hi2gsloc_ros.formats.image_codec import ImageDecodeError, decode_image
 from hi2gsloc_ros.localize.result import FAILED, VALID
-from hi2gsloc_ros.nodes.common import (POSE_QOS, SENSOR_QOS, VALIDITY_QOS, LatestOnlyWorker, Param, SharedResources, StampBuffer,
-                     ms_since, run_node_main, topic_params)
-from hi2gsloc_ros.nodes.conversions import (ERROR, WARN, LEVEL_OF_STATUS, T_base_cam_from_params, T_cam_world_from_pose_msg,
-                          T_map_base, covariance_with_floor, ns_to_stamp, pose_with_covariance_msg, stamp_to_ns,
-                          transform_stamped, validity_from_result, validity_msg)
+from hi2gsloc_ros.nodes.common import (
+    POSE_QOS,
+    SENSOR_QOS,
+    VALIDITY_QOS,
+    LatestOnlyWorker,
+    Param,
+    SharedResources,
+    StampBuffer,
+    ms_since,
+    run_node_main,
+    topic_params,
+)
+from hi2gsloc_ros.nodes.conversions import (
+    ERROR,
+    LEVEL_OF_STATUS,
+    WARN,
+    T_base_cam_from_params,
+    T_cam_world_from_pose_msg,
+    T_map_base,
+    covariance_with_floor,
+    ns_to_stamp,
+    pose_with_covariance_msg,
+    stamp_to_ns,
+    transform_stamped,
+    validity_from_result,
+    validity_msg,
+)
 from hi2gsloc_ros.nodes.localizer_base import LocalizingNode
 
 NODE_NAME = "dense_refiner"

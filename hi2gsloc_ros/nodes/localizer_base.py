@@ -8,8 +8,18 @@ from typing import Any
 
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 
-from hi2gsloc_ros.nodes.common import (ReleasingLifecycleNode, CameraInfoCache, DiagnosticsReporter, LATCHED_QOS, SENSOR_QOS, Param, SharedResources,
-                     StageStats, declare_params, stats_check)
+from hi2gsloc_ros.nodes.common import (
+    LATCHED_QOS,
+    SENSOR_QOS,
+    CameraInfoCache,
+    DiagnosticsReporter,
+    Param,
+    ReleasingLifecycleNode,
+    SharedResources,
+    StageStats,
+    declare_params,
+    stats_check,
+)
 from hi2gsloc_ros.nodes.conversions import ERROR, OK, WARN, CameraInfoError, camera_from_camera_info, camera_info_key
 
 # Parameters whose values are lists of mixed or nested types cannot be ROS parameters; LocalizerConfig fields

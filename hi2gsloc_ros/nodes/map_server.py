@@ -23,8 +23,21 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import String
 
-from hi2gsloc_ros.nodes.common import (ReleasingLifecycleNode, LATCHED_QOS, POSE_QOS, DiagnosticsReporter, LatestOnlyWorker, Param, SharedResources,
-                     StageStats, declare_params, ms_since, run_node_main, stats_check, topic_params)
+from hi2gsloc_ros.nodes.common import (
+    LATCHED_QOS,
+    POSE_QOS,
+    DiagnosticsReporter,
+    LatestOnlyWorker,
+    Param,
+    ReleasingLifecycleNode,
+    SharedResources,
+    StageStats,
+    declare_params,
+    ms_since,
+    run_node_main,
+    stats_check,
+    topic_params,
+)
 from hi2gsloc_ros.nodes.conversions import ERROR, OK, WARN, geo_origin_from_manifest
 
 NODE_NAME = "map_server"

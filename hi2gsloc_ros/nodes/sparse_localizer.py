@@ -30,11 +30,32 @@ from sensor_msgs.msg import CameraInfo, Image, NavSatFix, NavSatStatus
 
 from hi2gsloc_ros.formats.image_codec import ImageDecodeError, decode_image
 from hi2gsloc_ros.localize.result import FAILED
-from hi2gsloc_ros.nodes.common import (POSE_QOS, SENSOR_QOS, VALIDITY_QOS, LatestOnlyWorker, Param, SharedResources, StampBuffer,
-                     ms_since, run_node_main, topic_params)
-from hi2gsloc_ros.nodes.conversions import (ERROR, OK, WARN, T_cam_world_from_pose_msg, covariance_with_floor, geo_origin_from_manifest,
-                          geodetic_to_enu, ns_to_stamp, pose_with_covariance_msg, sparse_status_msg, stamp_to_ns,
-                          validity_msg)
+from hi2gsloc_ros.nodes.common import (
+    POSE_QOS,
+    SENSOR_QOS,
+    VALIDITY_QOS,
+    LatestOnlyWorker,
+    Param,
+    SharedResources,
+    StampBuffer,
+    ms_since,
+    run_node_main,
+    topic_params,
+)
+from hi2gsloc_ros.nodes.conversions import (
+    ERROR,
+    OK,
+    WARN,
+    T_cam_world_from_pose_msg,
+    covariance_with_floor,
+    geo_origin_from_manifest,
+    geodetic_to_enu,
+    ns_to_stamp,
+    pose_with_covariance_msg,
+    sparse_status_msg,
+    stamp_to_ns,
+    validity_msg,
+)
 from hi2gsloc_ros.nodes.localizer_base import LocalizingNode
 
 NODE_NAME = "sparse_localizer"
@@ -301,7 +322,8 @@ class SparseLocalizerNode(LocalizingNode):
             self.shared.handoff.put(job.stamp_ns, sparse, job.frame_id)
         cov = covariance_with_floor(None, self.p["position_sigma_floor_m"],
                                     math.radians(self.p["rotation_sigma_floor_deg"]),
-                                    self.p["sparse_position_sigma_m"], math.radians(self.p["sparse_rotation_sigma_deg"]))
+                                    self.p["sparse_position_sigma_m"],
+                                    math.radians(self.p["sparse_rotation_sigma_deg"]))
         # The status first: a refiner in another process reads the inlier counts from it.
         self._publish("sparse_status", sparse_status_msg(stamp, job.frame_id, name, True, est.reason,
                                                          inliers=est.num_inliers, matches=est.num_matches,

@@ -168,7 +168,7 @@ class Stack:
             if isinstance(node, LifecycleNode) and node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
                 raise StackError(f"{name}: activate failed")
 
-    def start(self) -> "Stack":
+    def start(self) -> Stack:
         """Configure, activate and spin in a background thread (tests); ``stop`` ends it."""
         self.configure_and_activate()
         self._thread = threading.Thread(target=self._spin, name="hi2gsloc_stack", daemon=True)
