@@ -38,7 +38,7 @@ hi2gsloc_stack:                   # read by hi2gsloc-stack only: which nodes to 
         rounds: 2
         dense_fallback: true
         lost_after: 3
-        verify_period_s: 5.0
+        verify_period_s: 10.0
 
 map_server:
   ros__parameters:

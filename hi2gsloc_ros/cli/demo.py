@@ -23,7 +23,6 @@ import json
 import os
 import shutil
 import sys
-import threading
 import time
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
@@ -131,48 +130,6 @@ def _map_ok(map_dir: Path) -> bool:
 
 
 # ------------------------------------------------------------------------------------------------ MAVLink
-class MavlinkListener:
-    """A pymavlink endpoint on 127.0.0.1 standing in for the autopilot: counts what the bridge sends and answers
-    with an autopilot HEARTBEAT (PX4, quadrotor) once per second, like a flight controller on the link would."""
-
-    def __init__(self):
-        from pymavlink import mavutil
-
-        self.mavutil = mavutil
-        # Port 0: the OS picks a free port, no race with other programs.
-        self.conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", dialect="common", source_system=1,
-                                               source_component=1)
-        self.port = self.conn.port.getsockname()[1]
-        self.counts: dict[str, int] = {}
-        self.odometry: list[dict] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="mavlink-listener", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        mav = self.mavutil.mavlink
-        last_hb = 0.0
-        while not self._stop.is_set():
-            msg = self.conn.recv_match(blocking=True, timeout=0.2)
-            if msg is not None and msg.get_type() != "BAD_DATA":
-                t = msg.get_type()
-                self.counts[t] = self.counts.get(t, 0) + 1
-                if t == "ODOMETRY":
-                    self.odometry.append({"time_usec": msg.time_usec, "xyz": (msg.x, msg.y, msg.z),
-                                          "frame_id": msg.frame_id, "quality": msg.quality,
-                                          "reset_counter": msg.reset_counter})
-            now = time.monotonic()
-            if now - last_hb > 1.0 and getattr(self.conn, "last_address", None):
-                self.conn.mav.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0,
-                                             mav.MAV_STATE_ACTIVE)
-                last_hb = now
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
-        self.conn.close()
-
-
 # ------------------------------------------------------------------------------------------------ steps
 def make_scene(out: Path, state: dict, fresh: bool) -> Path:
     from hi2gsloc_ros.synthetic import generate_scene
@@ -240,6 +197,7 @@ class _StackKeepingBridgeStats:
 
 def replay(out: Path, scene_dir: Path, map_dir: Path, device: str, max_frames: int | None):
     from hi2gsloc_ros.evaluation.replay import ReplayConfig, run_replay
+    from hi2gsloc_ros.evaluation.stream import MavlinkListener
 
     listener = MavlinkListener()
     _say(f"  MAVLink: pymavlink listener (stand-in autopilot) on udp 127.0.0.1:{listener.port}")

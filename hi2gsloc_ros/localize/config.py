@@ -162,22 +162,31 @@ class TrackingConfig:
     correction_gsd: float = 10.0  # allowed correction of the prediction, in ground pixels at the scene depth ...
     speed_error_mps: float = 5.0  # ... plus this error of the predicted velocity times the time since the last pose
     correction_deg: float = 3.0
-    rate_error_dps: float = 30.0
+    rate_error_dps: float = 60.0
+    # Without a velocity yet (one pose after a cold relocalization) the prediction is that pose: the correction
+    # may then be what the vehicle's top speed and yaw rate allow over dt
+    max_speed_mps: float = 20.0
+    max_yaw_rate_dps: float = 90.0
     max_prediction_s: float = 2.0  # a last pose older than this is not tracked from (LOST)
     lost_after: int = 3  # consecutive failed frames -> LOST
+    # After a cold relocalization (seconds late), the frames that came meanwhile are tracked this far apart, at
+    # most catch_up_rounds times over, to reach the present before tracking declares itself (see Tracker)
+    catch_up_step_s: float = 0.25
+    catch_up_rounds: int = 4
     warmup_frames: int = 2  # frames after a (re)start whose confidence is halved
     # Independent verification: a cold relocalization of a tracked frame every verify_period_s; a valid cold
     # pose farther than verify_max_gsd ground pixels / verify_max_deg from the tracked one resets the tracker.
-    verify_period_s: float = 5.0
+    verify_period_s: float = 10.0
     verify_max_gsd: float = 10.0
     verify_max_deg: float = 3.0
 
     def __post_init__(self) -> None:
-        for name in ("rounds", "lost_after", "min_inliers"):
+        for name in ("rounds", "lost_after", "min_inliers", "catch_up_rounds"):
             _check(getattr(self, name) >= 1, f"tracking.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("min_coverage", "min_inlier_ratio"):
             _check(0.0 <= getattr(self, name) <= 1.0, f"tracking.{name} must be in [0, 1], got {getattr(self, name)}")
         for name in ("correction_gsd", "speed_error_mps", "correction_deg", "rate_error_dps", "max_prediction_s",
+                     "catch_up_step_s", "max_speed_mps", "max_yaw_rate_dps",
                      "verify_period_s", "verify_max_gsd", "verify_max_deg"):
             v = float(getattr(self, name))
             _check(math.isfinite(v) and v >= 0, f"tracking.{name} must be finite and >= 0, got {v}")

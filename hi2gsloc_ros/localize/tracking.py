@@ -13,7 +13,8 @@ The tracking gate has the promise of the consistency gate — never a wrong pose
 - the final PnP has ≥ ``min_inliers`` inliers explaining ≥ ``min_inlier_ratio`` of its matches;
 - the correction from the prediction is what the motion allows: ≤ ``correction_gsd`` ground pixels +
   ``speed_error_mps`` · dt in position and ≤ ``correction_deg`` + ``rate_error_dps`` · dt in rotation, dt the
-  time since the last valid pose (a prediction 30 m / 20° off is refused, not "corrected").
+  time since the last valid pose; with one pose only (no velocity yet) the vehicle's ``max_speed_mps`` and
+  ``max_yaw_rate_dps`` replace the velocity errors (a prediction 30 m / 20° off is refused, not "corrected").
 Failing it the frame is ``unreliable`` with the reason; ``lost_after`` failures in a row → LOST.
 
 States: INITIALIZING (no pose yet) → TRACKING → LOST (→ INITIALIZING on the next cold attempt). Every (re)start
@@ -23,8 +24,8 @@ tracked pose; a disagreement beyond the gate resets the tracker (one locked onto
 survive).
 
 Confidence of a tracked pose = inlier support (``gate.pose_confidence``) × agreement with the prediction
-(exp(−½ (correction / limit)²) for position and rotation) × a state factor (the first frames after a (re)start
-count less until the motion model has two poses).
+(exp(−½ (correction / limit)²) for position and rotation) × residual (1 / (1 + (median inlier reprojection
+error / 0.5 px)²)) × a state factor (the first frames after a (re)start count half).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,12 +42,15 @@ from hi2gsloc_ros.geometry.poses import camera_center, invert_pose, pose_errors
 from hi2gsloc_ros.localize.config import TrackingConfig
 from hi2gsloc_ros.localize.features import fine_camera, to_rgb_fine
 from hi2gsloc_ros.localize.gate import pose_confidence, pose_covariance
+from hi2gsloc_ros.localize.pnp import reprojection_errors
 from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID, LocalizationResult, StageEstimate
 
 INITIALIZING = "initializing"
 TRACKING = "tracking"
 LOST = "lost"
 STATES = (INITIALIZING, TRACKING, LOST)
+# median inlier reprojection error at which a tracked pose's confidence is halved
+RESIDUAL_SCALE_PX = 0.5
 
 
 def _so3_log(R: np.ndarray) -> np.ndarray:
@@ -58,7 +63,7 @@ def _so3_log(R: np.ndarray) -> np.ndarray:
     if math.pi - angle < 1e-6:  # near 180°: the axis from the symmetric part
         axis = np.sqrt(np.clip((np.diag(R) + 1.0) / 2.0, 0.0, None))
         axis *= np.sign(w + (w == 0))
-        return angle * axis / max(np.linalg.norm(axis), 1e-12)
+        return angle * axis / max(float(np.linalg.norm(axis)), 1e-12)
     return angle / (2.0 * math.sin(angle)) * w
 
 
@@ -152,10 +157,12 @@ def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1000.0
 
 
-def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt_s: float
-                ) -> tuple[LocalizationResult, float | None, float | None]:
+def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt_s: float,
+                velocity_known: bool = True) -> tuple[LocalizationResult, float | None, float | None]:
     """Align one frame to the map from the predicted pose ``T_pred`` [4, 4] (``dt_s`` since the last valid pose)
-    and apply the tracking gate. -> (result, correction_m, correction_deg); never raises for bad data."""
+    and apply the tracking gate. ``velocity_known``: the prediction extrapolates a measured velocity (else it is
+    the last pose itself, and the gate allows what the vehicle's top speed and yaw rate allow).
+    -> (result, correction_m, correction_deg); never raises for bad data."""
     cfg = localizer.config
     tc: TrackingConfig = cfg.tracking
     t0 = time.perf_counter()
@@ -178,8 +185,10 @@ def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt
     timings["features"] = _ms(t0)
 
     gsd = localizer._gsd_at(T_pred, cam)
-    limit_m = tc.correction_gsd * gsd + tc.speed_error_mps * max(dt_s, 0.0)
-    limit_deg = tc.correction_deg + tc.rate_error_dps * max(dt_s, 0.0)
+    speed = tc.speed_error_mps if velocity_known else tc.max_speed_mps
+    rate = tc.rate_error_dps if velocity_known else tc.max_yaw_rate_dps
+    limit_m = tc.correction_gsd * gsd + speed * max(dt_s, 0.0)
+    limit_deg = tc.correction_deg + rate * max(dt_s, 0.0)
     coverage: list[float] = []
 
     def run_photometric(T_from):
@@ -208,8 +217,10 @@ def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt
             if st.T_cam_world is not None:
                 photo, q2b, q3b = run_photometric(st.T_cam_world)
                 p2, p3 = (q2b, q3b) if photo.T_cam_world is not None else (q2, q3)
-    final = photo if photo.T_cam_world is not None else (dense[-1] if dense and dense[-1].T_cam_world is not None else None)
-    if final is None:
+    final = photo if photo.T_cam_world is not None else None
+    if final is None and dense and dense[-1].T_cam_world is not None:
+        final = dense[-1]
+    if final is None or final.T_cam_world is None:
         why = photo.reason or "photometric stage produced no pose"
         if dense:
             why += f"; dense fallback: {dense[-1].reason or 'no pose'}"
@@ -223,8 +234,9 @@ def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt
     min_inl = max(tc.min_inliers, 4)
     ratio = final.num_inliers / max(final.num_matches, 1)
     if final.num_inliers < min_inl or ratio < tc.min_inlier_ratio:
-        return out(UNRELIABLE, f"tracking gate: {final.num_inliers} inliers of {final.num_matches} matches (need "
-                               f"{min_inl} and {100 * tc.min_inlier_ratio:.0f} %)", dense=dense, photo=photo), dt_m, dr_deg
+        why = (f"tracking gate: {final.num_inliers} inliers of {final.num_matches} matches (need {min_inl} and "
+               f"{100 * tc.min_inlier_ratio:.0f} %)")
+        return out(UNRELIABLE, why, dense=dense, photo=photo), dt_m, dr_deg
     g = cfg.gate
     cov = None
     if p2 is not None and len(p2) >= 4:
@@ -233,6 +245,12 @@ def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt
                               rotation_sigma_floor_deg=g.rotation_sigma_floor_deg)
     conf = pose_confidence(final.num_inliers, final.num_matches, min_inl, g.confidence_count_scale)
     conf *= math.exp(-0.5 * (dt_m / max(limit_m, 1e-6)) ** 2) * math.exp(-0.5 * (dr_deg / max(limit_deg, 1e-6)) ** 2)
+    if p2 is not None and len(p2):
+        # residual term: the photometric stage's inliers reproject to ~0.1 px when the alignment holds; a pose
+        # that explains its matches only to a pixel or more (a dense-only pose, a blurred or changed scene) is
+        # less certain than its inlier count says
+        res_px = float(np.median(reprojection_errors(T, p2, p3, cam)))
+        conf *= 1.0 / (1.0 + (res_px / RESIDUAL_SCALE_PX) ** 2)
     reason = (f"tracked: {final.name} {final.num_inliers}/{final.num_matches} inliers, corrected the prediction by "
               f"{dt_m:.2f} m / {dr_deg:.2f} deg")
     return out(VALID, reason, T, dense, photo, float(conf), cov), dt_m, dr_deg
@@ -290,14 +308,14 @@ class Tracker:
         """Track one frame from ``T_pred`` (from ``predict``) and update the state."""
         last = self.motion.last_stamp_ns
         dt = 0.0 if last is None else max(0.0, (stamp_ns - last) * 1e-9)
-        result, dm, dd = track_frame(self.localizer, image_rgb, camera, T_pred, dt)
+        result, dm, dd = track_frame(self.localizer, image_rgb, camera, T_pred, dt, self.motion.num_poses >= 2)
         with self._lock:
             if self.state != TRACKING:  # reset by the verifier while this frame was being tracked
                 result = LocalizationResult(UNRELIABLE, f"tracker reset while tracking this frame: "
                                             f"{self.transitions[-1][2] if self.transitions else ''}",
                                             result.T_cam_world, result.sparse, result.dense, result.timings_ms,
                                             0.0, result.covariance, result.photometric)
-            elif result.status == VALID:
+            elif result.status == VALID and result.T_cam_world is not None:  # a valid result carries a pose
                 self.failures = 0
                 self.frames_since_reset += 1
                 if self.frames_since_reset <= self.config.warmup_frames:
@@ -313,27 +331,68 @@ class Tracker:
                     self._set_state(stamp_ns, LOST, f"{self.failures} frames failed tracking: {result.reason}")
             return TrackedFrame(result, self.state, "track", self.reset_counter, dm, dd)
 
-    def relocalize(self, image_rgb: np.ndarray, camera, stamp_ns: int, prior=None) -> TrackedFrame:
-        """Cold relocalization of one frame; a valid pose (re)starts tracking from it."""
+    def relocalize(self, image_rgb: np.ndarray, camera, stamp_ns: int, prior=None,
+                   catch_up: Callable[[int], list] | None = None) -> TrackedFrame:
+        """Cold relocalization of one frame; a valid pose (re)starts tracking from it.
+
+        catch_up(after_stamp_ns) -> [(stamp_ns, image, camera), ...] in stamp order: the frames that arrived
+        after ``after_stamp_ns`` (the caller buffers them while the cold path runs, which takes seconds). The
+        tracker tracks through them, ``catch_up_step_s`` apart, up to the newest, before it declares TRACKING:
+        the present is then predicted from a pose a fraction of a second old, not seconds old. A catch-up frame
+        that fails tracking leaves the tracker LOST (the cold pose itself stays valid: it passed the gate)."""
         with self._lock:
             if self.state == LOST:
                 self._set_state(stamp_ns, INITIALIZING, "cold relocalization")
         result = self.localizer.localize(image_rgb, camera, prior)
         with self._lock:
-            started = False
-            if result.status == VALID and self.state != TRACKING:
-                newer = self.motion.last_stamp_ns
-                if newer is None or stamp_ns > newer:
-                    self.motion.reset()
-                    self.motion.update(stamp_ns, result.T_cam_world)
-                    self.reset_counter += 1
-                    self.failures = 0
-                    self.frames_since_reset = 0
-                    self._set_state(stamp_ns, TRACKING, "cold relocalization valid")
-                    started = True
-            if started:
+            newer = self.motion.last_stamp_ns
+            start = (result.status == VALID and result.T_cam_world is not None and self.state != TRACKING
+                     and (newer is None or stamp_ns > newer))
+            if start:
+                self.motion.reset()
+                self.motion.update(stamp_ns, result.T_cam_world)
+                self.failures = 0
+                self.frames_since_reset = 0
                 result.confidence *= 0.5  # one pose, no motion yet: the first poses count less
+        if not start:
             return TrackedFrame(result, self.state, "cold", self.reset_counter)
+        why = self._catch_up(stamp_ns, catch_up) if catch_up is not None else ""
+        with self._lock:
+            if why:
+                self.motion.reset()
+                self._set_state(stamp_ns, LOST, why)
+            else:
+                self.reset_counter += 1
+                self._set_state(stamp_ns, TRACKING, "cold relocalization valid")
+            return TrackedFrame(result, self.state, "cold", self.reset_counter)
+
+    def _catch_up(self, stamp_ns: int, frames_after: Callable[[int], list]) -> str:
+        """Track from the cold pose at ``stamp_ns`` through the frames that came since (see relocalize).
+        -> "" when caught up, else why not."""
+        step_ns = int(self.config.catch_up_step_s * 1e9)
+        last = int(stamp_ns)
+        for _round in range(self.config.catch_up_rounds):
+            frames = [f for f in frames_after(last) if f[0] > last]
+            if not frames:
+                return ""
+            picked, t_prev = [], last
+            for f in frames:
+                if f[0] - t_prev >= step_ns:
+                    picked.append(f)
+                    t_prev = f[0]
+            if not picked or picked[-1][0] != frames[-1][0]:
+                picked.append(frames[-1])  # always end on the newest frame
+            for s, image, camera in picked:
+                T_pred = self.motion.predict(s)
+                if T_pred is None:
+                    return f"catch-up: no prediction {(s - last) * 1e-9:.2f} s after the last pose"
+                dt = (s - last) * 1e-9
+                r, _, _ = track_frame(self.localizer, image, camera, T_pred, dt, self.motion.num_poses >= 2)
+                if r.status != VALID or r.T_cam_world is None:
+                    return f"catch-up after the cold pose failed: {r.reason}"
+                self.motion.update(s, r.T_cam_world)
+                last = s
+        return ""
 
     def process(self, image_rgb: np.ndarray, camera, stamp_ns: int, prior=None, odometry=None) -> TrackedFrame:
         """One frame, synchronously: tracked while TRACKING, cold otherwise (a frame whose tracking fails is not
@@ -360,7 +419,7 @@ class Tracker:
         agree (or the cold pose is not valid: no evidence), else the reason the tracker was reset."""
         with self._lock:
             T_tr = self._tracked.get(int(stamp_ns))
-            if T_tr is None or cold.status != VALID or self.state != TRACKING:
+            if T_tr is None or cold.status != VALID or cold.T_cam_world is None or self.state != TRACKING:
                 return ""
             cam_c = camera_center(T_tr)
             ground = float(np.median(self.localizer.landmark_positions[:, 2]))

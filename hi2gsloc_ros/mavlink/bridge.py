@@ -362,7 +362,8 @@ class MavlinkBridge:
         if self._last_sent_stamp is None or self._last_T_map_body is None:
             return ""
         cfg = self.config
-        if tracker_reset is not None and self._last_tracker_reset is not None and tracker_reset != self._last_tracker_reset:
+        last_tracker = self._last_tracker_reset
+        if tracker_reset is not None and last_tracker is not None and tracker_reset != last_tracker:
             return f"the tracker re-initialized (its reset counter {self._last_tracker_reset} -> {tracker_reset})"
         dist = float(np.linalg.norm(T_map_body[:3, 3] - self._last_T_map_body[:3, 3]))
         angle = rotation_angle_deg(T_map_body[:3, :3], self._last_T_map_body[:3, :3])

@@ -9,7 +9,8 @@ frame gets a "failed"/"dropped" record):
   a few hundred ms); otherwise it is handed to the cold path if that is idle, or gets a "failed" record saying a
   cold relocalization is running;
 - the cold path: full relocalization (heading search, sparse, dense, photometric, gate) of the frames handed to
-  it; a valid pose (re)starts tracking. While tracking, it also re-localizes a tracked frame every
+  it; a valid pose (re)starts tracking, after the tracker has caught up through the frames that arrived
+  meanwhile (remembered ``BACKLOG_SPACING_S`` apart). While tracking, it also re-localizes a tracked frame every
   ``localizer.tracking.verify_period_s`` and resets the tracker when the two disagree. The cold path never
   blocks the tracking path (frames keep flowing while it runs).
 
@@ -21,7 +22,9 @@ transitions on /diagnostics.
 
 from __future__ import annotations
 
+import collections
 import math
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -45,6 +48,8 @@ from hi2gsloc_ros.nodes.conversions import (
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode, _Job, sparse_localizer_params
 
 NODE_NAME = "tracker"
+BACKLOG_FRAMES = 64
+BACKLOG_SPACING_S = 0.2  # under the catch-up step: 64 frames hold ~13 s, longer than a cold relocalization
 
 
 def tracker_params() -> list[Param]:
@@ -73,6 +78,10 @@ class TrackerNode(SparseLocalizerNode):
         super().__init__(shared=shared, params=tracker_params(), **kwargs)
         self.tracker: Tracker | None = None
         self._cold: LatestOnlyWorker | None = None
+        # Frames received while not tracking, for the catch-up after a cold relocalization (Tracker.relocalize):
+        # thinned to BACKLOG_SPACING_S apart, bounded.
+        self._backlog: collections.deque = collections.deque(maxlen=BACKLOG_FRAMES)
+        self._backlog_lock = threading.Lock()
         self.diagnostics.register("tracking", self._tracking_check)
 
     # ------------------------------------------------------------------------------------------ lifecycle
@@ -121,6 +130,8 @@ class TrackerNode(SparseLocalizerNode):
     def release(self) -> None:
         super().release()
         self.tracker = None
+        with self._backlog_lock:
+            self._backlog.clear()
 
     # ------------------------------------------------------------------------------------------ processing
     def _process(self, job: _Job) -> None:
@@ -133,6 +144,7 @@ class TrackerNode(SparseLocalizerNode):
         self.stats.latency("queue", queue_ms)
         T_pred = tracker.predict(job.stamp_ns)
         if T_pred is None:
+            self._remember(job)
             accepted, replaced = cold.try_submit(_ColdJob(job, verify=False)) if cold.idle() else (False, None)
             if not accepted:
                 self._fail(job.stamp_ns, job.frame_id, f"{tracker.state}: a cold relocalization of an earlier frame "
@@ -167,7 +179,7 @@ class TrackerNode(SparseLocalizerNode):
                 self.stats.set_last(tracker.state, why, WARN)
                 self.get_logger().warning(why)
             return
-        frame = tracker.relocalize(job.image, job.camera, job.stamp_ns, job.prior)
+        frame = tracker.relocalize(job.image, job.camera, job.stamp_ns, job.prior, catch_up=self._frames_after)
         self.stats.latency("cold", ms_since(t0))
         sparse = frame.result.sparse
         if sparse is not None and sparse.T_cam_world is not None:
@@ -184,6 +196,19 @@ class TrackerNode(SparseLocalizerNode):
         if not cj.verify:
             self._fail(cj.job.stamp_ns, cj.job.frame_id, f"localizer error: {type(e).__name__}: {e}", "cold",
                        count="errors")
+
+    def _remember(self, job: _Job) -> None:
+        with self._backlog_lock:
+            if self._backlog and job.stamp_ns - self._backlog[-1][0] < BACKLOG_SPACING_S * 1e9:
+                return
+            self._backlog.append((job.stamp_ns, job.image, job.camera))
+
+    def _frames_after(self, stamp_ns: int) -> list:
+        """The remembered frames newer than ``stamp_ns`` (stamp order); older ones are forgotten."""
+        with self._backlog_lock:
+            while self._backlog and self._backlog[0][0] <= stamp_ns:
+                self._backlog.popleft()
+            return list(self._backlog)
 
     # --------------------------------------------------------------------------------------------- output
     def _publish_frame(self, job: _Job, frame: TrackedFrame, extra: dict) -> None:
@@ -210,7 +235,8 @@ class TrackerNode(SparseLocalizerNode):
         if tr is None:
             return ERROR, "not configured", {}
         level = OK if tr.state == "tracking" else WARN
-        values = {"state": tr.state, "reset_counter": tr.reset_counter, "pose_rate_hz": f"{self.stats.rate_hz('poses'):.2f}"}
+        values = {"state": tr.state, "reset_counter": tr.reset_counter,
+                  "pose_rate_hz": f"{self.stats.rate_hz('poses'):.2f}"}
         if tr.transitions:
             s, state, why = tr.transitions[-1]
             values.update(last_transition_stamp_ns=s, last_transition=f"{state}: {why}")

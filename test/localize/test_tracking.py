@@ -28,7 +28,8 @@ def _T(x, y, yaw_deg, z=ALTITUDE):
 def _nadir(x, y, yaw_deg, z=ALTITUDE):
     """A nadir camera at (x, y, z) (no terrain following: exact constant-velocity motion)."""
     yaw = math.radians(yaw_deg)
-    R_wc = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]]) @ np.diag([1.0, -1.0, -1.0])
+    Rz = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
+    R_wc = Rz @ np.diag([1.0, -1.0, -1.0])
     T_wc = np.eye(4)
     T_wc[:3, :3], T_wc[:3, 3] = R_wc, [x, y, z]
     return invert_pose(T_wc)
@@ -159,3 +160,29 @@ def test_verifier_resets_a_tracker_on_the_wrong_place(tiny):
     tracker2.process(image, TRAIN_CAM, 0)
     tracker2._tracked[0] = tracker2.motion.predict(0)
     assert tracker2.verify(0, cold) == "" and tracker2.state == TRACKING
+
+
+def test_cold_relocalization_catches_up_to_the_present(tiny):
+    """A cold relocalization takes seconds: the frames that came meanwhile are tracked through before tracking
+    declares itself, so the next prediction starts from the newest frame, not from the cold one."""
+    tm, loc = tiny
+    tracker = Tracker(loc)
+    flight = [(k * NS // 10, _T(-6.0 + 0.4 * k, 0.0, 2.0 * k)) for k in range(21)]  # 4 m/s, 20 deg/s, 2 s
+    frames = [(s, _frame(tm, T), TRAIN_CAM) for s, T in flight]
+    asked = []
+
+    def frames_after(stamp):
+        asked.append(stamp)
+        return [f for f in frames[1:] if f[0] > stamp]
+
+    f = tracker.relocalize(frames[0][1], TRAIN_CAM, frames[0][0], catch_up=frames_after)
+    assert f.result.status == VALID and f.state == TRACKING and tracker.reset_counter == 1
+    assert tracker.motion.last_stamp_ns == flight[-1][0]  # caught up to the newest frame
+    te, ae = pose_errors(tracker.motion.predict(flight[-1][0]), flight[-1][1])
+    assert te < 0.5 * GSD and ae < 0.15
+    # a catch-up through frames that cannot be tracked leaves the tracker LOST, the cold pose still valid
+    lost = Tracker(loc)
+    blank = np.full((TRAIN_CAM.height, TRAIN_CAM.width, 3), 128, np.uint8)
+    f = lost.relocalize(frames[0][1], TRAIN_CAM, 0, catch_up=lambda s: [(NS // 2, blank, TRAIN_CAM)])
+    assert f.result.status == VALID and f.state == LOST and lost.reset_counter == 0
+    assert "catch-up after the cold pose failed" in lost.transitions[-1][2]

@@ -96,7 +96,8 @@ def test_streamed_flight_is_tracked_and_a_flood_gets_one_record_per_image(graph,
         # How many frames are tracked depends on this machine's speed (0.1-0.5 s a frame here, CPU shared; rates are
         # measured by benchmarks/bench_tracking.py): the rest are dropped for a newer frame, each with its record.
         assert len(tracked) >= 3, {s: (r.status, r.stage, r.reason) for s, r in recs.items()}
-        assert all(r.status == "valid" and r.reset_counter == 1 for r in tracked), [(r.status, r.reason) for r in tracked]
+        assert all(r.status == "valid" and r.reset_counter == 1 for r in tracked), \
+            [(r.status, r.reason) for r in tracked]
         # frames not tracked were dropped (a newer frame arrived while the tracker was busy), never silently lost
         assert all(r.stage == "track" or r.reason.startswith("dropped") for s, r in recs.items() if s != frames[0][0])
         # valid poses only, and sub-GSD (see test/localize/test_tracking.py)
@@ -143,7 +144,8 @@ def test_kidnap_goes_lost_and_reacquires(graph, tiny):
         for s, T in before + after:
             img_pub.publish(image_msg(render_rgb(tiny.cloud, TRAIN_CAM, T), s))
             sent.append(s)
-            graph.wait_for(lambda n=len(sent): len(validity) >= n, timeout=60, what=f"record {len(sent)}")
+            n_sent = len(sent)
+            graph.wait_for(lambda n=n_sent: len(validity) >= n, timeout=60, what=f"record {n_sent}")
             if stack.nodes["tracker"].tracker.reset_counter >= 2 and s in dict(after):
                 break
         recs = _records(graph, validity)
