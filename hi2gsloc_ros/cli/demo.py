@@ -2,17 +2,19 @@
 
     python -m hi2gsloc_ros.cli.demo --out demo_out [--fresh]
 
-1. generate the default procedural aerial scene and flight (hi2gsloc_ros.synthetic, fixed seed): the map inputs
-   (COLMAP model, images, reference 3DGS PLY) and a rosbag2 flight with exact ground truth;
+1. generate the default procedural aerial scene (hi2gsloc_ros.synthetic, fixed seed): the map inputs (COLMAP
+   model, images, reference 3DGS PLY);
 2. build its feature Gaussian map (mapping.build_map);
-3. replay the flight through the real node graph (map_server, sparse_localizer, dense_refiner, mavlink_bridge in
-   one process, over DDS, /clock sim time) while the MAVLink bridge sends ODOMETRY over UDP to a pymavlink
-   listener on 127.0.0.1 standing in for the autopilot;
-4. print the accuracy / reliability / latency table and where the report is (demo_out/report/report.md).
+3. render a 30 s flight over it at 10 Hz (a racetrack at 8 m/s with a fast 90° yaw turn, 3 s over-exposed, a
+   100 m kidnap; images ray cast from the scene, not the map);
+4. stream that flight in real time, as a camera driver does (wall-clock stamps), into the node graph of
+   ``hi2gsloc-stack`` (map_server, tracker, mavlink_bridge in one process, over DDS) while the MAVLink bridge
+   sends ODOMETRY over UDP to a pymavlink listener on 127.0.0.1 standing in for the autopilot;
+5. print what the autopilot got (rate, interval and latency percentiles, the share of intervals PX4 and
+   ArduPilot fuse, accuracy, state transitions) and write demo_out/report/tracking.md with a timeline plot.
 
-Steps 1 and 2 are reused when their outputs exist, are complete and were made with the same settings (a second
-`make demo` only replays); --fresh redoes everything. The sizes below are chosen so that the whole demo, map
-building included, finishes well within 20 minutes on a 2-core CPU (measured numbers in the README).
+Steps 1 to 3 are reused when their outputs exist, are complete and were made with the same settings (a second
+`make demo` only streams); --fresh redoes everything. Measured numbers: README.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ import sys
 import time
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
+
+import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported anywhere: ODOMETRY is MAVLink 2 only
 
@@ -174,61 +178,78 @@ def make_map(out: Path, scene_dir: Path, state: dict, fresh: bool) -> Path:
     return map_dir
 
 
-class _StackKeepingBridgeStats:
-    """The replay's in-process stack, reading the MAVLink bridge's counters (sent, dropped by reason) just before
-    the stack shuts down, so the demo can account for every valid pose."""
-
-    def __init__(self, cfg, context):
-        from hi2gsloc_ros.evaluation.replay import start_stack_in_process
-
-        self.handle = start_stack_in_process(cfg, context)
-        self.bridge_stats = None
-
-    def shutdown(self) -> None:
-        node = self.handle.stack.nodes.get("mavlink_bridge")
-        bridge = getattr(node, "_bridge", None)
-        if bridge is not None:
-            try:
-                self.bridge_stats = bridge.stats()
-            except Exception:  # noqa: BLE001 - counters are informative only
-                pass
-        self.handle.shutdown()
+DEMO_FLIGHT = {"rate_hz": 10.0, "duration_s": 30.0, "speed_mps": 8.0, "kidnap_m": 100.0}
 
 
-def replay(out: Path, scene_dir: Path, map_dir: Path, device: str, max_frames: int | None):
-    from hi2gsloc_ros.evaluation.replay import ReplayConfig, run_replay
-    from hi2gsloc_ros.evaluation.stream import MavlinkListener
+def make_flight(out: Path, state: dict, fresh: bool):
+    """The demo flight and its images (cached in out/flight_frames.npy)."""
+    from hi2gsloc_ros.evaluation.stream import continuous_flight, render_flight
+    from hi2gsloc_ros.synthetic.scene import build_world
 
-    listener = MavlinkListener()
-    _say(f"  MAVLink: pymavlink listener (stand-in autopilot) on udp 127.0.0.1:{listener.port}")
-    # The synthetic query flight covers ~21 m between images (2 Hz): above the bridge's default 3 m jump threshold
-    # every pose would count as a reset; 60 m still flags a real relocalization jump.
-    bridge = {"connection": f"udpout:127.0.0.1:{listener.port}", "profile": "px4", "message": "odometry",
-              "jump_threshold_m": 60.0}
-    cfg = ReplayConfig(
-        map_dir=map_dir, bag_path=scene_dir / "flight_bag", out_dir=out / "report", through_ros=True, rate=1.0,
-        force=True, device=device, max_frames=max_frames,
-        stack_params={"nodes": ["map_server", "sparse_localizer", "dense_refiner", "mavlink_bridge"],
-                      "mavlink_bridge": bridge},
-    )
-    stacks: list[_StackKeepingBridgeStats] = []
+    cfg = scene_config()
+    world = build_world(cfg)
+    cam = cfg.camera_model().pinhole()
+    flight = continuous_flight(world.terrain, world.extent, cfg.altitude, cfg.tilt_deg, DEMO_FLIGHT["rate_hz"],
+                               DEMO_FLIGHT["duration_s"], speed_mps=DEMO_FLIGHT["speed_mps"],
+                               kidnap_m=DEMO_FLIGHT["kidnap_m"], seed=SEED)
+    cache = out / "flight_frames.npy"
+    key = _digest([cfg, DEMO_FLIGHT])
+    if (fresh or state.get("flight") != key) and cache.exists():
+        cache.unlink()
+    images = render_flight(world, cam, flight, cache, supersample=1)
+    state["flight"] = key
+    _save_state(out, state)
+    return flight, images, cam, cfg.gsd_m
 
-    def factory(c, context):
-        stacks.append(_StackKeepingBridgeStats(c, context))
-        return stacks[-1]
 
-    try:
-        outcome = run_replay(cfg, stack_factory=factory)
-        # The last ODOMETRY may still be in flight on the loopback: wait (up to 3 s) until the listener has as
-        # many as the bridge wrote, instead of a fixed pause (one run in four of an earlier 0.5 s pause came up
-        # one short; whether that one was late or lost is not known).
-        sent = stacks[0].bridge_stats.poses_sent if stacks and stacks[0].bridge_stats is not None else None
-        deadline = time.monotonic() + (3.0 if sent else 0.5)
-        while time.monotonic() < deadline and not (sent and listener.counts.get("ODOMETRY", 0) >= sent):
-            time.sleep(0.05)
-    finally:
-        listener.close()
-    return outcome, listener, (stacks[0].bridge_stats if stacks else None)
+def stream(out: Path, map_dir: Path, flight, images, cam, gsd_m: float, device: str) -> dict:
+    from hi2gsloc_ros.evaluation.plots import plot_stream_timeline
+    from hi2gsloc_ros.evaluation.stream import stream_flight, summarize_stream
+
+    res = stream_flight(map_dir, cam, images, flight.rate_hz, domain_id=int(os.environ.get("ROS_DOMAIN_ID", 42)),
+                        localizer={"device": device})
+    s = summarize_stream(res, flight, gsd_m)
+    report = out / "report"
+    report.mkdir(parents=True, exist_ok=True)
+    t0 = res.stamps_ns[0] if res.stamps_ns else 0
+    od = sorted(res.odometry, key=lambda m: m["arrival_ns"])
+    cap = np.array([(m["time_usec"] * 1000 - t0) / 1e9 for m in od])
+    arr = np.array([(m["arrival_ns"] - t0) / 1e9 for m in od])
+    plot_stream_timeline(report / "tracking_timeline.png", cap, arr, [(a, b) for a, b in s["transitions"]],
+                         [(e.kind, e.start_s, e.end_s) for e in flight.events], flight.times_s[-1])
+    s["report"] = str(report / "tracking.md")
+    (report / "tracking.md").write_text(_report_md(s))
+    (report / "tracking.json").write_text(json.dumps(s, indent=1, default=str))
+    return s
+
+
+def _table(s: dict) -> str:
+    st = s["statuses"]
+    reacq = "; ".join(f"{a['event']} after {a['cold_relocalizations']} cold relocalization(s), {a['after_s']} s"
+                      if a["reacquired"] else f"{a['event']}: not re-acquired" for a in s["reacquisition"])
+    rows = [
+        ("frames", f"{s['frames']} at {s['camera_hz']:g} Hz: valid {st['valid']}, unreliable {st['unreliable']}, "
+                   f"failed {st['failed']} (by mode: {s['modes']})"),
+        ("poses to the autopilot", f"{s['odometry_received']} ODOMETRY, {s['pose_rate_hz']} Hz"),
+        ("interval between poses", f"p50 {s['interval_ms_p50']} ms, p90 {s['interval_ms_p90']} ms; "
+                                   f"< 200 ms (PX4 fuses): {s['share_intervals_lt_200ms']}, "
+                                   f"< 250 ms (ArduPilot): {s['share_intervals_lt_250ms']}"),
+        ("capture -> MAVLink", f"p50 {s['latency_ms_p50']} ms, p90 {s['latency_ms_p90']} ms "
+                               f"(bridge age limit {s['bridge'].get('max_age_ms')} ms)"),
+        ("accuracy (valid)", f"median {s['median_te_gsd']} GSD / {s['median_ae_deg']} deg, p90 {s['p90_te_gsd']} "
+                             f"GSD; valid-but-wrong {s['valid_but_wrong']}"),
+        ("re-acquisition", reacq or "-"),
+        ("tracker states", ", ".join(f"{t:g} s {state}" for t, state in s["transitions"][:12])),
+        ("confidence vs error", f"Spearman rho {s['confidence_error_spearman']} (negative: higher confidence, lower "
+                                f"error)"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def _report_md(s: dict) -> str:
+    return ("# hi2gsloc demo: tracking report\n\n```\n" + _table(s) + "\n```\n\n"
+            "![interval, latency and tracker state over the flight](tracking_timeline.png)\n")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -236,9 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out)")
     ap.add_argument("--fresh", action="store_true", help="regenerate the scene and rebuild the map")
     ap.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
-    ap.add_argument("--max-frames", type=int, default=None, help="replay only the first N images")
     args = ap.parse_args(argv)
-    from hi2gsloc_ros.evaluation.replay import ReplayError
 
     # Keep DDS on this machine (the Makefile sets the same); a demo must not talk to other robots' graphs.
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -251,39 +270,33 @@ def main(argv: list[str] | None = None) -> int:
     state = _load_state(out)
     timings: dict[str, float] = {}
     try:
-        with _Step(1, 3, f"generate the procedural aerial scene and flight (seed {SEED})") as s:
+        with _Step(1, 4, f"generate the procedural aerial scene (seed {SEED})") as s:
             scene_dir = make_scene(out, state, args.fresh)
         timings["scene"] = s.seconds
-        with _Step(2, 3, "build the feature Gaussian map") as s:
+        with _Step(2, 4, "build the feature Gaussian map") as s:
             map_dir = make_map(out, scene_dir, state, args.fresh)
         timings["map"] = s.seconds
-        with _Step(3, 3, "replay the flight through the node graph (DDS, /clock) with the MAVLink bridge") as s:
-            outcome, listener, bridge_stats = replay(out, scene_dir, map_dir, args.device, args.max_frames)
-        timings["replay"] = s.seconds
-    except (DemoError, ReplayError) as e:
+        with _Step(3, 4, "render a 30 s flight at 10 Hz (yaw turn, blind segment, kidnap)") as s:
+            flight, images, cam, gsd_m = make_flight(out, state, args.fresh)
+        timings["flight"] = s.seconds
+        with _Step(4, 4, "stream it in real time through map_server + tracker + mavlink_bridge (DDS, UDP)") as s:
+            summary = stream(out, map_dir, flight, images, cam, gsd_m, args.device)
+        timings["stream"] = s.seconds
+    except DemoError as e:
         # Anything else is a bug in the embedded default and keeps its traceback.
         print(f"hi2gsloc-demo: error: {e}", file=sys.stderr)
         return 1
     total = time.perf_counter() - t_all
-    m = outcome.metrics
-    n_valid = m["counts"]["valid"]
-    odo = listener.counts.get("ODOMETRY", 0)
     print()
     print("=" * 72)
-    print("hi2gsloc demo: results")
+    print("hi2gsloc demo: what the autopilot got")
     print("=" * 72)
-    print(outcome.summary())
-    print(f"MAVLink: {odo} ODOMETRY messages received by the listener for {n_valid} valid poses "
-          f"({listener.counts.get('HEARTBEAT', 0)} HEARTBEATs; all: {dict(sorted(listener.counts.items()))})")
-    if bridge_stats is not None:
-        print(f"MAVLink bridge: {bridge_stats.poses_received} poses in, {bridge_stats.poses_sent} sent, dropped "
-              f"{dict(bridge_stats.dropped) or 'none'}, reset_counter {bridge_stats.reset_counter}")
+    print(_table(summary))
     print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()) + f", total {total:.1f} s")
-    print(f"report: {outcome.out_dir / 'report.md'}")
-    summary = {"timings_s": timings, "total_s": total, "mavlink_counts": listener.counts,
-               "odometry_received": odo, "valid_poses": n_valid, "report": str(outcome.out_dir / "report.md")}
-    (out / "demo_summary.json").write_text(json.dumps(summary, indent=2))
-    if n_valid and odo == 0:
+    print(f"report: {summary['report']}")
+    (out / "demo_summary.json").write_text(json.dumps({"timings_s": timings, "total_s": total, **summary},
+                                                      indent=2, default=str))
+    if summary["statuses"]["valid"] and summary["odometry_received"] == 0:
         print("hi2gsloc-demo: error: valid poses were produced but no ODOMETRY reached the listener",
               file=sys.stderr)
         return 1

@@ -183,3 +183,38 @@ def write_plots(out_dir: str | Path, frames: list[FrameEval], gsd_m: float | Non
             fn(out_dir / fname, frames)
         written[name] = fname
     return written
+
+
+def plot_stream_timeline(path: Path, capture_s: np.ndarray, arrival_s: np.ndarray, states: list[tuple[float, str]],
+                         events: list[tuple[str, float, float]], duration_s: float) -> Path:
+    """What a streamed flight delivered to the autopilot, over time.
+
+    capture_s / arrival_s [M]: capture stamp and arrival at the autopilot of each ODOMETRY (s from the start);
+    states: (t_s, tracker state) transitions; events: (kind, start_s, end_s) of the flight (yaw turn, blind,
+    kidnap). Top: interval between consecutive poses, with PX4's 200 ms and ArduPilot's 250 ms fusion limits;
+    middle: capture -> MAVLink latency; bottom: the tracker state."""
+    fig, axes = plt.subplots(3, 1, figsize=(9, 6.5), sharex=True, gridspec_kw={"height_ratios": [3, 3, 1]})
+    colours = {"yaw_turn": "#f2d0a4", "blind": "#cccccc", "kidnap": "#f4a6a6"}
+    for ax in axes:
+        for kind, a, b in events:
+            ax.axvspan(a, max(b, a + 0.3), color=colours.get(kind, "#dddddd"), alpha=0.6, lw=0)
+    if len(capture_s) > 1:
+        axes[0].plot(capture_s[1:], np.diff(capture_s) * 1e3, ".", ms=3, color="#1f77b4")
+    axes[0].axhline(200, color="#d62728", ls="--", lw=1, label="PX4 EKF2: < 200 ms")
+    axes[0].axhline(250, color="#ff7f0e", ls=":", lw=1, label="ArduPilot EKF3: < 250 ms")
+    axes[0].set_yscale("log")
+    axes[0].set_ylabel("interval between poses [ms]")
+    axes[0].legend(loc="upper right", fontsize=8)
+    if len(capture_s):
+        axes[1].plot(capture_s, (arrival_s - capture_s) * 1e3, ".", ms=3, color="#2ca02c")
+    axes[1].set_ylabel("capture -> MAVLink [ms]")
+    levels = {"initializing": 0, "lost": 1, "tracking": 2}
+    if states:
+        ts = [t for t, _ in states] + [duration_s]
+        ys = [levels.get(s, 0) for _, s in states]
+        axes[2].step(ts, ys + [ys[-1]], where="post", color="black")
+    axes[2].set_yticks(list(levels.values()), list(levels.keys()), fontsize=8)
+    axes[2].set_xlabel("flight time [s] (shaded: yaw turn, blind, kidnap)")
+    axes[2].set_xlim(0, duration_s)
+    fig.tight_layout()
+    return _save(fig, path)
