@@ -179,7 +179,7 @@ def _rss_mb() -> float:
 
 def stream_flight(map_dir: Path, camera, images: np.ndarray, rate_hz: float, *, domain_id: int = 90,
                   profile: str = "px4", localizer: dict | None = None, loops: int = 1, settle_s: float = 8.0,
-                  rss_every_s: float | None = None) -> StreamResult:
+                  rss_every_s: float | None = None, tracker: dict | None = None) -> StreamResult:
     """Publish ``images`` [N, H, W, 3] at ``rate_hz`` in real time (``loops`` times: a soak) into the one-process
     stack with the MAVLink bridge sending to a pymavlink listener. ``camera``: the images' PinholeCamera."""
     import rclpy
@@ -200,6 +200,7 @@ def stream_flight(map_dir: Path, camera, images: np.ndarray, rate_hz: float, *, 
         "/**": {"map_dir": str(map_dir), "localizer": localizer or {}},
         "mavlink_bridge": {"connection": f"udpout:127.0.0.1:{listener.port}", "profile": profile,
                            "jump_threshold_m": 50.0},
+        **({"tracker": tracker} if tracker else {}),
     })
     probe = rclpy.create_node("stream_probe", context=ctx)
     records: dict[int, tuple[int, object]] = {}

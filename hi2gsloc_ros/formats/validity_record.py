@@ -137,6 +137,8 @@ class ValidityRecord:
         tracked frame, else sparse), its timings plus ``extra_timings`` (node-side queue / transport times), its
         pose when it has one, and the tracker's state and reset counter for the tracker's records."""
         last = result.dense[-1] if result.dense else (result.photometric or result.sparse)
+        if stage == "track" and result.photometric is not None and result.photometric.T_cam_world is not None:
+            last = result.photometric  # a tracked pose is the photometric stage's (after a dense fallback too)
         timings = dict(result.timings_ms)
         timings.update(extra_timings or {})
         return cls.with_pose(result.status, result.reason, T_cam_world=result.T_cam_world,

@@ -153,7 +153,6 @@ class GateConfig:
 class TrackingConfig:
     """Tracking between cold relocalizations (``localize.tracking``)."""
 
-    enabled: bool = True  # track between cold relocalizations (False: every frame is a cold relocalization)
     rounds: int = 2  # photometric render -> flow -> PnP rounds from the prediction
     dense_fallback: bool = True  # one dense iteration from the prediction when the photometric stage fails
     min_coverage: float = 0.5  # share of the fine grid the map's render covers at the prediction
@@ -169,10 +168,15 @@ class TrackingConfig:
     max_yaw_rate_dps: float = 90.0
     max_prediction_s: float = 2.0  # a last pose older than this is not tracked from (LOST)
     lost_after: int = 3  # consecutive failed frames -> LOST
-    # After a cold relocalization (seconds late), the frames that came meanwhile are tracked this far apart, at
-    # most catch_up_rounds times over, to reach the present before tracking declares itself (see Tracker)
+    # After a cold relocalization (seconds late), the frames that came meanwhile are tracked at least this far
+    # apart (and 1.5x a tracking step's measured time), at most catch_up_max_steps of them, to reach the present
+    # before tracking declares itself (see Tracker)
     catch_up_step_s: float = 0.25
-    catch_up_rounds: int = 4
+    catch_up_max_steps: int = 100
+    # The photometric stage while tracking: fewer points and an earlier stop than a cold query's (the prediction
+    # is within a pixel or two: one round usually converges, and ~1000 flow vectors pin the pose)
+    max_points: int = 1000
+    converge_px: float = 0.25
     warmup_frames: int = 2  # frames after a (re)start whose confidence is halved
     # Independent verification: a cold relocalization of a tracked frame every verify_period_s; a valid cold
     # pose farther than verify_max_gsd ground pixels / verify_max_deg from the tracked one resets the tracker.
@@ -181,12 +185,12 @@ class TrackingConfig:
     verify_max_deg: float = 3.0
 
     def __post_init__(self) -> None:
-        for name in ("rounds", "lost_after", "min_inliers", "catch_up_rounds"):
+        for name in ("rounds", "lost_after", "min_inliers", "catch_up_max_steps", "max_points"):
             _check(getattr(self, name) >= 1, f"tracking.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("min_coverage", "min_inlier_ratio"):
             _check(0.0 <= getattr(self, name) <= 1.0, f"tracking.{name} must be in [0, 1], got {getattr(self, name)}")
         for name in ("correction_gsd", "speed_error_mps", "correction_deg", "rate_error_dps", "max_prediction_s",
-                     "catch_up_step_s", "max_speed_mps", "max_yaw_rate_dps",
+                     "catch_up_step_s", "max_speed_mps", "max_yaw_rate_dps", "converge_px",
                      "verify_period_s", "verify_max_gsd", "verify_max_deg"):
             v = float(getattr(self, name))
             _check(math.isfinite(v) and v >= 0, f"tracking.{name} must be finite and >= 0, got {v}")

@@ -512,18 +512,18 @@ class PhotometricStage:
         self.gsd_fn = gsd_fn
 
     def run(self, image_fine: np.ndarray, camera: PinholeCamera, T_cam_world: np.ndarray,
-            query_valid: np.ndarray | None = None, *, max_iterations: int | None = None,
+            query_valid: np.ndarray | None = None, *, overrides: dict | None = None,
             max_shift_m: float | None = None, max_deg: float | None = None, coverage_out: list | None = None,
             ) -> tuple[StageEstimate, np.ndarray | None, np.ndarray | None]:
         """image_fine [Hf, Wf, 3] uint8 on the fine grid of ``camera``. -> (StageEstimate "photometric",
         inlier 2D [M, 2], 3D [M, 3]); the estimate has no pose (and a reason) when it fails or jumps too far.
 
-        The tracker overrides the rounds (``max_iterations``) and the jump limits (``max_shift_m``, ``max_deg``:
-        what the motion since the last pose allows); ``coverage_out``: gets the share of pixels the first
-        render covers (alpha > 0.5) appended."""
+        The tracker overrides some settings (``overrides``: PhotometricConfig fields, e.g. rounds and points) and
+        the jump limits (``max_shift_m``, ``max_deg``: what the motion since the last pose allows);
+        ``coverage_out``: gets the share of pixels the first render covers (alpha > 0.5) appended."""
         cfg = self.config
-        if max_iterations is not None:
-            cfg = dataclasses.replace(cfg, max_iterations=int(max_iterations))
+        if overrides:
+            cfg = dataclasses.replace(cfg, **overrides)
 
         def render_rgb(T):
             cloud = self.map_store.gaussians_for_view(camera, T)

@@ -193,8 +193,9 @@ def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt
 
     def run_photometric(T_from):
         tp = time.perf_counter()
-        st, p2, p3 = localizer.photometric.run(image_fine, cam, T_from, qvalid, max_iterations=tc.rounds,
-                                               max_shift_m=limit_m, max_deg=limit_deg, coverage_out=coverage)
+        st, p2, p3 = localizer.photometric.run(
+            image_fine, cam, T_from, qvalid, max_shift_m=limit_m, max_deg=limit_deg, coverage_out=coverage,
+            overrides={"max_iterations": tc.rounds, "max_points": tc.max_points, "converge_px": tc.converge_px})
         timings["photometric"] = timings.get("photometric", 0.0) + _ms(tp)
         return st, p2, p3
 
@@ -367,32 +368,28 @@ class Tracker:
             return TrackedFrame(result, self.state, "cold", self.reset_counter)
 
     def _catch_up(self, stamp_ns: int, frames_after: Callable[[int], list]) -> str:
-        """Track from the cold pose at ``stamp_ns`` through the frames that came since (see relocalize).
-        -> "" when caught up, else why not."""
-        step_ns = int(self.config.catch_up_step_s * 1e9)
-        last = int(stamp_ns)
-        for _round in range(self.config.catch_up_rounds):
+        """Track from the cold pose at ``stamp_ns`` through the frames that came since (see relocalize), each
+        step at least ``catch_up_step_s`` and 1.5× the measured time of a tracking step ahead, so the lag to the
+        newest frame shrinks on every step. -> "" when caught up, else why not."""
+        last, cost_s = int(stamp_ns), 0.0
+        for _step in range(self.config.catch_up_max_steps):
             frames = [f for f in frames_after(last) if f[0] > last]
             if not frames:
                 return ""
-            picked, t_prev = [], last
-            for f in frames:
-                if f[0] - t_prev >= step_ns:
-                    picked.append(f)
-                    t_prev = f[0]
-            if not picked or picked[-1][0] != frames[-1][0]:
-                picked.append(frames[-1])  # always end on the newest frame
-            for s, image, camera in picked:
-                T_pred = self.motion.predict(s)
-                if T_pred is None:
-                    return f"catch-up: no prediction {(s - last) * 1e-9:.2f} s after the last pose"
-                dt = (s - last) * 1e-9
-                r, _, _ = track_frame(self.localizer, image, camera, T_pred, dt, self.motion.num_poses >= 2)
-                if r.status != VALID or r.T_cam_world is None:
-                    return f"catch-up after the cold pose failed: {r.reason}"
-                self.motion.update(s, r.T_cam_world)
-                last = s
-        return ""
+            target = last + int(max(self.config.catch_up_step_s, 1.5 * cost_s) * 1e9)
+            s, image, camera = next((f for f in frames if f[0] >= target), frames[-1])
+            T_pred = self.motion.predict(s)
+            if T_pred is None:
+                return f"catch-up: no prediction {(s - last) * 1e-9:.2f} s after the last pose"
+            t0 = time.perf_counter()
+            r, _, _ = track_frame(self.localizer, image, camera, T_pred, (s - last) * 1e-9, self.motion.num_poses >= 2)
+            dt = time.perf_counter() - t0
+            cost_s = dt if cost_s == 0.0 else 0.5 * (cost_s + dt)
+            if r.status != VALID or r.T_cam_world is None:
+                return f"catch-up after the cold pose failed: {r.reason}"
+            self.motion.update(s, r.T_cam_world)
+            last = s
+        return f"catch-up did not reach the newest frame in {self.config.catch_up_max_steps} steps"
 
     def process(self, image_rgb: np.ndarray, camera, stamp_ns: int, prior=None, odometry=None) -> TrackedFrame:
         """One frame, synchronously: tracked while TRACKING, cold otherwise (a frame whose tracking fails is not

@@ -244,7 +244,8 @@ def validity_array(stamp: Time, frame_id: str, name: str, record: ValidityRecord
 
 def validity_msg(stamp: Time, frame_id: str, name: str, status: str, reason: str, *, confidence: float = 0.0,
                  inliers: int = 0, matches: int = 0, timings_ms: Mapping[str, float] | None = None,
-                 stage: str = "", T_cam_world: np.ndarray | None = None) -> DiagnosticArray:
+                 stage: str = "", T_cam_world: np.ndarray | None = None, tracking_state: str = "",
+                 reset_counter: int | None = None) -> DiagnosticArray:
     """The per-image validity record of /hi2gsloc/validity (INTERFACES.md; layout in formats.validity_record).
 
     qvec / tvec (COLMAP world-to-camera in `map`) are included whenever a pose exists, also for unreliable
@@ -253,7 +254,7 @@ def validity_msg(stamp: Time, frame_id: str, name: str, status: str, reason: str
     """
     record = ValidityRecord.with_pose(status, reason, T_cam_world=T_cam_world, confidence=float(confidence),
                                       inliers=int(inliers), matches=int(matches), timings_ms=dict(timings_ms or {}),
-                                      stage=stage)
+                                      stage=stage, tracking_state=tracking_state, reset_counter=reset_counter)
     return validity_array(stamp, frame_id, name, record)
 
 

@@ -32,7 +32,7 @@ from typing import Any
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 
-from hi2gsloc_ros.localize.result import VALID
+from hi2gsloc_ros.localize.result import FAILED, VALID
 from hi2gsloc_ros.localize.tracking import TrackedFrame, Tracker
 from hi2gsloc_ros.nodes.common import POSE_QOS, LatestOnlyWorker, Param, SharedResources, ms_since, run_node_main
 from hi2gsloc_ros.nodes.conversions import (
@@ -44,6 +44,7 @@ from hi2gsloc_ros.nodes.conversions import (
     ns_to_stamp,
     pose_with_covariance_msg,
     validity_from_result,
+    validity_msg,
 )
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode, _Job, sparse_localizer_params
 
@@ -190,6 +191,21 @@ class TrackerNode(SparseLocalizerNode):
             self._publish("initial_pose", pose_with_covariance_msg(sparse.T_cam_world, cov, ns_to_stamp(job.stamp_ns),
                                                                    self.p["map_frame"]))
         self._publish_frame(job, frame, {"queue": queue_ms})
+
+    def _process_error(self, job: _Job, e: BaseException) -> None:
+        self.get_logger().error(f"tracking failed on image {job.stamp_ns}: {type(e).__name__}: {e}")
+        self._fail(job.stamp_ns, job.frame_id, f"tracker error: {type(e).__name__}: {e}", "track", count="errors")
+
+    def _fail(self, stamp_ns: int, frame_id: str, reason: str, stage: str, *, count: str = "failed",
+              level: bytes = ERROR, inliers: int = 0, matches: int = 0, timings: dict | None = None) -> None:
+        """A "failed" validity record (see SparseLocalizerNode._fail), with the tracker's state and counter."""
+        tr = self.tracker
+        self.stats.count(count)
+        self.stats.set_last(FAILED, reason, level)
+        self._publish("validity", validity_msg(
+            ns_to_stamp(stamp_ns), frame_id, f"{self.get_name()}: validity", FAILED, reason, inliers=inliers,
+            matches=matches, timings_ms=timings, stage=stage, tracking_state=tr.state if tr is not None else "",
+            reset_counter=tr.reset_counter if tr is not None else None))
 
     def _cold_error(self, cj: _ColdJob, e: BaseException) -> None:
         self.get_logger().error(f"cold relocalization failed on image {cj.job.stamp_ns}: {type(e).__name__}: {e}")

@@ -100,13 +100,13 @@ def test_streamed_flight_is_tracked_and_a_flood_gets_one_record_per_image(graph,
             [(r.status, r.reason) for r in tracked]
         # frames not tracked were dropped (a newer frame arrived while the tracker was busy), never silently lost
         assert all(r.stage == "track" or r.reason.startswith("dropped") for s, r in recs.items() if s != frames[0][0])
-        # valid poses only, and sub-GSD (see test/localize/test_tracking.py)
+        # valid poses only, and within a GSD (see test/localize/test_tracking.py)
         gt = {s: T for s, T, _ in frames}
         graph.wait_for(lambda: len(poses) >= 1 + len(tracked), timeout=10, what="the valid poses")
         got = {stamp_to_ns(p.header.stamp): T_cam_world_from_pose_msg(p.pose.pose) for p in graph.snapshot(poses)}
         assert set(got) == {s for s, r in recs.items() if r.status == "valid"}
         errs = [pose_errors(T, gt[s]) for s, T in got.items()]
-        assert max(e[0] for e in errs) < 0.5 * GSD and max(e[1] for e in errs) < 0.15, errs
+        assert max(e[0] for e in errs) < 1.0 * GSD and max(e[1] for e in errs) < 0.15, errs
 
         # A 30 Hz flood while tracking: every image gets exactly one record, processed or dropped.
         n_before = len(validity)
@@ -160,7 +160,7 @@ def test_kidnap_goes_lost_and_reacquires(graph, tiny):
         for s in sent:
             if recs[s].status == "valid":
                 te, ae = pose_errors(recs[s].T_cam_world, gt[s])
-                assert te < 0.5 * GSD and ae < 0.15, (s, te, ae, recs[s].reason)
+                assert te < 1.0 * GSD and ae < 0.15, (s, te, ae, recs[s].reason)
         # re-acquired within 2 cold relocalizations after the jump
         colds_after = [s for s in sent if s in dict(after) and recs[s].stage == "cold"]
         assert 1 <= len(colds_after) <= 2

@@ -13,7 +13,6 @@ import torch
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.geometry.poses import look_at, quat_to_rotmat
 from hi2gsloc_ros.render.rasterizer import (
-    SH_C0,
     BlendWeights,
     RasterizerError,
     gsplat_available,
@@ -22,6 +21,7 @@ from hi2gsloc_ros.render.rasterizer import (
     resolve_backend,
     sh_to_rgb,
 )
+from hi2gsloc_ros.render.types import SH_C0
 
 F64 = torch.float64
 EYE4 = torch.eye(4, dtype=F64)
