@@ -6,7 +6,7 @@ Everything outside ``hi2gsloc_ros.nodes`` imports without rclpy.
 import os
 
 # torch's OpenMP threads spin-wait by default; on a busy 2-core companion computer (camera driver, DDS, autopilot
-# link all competing) that made renders 3-5x slower in our measurements. Passive waiting must be chosen before
+# link all competing) that made renders several times slower. Passive waiting must be chosen before
 # torch is first imported, so it is set here, unless the user has chosen otherwise.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 

@@ -1,5 +1,8 @@
 """Replay a recorded flight (rosbag2, MCAP or sqlite3) through the localizer and write a report folder.
 
+Size: the two replay modes (in-process and through the ROS graph) share their bag reading, stamping and
+report code, and must give the same numbers; splitting them would duplicate that.
+
 Two modes give the same numbers (within noise), which a test checks:
 - in-process: every image goes straight into ``localize.pipeline.Localizer.localize`` as fast as the machine allows;
 - through ROS (``through_ros=True``): the bag's images and camera infos are published into a live ROS 2 graph

@@ -1,5 +1,8 @@
 """rosbag2 flight bags without ROS: writing (synthetic flights, estimated poses) and reading (replay).
 
+Size: the one owner of the bag format, both directions (writer and reader share the topic/type tables and
+the camera-info conventions).
+
 Everything goes through ``rosbags`` (pure Python) with the ROS 2 Jazzy type store, so the files are real rosbag2
 bags (MCAP or sqlite3) that ``ros2 bag``, Foxglove and ``mcap_ros2`` read.
 

@@ -81,7 +81,7 @@ def decode_image(encoding: str, width: int, height: int, step: int, data: bytes,
 def encode_image_rgb8(img: np.ndarray) -> tuple[str, int, bytes]:
     """RGB uint8 [H, W, 3] -> ("rgb8", step, bytes) for a sensor_msgs/Image (rows unpadded, step = 3 * W).
 
-    Returns bytes (not the array) because assigning bytes to ``Image.data`` is ~30x faster in rclpy.
+    Returns bytes (not the array) because assigning bytes to ``Image.data`` is much faster in rclpy.
     """
     a = np.asarray(img)
     if a.dtype != np.uint8:

@@ -99,7 +99,7 @@ def max_pool_nms(scores: torch.Tensor, nms_radius: int) -> torch.Tensor:
     x = scores[None, None]
 
     def pool(t: torch.Tensor) -> torch.Tensor:
-        # the square window's max as a row max of column maxes: the same values, ~4x faster for r = 4 at 640 px
+        # the square window's max as a row max of column maxes: the same values, cheaper than a 2-D max-pool
         k = 2 * nms_radius + 1
         t = F.max_pool2d(t, kernel_size=(1, k), stride=1, padding=(0, nms_radius))
         return F.max_pool2d(t, kernel_size=(k, 1), stride=1, padding=(nms_radius, 0))

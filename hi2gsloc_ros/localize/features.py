@@ -158,7 +158,7 @@ def upsample_features(coarse: torch.Tensor, stride: int = COARSE_STRIDE) -> torc
     scene point at the same camera ray. Pixels beyond the outermost cell centres are clamped (border replicate).
     """
     fine = F.interpolate(coarse, scale_factor=stride, mode="bilinear", align_corners=False)
-    # In place with rsqrt: ~2x faster than F.normalize on a [64, 480, 640] map (it is ~20 M values per image).
+    # In place with rsqrt: avoids F.normalize's temporaries on a [64, 480, 640] map (~20 M values per image).
     inv = torch.rsqrt((fine * fine).sum(dim=1, keepdim=True).clamp_min_(1e-24))
     return fine.mul_(inv)
 

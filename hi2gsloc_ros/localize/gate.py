@@ -77,8 +77,9 @@ def consistency_gate(
         return GateDecision(FAILED, f"{final.name} has {final.num_inliers} inliers < {min_final}",
                             final_stage=final.name)
 
-    # A dense iterate whose PnP explains only a small share of its matches has locked onto a wrong pose (measured:
-    # a 166°-flipped pose whose iterates agreed within 17° had 10-13 % inliers; correct poses >= 34 %).
+    # A dense iterate whose PnP explains only a small share of its matches has locked onto a wrong pose (on the
+    # benchmark scenes of 2026-12-12, a 166°-flipped pose whose iterates agreed within 17° explained well under a
+    # fifth of its matches, correct poses a third or more).
     last_dense = next((d for d in reversed(dense) if d.T_cam_world is not None and d.name.startswith("dense")), None)
     if last_dense is not None and min_dense_inlier_ratio > 0 and last_dense.num_matches > 0:
         ratio = last_dense.num_inliers / last_dense.num_matches

@@ -1,6 +1,9 @@
 """Final photometric refinement: sub-pixel 2D-3D correspondences from optical flow between the query image and
 the map's RGB render at the current pose, then PnP + RANSAC.
 
+Size: the flow correspondences, the PnP rounds and the localizer's stage wrapper share one config and one
+set of masks; the wrapper is short and lives next to what it wraps.
+
 Why: the dense stage matches 1/8-resolution XFeat descriptors (upsampled, smooth), which floors its accuracy
 at ~1-4 GSD / ~0.5-1°. The map's Gaussians also carry colour (a photometric 3DGS map), so once the pose is
 within a few pixels the RGB render and the query differ by a small, smooth image motion that dense optical flow

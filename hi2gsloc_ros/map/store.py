@@ -1,5 +1,8 @@
 """The map directory (DESIGN.md §4): writing it (``MapWriter``) and serving it (``MapStore``).
 
+Size: the one owner of the map-directory format: the writer and the reader (manifest, checksums, cell paging
+under a byte budget) must agree field by field, so they live together.
+
 Layout::
 
     MAP_DIR/map.yaml                       manifest, format_version 1

@@ -1,5 +1,8 @@
 """Build a feature Gaussian map from an existing RGB 3DGS (Inria PLY) + its COLMAP model + the training images.
 
+Size: the build's input validation, the stage sequence and the atomic write of the map directory; each
+stage's algorithm lives in its own module.
+
 Stages (each a module of its own; this file only chains them and writes the map directory, DESIGN.md §4):
 
 1. validate   every input before any long work (PLY readable, COLMAP model non-empty with supported cameras,
@@ -121,7 +124,7 @@ class BuildConfig:
 
 # Detector defaults of a CPU build (DetectorTrainConfig keeps STDLoc's): positives are ~0.5 % of the pixels, and
 # with a few hundred steps unweighted BCE mostly learns "background everywhere" (see localize.detector). 64 px crops
-# (72 px with context) x 2 per step: 300 steps are ~3 M pixel evaluations, about a minute on two cores.
+# (72 px with context) x 2 per step: 300 steps are ~3 M pixel evaluations.
 BUILD_DETECTOR_DEFAULTS = {"pos_weight": 10.0, "lr": 2e-3, "lr_min": 1e-3, "grad_accum": 2, "crop": 64,
                            "positive_fraction": 0.25}
 

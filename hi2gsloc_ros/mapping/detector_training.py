@@ -53,7 +53,7 @@ class DetectorTrainConfig:
     grad_accum: int = 1  # samples (crops, or whole views when crop is None) per optimizer step (STDLoc: 8 views)
     # Random square crops of this side (None = whole maps). The net sees 9x9 pixels (four 3x3 convs), so a crop
     # trains the same function as the whole map at a fraction of the cost (640x480 is ~1 MFLOP/px for forward +
-    # backward: ~10 s a step on two cores). Each crop is run with a context margin of up to 4 px (clamped at the
+    # backward). Each crop is run with a context margin of up to 4 px (clamped at the
     # image edge) and the loss counts only its core, so the crop's artificial borders never enter the loss.
     crop: int | None = 192
     # Share of crops centred (with jitter) on a random landmark pixel of the view; the rest are uniform. Landmark

@@ -1,5 +1,8 @@
 """Train an RGB 3D Gaussian Splatting scene from posed images (3DGS, Kerbl et al. 2023) on the CPU or CUDA.
 
+Size: the trainer, its density control and its checkpoints share the optimizer state layout; they are one
+unit (3DGS's train.py), kept together.
+
 ``train(model, image_dir, TrainConfig) -> TrainResult`` (``train_gaussians`` returns just the cloud):
 
 - Images are undistorted with their ``CameraModel`` and resampled to ``long_edge`` (default 320 px: training

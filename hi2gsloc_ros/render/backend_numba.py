@@ -57,7 +57,7 @@ TILE = 16  # gsplat's tile size
 # descheduled by other work on a shared CPU), large enough that the scheduling overhead does not show.
 _CHUNK_TILES = 4
 # LLVM may fuse multiply-adds, use reciprocals and reassociate inside an expression (ulp-level changes in float64,
-# far below the float32 tolerance of the outputs; measured 15 % faster). Not "nnan"/"ninf": comparisons and
+# far below the float32 tolerance of the outputs; faster). Not "nnan"/"ninf": comparisons and
 # min() keep their IEEE meaning. error_model "numpy": a division by zero would give inf instead of raising (the
 # conic's a is > 0 for every projected Gaussian); it drops the zero checks from the inner loop.
 _FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
@@ -240,7 +240,7 @@ def _sort_tiles(tile_start, tile_list, geo, rows):
     The sort is stable and the lists come in index order, so equal depths keep index order: the order of one
     global stable depth sort (what the torch backend and gsplat use) restricted to the tile. The gathered copy
     lets the blending read its Gaussians sequentially instead of one random 64-byte row each (a cache miss per
-    tile entry once the set outgrows the cache: measured 2x on the blending at 1M Gaussians)."""
+    tile entry once the set outgrows the cache: a large share of the blending time at 1M Gaussians)."""
     K = tile_list.shape[0]
     ent = np.empty((K, 8))
     ent_rows = np.empty((K, 2), dtype=np.int32)
@@ -495,8 +495,8 @@ def render_numba(means, quats, scales, opacities, *, camera, viewmat, colors, fe
 
 
 def warm_up(float64: bool = False) -> None:
-    """Compile (first use after installation, ~12 s CPU) or load from numba's cache (~0.4-0.6 s CPU) every
-    kernel, by rendering a tiny scene with all outputs; ``float64`` also the float64 projection. For node
+    """Compile (first use after installation; timings in benchmarks/results/rasterizer.md) or load from numba's
+    cache every kernel, by rendering a tiny scene with all outputs; ``float64`` also the float64 projection. For node
     start-up, so the first real render does not pay it."""
     dtypes = (torch.float32, torch.float64) if float64 else (torch.float32,)
     g = torch.Generator().manual_seed(0)

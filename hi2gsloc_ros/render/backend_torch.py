@@ -1,5 +1,8 @@
 """Pure-torch Gaussian rasterizer with gsplat 1.5 semantics (the CPU backend of ``render.rasterizer``).
 
+Size: one module because projection, pair generation and the blend's analytic backward share private tensor
+layouts that only make sense together (splitting them would export internals).
+
 Runs wherever torch runs (CPU, or CUDA tensors) and is differentiable with autograd w.r.t. means, quats,
 scales, opacities, colours/features (and the viewmat). Callers use ``render.rasterizer.render``; this module
 does no input validation of its own.
@@ -221,7 +224,7 @@ class Pairs:
 
 def _expand_rows(counts: torch.Tensor) -> torch.Tensor:
     """counts [R] int32 -> [sum(counts)] int32 with row r repeated counts[r] times (= repeat_interleave of
-    arange(R)); a marker scatter plus a cumsum, which measured faster than repeat_interleave for many short
+    arange(R)); a marker scatter plus a cumsum, which is faster than repeat_interleave for many short
     runs. Empty rows share their start with the next row, so markers are added, not set."""
     R = counts.shape[0]
     P = int(counts.sum())

@@ -277,7 +277,7 @@ def _baked_fbm(xs: np.ndarray, ys: np.ndarray, wavelength: float, octaves: int, 
 
 
 def procedural_texture(layout: SceneLayout, resolution: float = 0.2) -> Texture:
-    """Paint the layout at ``resolution`` metres per pixel (400 m at 0.2 m: 2000 x 2000, about 2 s on one core)."""
+    """Paint the layout at ``resolution`` metres per pixel (400 m at 0.2 m: 2000 x 2000)."""
     if resolution <= 0:
         raise TextureError(f"texture resolution must be positive, got {resolution}")
     x0, y0, x1, y1 = layout.extent
