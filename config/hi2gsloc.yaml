@@ -61,6 +61,7 @@ tracker:
     default_position_sigma_m: 0.5
     default_rotation_sigma_deg: 1.0
     verify: true                  # cold re-localization of a tracked frame every localizer.tracking.verify_period_s
+    use_odometry: false           # predict from nav_msgs/Odometry on topics.odometry (camera_to_base_* extrinsics)
 
 sparse_localizer:
   ros__parameters:

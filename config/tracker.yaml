@@ -19,6 +19,7 @@ tracker:
     default_position_sigma_m: 0.5
     default_rotation_sigma_deg: 1.0
     verify: true                  # cold re-localization of a tracked frame every localizer.tracking.verify_period_s
+    use_odometry: false           # predict from nav_msgs/Odometry on topics.odometry (camera_to_base_* extrinsics)
     diagnostics_period_s: 1.0
     autostart: true
     topics:
@@ -26,6 +27,7 @@ tracker:
       camera_info: "/camera/camera_info"
       initial_pose: "/hi2gsloc/initial_pose"
       pose: "/hi2gsloc/pose"
+      odometry: "/hi2gsloc/odometry"
       sparse_status: "/hi2gsloc/sparse_status"
       validity: "/hi2gsloc/validity"
       prior: "/hi2gsloc/prior"

@@ -354,12 +354,29 @@ def summarize_stream(res: StreamResult, flight: Flight, gsd_m: float, loops: int
                           "after_s": round(t_of[first_valid] - ev.end_s - off, 2),
                           "cold_relocalizations": len(colds)})
     cold_latency_s = [round((recs[s][0] - s) / 1e9, 2) for s in stamps if s in recs and recs[s][1].stage == "cold"]
+    # sustained rate: poses the autopilot got per 1 s window, over the windows the tracker spent TRACKING throughout
+    t0 = stamps[0] if stamps else 0
+    state_at = [((s - t0) / 1e9, recs[s][1].tracking_state) for s in stamps if s in recs]
+    windows, tracked_windows = [], []
+    if len(cap):
+        for w0 in np.arange(0.0, (stamps[-1] - t0) / 1e9 - 1.0, 1.0):
+            n_w = int(np.sum((cap >= t0 + w0 * 1e9) & (cap < t0 + (w0 + 1.0) * 1e9)))
+            windows.append(n_w)
+            in_w = [st for ts, st in state_at if w0 <= ts < w0 + 1.0]
+            if in_w and all(st == "tracking" for st in in_w):
+                tracked_windows.append(n_w)
+    raw = {"odometry": [[round((c - t0) / 1e9, 4), round((a_ - t0) / 1e9, 4), m["quality"], m["reset_counter"]]
+                        for c, a_, m in zip(cap, arr, od)],
+           "records": [[round((s - t0) / 1e9, 3), recs[s][1].status, recs[s][1].stage, recs[s][1].tracking_state]
+                       for s in stamps if s in recs]}
     # confidence vs error: ρ < 0 means higher confidence goes with lower error
     rho = _spearman(np.array(confs), e[:, 0]) if len(e) else None
     return {
         "frames": len(stamps), "duration_s": round(res.duration_s, 1), "camera_hz": flight.rate_hz,
         "statuses": statuses, "modes": modes,
         "pose_rate_hz": round(len(od) / span_s, 2) if span_s else 0.0,
+        "sustained_rate_hz": float(np.median(tracked_windows)) if tracked_windows else None,
+        "share_time_tracking": round(len(tracked_windows) / len(windows), 3) if windows else None,
         "valid_rate_hz": round(statuses["valid"] / res.duration_s, 2) if res.duration_s else 0.0,
         "interval_ms_p50": _pct(iv_ms, 50), "interval_ms_p90": _pct(iv_ms, 90),
         "share_intervals_lt_200ms": _share(iv_ms, 200.0), "share_intervals_lt_250ms": _share(iv_ms, 250.0),
@@ -375,6 +392,7 @@ def summarize_stream(res: StreamResult, flight: Flight, gsd_m: float, loops: int
         "tracker_transitions": [(round((s - stamps[0]) / 1e9, 2), state, why)
                                 for s, state, why in res.bridge.get("tracker_transitions", [])][:40],
         "rss_trace_mb": [(round(a, 1), round(b, 1)) for a, b in res.bridge.get("rss_trace_mb", [])],
+        "raw": raw,
     }
 
 

@@ -173,6 +173,7 @@ class TrackingConfig:
     # before tracking declares itself (see Tracker)
     catch_up_step_s: float = 0.25
     catch_up_max_steps: int = 100
+    catch_up_max_gap_s: float = 4.0  # the first catch-up step may be this far from the cold frame
     # The photometric stage while tracking: fewer points and an earlier stop than a cold query's (the prediction
     # is within a pixel or two: one round usually converges, and ~1000 flow vectors pin the pose)
     max_points: int = 1000
@@ -190,7 +191,7 @@ class TrackingConfig:
         for name in ("min_coverage", "min_inlier_ratio"):
             _check(0.0 <= getattr(self, name) <= 1.0, f"tracking.{name} must be in [0, 1], got {getattr(self, name)}")
         for name in ("correction_gsd", "speed_error_mps", "correction_deg", "rate_error_dps", "max_prediction_s",
-                     "catch_up_step_s", "max_speed_mps", "max_yaw_rate_dps", "converge_px",
+                     "catch_up_step_s", "max_speed_mps", "max_yaw_rate_dps", "converge_px", "catch_up_max_gap_s",
                      "verify_period_s", "verify_max_gsd", "verify_max_deg"):
             v = float(getattr(self, name))
             _check(math.isfinite(v) and v >= 0, f"tracking.{name} must be finite and >= 0, got {v}")

@@ -118,7 +118,7 @@ class Localizer:
         self.sparse = SparseStage(self.query_input, self.landmark_positions, self.landmark_features, self.detector,
                                   cfg.sparse, cfg.pnp_backend, cfg.seed)
         self.dense = DenseStage(map_store, cfg.dense, cfg.render_backend, cfg.pnp_backend, cfg.seed, self.device)
-        self.photometric = PhotometricStage(map_store, cfg.photometric, cfg.render_backend, self.device, self._gsd_at)
+        self.photometric = PhotometricStage(map_store, cfg.photometric, cfg.render_backend, self.device, self.gsd_at)
 
     # ------------------------------------------------------------------------------------------------ stages
     def scale_check(self, camera: PinholeCamera) -> str:
@@ -239,7 +239,7 @@ class Localizer:
         timings["total"] = timings.get("features", 0.0) + timings.get("sparse", 0.0) + _ms(t0)
         return LocalizationResult(decision.status, decision.reason, T, est, dense, timings, conf, cov, photo)
 
-    def _gsd_at(self, T_cam_world: np.ndarray, camera: PinholeCamera) -> float:
+    def gsd_at(self, T_cam_world: np.ndarray, camera: PinholeCamera) -> float:
         """Metres per fine pixel at the map's median ground height below the camera (for pixel-scaled limits).
         The pixel is the coarser of the query's and the map's fine pixels: a 640 px query against a map fitted at
         320 px is only as precise as the map (its dense pose is a few map pixels off, not query pixels)."""

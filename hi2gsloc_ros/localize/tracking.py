@@ -115,16 +115,18 @@ class MotionModel:
             return None
         return (B[:3, 3] - A[:3, 3]) / dt, _so3_log(B[:3, :3] @ A[:3, :3].T) / dt
 
-    def predict(self, stamp_ns: int, odometry: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
+    def predict(self, stamp_ns: int, odometry: tuple[np.ndarray, np.ndarray] | None = None,
+                max_age_s: float | None = None) -> np.ndarray | None:
         """T_cam_world [4, 4] predicted at ``stamp_ns``, or None when there is no pose or it is older than
         ``max_prediction_s``. odometry: (T_odom_cam at the last pose's stamp, T_odom_cam at ``stamp_ns``), the
         camera's poses in any odometry frame (e.g. the autopilot's local frame composed with the extrinsics):
-        their relative motion replaces the constant-velocity model."""
+        their relative motion replaces the constant-velocity model. ``max_age_s``: another limit than
+        ``max_prediction_s`` (the catch-up's first step)."""
         if not self._poses:
             return None
         t1, T_wc = self._poses[-1]
         dt = (stamp_ns - t1) * 1e-9
-        if dt > self.max_prediction_s:
+        if dt > (self.max_prediction_s if max_age_s is None else max_age_s):
             return None
         if odometry is not None:
             O_last, O_now = (np.asarray(o, dtype=np.float64) for o in odometry)
@@ -184,7 +186,7 @@ def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt
     qvalid = None if query.valid_fine is None else query.valid_fine.cpu().numpy()
     timings["features"] = _ms(t0)
 
-    gsd = localizer._gsd_at(T_pred, cam)
+    gsd = localizer.gsd_at(T_pred, cam)
     speed = tc.speed_error_mps if velocity_known else tc.max_speed_mps
     rate = tc.rate_error_dps if velocity_known else tc.max_yaw_rate_dps
     limit_m = tc.correction_gsd * gsd + speed * max(dt_s, 0.0)
@@ -378,7 +380,10 @@ class Tracker:
                 return ""
             target = last + int(max(self.config.catch_up_step_s, 1.5 * cost_s) * 1e9)
             s, image, camera = next((f for f in frames if f[0] >= target), frames[-1])
-            T_pred = self.motion.predict(s)
+            # the first step may have to bridge a gap (frames the busy process could not take): the gate then
+            # allows what the vehicle's top speed allows over it
+            first = self.motion.num_poses < 2
+            T_pred = self.motion.predict(s, max_age_s=self.config.catch_up_max_gap_s if first else None)
             if T_pred is None:
                 return f"catch-up: no prediction {(s - last) * 1e-9:.2f} s after the last pose"
             t0 = time.perf_counter()

@@ -133,6 +133,14 @@ class StampBuffer(Generic[T]):
                 return None
             return best, self._items.pop(best)
 
+    def nearest(self, stamp_ns: int, slop_ns: int) -> tuple[int, T] | None:
+        """The (stamp, item) nearest to ``stamp_ns`` within ``slop_ns``, left in the buffer; None if none."""
+        with self._lock:
+            if not self._items:
+                return None
+            best = min(self._items, key=lambda s: abs(s - stamp_ns))
+            return None if abs(best - stamp_ns) > slop_ns else (best, self._items[best])
+
     def pop_older_than(self, stamp_ns: int) -> list[tuple[int, T]]:
         with self._lock:
             old = [s for s in self._items if s < stamp_ns]

@@ -232,6 +232,7 @@ class SparseLocalizerNode(LocalizingNode):
             return True
         self.stats.latency("decode_pair", ms_since(t_recv))
         job = _Job(stamp_ns, frame_id, img, camera, self._current_prior(stamp_ns), t_recv)
+        self._accepted(job)
         worker = self._worker  # local: cleanup may clear it while this callback runs
         accepted, dropped = worker.try_submit(job) if worker is not None else (False, None)
         if accepted and dropped is not None:
@@ -239,6 +240,10 @@ class SparseLocalizerNode(LocalizingNode):
                        "dropped: a newer image arrived while the localizer was busy", "queue", count="dropped_stale",
                        level=WARN)
         return True
+
+    def _accepted(self, job: _Job) -> None:
+        """A decoded, paired image about to go to the worker (which may replace it by a newer one); a hook for
+        subclasses (the tracker remembers frames for its catch-up)."""
 
     def _on_prior_pose(self, msg: PoseWithCovarianceStamped) -> None:
         p = msg.pose.pose.position

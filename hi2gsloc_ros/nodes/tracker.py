@@ -30,25 +30,39 @@ from dataclasses import dataclass
 from typing import Any
 
 from geometry_msgs.msg import PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 
 from hi2gsloc_ros.localize.result import FAILED, VALID
 from hi2gsloc_ros.localize.tracking import TrackedFrame, Tracker
-from hi2gsloc_ros.nodes.common import POSE_QOS, LatestOnlyWorker, Param, SharedResources, ms_since, run_node_main
+from hi2gsloc_ros.nodes.common import (
+    POSE_QOS,
+    SENSOR_QOS,
+    LatestOnlyWorker,
+    Param,
+    SharedResources,
+    StampBuffer,
+    ms_since,
+    run_node_main,
+)
 from hi2gsloc_ros.nodes.conversions import (
     ERROR,
     LEVEL_OF_STATUS,
     OK,
     WARN,
+    T_base_cam_from_params,
+    T_world_frame_from_pose_msg,
     covariance_with_floor,
     ns_to_stamp,
     pose_with_covariance_msg,
+    stamp_to_ns,
     validity_from_result,
     validity_msg,
 )
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode, _Job, sparse_localizer_params
 
 NODE_NAME = "tracker"
+ODOMETRY_BUFFER = 512  # odometry messages kept (a few seconds at an autopilot's 50-100 Hz)
 BACKLOG_FRAMES = 64
 BACKLOG_SPACING_S = 0.2  # under the catch-up step: 64 frames hold ~13 s, longer than a cold relocalization
 
@@ -63,6 +77,17 @@ def tracker_params() -> list[Param]:
                                                  "covariance", (1e-6, 180.0)),
         Param("verify", True, "re-localize a tracked frame cold every localizer.tracking.verify_period_s and "
                               "reset the tracker when the poses disagree"),
+        Param("use_odometry", False, "predict each frame's pose from the vehicle's odometry (topics.odometry: the "
+                                     "autopilot's local position, visual-inertial odometry) instead of the "
+                                     "constant-velocity model, when odometry covers both stamps"),
+        Param("odometry_slop_s", 0.05, "max |odometry stamp - image stamp| for the odometry of a frame", (0.0, 1.0)),
+        Param("camera_to_base_xyz", [0.0, 0.0, 0.0], "camera optical frame origin in the odometry's child frame "
+                                                     "(base_link), m"),
+        Param("camera_to_base_rpy", [-math.pi / 2, 0.0, -math.pi / 2],
+              "camera optical -> base_link rotation as fixed-axis roll, pitch, yaw (rad); default = forward camera "
+              "(REP-103), a nadir camera is [pi, 0, -pi/2]"),
+        Param("topics.odometry", "/hi2gsloc/odometry", "topic name for odometry (nav_msgs/Odometry: base_link "
+                                                       "pose in an odometry frame)"),
     ]
 
 
@@ -83,6 +108,8 @@ class TrackerNode(SparseLocalizerNode):
         # thinned to BACKLOG_SPACING_S apart, bounded.
         self._backlog: collections.deque = collections.deque(maxlen=BACKLOG_FRAMES)
         self._backlog_lock = threading.Lock()
+        self._odometry: StampBuffer = StampBuffer(ODOMETRY_BUFFER)  # stamp -> T_odom_cam [4, 4]
+        self._T_base_cam = T_base_cam_from_params(self.p["camera_to_base_xyz"], self.p["camera_to_base_rpy"])
         self.diagnostics.register("tracking", self._tracking_check)
 
     # ------------------------------------------------------------------------------------------ lifecycle
@@ -92,6 +119,9 @@ class TrackerNode(SparseLocalizerNode):
             return result
         self._pubs["pose"] = self.create_lifecycle_publisher(PoseWithCovarianceStamped, self.p["topics.pose"],
                                                              POSE_QOS)
+        if self.p["use_odometry"]:
+            self._subs.append(self.create_subscription(Odometry, self.p["topics.odometry"], self._on_odometry,
+                                                       SENSOR_QOS))
         self.tracker = Tracker(self.localizer)
         self._cold = LatestOnlyWorker(f"{NODE_NAME}_cold", self._process_cold, self._cold_error)
         self._warm_up()
@@ -143,9 +173,9 @@ class TrackerNode(SparseLocalizerNode):
             return
         queue_ms = ms_since(job.t_received)
         self.stats.latency("queue", queue_ms)
-        T_pred = tracker.predict(job.stamp_ns)
+        odometry = self._odometry_for(job.stamp_ns)
+        T_pred = tracker.predict(job.stamp_ns, odometry)
         if T_pred is None:
-            self._remember(job)
             accepted, replaced = cold.try_submit(_ColdJob(job, verify=False)) if cold.idle() else (False, None)
             if not accepted:
                 self._fail(job.stamp_ns, job.frame_id, f"{tracker.state}: a cold relocalization of an earlier frame "
@@ -156,6 +186,9 @@ class TrackerNode(SparseLocalizerNode):
         t0 = time.perf_counter()
         frame = tracker.track(job.image, job.camera, job.stamp_ns, T_pred)
         self.stats.latency("track", ms_since(t0))
+        if odometry is not None:
+            self.stats.count("odometry_predictions")
+            frame.result.reason += " (predicted from odometry)"
         self._publish_frame(job, frame, {"queue": queue_ms})
         if (frame.result.status == VALID and self.p["verify"] and cold.idle()
                 and tracker.wants_verification(job.stamp_ns)):
@@ -213,7 +246,32 @@ class TrackerNode(SparseLocalizerNode):
             self._fail(cj.job.stamp_ns, cj.job.frame_id, f"localizer error: {type(e).__name__}: {e}", "cold",
                        count="errors")
 
-    def _remember(self, job: _Job) -> None:
+    def _on_odometry(self, msg) -> None:
+        try:
+            T_odom_base = T_world_frame_from_pose_msg(msg.pose.pose)
+        except ValueError:
+            self.stats.count("odometry_rejected")
+            return
+        self._odometry.put(stamp_to_ns(msg.header.stamp), T_odom_base @ self._T_base_cam)
+        self.stats.count("odometry")
+
+    def _odometry_for(self, stamp_ns: int) -> tuple | None:
+        """(T_odom_cam at the tracker's last pose, T_odom_cam at ``stamp_ns``) when odometry covers both, else
+        None (the constant-velocity model predicts)."""
+        tracker = self.tracker
+        if not self.p["use_odometry"] or tracker is None or tracker.motion.last_stamp_ns is None:
+            return None
+        slop = int(self.p["odometry_slop_s"] * 1e9)
+        last = self._odometry.nearest(tracker.motion.last_stamp_ns, slop)
+        now = self._odometry.nearest(stamp_ns, slop)
+        return None if last is None or now is None else (last[1], now[1])
+
+    def _accepted(self, job: _Job) -> None:
+        """Every paired frame while not tracking is remembered for the catch-up, also those the tracking path
+        never takes (replaced by a newer one while it was busy)."""
+        tracker = self.tracker
+        if tracker is None or tracker.state == "tracking":
+            return
         with self._backlog_lock:
             if self._backlog and job.stamp_ns - self._backlog[-1][0] < BACKLOG_SPACING_S * 1e9:
                 return

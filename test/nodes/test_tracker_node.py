@@ -167,3 +167,46 @@ def test_kidnap_goes_lost_and_reacquires(graph, tiny):
     finally:
         stack.stop()
 
+
+
+def test_odometry_predicts_the_next_frame(graph, tiny):
+    """With use_odometry the prediction is the last pose moved by the vehicle's odometry (nav_msgs/Odometry of
+    base_link; here the camera frame itself, extrinsics identity): frames 1 s apart with a speed change that the
+    constant-velocity model would mispredict by metres are tracked from the odometry."""
+    from nav_msgs.msg import Odometry
+
+    from hi2gsloc_ros.geometry.poses import invert_pose
+    from hi2gsloc_ros.nodes.conversions import ns_to_stamp, pose_msg_from_T_world_frame
+
+    validity = graph.collect(DiagnosticArray, "/hi2gsloc/validity", VALIDITY_QOS)
+    stack, img_pub, info_pub = _start(graph, tiny, {"tracker": {
+        "use_odometry": True, "camera_to_base_xyz": [0.0, 0.0, 0.0], "camera_to_base_rpy": [0.0, 0.0, 0.0]}})
+    try:
+        odo_pub = graph.publisher(Odometry, "/hi2gsloc/odometry", SENSOR_QOS)
+        graph.wait_matched(odo_pub, 1)
+        info_pub.publish(camera_info_msg(TRAIN_CAM, T0))
+        # x: 0 m, 0.3 m (after 0.1 s), then 1 s later 4.3 m (4 m/s instead of 3 m/s), 1 s later 5.3 m (1 m/s)
+        plan = [(T0, -6.0), (T0 + NS // 10, -5.7), (T0 + NS + NS // 10, -1.7), (T0 + 2 * NS + NS // 10, -0.7)]
+        sent = []
+        for s, x in plan:
+            T = view_pose(x, 2.0, ALTITUDE, 4.0)
+            odo = Odometry()
+            odo.header.stamp = ns_to_stamp(s)
+            odo.header.frame_id = "odom"
+            odo.pose.pose = pose_msg_from_T_world_frame(invert_pose(T))
+            odo_pub.publish(odo)
+            time.sleep(0.05)  # the odometry is there before the image, as from a 50-100 Hz autopilot
+            img_pub.publish(image_msg(render_rgb(tiny.cloud, TRAIN_CAM, T), s))
+            sent.append(s)
+            graph.wait_for(lambda n=len(sent): len(validity) >= n, timeout=60, what=f"record {len(sent)}")
+        recs = _records(graph, validity)
+        assert recs[plan[0][0]].stage == "cold" and recs[plan[0][0]].status == "valid"
+        for s, _ in plan[1:]:
+            r = recs[s]
+            assert r.stage == "track" and r.status == "valid", (r.status, r.reason)
+            assert r.reason.endswith("(predicted from odometry)"), r.reason
+            te, ae = pose_errors(r.T_cam_world, view_pose(dict(plan)[s], 2.0, ALTITUDE, 4.0))
+            assert te < 1.0 * GSD and ae < 0.15, (te, ae)
+        assert stack.nodes["tracker"].stats.counts["odometry_predictions"] == 3
+    finally:
+        stack.stop()
