@@ -13,7 +13,8 @@ capture -> MAVLink latency p90, accuracy of the valid poses (GSD, deg), valid-bu
 re-acquisition after the kidnap and the blind segment (cold relocalizations until the first right pose),
 confidence vs error (Spearman ρ; negative = higher confidence, lower error), RSS at the start and end.
 
-Usage (the recorded run): .venv/bin/python benchmarks/bench_tracking.py
+Usage: .venv/bin/python benchmarks/bench_tracking.py (all runs and the soak). Recorded: tracking.md from
+``--soak-s 0``, the soak (its own file, tracking_soak.md) from the invocation before it with the same settings.
 Quick check: --duration-s 20 --scenes procedural_150m_nadir --no-30hz --no-640 --soak-s 0
 """
 

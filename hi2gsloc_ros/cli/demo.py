@@ -215,7 +215,7 @@ def stream(out: Path, map_dir: Path, flight, images, cam, gsd_m: float, device: 
     od = sorted(res.odometry, key=lambda m: m["arrival_ns"])
     cap = np.array([(m["time_usec"] * 1000 - t0) / 1e9 for m in od])
     arr = np.array([(m["arrival_ns"] - t0) / 1e9 for m in od])
-    plot_stream_timeline(report / "tracking_timeline.png", cap, arr, [(a, b) for a, b in s["transitions"]],
+    plot_stream_timeline(report / "tracking_timeline.png", cap, arr, [(a, b) for a, b, _ in s["tracker_transitions"]],
                          [(e.kind, e.start_s, e.end_s) for e in flight.events], flight.times_s[-1])
     s["report"] = str(report / "tracking.md")
     (report / "tracking.md").write_text(_report_md(s))
@@ -239,7 +239,7 @@ def _table(s: dict) -> str:
         ("accuracy (valid)", f"median {s['median_te_gsd']} GSD / {s['median_ae_deg']} deg, p90 {s['p90_te_gsd']} "
                              f"GSD; valid-but-wrong {s['valid_but_wrong']}"),
         ("re-acquisition", reacq or "-"),
-        ("tracker states", ", ".join(f"{t:g} s {state}" for t, state in s["transitions"][:12])),
+        ("tracker states", ", ".join(f"{t:g} s {state}" for t, state, _why in s["tracker_transitions"][:12])),
         ("confidence vs error", f"Spearman rho {s['confidence_error_spearman']} (negative: higher confidence, lower "
                                 f"error)"),
     ]

@@ -173,7 +173,7 @@ class TrackingConfig:
     # before tracking declares itself (see Tracker)
     catch_up_step_s: float = 0.25
     catch_up_max_steps: int = 100
-    catch_up_max_gap_s: float = 4.0  # the first catch-up step may be this far from the cold frame
+    catch_up_max_gap_s: float = 4.0  # a catch-up step may bridge a gap this long (frames never received)
     # The photometric stage while tracking: fewer points and an earlier stop than a cold query's (the prediction
     # is within a pixel or two: one round usually converges, and ~1000 flow vectors pin the pose)
     max_points: int = 1000

@@ -371,19 +371,22 @@ class Tracker:
 
     def _catch_up(self, stamp_ns: int, frames_after: Callable[[int], list]) -> str:
         """Track from the cold pose at ``stamp_ns`` through the frames that came since (see relocalize), each
-        step at least ``catch_up_step_s`` and 1.5× the measured time of a tracking step ahead, so the lag to the
-        newest frame shrinks on every step. -> "" when caught up, else why not."""
+        step at least ``catch_up_step_s``, 1.5× the measured time of a tracking step and a third of the lag to the
+        newest frame ahead, so the lag shrinks on every step. -> "" when caught up, else why not."""
         last, cost_s = int(stamp_ns), 0.0
         for _step in range(self.config.catch_up_max_steps):
             frames = [f for f in frames_after(last) if f[0] > last]
             if not frames:
                 return ""
-            target = last + int(max(self.config.catch_up_step_s, 1.5 * cost_s) * 1e9)
+            # a third of the remaining lag (capped at max_prediction_s) shrinks it geometrically; 1.5x the cost of a
+            # step keeps the catch-up faster than real time when the lag is small
+            lag_s = (frames[-1][0] - last) * 1e-9
+            step_s = max(self.config.catch_up_step_s, 1.5 * cost_s, min(lag_s / 3.0, self.config.max_prediction_s))
+            target = last + int(step_s * 1e9)
             s, image, camera = next((f for f in frames if f[0] >= target), frames[-1])
-            # the first step may have to bridge a gap (frames the busy process could not take): the gate then
-            # allows what the vehicle's top speed allows over it
-            first = self.motion.num_poses < 2
-            T_pred = self.motion.predict(s, max_age_s=self.config.catch_up_max_gap_s if first else None)
+            # a step may have to bridge a gap (frames a busy process never received): up to catch_up_max_gap_s,
+            # gated by what the motion allows over it
+            T_pred = self.motion.predict(s, max_age_s=self.config.catch_up_max_gap_s)
             if T_pred is None:
                 return f"catch-up: no prediction {(s - last) * 1e-9:.2f} s after the last pose"
             t0 = time.perf_counter()

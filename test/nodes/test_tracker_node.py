@@ -198,7 +198,8 @@ def test_odometry_predicts_the_next_frame(graph, tiny):
             time.sleep(0.05)  # the odometry is there before the image, as from a 50-100 Hz autopilot
             img_pub.publish(image_msg(render_rgb(tiny.cloud, TRAIN_CAM, T), s))
             sent.append(s)
-            graph.wait_for(lambda n=len(sent): len(validity) >= n, timeout=60, what=f"record {len(sent)}")
+            n_sent = len(sent)
+            graph.wait_for(lambda n=n_sent: len(validity) >= n, timeout=60, what=f"record {n_sent}")
         recs = _records(graph, validity)
         assert recs[plan[0][0]].stage == "cold" and recs[plan[0][0]].status == "valid"
         for s, _ in plan[1:]:
