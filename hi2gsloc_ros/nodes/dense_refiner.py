@@ -50,9 +50,7 @@ from hi2gsloc_ros.nodes.conversions import (
     T_base_cam_from_params,
     T_cam_world_from_pose_msg,
     T_map_base,
-    covariance_with_floor,
     ns_to_stamp,
-    pose_with_covariance_msg,
     stamp_to_ns,
     transform_stamped,
     validity_from_result,
@@ -273,11 +271,9 @@ class DenseRefinerNode(LocalizingNode):
         self.stats.set_last(result.status, result.reason or result.status, LEVEL_OF_STATUS[result.status])
         if result.status != VALID:
             return
-        cov = covariance_with_floor(result.covariance, self.p["position_sigma_floor_m"],
-                                    math.radians(self.p["rotation_sigma_floor_deg"]),
-                                    self.p["default_position_sigma_m"],
-                                    math.radians(self.p["default_rotation_sigma_deg"]))
-        self._publish("pose", pose_with_covariance_msg(result.T_cam_world, cov, stamp, self.p["map_frame"]))
+        self._publish("pose", self.floored_pose_msg(result.T_cam_world, result.covariance, stamp,
+                                                    self.p["default_position_sigma_m"],
+                                                    self.p["default_rotation_sigma_deg"]))
         if self._tf_pub is not None:
             tf = transform_stamped(T_map_base(result.T_cam_world, self._T_base_cam), stamp, self.p["map_frame"],
                                    self.p["base_frame"])

@@ -4,6 +4,7 @@ info handling (pairing, validation, conversion cached per calibration)."""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
@@ -20,7 +21,16 @@ from hi2gsloc_ros.nodes.common import (
     declare_params,
     stats_check,
 )
-from hi2gsloc_ros.nodes.conversions import ERROR, OK, WARN, CameraInfoError, camera_from_camera_info, camera_info_key
+from hi2gsloc_ros.nodes.conversions import (
+    ERROR,
+    OK,
+    WARN,
+    CameraInfoError,
+    camera_from_camera_info,
+    camera_info_key,
+    covariance_with_floor,
+    pose_with_covariance_msg,
+)
 
 # Parameters whose values are lists of mixed or nested types cannot be ROS parameters; LocalizerConfig fields
 # of these kinds keep their defaults (and are listed in the startup log).
@@ -208,6 +218,15 @@ class LocalizingNode(ReleasingLifecycleNode):
     def drop_localizer(self) -> None:
         self.map_store = None
         self.localizer = None  # the shared one stays alive in SharedResources for the other node
+
+    def floored_pose_msg(self, T_cam_world, covariance, stamp, default_position_sigma_m: float,
+                         default_rotation_sigma_deg: float):
+        """PoseWithCovarianceStamped of a camera pose in ``map_frame``, the covariance floored by the node's
+        position/rotation_sigma_floor parameters; the defaults stand in for a missing (None or zero) covariance."""
+        cov = covariance_with_floor(covariance, self.p["position_sigma_floor_m"],
+                                    math.radians(self.p["rotation_sigma_floor_deg"]), default_position_sigma_m,
+                                    math.radians(default_rotation_sigma_deg))
+        return pose_with_covariance_msg(T_cam_world, cov, stamp, self.p["map_frame"])
 
     # ----------------------------------------------------------------------------------------- camera info
     def camera_info_qos(self):

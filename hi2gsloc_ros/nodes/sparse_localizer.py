@@ -47,11 +47,9 @@ from hi2gsloc_ros.nodes.conversions import (
     OK,
     WARN,
     T_cam_world_from_pose_msg,
-    covariance_with_floor,
     geo_origin_from_manifest,
     geodetic_to_enu,
     ns_to_stamp,
-    pose_with_covariance_msg,
     sparse_status_msg,
     stamp_to_ns,
     validity_msg,
@@ -325,15 +323,13 @@ class SparseLocalizerNode(LocalizingNode):
         if self.shared is not None:
             # In one process the dense refiner takes the features from here instead of recomputing them.
             self.shared.handoff.put(job.stamp_ns, sparse, job.frame_id)
-        cov = covariance_with_floor(None, self.p["position_sigma_floor_m"],
-                                    math.radians(self.p["rotation_sigma_floor_deg"]),
-                                    self.p["sparse_position_sigma_m"],
-                                    math.radians(self.p["sparse_rotation_sigma_deg"]))
         # The status first: a refiner in another process reads the inlier counts from it.
         self._publish("sparse_status", sparse_status_msg(stamp, job.frame_id, name, True, est.reason,
                                                          inliers=est.num_inliers, matches=est.num_matches,
                                                          timings_ms=timings))
-        self._publish("initial_pose", pose_with_covariance_msg(est.T_cam_world, cov, stamp, self.p["map_frame"]))
+        self._publish("initial_pose", self.floored_pose_msg(est.T_cam_world, None, stamp,
+                                                            self.p["sparse_position_sigma_m"],
+                                                            self.p["sparse_rotation_sigma_deg"]))
         self.stats.count("initial_poses")
         self.stats.set_last("sparse pose", f"{est.num_inliers} inliers / {est.num_matches} matches", OK)
 
@@ -358,7 +354,11 @@ class SparseLocalizerNode(LocalizingNode):
         self.stats.set_last(FAILED, reason, level)
         self._publish("validity", validity_msg(ns_to_stamp(stamp_ns), frame_id, f"{self.get_name()}: validity",
                                                FAILED, reason, inliers=inliers, matches=matches,
-                                               timings_ms=timings, stage=stage))
+                                               timings_ms=timings, stage=stage, **self._record_fields()))
+
+    def _record_fields(self) -> dict:
+        """Extra validity-record fields of this node's failed records (the tracker adds its state)."""
+        return {}
 
 
 def main(args: list[str] | None = None) -> int:

@@ -33,7 +33,7 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 
-from hi2gsloc_ros.localize.result import FAILED, VALID
+from hi2gsloc_ros.localize.result import VALID
 from hi2gsloc_ros.localize.tracking import TrackedFrame, Tracker
 from hi2gsloc_ros.nodes.common import (
     POSE_QOS,
@@ -52,12 +52,9 @@ from hi2gsloc_ros.nodes.conversions import (
     WARN,
     T_base_cam_from_params,
     T_world_frame_from_pose_msg,
-    covariance_with_floor,
     ns_to_stamp,
-    pose_with_covariance_msg,
     stamp_to_ns,
     validity_from_result,
-    validity_msg,
 )
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode, _Job, sparse_localizer_params
 
@@ -217,28 +214,19 @@ class TrackerNode(SparseLocalizerNode):
         self.stats.latency("cold", ms_since(t0))
         sparse = frame.result.sparse
         if sparse is not None and sparse.T_cam_world is not None:
-            cov = covariance_with_floor(None, self.p["position_sigma_floor_m"],
-                                        math.radians(self.p["rotation_sigma_floor_deg"]),
-                                        self.p["sparse_position_sigma_m"],
-                                        math.radians(self.p["sparse_rotation_sigma_deg"]))
-            self._publish("initial_pose", pose_with_covariance_msg(sparse.T_cam_world, cov, ns_to_stamp(job.stamp_ns),
-                                                                   self.p["map_frame"]))
+            self._publish("initial_pose", self.floored_pose_msg(
+                sparse.T_cam_world, None, ns_to_stamp(job.stamp_ns), self.p["sparse_position_sigma_m"],
+                self.p["sparse_rotation_sigma_deg"]))
         self._publish_frame(job, frame, {"queue": queue_ms})
 
     def _process_error(self, job: _Job, e: BaseException) -> None:
         self.get_logger().error(f"tracking failed on image {job.stamp_ns}: {type(e).__name__}: {e}")
         self._fail(job.stamp_ns, job.frame_id, f"tracker error: {type(e).__name__}: {e}", "track", count="errors")
 
-    def _fail(self, stamp_ns: int, frame_id: str, reason: str, stage: str, *, count: str = "failed",
-              level: bytes = ERROR, inliers: int = 0, matches: int = 0, timings: dict | None = None) -> None:
-        """A "failed" validity record (see SparseLocalizerNode._fail), with the tracker's state and counter."""
+    def _record_fields(self) -> dict:
+        """Failed records carry the tracker's state and reset counter too."""
         tr = self.tracker
-        self.stats.count(count)
-        self.stats.set_last(FAILED, reason, level)
-        self._publish("validity", validity_msg(
-            ns_to_stamp(stamp_ns), frame_id, f"{self.get_name()}: validity", FAILED, reason, inliers=inliers,
-            matches=matches, timings_ms=timings, stage=stage, tracking_state=tr.state if tr is not None else "",
-            reset_counter=tr.reset_counter if tr is not None else None))
+        return {} if tr is None else {"tracking_state": tr.state, "reset_counter": tr.reset_counter}
 
     def _cold_error(self, cj: _ColdJob, e: BaseException) -> None:
         self.get_logger().error(f"cold relocalization failed on image {cj.job.stamp_ns}: {type(e).__name__}: {e}")
@@ -297,11 +285,9 @@ class TrackerNode(SparseLocalizerNode):
         self.stats.set_last(result.status, result.reason or result.status, LEVEL_OF_STATUS[result.status])
         if result.status != VALID:
             return
-        cov = covariance_with_floor(result.covariance, self.p["position_sigma_floor_m"],
-                                    math.radians(self.p["rotation_sigma_floor_deg"]),
-                                    self.p["default_position_sigma_m"],
-                                    math.radians(self.p["default_rotation_sigma_deg"]))
-        self._publish("pose", pose_with_covariance_msg(result.T_cam_world, cov, stamp, self.p["map_frame"]))
+        self._publish("pose", self.floored_pose_msg(result.T_cam_world, result.covariance, stamp,
+                                                    self.p["default_position_sigma_m"],
+                                                    self.p["default_rotation_sigma_deg"]))
         self.stats.count("poses")
 
     def _tracking_check(self) -> tuple[bytes, str, dict]:
