@@ -35,7 +35,13 @@ setup(
         "mcap",
         "mcap-ros2-support",
     ],
-    extras_require={"cuda": ["gsplat>=1.5"], "serial": ["pyserial"]},
+    extras_require={
+        # gsplat 1.6 changed the rasterization() signature; 1.5.x is the tested range
+        "cuda": ["gsplat>=1.5,<1.6"],
+        "serial": ["pyserial"],
+        # distributed map building (hi2gsloc-build-map --executor ray)
+        "ray": ["ray>=2.9"],
+    },
     zip_safe=True,
     maintainer="hi2gsloc_ros maintainers",
     description="Hi2-GSLoc UAV relocalization against feature Gaussian Splatting maps, ROS 2 nodes and MAVLink feed",
