@@ -23,6 +23,11 @@ rejecting the jump). ``Tracker.verify`` compares an independent cold relocalizat
 tracked pose; a disagreement beyond the gate resets the tracker (one locked onto the wrong place must not
 survive).
 
+Map paging ahead of the motion (``PrefetchConfig``): after every valid pose the cells seen from the poses the motion
+model predicts over the next ``horizon_s`` seconds are handed to ``MapStore.prefetch``, whose background thread
+loads them before the render path needs them (a partitioned map larger than its memory budget is then paged
+without a frame waiting for a cell's disk read).
+
 Confidence of a tracked pose = inlier support (``gate.pose_confidence``) × agreement with the prediction
 (exp(−½ (correction / limit)²) for position and rotation) × residual (1 / (1 + (median inlier reprojection
 error / 0.5 px)²)) × a state factor (the first frames after a (re)start count half).
@@ -138,6 +143,25 @@ class MotionModel:
             P[:3, :3] = _so3_exp(w * dt) @ T_wc[:3, :3]
             P[:3, 3] = T_wc[:3, 3] + v * dt
         return invert_pose(P)
+
+
+@dataclass
+class PrefetchConfig:
+    """Background paging of the map ahead of the motion (``MapStore.prefetch``; ignored for a store without it).
+
+    After each valid pose the tracker requests the cells in view from the poses its motion model predicts at
+    now, now + horizon_s / steps, ..., now + horizon_s, nearest in time first. The horizon should cover a cell's
+    load time at the vehicle's speed with room to spare (the store's ``load_log`` has the load times)."""
+
+    enabled: bool = True
+    horizon_s: float = 4.0
+    steps: int = 8
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.horizon_s) and self.horizon_s >= 0):
+            raise ValueError(f"prefetch.horizon_s must be finite and >= 0, got {self.horizon_s}")
+        if self.steps < 1:
+            raise ValueError(f"prefetch.steps must be >= 1, got {self.steps}")
 
 
 @dataclass
@@ -268,9 +292,12 @@ class Tracker:
     with a cold result of a frame that was tracked.
     """
 
-    def __init__(self, localizer) -> None:
+    def __init__(self, localizer, prefetch: PrefetchConfig | None = None) -> None:
+        """prefetch: background map paging (default ``PrefetchConfig()``, on; ``PrefetchConfig(enabled=False)``
+        turns it off)."""
         self.localizer = localizer
         self.config: TrackingConfig = localizer.config.tracking
+        self.prefetch = prefetch if prefetch is not None else PrefetchConfig()
         self.motion = MotionModel(self.config.max_prediction_s)
         self.state = INITIALIZING
         self.reset_counter = 0
@@ -306,6 +333,33 @@ class Tracker:
                 self._set_state(stamp_ns, LOST, f"last pose older than {self.config.max_prediction_s:g} s")
             return T
 
+    # ----------------------------------------------------------------------------------------------- paging
+    def predicted_cells(self, stamp_ns: int, camera) -> list[int]:
+        """Map cells in view from the poses predicted over the prefetch horizon after ``stamp_ns`` (the stamp of
+        the last valid pose), nearest in time first; [] without a pose."""
+        store = self.localizer.map_store
+        horizon = self.prefetch.horizon_s
+        with self._lock:
+            poses = [self.motion.predict(int(stamp_ns + k * horizon / self.prefetch.steps * 1e9),
+                                         max_age_s=horizon + 1e-6) for k in range(self.prefetch.steps + 1)]
+        ids: dict[int, None] = {}
+        for T in poses:
+            if T is not None:
+                ids.update(dict.fromkeys(store.cells_in_view(camera, T)))
+        return list(ids)
+
+    def _prefetch_ahead(self, stamp_ns: int, camera) -> None:
+        store = self.localizer.map_store
+        if not self.prefetch.enabled or not hasattr(store, "prefetch"):
+            return
+        store.prefetch(self.predicted_cells(stamp_ns, camera))
+
+    def close(self) -> None:
+        """Withdraw this tracker's prefetch request (the store, which others may share, stays open)."""
+        store = self.localizer.map_store
+        if self.prefetch.enabled and hasattr(store, "prefetch") and not getattr(store, "_closed", False):
+            store.prefetch([])
+
     # --------------------------------------------------------------------------------------------- tracking
     def track(self, image_rgb: np.ndarray, camera, stamp_ns: int, T_pred: np.ndarray) -> TrackedFrame:
         """Track one frame from ``T_pred`` (from ``predict``) and update the state."""
@@ -332,7 +386,10 @@ class Tracker:
                 if self.failures >= self.config.lost_after:
                     self.motion.reset()
                     self._set_state(stamp_ns, LOST, f"{self.failures} frames failed tracking: {result.reason}")
-            return TrackedFrame(result, self.state, "track", self.reset_counter, dm, dd)
+            frame = TrackedFrame(result, self.state, "track", self.reset_counter, dm, dd)
+        if frame.result.status == VALID and frame.state == TRACKING:
+            self._prefetch_ahead(stamp_ns, camera)
+        return frame
 
     def relocalize(self, image_rgb: np.ndarray, camera, stamp_ns: int, prior=None,
                    catch_up: Callable[[int], list] | None = None) -> TrackedFrame:
@@ -367,7 +424,29 @@ class Tracker:
             else:
                 self.reset_counter += 1
                 self._set_state(stamp_ns, TRACKING, "cold relocalization valid")
-            return TrackedFrame(result, self.state, "cold", self.reset_counter)
+            frame = TrackedFrame(result, self.state, "cold", self.reset_counter)
+            last = self.motion.last_stamp_ns
+        if frame.state == TRACKING and last is not None:
+            self._prefetch_ahead(last, camera)
+        return frame
+
+    def start_from_pose(self, stamp_ns: int, T_cam_world: np.ndarray, camera=None, why: str = "known pose") -> None:
+        """(Re)start tracking from a pose known by other means than a cold relocalization (a surveyed take-off
+        pose, an external fix): TRACKING from ``T_cam_world`` [4, 4] at ``stamp_ns``, reset_counter incremented as
+        after a cold start. With ``camera``, the cells ahead are prefetched at once."""
+        T = np.asarray(T_cam_world, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"start_from_pose: T_cam_world must be a finite 4x4 matrix, got shape {T.shape}")
+        with self._lock:
+            self.motion.reset()
+            self.motion.update(stamp_ns, T)
+            self.failures = 0
+            self.frames_since_reset = 0
+            self._tracked.clear()
+            self.reset_counter += 1
+            self._set_state(stamp_ns, TRACKING, why)
+        if camera is not None:
+            self._prefetch_ahead(stamp_ns, camera)
 
     def _catch_up(self, stamp_ns: int, frames_after: Callable[[int], list]) -> str:
         """Track from the cold pose at ``stamp_ns`` through the frames that came since (see relocalize), each
@@ -439,5 +518,5 @@ class Tracker:
             return why
 
 
-__all__ = ["INITIALIZING", "LOST", "STATES", "TRACKING", "MotionModel", "TrackedFrame", "Tracker", "TrackingConfig",
-           "track_frame"]
+__all__ = ["INITIALIZING", "LOST", "STATES", "TRACKING", "MotionModel", "PrefetchConfig", "TrackedFrame", "Tracker",
+           "TrackingConfig", "track_frame"]

@@ -33,13 +33,15 @@ in an LRU cache under a byte budget so a large map can be paged by the current p
 from __future__ import annotations
 
 import hashlib
+import logging
 import math
 import os
 import shutil
 import tempfile
 import threading
+import time
 import warnings
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +58,9 @@ MANIFEST = "map.yaml"
 REQUIRED_KEYS = ("format_version", "frame", "extractor", "cameras", "partition", "landmarks", "detector", "built_by")
 REQUIRED_EXTRACTOR_KEYS = ("name", "dim", "input_width", "input_height")
 DEFAULT_FRAME = {"name": "map", "convention": "ENU", "units": "m", "geo_origin": None}
+LOAD_LOG_LENGTH = 10_000  # cell loads remembered in MapStore.load_log
+
+log = logging.getLogger(__name__)
 
 
 class MapError(ValueError):
@@ -64,6 +69,24 @@ class MapError(ValueError):
 
 class MapBudgetWarning(UserWarning):
     """A single cell is larger than the store's memory budget (it is loaded anyway, alone)."""
+
+
+@dataclass(frozen=True)
+class CellLoad:
+    """One read of a cell from disk. source: "demand" (a caller needed it now) or "prefetch" (the background
+    thread); started / finished: time.perf_counter() seconds; nbytes: the cloud's bytes (0 when it failed);
+    error: "" when the cell loaded, else why not."""
+
+    cell_id: int
+    source: str
+    started: float
+    finished: float
+    nbytes: int
+    error: str = ""
+
+    @property
+    def seconds(self) -> float:
+        return self.finished - self.started
 
 
 @dataclass
@@ -372,7 +395,9 @@ class MapStore:
     """Read access to a map directory, shared safely between threads (ROS nodes in one process).
 
     Loaded clouds are cached and shared: their arrays are read-only (copy before modifying). ``budget_bytes``
-    (None = unlimited) bounds the bytes of the cached cells' arrays (``GaussianCloud.nbytes``).
+    (None = unlimited) bounds the bytes of the cached cells' arrays (``GaussianCloud.nbytes``) plus those being
+    read. ``prefetch(cell_ids)`` loads cells ahead of need in a background thread; ``close()`` (or leaving a
+    ``with`` block) stops it.
     """
 
     def __init__(self, map_dir: str | os.PathLike, budget_bytes: int | None = None) -> None:
@@ -381,7 +406,19 @@ class MapStore:
             raise MapError(f"budget_bytes must be positive or None, got {budget_bytes}")
         self.budget_bytes = budget_bytes
         self._lock = threading.RLock()
+        self._cond = threading.Condition(self._lock)  # signalled whenever a load starts or ends
         self._cache: OrderedDict[int, GaussianCloud] = OrderedDict()
+        self._reserved: dict[int, int] = {}  # cell -> bytes, cells being read now
+        self._failed: dict[int, str] = {}  # cell -> error of its last load
+        self._in_view: set[int] = set()  # cells of the last gaussians_for_view (never evicted by the prefetcher)
+        self._wanted: list[int] = []  # prefetch queue, most urgent first
+        self._protected: set[int] = set()  # the whole current prefetch request
+        self._prefetching: int | None = None  # the cell the prefetch thread reads now
+        self._worker: threading.Thread | None = None
+        self._closed = False
+        self.prefetch_skipped = 0  # requested cells that did not fit in the budget without evicting needed ones
+        self.peak_resident_bytes = 0
+        self.load_log: deque[CellLoad] = deque(maxlen=LOAD_LOG_LENGTH)
         self._verified: set[str] = set()
         self._landmarks: Landmarks | None = None
         self.manifest = self._read_manifest()
@@ -561,6 +598,7 @@ class MapStore:
             "loaded_cells": loaded,
             "resident_bytes": self.resident_bytes,
             "budget_bytes": self.budget_bytes,
+            "failed_cells": {str(k): v for k, v in self.failed_cells.items()},
             "built_by": self.manifest["built_by"],
         }
 
@@ -571,10 +609,19 @@ class MapStore:
             raise MapError(f"{self.map_dir}: no cell {cell_id} (cells: {self._cell_order})") from None
 
     # --- cells ----------------------------------------------------------------------------------------------
+    # Paging. Both paths read a cell the same way (``_read_and_insert``): room is made and the cell's bytes are
+    # reserved under the lock, the file is read and checked outside it (the render path must not wait for another
+    # thread's disk read), and the finished cloud enters the cache under the lock in one step, so no caller ever
+    # sees a half-loaded cell. Reserved bytes count as resident: cached + in-flight bytes never exceed the budget
+    # (except for a single cell larger than the budget, loaded alone with a MapBudgetWarning).
     @property
     def resident_bytes(self) -> int:
+        """Bytes of the cached cells plus the cells being read now (what the budget bounds)."""
         with self._lock:
-            return int(sum(c.nbytes for c in self._cache.values()))
+            return self._resident()
+
+    def _resident(self) -> int:
+        return int(sum(c.nbytes for c in self._cache.values()) + sum(self._reserved.values()))
 
     @property
     def loaded_cell_ids(self) -> list[int]:
@@ -582,36 +629,171 @@ class MapStore:
         with self._lock:
             return list(self._cache)
 
+    @property
+    def failed_cells(self) -> dict[int, str]:
+        """Cells whose last load failed -> the error (left out of ``gaussians_for_view``; ``load_cell`` retries)."""
+        with self._lock:
+            return dict(self._failed)
+
     def clear_cache(self) -> None:
         with self._lock:
             self._cache.clear()
 
     def load_cell(self, cell_id: int) -> GaussianCloud:
-        """The cell's Gaussians with float16 features [N, D] (read-only arrays, shared with other callers)."""
-        with self._lock:
-            cell_id = int(cell_id)
+        """The cell's Gaussians with float16 features [N, D] (read-only arrays, shared with other callers).
+
+        Waits for a load of the same cell already in flight (the prefetch thread) instead of reading it twice.
+        Raises MapError when the cell's files are corrupt or unreadable."""
+        cell_id = int(cell_id)
+        entry = self._cell_entry(cell_id)
+        need = _cloud_nbytes(int(entry["num_gaussians"]), int(entry["sh_degree"]), self.feature_dim)
+        with self._cond:
+            while cell_id in self._reserved:
+                self._cond.wait()
             if cell_id in self._cache:
                 self._cache.move_to_end(cell_id)
                 return self._cache[cell_id]
-            entry = self._cell_entry(cell_id)
-            need = _cloud_nbytes(int(entry["num_gaussians"]), int(entry["sh_degree"]), self.feature_dim)
             self._make_room(need, cell_id)
-            cloud = self._read_cell(entry)
-            self._cache[cell_id] = cloud
-            return cloud
+            self._reserved[cell_id] = need
+            self._note_peak()
+        return self._read_and_insert(cell_id, entry, "demand")
 
     def _make_room(self, need: int, cell_id: int) -> None:
+        """Evict LRU cells until ``need`` more bytes fit (caller holds the lock); waits for in-flight loads when
+        only they hold the budget."""
         if self.budget_bytes is None:
             return
         if need > self.budget_bytes:
             warnings.warn(f"{self.map_dir}: cell {cell_id} needs {need} bytes, more than the budget of "
-                          f"{self.budget_bytes}; loading it alone", MapBudgetWarning, stacklevel=3)
+                          f"{self.budget_bytes}; loading it alone", MapBudgetWarning, stacklevel=4)
+            while self._reserved:
+                self._cond.wait()
             self._cache.clear()
             return
-        resident = sum(c.nbytes for c in self._cache.values())
-        while self._cache and resident + need > self.budget_bytes:
-            _, evicted = self._cache.popitem(last=False)
-            resident -= evicted.nbytes
+        while True:
+            while self._cache and self._resident() + need > self.budget_bytes:
+                self._cache.popitem(last=False)
+            if self._resident() + need <= self.budget_bytes or not self._reserved:
+                return
+            self._cond.wait()  # in-flight loads hold the rest of the budget: once cached they can be evicted
+
+    def _read_and_insert(self, cell_id: int, entry: dict, source: str) -> GaussianCloud:
+        """Read a cell whose bytes the caller reserved; cache it (or record the failure) and wake the waiters."""
+        t0 = time.perf_counter()
+        try:
+            cloud = self._read_cell(entry)
+        except BaseException as e:
+            why = f"{type(e).__name__}: {e}" if not isinstance(e, MapError) else str(e)
+            with self._cond:
+                del self._reserved[cell_id]
+                self._failed[cell_id] = why
+                self.load_log.append(CellLoad(cell_id, source, t0, time.perf_counter(), 0, why))
+                self._cond.notify_all()
+            log.error("%s: cell %d could not be loaded (%s load): %s", self.map_dir, cell_id, source, why)
+            raise
+        with self._cond:
+            del self._reserved[cell_id]
+            self._failed.pop(cell_id, None)
+            self._cache[cell_id] = cloud
+            self._cache.move_to_end(cell_id)
+            self.load_log.append(CellLoad(cell_id, source, t0, time.perf_counter(), cloud.nbytes))
+            self._cond.notify_all()
+        return cloud
+
+    def _note_peak(self) -> None:
+        self.peak_resident_bytes = max(self.peak_resident_bytes, self._resident())
+
+    # --- background prefetch ----------------------------------------------------------------------------------
+    def prefetch(self, cell_ids: Sequence[int]) -> None:
+        """Load these cells in a background thread, ahead of need (most urgent first); returns at once.
+
+        Each call replaces the previous request. To make room the thread evicts only least-recently-used cells
+        outside the request and outside the last view (``gaussians_for_view``); a cell that does not fit so is
+        skipped (counted in ``prefetch_skipped``), never loaded over the budget. A failed load is logged, recorded
+        in ``load_log`` and ``failed_cells`` and not retried by the thread. ``close()`` stops the thread."""
+        ids = list(dict.fromkeys(int(c) for c in cell_ids))
+        for cid in ids:
+            self._cell_entry(cid)  # MapError naming an unknown cell
+        with self._cond:
+            if self._closed:
+                raise MapError(f"{self.map_dir}: prefetch on a closed MapStore")
+            self._wanted, self._protected = ids, set(ids)
+            if ids and self._worker is None:
+                self._worker = threading.Thread(target=self._prefetch_loop, name="map-prefetch", daemon=True)
+                self._worker.start()
+            self._cond.notify_all()
+
+    def wait_prefetch(self, timeout: float | None = None) -> bool:
+        """Block until the prefetch request is done (loaded, skipped or failed); False on timeout."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while self._wanted or self._prefetching is not None:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return False
+                self._cond.wait(left)
+            return True
+
+    def close(self) -> None:
+        """Stop the prefetch thread (a load in progress finishes first) and join it. The store stays readable."""
+        with self._cond:
+            self._closed = True
+            self._wanted = []
+            worker, self._worker = self._worker, None
+            self._cond.notify_all()
+        if worker is not None:
+            worker.join()
+
+    def __enter__(self) -> MapStore:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+    def _next_prefetch(self) -> tuple[int, dict] | None:
+        """The next requested cell to read, its bytes reserved (caller holds the lock), or None."""
+        while self._wanted:
+            cid = self._wanted.pop(0)
+            if cid in self._cache or cid in self._reserved or cid in self._failed:
+                continue
+            entry = self._cells[cid]
+            need = _cloud_nbytes(int(entry["num_gaussians"]), int(entry["sh_degree"]), self.feature_dim)
+            if self.budget_bytes is not None:
+                keep = self._protected | self._in_view
+                free = self.budget_bytes - self._resident()
+                evictable = [c for c in self._cache if c not in keep]  # LRU first
+                if free + sum(self._cache[c].nbytes for c in evictable) < need:
+                    self.prefetch_skipped += 1
+                    continue
+                for c in evictable:
+                    if free >= need:
+                        break
+                    free += self._cache.pop(c).nbytes
+            self._reserved[cid] = need
+            self._note_peak()
+            return cid, entry
+        return None
+
+    def _prefetch_loop(self) -> None:
+        while True:
+            with self._cond:
+                job = None
+                while job is None:
+                    if self._closed:
+                        return
+                    job = self._next_prefetch()
+                    if job is None:
+                        self._cond.notify_all()  # wait_prefetch: the request is done
+                        self._cond.wait()
+                self._prefetching = job[0]
+            try:
+                self._read_and_insert(job[0], job[1], "prefetch")
+            except Exception:  # reported by _read_and_insert (log, load_log, failed_cells); the thread goes on
+                pass
+            finally:
+                with self._cond:
+                    self._prefetching = None
+                    self._cond.notify_all()
 
     def _read_cell(self, entry: dict) -> GaussianCloud:
         ply_path = self._verified_path(entry["ply"])
@@ -699,11 +881,29 @@ class MapStore:
         max_distance: float | None = None,
         margin_px: float = 32.0,
     ) -> GaussianCloud:
-        """All Gaussians of the cells in view, concatenated in cell order (float16 features)."""
+        """All Gaussians of the cells in view, concatenated in cell order (float16 features).
+
+        A cell whose load fails is left out (logged, in ``failed_cells``; not retried here, so a corrupt cell does
+        not cost a hash of its files on every frame): the view is served from the cells that load. When none of the
+        cells in view loads, the MapError of the first is raised."""
         ids = self.cells_in_view(camera, T_cam_world, max_distance=max_distance, margin_px=margin_px)
         with self._lock:
-            clouds = [self.load_cell(i) for i in ids]
+            self._in_view = set(ids)
+            failed = {i: self._failed[i] for i in ids if i in self._failed}
+        clouds = []
+        first_error: MapError | None = None
+        for i in ids:
+            if i in failed:
+                continue
+            try:
+                clouds.append(self.load_cell(i))
+            except MapError as e:  # logged and recorded by the load
+                first_error = first_error or e
         if not clouds:
+            if first_error is not None:
+                raise first_error
+            if failed:
+                raise MapError(f"{self.map_dir}: every cell in view failed to load: {failed}")
             degree = int(self._cells[self._cell_order[0]]["sh_degree"])
             return GaussianCloud.empty(degree, self.feature_dim, np.float16)
         return GaussianCloud.concat(clouds)
