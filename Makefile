@@ -18,11 +18,14 @@ export OMP_WAIT_POLICY ?= PASSIVE
 
 venv: $(STAMP)
 
-$(STAMP): requirements-dev.txt constraints-dev.txt setup.py
+# tools/build_tf2_msgs.sh generates tf2_msgs (no Jazzy wheel) with the rosidl wheels just installed (/tf output).
+$(STAMP): requirements-dev.txt constraints-dev.txt setup.py tools/build_tf2_msgs.sh \
+          tools/tf2_msgs/package.xml tools/tf2_msgs/CMakeLists.txt tools/tf2_msgs/msg/TFMessage.msg
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements-dev.txt -c constraints-dev.txt
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	tools/build_tf2_msgs.sh $(VENV)
 	touch $(STAMP)
 
 test: $(STAMP)
