@@ -7,10 +7,13 @@ One entry point, ``render``; three backends with the same conventions (gsplat 1.
   tensors' device.
 - ``"numba"``: forward-only compiled tile kernel on the CPU (``render.backend_numba``), imported lazily; several
   times faster than "cpu", no autograd (asking it for a gradient raises).
-- ``"gsplat"``: ``gsplat.rasterization`` on CUDA (``render.backend_gsplat``), imported lazily.
-- ``"auto"``: gsplat when ``torch.cuda.is_available()`` and ``import gsplat`` works; else numba when no
-  gradient is needed (grad mode off, or no input requires grad), the inputs are on the CPU and numba imports;
-  else cpu.
+- ``"gsplat"``: ``gsplat.rasterization`` on CUDA tensors (``render.backend_gsplat``), imported lazily; a render
+  that asks for blend weights runs the torch backend on the same device (weights, visibility and alpha then come
+  from one rasterizer).
+- ``"auto"`` follows the tensors' device: on CUDA, gsplat when ``gsplat_status`` found it usable there (checked
+  once: compiled module loads, a one-Gaussian render matches), else the torch backend on that device; on the
+  CPU, numba when no gradient is needed (grad mode off, or no input requires grad) and numba imports, else cpu.
+  CPU tensors never go to gsplat (``choose_backend`` gives the choice with its reason).
 
 Conventions: ``viewmat`` is world-to-camera (``T_cam_world``) in OpenCV axes (x right, y down, z forward);
 the camera is a ``PinholeCamera`` with its real principal point; the centre of pixel (u, v) is
@@ -21,7 +24,10 @@ accumulated alpha is 0. With frozen geometry, a rendered channel is linear in th
 
 from __future__ import annotations
 
+import logging
 import math
+import threading
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -30,22 +36,60 @@ import torch
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.render.types import BlendWeights, RasterizerError, RenderOutput, sh_to_rgb
 
-__all__ = ["BlendWeights", "RasterizerError", "RenderOutput", "gsplat_available", "numba_available", "render",
-           "render_cloud", "resolve_backend", "sh_to_rgb"]
+__all__ = ["BackendChoice", "BlendWeights", "GsplatStatus", "RasterizerError", "RenderOutput", "choose_backend",
+           "gsplat_available", "gsplat_status", "numba_available", "render", "render_cloud", "resolve_backend",
+           "sh_to_rgb"]
+
+log = logging.getLogger(__name__)
 
 _BACKENDS = ("auto", "cpu", "torch", "gsplat", "numba")
 _MODES = ("classic", "antialiased")
 
 
-def gsplat_available() -> bool:
-    """True when the gsplat backend can run here (CUDA present and ``import gsplat`` works)."""
-    if not torch.cuda.is_available():
-        return False
-    try:
-        import gsplat  # noqa: F401
-    except Exception:  # ImportError, or a broken CUDA build raising at import
-        return False
-    return True
+@dataclass(frozen=True)
+class GsplatStatus:
+    """Whether gsplat can render on one CUDA device (``check_gsplat`` of ``render.backend_gsplat``, run once)."""
+
+    usable: bool
+    reason: str  # why not; or, when usable, what was checked
+    diagnostic: dict  # versions (torch, its CUDA, gsplat), device name and capability, module-load / test seconds
+
+
+_GSPLAT: dict[str, GsplatStatus] = {}
+_GSPLAT_LOCK = threading.Lock()  # nodes configure on executor threads: one check per device, not one per node
+
+
+def _cuda_device(device: torch.device | str) -> torch.device:
+    d = torch.device(device)
+    if d.type == "cuda" and d.index is None and torch.cuda.is_available():
+        d = torch.device("cuda", torch.cuda.current_device())
+    return d
+
+
+def gsplat_status(device: torch.device | str = "cuda") -> GsplatStatus:
+    """Can gsplat render on ``device``? Checked once per device (gsplat imports, is in the tested range, its
+    compiled module loads or builds, and a one-Gaussian render on the device matches the torch backend) and
+    cached; the first check logs one line with the reason. A JIT build of gsplat's module happens here."""
+    d = _cuda_device(device)
+    key = str(d)
+    with _GSPLAT_LOCK:
+        st = _GSPLAT.get(key)
+        if st is None:
+            from hi2gsloc_ros.render.backend_gsplat import check_gsplat
+
+            usable, reason, diag = check_gsplat(d)
+            st = _GSPLAT[key] = GsplatStatus(usable, reason, diag)
+            if usable:
+                log.info("render backend gsplat usable: %s", reason)
+            elif d.type == "cuda":
+                log.warning("render backend gsplat not usable on %s, the torch backend renders there: %s", key,
+                            reason)
+    return st
+
+
+def gsplat_available(device: torch.device | str = "cuda") -> bool:
+    """True when gsplat can render on ``device`` (``gsplat_status(device).usable``)."""
+    return gsplat_status(device).usable
 
 
 _NUMBA_OK: bool | None = None
@@ -65,19 +109,64 @@ def numba_available() -> bool:
     return _NUMBA_OK
 
 
-def resolve_backend(backend: str, *, needs_grad: bool = True, device: torch.device | str | None = None) -> str:
-    """The backend ``render`` uses: "cpu", "gsplat" or "numba". ``needs_grad`` / ``device`` describe the render
-    (the defaults, "a gradient may be needed" and the CPU, make "auto" choose between gsplat and cpu only)."""
+@dataclass(frozen=True)
+class BackendChoice:
+    """The backend a render uses: name "cpu" | "numba" | "gsplat", the torch device it runs on, and why."""
+
+    name: str
+    device: str
+    reason: str
+
+    def describe(self) -> str:
+        return f"{self.name!r} on {self.device} ({self.reason})"
+
+
+def _check_backend_name(backend: str) -> None:
     if backend not in _BACKENDS:
         raise RasterizerError(f"backend must be one of {_BACKENDS}, got {backend!r}")
-    if backend == "auto":
-        if gsplat_available():
-            return "gsplat"
-        on_cpu = device is None or torch.device(device).type == "cpu"
-        return "numba" if (not needs_grad and on_cpu and numba_available()) else "cpu"
-    if backend == "torch":
-        return "cpu"
-    return backend
+
+
+def choose_backend(backend: str, *, needs_grad: bool = True, device: torch.device | str | None = None
+                   ) -> BackendChoice:
+    """The backend ``render`` uses for tensors on ``device`` (None: the CPU), with the reason.
+
+    "auto" follows the device: on a CUDA device gsplat when ``gsplat_status`` says it is usable, else the torch
+    backend on that device; on the CPU numba when no gradient is needed (``needs_grad`` False) and numba imports,
+    else the torch backend. CPU tensors never go to gsplat. An explicit "gsplat" that cannot run raises
+    ``RasterizerError`` with the reason."""
+    _check_backend_name(backend)
+    d = _cuda_device("cpu" if device is None else device)
+    where = str(d)
+    if backend in ("cpu", "torch"):
+        return BackendChoice("cpu", where, f"backend {backend!r} asked for")
+    if backend == "numba":
+        return BackendChoice("numba", where, "backend 'numba' asked for")
+    if backend == "gsplat":
+        if d.type != "cuda":
+            raise RasterizerError(f"backend 'gsplat' renders CUDA tensors, the tensors are on {where} (move them "
+                                  f"to a CUDA device, or use backend 'auto' or 'cpu')")
+        st = gsplat_status(d)
+        if not st.usable:
+            raise RasterizerError(f"backend 'gsplat' cannot run: {st.reason}")
+        return BackendChoice("gsplat", where, "backend 'gsplat' asked for; " + st.reason)
+    if d.type == "cuda":
+        st = gsplat_status(d)
+        if st.usable:
+            return BackendChoice("gsplat", where, "auto: tensors on CUDA; " + st.reason)
+        return BackendChoice("cpu", where, "auto: tensors on CUDA, gsplat not usable: " + st.reason)
+    if d.type != "cpu":
+        return BackendChoice("cpu", where, f"auto: tensors on {d.type}, only the torch backend runs there")
+    if needs_grad:
+        return BackendChoice("cpu", where, "auto: tensors on the CPU, a gradient may be needed (numba is "
+                                           "forward-only)")
+    if numba_available():
+        return BackendChoice("numba", where, "auto: tensors on the CPU, no gradient needed")
+    return BackendChoice("cpu", where, "auto: tensors on the CPU, numba does not import")
+
+
+def resolve_backend(backend: str, *, needs_grad: bool = True, device: torch.device | str | None = None) -> str:
+    """``choose_backend(...).name``: "cpu", "gsplat" or "numba"."""
+    return choose_backend(backend, needs_grad=needs_grad, device=device).name
 
 
 def _as_tensor(name: str, x: Any, device, dtype) -> torch.Tensor:
@@ -155,7 +244,7 @@ def render(
         raise RasterizerError(f"far_plane must be > near_plane, got far_plane={far_plane} near_plane={near_plane}")
     if not (math.isfinite(eps2d) and eps2d >= 0):
         raise RasterizerError(f"eps2d must be finite and >= 0, got {eps2d}")
-    resolve_backend(backend)  # validates the name; "auto" is decided below, once the inputs are known
+    _check_backend_name(backend)  # "auto" is decided below, once the inputs' device is known
 
     means = _as_tensor("means", means, None, None)
     if means.dtype not in (torch.float32, torch.float64):
@@ -202,7 +291,7 @@ def render(
 
     inputs = [x for x in (means, quats, scales, opacities, viewmat, colors, features, background) if x is not None]
     needs_grad = torch.is_grad_enabled() and any(x.requires_grad for x in inputs)
-    backend = resolve_backend(backend, needs_grad=needs_grad, device=device)
+    backend = choose_backend(backend, needs_grad=needs_grad, device=device).name
     if backend == "numba":
         if needs_grad:
             raise RasterizerError("backend 'numba' is forward-only, but an input requires grad (use backend 'cpu' "
@@ -214,9 +303,10 @@ def render(
         blend_weights=blend_weights, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
         antialiased=rasterize_mode == "antialiased", background=background,
     )
-    if backend == "gsplat":
+    if backend == "gsplat" and not blend_weights:
         from hi2gsloc_ros.render.backend_gsplat import render_gsplat
 
+        kwargs.pop("blend_weights")
         return render_gsplat(means, quats, scales, opacities, **kwargs)
     if backend == "numba":
         from hi2gsloc_ros.render.backend_numba import render_numba

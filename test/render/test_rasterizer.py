@@ -363,9 +363,10 @@ def test_bad_options_raise():
         render(*g, camera=CAM, viewmat=rot)
 
 
-def test_auto_backend_is_cpu_without_cuda_gsplat():
+def test_auto_backend_follows_the_device():
     assert resolve_backend("torch") == "cpu"
-    assert resolve_backend("auto") == ("gsplat" if gsplat_available() else "cpu")
+    assert resolve_backend("auto") == "cpu"  # CPU tensors (the default device) never go to gsplat
+    assert resolve_backend("auto", device="cuda") == ("gsplat" if gsplat_available("cuda") else "cpu")
 
 
 # -------------------------------------------------------------------------------------------- gradients
@@ -474,16 +475,20 @@ def test_sh_degree_one_colour_is_view_dependent():
 
 
 # -------------------------------------------------------------------------------------------- gsplat parity
-@pytest.mark.skipif(not gsplat_available(), reason="needs CUDA and gsplat")
-def test_gsplat_backend_matches_cpu_backend():
+@pytest.mark.skipif(not gsplat_available("cuda"), reason="needs a CUDA device where gsplat's compiled module loads "
+                                                         "and renders (render.rasterizer.gsplat_status says why not)")
+@pytest.mark.parametrize("mode", ["classic", "antialiased"])
+def test_gsplat_backend_matches_cpu_backend(mode):
     """Tolerances: the scene keeps T > 1e-3 everywhere, so the early stop never triggers and both backends
     compute the same float32 sums: |Δ| <= 1e-4 at 99.9 % of pixels; <= 5e-3 anywhere (a pair whose α sits
-    within float rounding of 1/255 may be kept by one backend and skipped by the other)."""
+    within float rounding of 1/255 may be kept by one backend and skipped by the other). The early stop, poses
+    with Gaussians behind the camera, backgrounds, 64/70 channels, N = 0 and gradients are benchmarks/gpu_smoke.py's
+    checks (the same comparison, more scenes)."""
     means, quats, scales, opac, colors, feats = random_scene(300, seed=1, dtype=torch.float32,
                                                              opacity=(0.05, 0.4))
     feats = torch.randn(300, 40)
     cam = PinholeCamera(60.0, 62.0, 33.0, 24.5, 64, 48)
-    kw = dict(camera=cam, viewmat=torch.eye(4), colors=colors, features=feats, visibility=True)
+    kw = dict(camera=cam, viewmat=torch.eye(4), colors=colors, features=feats, visibility=True, rasterize_mode=mode)
     a = render(means, quats, scales, opac, backend="cpu", blend_weights=True, **kw)
     b = render(means.cuda(), quats.cuda(), scales.cuda(), opac.cuda(), backend="gsplat",
                **{**kw, "colors": colors.cuda(), "features": feats.cuda()})
@@ -499,58 +504,3 @@ def test_gsplat_backend_matches_cpu_backend():
     total = torch.zeros(300).index_add_(0, a.weights.gaussian, a.weights.weight)
     differ = a.visible != b.visible.cpu()
     assert float(total[differ].max(dim=0).values) < 5e-3 if bool(differ.any()) else True
-
-
-def _stub_gsplat(calls):
-    """A stand-in for the gsplat module with the ``rasterization`` API the backend uses (1-camera batch,
-    render modes "RGB" / "RGB+ED", padded outputs), implemented with the CPU backend. It checks the plumbing of
-    the gsplat backend (channel chunks, depth extraction, background, visibility probe, device return), not
-    gsplat's kernels; the real comparison is test_gsplat_backend_matches_cpu_backend."""
-    from hi2gsloc_ros.render.backend_torch import render_torch
-
-    def rasterization(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near_plane=0.01,
-                      far_plane=1e10, eps2d=0.3, rasterize_mode="classic", packed=True, tile_size=16,
-                      render_mode="RGB"):
-        assert viewmats.shape == (1, 4, 4) and Ks.shape == (1, 3, 3) and colors.dtype == torch.float32
-        assert colors.shape[1] <= 32, "the backend must chunk channels to at most 32 per call"
-        calls.append((colors.shape[1], render_mode))
-        K = Ks[0]
-        r = render_torch(means, quats, scales, opacities, viewmats[0], [colors], fx=float(K[0, 0]),
-                         fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]), width=width, height=height,
-                         depth=render_mode.endswith("ED"), near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
-                         antialiased=rasterize_mode == "antialiased")
-        out = r.images[0]
-        if render_mode == "RGB+ED":
-            out = torch.cat([out, (r.depth_sum / r.alpha.clamp(min=1e-10))[:, None]], dim=1)
-        return out.reshape(1, height, width, -1), r.alpha.reshape(1, height, width, 1), {}
-
-    return SimpleNamespace(rasterization=rasterization)
-
-
-def test_gsplat_backend_plumbing_with_a_stub(monkeypatch):
-    import sys
-
-    import hi2gsloc_ros.render.backend_gsplat as rg
-
-    calls = []
-    monkeypatch.setitem(sys.modules, "gsplat", _stub_gsplat(calls))
-    monkeypatch.setattr(rg, "target_device", lambda dev_in: dev_in)  # stay on the CPU
-    means, quats, scales, opac, colors, _ = random_scene(40, seed=4, dtype=torch.float32)
-    feats = torch.randn(40, 70)  # 70 channels: chunks of 32, 32, 6
-    bg = torch.tensor([0.1, 0.2, 0.3])
-    kw = dict(camera=CAM, viewmat=torch.eye(4), colors=colors, features=feats, visibility=True,
-              blend_weights=True, background=bg)
-    a = render(means, quats, scales, opac, backend="cpu", **kw)
-    b = render(means, quats, scales, opac, backend="gsplat", **kw)
-    assert calls[:4] == [(3, "RGB+ED"), (32, "RGB"), (32, "RGB"), (6, "RGB")]
-    assert calls[4] == (1, "RGB")  # the visibility probe
-    for x, y in ((a.rgb, b.rgb), (a.features, b.features), (a.alpha, b.alpha), (a.depth, b.depth)):
-        torch.testing.assert_close(y, x, rtol=0, atol=1e-5)
-    assert b.visible.tolist() == a.visible.tolist()
-    torch.testing.assert_close(b.weights.weight, a.weights.weight, rtol=0, atol=1e-7)
-    assert torch.equal(b.weights.pixel, a.weights.pixel) and torch.equal(b.weights.gaussian, a.weights.gaussian)
-    # Depth and alpha alone: one probe channel of ones carries them.
-    calls.clear()
-    c = render(means, quats, scales, opac, camera=CAM, viewmat=torch.eye(4), backend="gsplat")
-    assert calls == [(1, "RGB+ED")] and c.rgb is None and c.features is None
-    torch.testing.assert_close(c.depth, a.depth, rtol=0, atol=1e-5)

@@ -275,11 +275,11 @@ def test_render_cloud_with_numba_backend():
 
 # ------------------------------------------------------------------------------------------- backend choice
 def test_auto_backend_picks_numba_without_grad_and_torch_with_grad(monkeypatch):
-    monkeypatch.setattr(rz, "gsplat_available", lambda: False)
     assert resolve_backend("auto", needs_grad=False) == "numba"
     assert resolve_backend("auto", needs_grad=True) == "cpu"
     assert resolve_backend("auto") == "cpu"  # unknown: a gradient may be needed
-    assert resolve_backend("auto", needs_grad=False, device="cuda") == "cpu"  # numba runs on the CPU only
+    # numba runs on the CPU only: CUDA tensors get gsplat or the torch backend
+    assert resolve_backend("auto", needs_grad=False, device="cuda") in ("gsplat", "cpu")
     assert resolve_backend("numba") == "numba"
 
     calls = []
@@ -329,7 +329,6 @@ def test_warm_up_loads_every_kernel():
 
 
 def test_without_numba_auto_falls_back_to_torch_and_numba_raises(monkeypatch):
-    monkeypatch.setattr(rz, "gsplat_available", lambda: False)
     monkeypatch.setattr(rz, "numba_available", lambda: False)
     assert resolve_backend("auto", needs_grad=False) == "cpu"
     means, quats, scales, opac, colors, _ = random_scene(5, seed=6, dtype=torch.float32)
