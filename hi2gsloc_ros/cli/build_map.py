@@ -1,6 +1,7 @@
 """hi2gsloc-build-map: build a feature Gaussian map directory (DESIGN.md §3, §4).
 
     hi2gsloc-build-map --gaussians SCENE.ply --colmap SPARSE_DIR --images IMAGE_DIR --out MAP_DIR [options]
+    hi2gsloc-build-map ... --executor ray [--ray-address ADDR] [--workers N]
 
 Exit status: 0 on success, 2 for a bad input (one line on stderr naming it, before any long work), 1 when the
 build fails later (one line on stderr); in both failure cases nothing appears at MAP_DIR.
@@ -53,7 +54,16 @@ def make_parser() -> argparse.ArgumentParser:
                    help="training resolution, long image edge in px (default 256)")
     p.add_argument("--train-max-gaussians", type=int, default=200_000,
                    help="cap on the trained Gaussians (default 200000)")
-    p.add_argument("--train-workers", type=int, default=1, help="worker processes for partitioned training (default 1)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="where the per-cell training, per-view feature and per-cell fitting tasks run: local "
+                   "(this machine) or ray (a local Ray instance, or the cluster at --ray-address; pip install "
+                   "'hi2gsloc_ros[ray]'); default local")
+    p.add_argument("--ray-address", metavar="ADDR",
+                   help="Ray cluster to run the tasks on (auto or HOST:PORT; needs --executor ray; every node must "
+                   "see the input files and the output's parent folder)")
+    p.add_argument("--workers", "--train-workers", dest="workers", type=int, default=1,
+                   help="local: worker processes (1 = in this process); ray without --ray-address: CPUs of the "
+                   "local Ray instance (default 1; --train-workers is the older name)")
     p.add_argument("--force", action="store_true", help="replace MAP_DIR if it exists")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("-v", "--verbose", action="store_true", help="log every stage")
@@ -81,7 +91,9 @@ def main(argv: list[str] | None = None) -> int:
             partition_grid=parse_grid(args.partition_grid),
             train_iterations=args.train_iterations,
             train_long_edge=args.train_long_edge,
-            train_workers=args.train_workers,
+            executor=args.executor,
+            workers=args.workers,
+            ray_address=args.ray_address,
             train={"max_gaussians": args.train_max_gaussians},
             device=args.device,
             seed=args.seed,

@@ -26,45 +26,44 @@ are cached in float16 up to ``feature_cache_bytes`` and re-extracted on demand b
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import logging
 import math
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
 
-import cv2
 import numpy as np
 import torch
 
 from hi2gsloc_ros import __version__
 from hi2gsloc_ros.geometry.camera import CameraModelError, PinholeCamera
 from hi2gsloc_ros.localize.detector import detect_keypoints
-from hi2gsloc_ros.localize.features import (
-    EXTRACTORS,
-    DenseFeatureExtractor,
-    FeatureExtractorError,
-    create_extractor,
-    heading_rotation_deg,
-)
-from hi2gsloc_ros.map.gaussians import GaussianCloud, GaussianFormatError, read_ply
+from hi2gsloc_ros.localize.features import EXTRACTORS, FeatureExtractorError
+from hi2gsloc_ros.map.gaussians import GaussianCloud, GaussianFormatError, read_ply, write_ply
 from hi2gsloc_ros.map.store import MapWriter
-from hi2gsloc_ros.mapping.detector_training import DetectorTrainConfig, keypoint_recall, landmark_target, train_detector
-from hi2gsloc_ros.mapping.feature_fitting import (
-    FeatureFitConfig,
-    NormalEquations,
-    render_weights,
-    rendered_feature_cosine,
+from hi2gsloc_ros.mapping.build_tasks import (
+    BuildError,
+    CellFitTask,
+    FitViewRef,
+    ViewTask,
+    _View,
+    cached_extractor,
+    extract_view,
+    extract_view_task,
+    fit_cell_task,
+    load_fine_map,
+    load_undistorted,
 )
-from hi2gsloc_ros.mapping.landmarks import METHODS, LandmarkSamplingConfig, ViewForScoring, sample_landmarks
+from hi2gsloc_ros.mapping.detector_training import DetectorTrainConfig, keypoint_recall, landmark_target, train_detector
+from hi2gsloc_ros.mapping.executor import EXECUTORS, Executor, ExecutorError, create_executor
+from hi2gsloc_ros.mapping.feature_fitting import FeatureFitConfig, render_weights, rendered_feature_cosine
+from hi2gsloc_ros.mapping.landmarks import METHODS, LandmarkSamplingConfig, landmarks_from_scores
 
 log = logging.getLogger(__name__)
 TOOL = "hi2gsloc-build-map"
-
-
-class BuildError(ValueError):
-    """An input of the map build is invalid (the message names it); raised before any long work starts."""
 
 
 @dataclass
@@ -104,8 +103,15 @@ class BuildConfig:
     # Training the Gaussians from the images when no --gaussians PLY is given (mapping/train_gaussians.py).
     train_iterations: int = 600
     train_long_edge: int = 256  # training resolution (long image edge, px)
-    train_workers: int = 1  # worker processes for partitioned (grid > 1x1) training
+    train_workers: int = 1  # older name of ``workers`` (used when workers is left at 1)
     train: dict = field(default_factory=dict)  # further TrainConfig overrides
+    # Where the per-cell training, per-view feature and per-cell fitting tasks run (mapping/executor.py):
+    # "local" (workers = processes; 1 = in this process) or "ray" (workers = CPUs of a local Ray instance, or
+    # the cluster at ray_address).
+    executor: str = "local"
+    workers: int = 1
+    ray_address: str | None = None
+    ray_init: dict = field(default_factory=dict)  # further ray.init arguments (e.g. _temp_dir)
 
     def __post_init__(self) -> None:
         for name in ("colmap", "images", "out"):
@@ -113,6 +119,8 @@ class BuildConfig:
         if self.gaussians is not None:
             self.gaussians = Path(self.gaussians)
         self.partition_grid = tuple(int(g) for g in self.partition_grid)
+        if self.workers == 1 and self.train_workers != 1:
+            self.workers = self.train_workers
 
     @classmethod
     def from_dict(cls, d: dict) -> BuildConfig:
@@ -139,15 +147,6 @@ class BuildReport:
     evaluation: dict
     num_gaussians: int
     num_views: int
-
-
-@dataclass
-class _View:
-    name: str
-    path: Path
-    camera_id: int
-    model: Any  # CameraModel
-    T_cam_world: np.ndarray
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -192,6 +191,12 @@ def validate_inputs(cfg: BuildConfig):
         raise BuildError(f"--fine-long-edge must be >= 32, got {cfg.fine_long_edge}")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise BuildError(f"--device {cfg.device}: CUDA is not available on this machine")
+    if cfg.executor not in EXECUTORS:
+        raise BuildError(f"--executor must be one of {EXECUTORS}, got {cfg.executor!r}")
+    if cfg.workers < 1:
+        raise BuildError(f"--workers must be >= 1, got {cfg.workers}")
+    if cfg.ray_address is not None and cfg.executor != "ray":
+        raise BuildError("--ray-address needs --executor ray")
     if cfg.geo_origin is not None and len(cfg.geo_origin) != 3:
         raise BuildError(f"geo_origin must be (lat, lon, alt), got {cfg.geo_origin}")
     if cfg.out.exists() and (not cfg.out.is_dir() or any(cfg.out.iterdir())) and not cfg.force:
@@ -215,10 +220,9 @@ def validate_inputs(cfg: BuildConfig):
     else:
         from hi2gsloc_ros.mapping.train_gaussians import TrainConfig
 
-        if cfg.train_iterations < 1 or cfg.train_long_edge < 32 or cfg.train_workers < 1:
-            raise BuildError(f"training needs --train-iterations >= 1, --train-long-edge >= 32 and "
-                             f"--train-workers >= 1, got {cfg.train_iterations}, {cfg.train_long_edge}, "
-                             f"{cfg.train_workers}")
+        if cfg.train_iterations < 1 or cfg.train_long_edge < 32:
+            raise BuildError(f"training needs --train-iterations >= 1 and --train-long-edge >= 32, got "
+                             f"{cfg.train_iterations}, {cfg.train_long_edge}")
         unknown = set(cfg.train) - {f.name for f in fields(TrainConfig)}
         if unknown:
             raise BuildError(f"unknown train option(s) {sorted(unknown)}")
@@ -288,63 +292,33 @@ def _one_line(e: BaseException) -> str:
 
 
 # ------------------------------------------------------------------------------------------------------------
-# 2. per-view features
+# 2. per-view features (the tasks are in mapping.build_tasks)
 # ------------------------------------------------------------------------------------------------------------
-def load_undistorted(view: _View) -> tuple[np.ndarray, PinholeCamera]:
-    """The view's image, RGB uint8 [H, W, 3], undistorted to its pinhole camera (same K)."""
-    bgr = cv2.imread(str(view.path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise BuildError(f"{view.path}: not a readable image")
-    if bgr.shape[:2] != (view.model.height, view.model.width):
-        raise BuildError(f"{view.path}: image is {bgr.shape[1]}x{bgr.shape[0]} but its COLMAP camera "
-                         f"{view.camera_id} is {view.model.width}x{view.model.height}")
-    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    return view.model.undistort_image(rgb)
+class FineMapFiles:
+    """The views' fine feature maps by index, [D, Hf, Wf] float16, from their files in the build folder; kept
+    in memory up to a byte budget, read again from disk beyond it. A lazy sequence for ``train_detector``."""
 
-
-def extract_view(extractor: DenseFeatureExtractor, img: np.ndarray, cam: PinholeCamera, T_cam_world: np.ndarray,
-                 canonical_heading: bool):
-    """The features of a posed view; canonical_heading: as seen north-up (``features.heading_rotation_deg``), so
-    that views flown in opposite directions give one descriptor per ground point to fit."""
-    rotation = heading_rotation_deg(T_cam_world) if canonical_heading else None
-    return extractor.extract(img, cam, rotation)
-
-
-class FineMapSource:
-    """Fine feature maps of the views by index: [D, Hf, Wf] float16, cached under a byte budget, re-extracted
-    (image read + undistort + extractor) beyond it. Usable as a lazy sequence by ``train_detector``."""
-
-    def __init__(self, views: list[_View], extractor: DenseFeatureExtractor, budget_bytes: int,
-                 canonical_heading: bool = True) -> None:
-        self.views = views
-        self.extractor = extractor
-        self.canonical_heading = canonical_heading
+    def __init__(self, paths: list[str], cameras_fine: dict[int, PinholeCamera], budget_bytes: int) -> None:
+        self.paths = paths
+        self.cameras_fine = cameras_fine
         self.budget = int(budget_bytes)
         self.cache: dict[int, torch.Tensor] = {}
         self.cached_bytes = 0
-        self.cameras_fine: dict[int, PinholeCamera] = {}
-        self.re_extractions = 0
+        self.reads = 0
 
     def __len__(self) -> int:
-        return len(self.views)
-
-    def extract(self, i: int):
-        img, cam = load_undistorted(self.views[i])
-        feats = extract_view(self.extractor, img, cam, self.views[i].T_cam_world, self.canonical_heading)
-        self.cameras_fine[i] = feats.camera_fine
-        return feats, cam
-
-    def offer(self, i: int, fine: torch.Tensor) -> None:
-        nbytes = fine.numel() * 2
-        if i not in self.cache and self.cached_bytes + nbytes <= self.budget:
-            self.cache[i] = fine.detach().to("cpu", torch.float16)
-            self.cached_bytes += nbytes
+        return len(self.paths)
 
     def __getitem__(self, i: int) -> torch.Tensor:
         if i in self.cache:
             return self.cache[i]
-        self.re_extractions += 1
-        return self.extract(i)[0].fine.to(torch.float16)
+        fine = load_fine_map(self.paths[i])
+        self.reads += 1
+        nbytes = fine.numel() * 2
+        if self.cached_bytes + nbytes <= self.budget:
+            self.cache[i] = fine
+            self.cached_bytes += nbytes
+        return fine
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -379,11 +353,12 @@ def partition_cells(means: np.ndarray, grid: tuple[int, int]) -> tuple[np.ndarra
 # ------------------------------------------------------------------------------------------------------------
 # the pipeline
 # ------------------------------------------------------------------------------------------------------------
-def _train_gaussians(cfg: BuildConfig, model, views: list) -> GaussianCloud:
-    """RGB Gaussians trained from the training views (no --gaussians): one model, or VastGaussian-style cells
-    trained independently (in worker processes) and merged seamlessly for a grid > 1x1. Checkpoints live beside
-    the output folder, so an interrupted build resumes its training instead of starting over."""
-    from hi2gsloc_ros.mapping.partition import CellTrainConfig, merge_cells, plan_partition, train_partitioned
+def _train_gaussians(cfg: BuildConfig, model, views: list, executor: Executor) -> GaussianCloud:
+    """RGB Gaussians trained from the training views (no --gaussians): one model (in this process), or
+    VastGaussian-style cells trained independently as executor tasks and merged seamlessly for a grid > 1x1.
+    Checkpoints live beside the output folder, so an interrupted build resumes its training instead of starting
+    over."""
+    from hi2gsloc_ros.mapping.partition import CellTrainConfig, merge_cells, plan_partition, train_cell
     from hi2gsloc_ros.mapping.train_gaussians import TrainConfig, train
 
     ckpt_root = cfg.out.parent / f".{cfg.out.name}.train"
@@ -394,16 +369,43 @@ def _train_gaussians(cfg: BuildConfig, model, views: list) -> GaussianCloud:
         ids = [model.image_by_name(v.name).id for v in views]
         return train(model, cfg.images, tc, image_ids=ids).cloud
     plans = plan_partition(model, tuple(cfg.partition_grid))
-    tc.checkpoint_dir = None  # each cell worker checkpoints into its own folder under out_dir
-    paths = train_partitioned(plans, CellTrainConfig(str(cfg.colmap), str(cfg.images), str(ckpt_root / "cells"), tc,
-                                                     num_threads=1), max_workers=cfg.train_workers)
+    # Each cell checkpoints into its own folder under out_dir; one progress bar over the cells, none per cell.
+    tc = tc.replace(checkpoint_dir=None, progress=False)
+    cell_cfg = CellTrainConfig(str(cfg.colmap), str(cfg.images), str(ckpt_root / "cells"), tc,
+                               num_threads=executor.threads_per_task)
+    paths = executor.map(functools.partial(train_cell, config=cell_cfg), plans, desc="train cells", unit="cell",
+                         progress=cfg.progress)
     return GaussianCloud.concat(merge_cells([read_ply(p) for p in paths], plans))
 
 
-def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None) -> BuildReport:
+def _executor_for(cfg: BuildConfig) -> Executor:
+    try:
+        return create_executor(cfg.executor, workers=cfg.workers, address=cfg.ray_address, init_kwargs=cfg.ray_init)
+    except ExecutorError as e:
+        raise BuildError(str(e)) from e
+
+
+def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None,
+              executor: Executor | None = None) -> BuildReport:
     """Run the whole build; returns a report (also recorded in the manifest's built_by / extra).
-    Raises BuildError for bad inputs (before long work), MapError / FeatureFittingError / ... for failures later;
-    in every failure case no map appears at ``cfg.out``."""
+    ``executor``: where the tasks run (default: the one ``cfg.executor`` names, closed at the end; one given is
+    left open). Raises BuildError for bad inputs (before long work), MapError / FeatureFittingError /
+    ExecutorError / ... for failures later; in every failure case no map appears at ``cfg.out``."""
+    cloud, model, views, holdout = validate_inputs(cfg)
+    own = executor is None
+    ex = _executor_for(cfg) if executor is None else executor
+    work = cfg.out.parent / f".{cfg.out.name}.build"  # the tasks' files; removed when the build ends
+    if work.exists():
+        shutil.rmtree(work)
+    try:
+        return _build(cfg, on_stage, ex, work, cloud, model, views, holdout)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+        if own:
+            ex.close()
+
+
+def _build(cfg: BuildConfig, on_stage, executor: Executor, work: Path, cloud, model, views, holdout) -> BuildReport:
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
 
@@ -414,15 +416,14 @@ def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None) -
         return time.perf_counter()
 
     t = stage("validate")
-    cloud, model, views, holdout = validate_inputs(cfg)
     if cloud is None:
         timings["validate"] = time.perf_counter() - t
         t = stage("train-gaussians")
-        cloud = _train_gaussians(cfg, model, views)
+        cloud = _train_gaussians(cfg, model, views, executor)
         timings["train_gaussians"] = time.perf_counter() - t
         t = time.perf_counter()
     try:
-        extractor = create_extractor(cfg.extractor, device=cfg.device, fine_long_edge=cfg.fine_long_edge)
+        extractor = cached_extractor(cfg.extractor, cfg.device, cfg.fine_long_edge)
     except FeatureExtractorError as e:
         raise BuildError(f"--extractor {cfg.extractor}: {e}") from e
     fit_cfg = FeatureFitConfig.from_dict(cfg.feature_fit)
@@ -433,66 +434,79 @@ def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None) -
                                      "seed": cfg.seed, **cfg.detector})
     N = len(cloud)
     timings["validate"] = time.perf_counter() - t
-    log.info("build-map: %d Gaussians, %d training views, %d held out", N, len(views), len(holdout))
+    log.info("build-map: %d Gaussians, %d training views, %d held out, executor %s", N, len(views), len(holdout),
+             executor.info())
 
-    # 2. views: features, blend weights, visibility; normal equations accumulate view by view.
-    t = stage("features+render")
-    source = FineMapSource(views, extractor, cfg.feature_cache_bytes, cfg.canonical_heading)
-    ne = NormalEquations(N, extractor.dim, fit_cfg)
-    visible_bits: list[np.ndarray] = []
+    # 2. views: dense features of every training view, one task each, into the build folder.
+    t = stage("features")
+    view_tasks = [ViewTask(i, v, str(work / "views" / f"view_{i:05d}.npy"), cfg.extractor, cfg.device,
+                           cfg.fine_long_edge, cfg.canonical_heading) for i, v in enumerate(views)]
+    view_results = executor.map(extract_view_task, view_tasks, desc="features", unit="view", progress=cfg.progress)
+    cameras_fine = {r.index: r.camera_fine for r in view_results}
     undistorted_cams: dict[int, PinholeCamera] = {}
-    t_feat = t_render = 0.0
-    for i in _bar(range(len(views)), cfg.progress, "features + blend weights", "view"):
-        t0 = time.perf_counter()
-        feats, cam = source.extract(i)
-        undistorted_cams.setdefault(views[i].camera_id, cam)
-        source.offer(i, feats.fine)
-        t1 = time.perf_counter()
-        out = render_weights(cloud, feats.camera_fine, views[i].T_cam_world, cfg.render_backend)
-        t2 = time.perf_counter()
-        ne.add_view(out.weights, feats.fine, out.alpha)
-        visible_bits.append(np.packbits(out.visible.cpu().numpy()))
-        del out, feats
-        t_feat += t1 - t0
-        t_render += t2 - t1
-    timings["features"] = t_feat
-    timings["render_weights"] = t_render
-    timings["accumulate"] = time.perf_counter() - t - t_feat - t_render
+    for r in view_results:
+        undistorted_cams.setdefault(views[r.index].camera_id, r.camera_undistorted)
+    source = FineMapFiles([r.path for r in view_results], cameras_fine, cfg.feature_cache_bytes)
+    timings["features"] = time.perf_counter() - t
 
-    t = stage("fit")
-    fit = ne.solve(means=cloud.means)
-    timings["fit_solve"] = time.perf_counter() - t
-    log.info("build-map: fitted %d/%d Gaussians, CG %d iterations, relative objective %.4f",
-             fit.info["num_fitted"], N, fit.info["cg_iterations"], fit.info["relative_objective"])
-
+    # 3. partition the Gaussians; 4. per cell: blend weights, feature fit, C.R-A.S scores (one task each).
     t = stage("partition")
     cell_of, bounds = partition_cells(cloud.means, cfg.partition_grid)
     cell_row = np.zeros(N, np.int64)
     members = []
+    (work / "cells").mkdir(parents=True, exist_ok=True)
     for c in range(len(bounds)):
         idx = np.flatnonzero(cell_of == c)
         cell_row[idx] = np.arange(idx.size)
         members.append(idx)
+        cell_ply = work / "cells" / f"cell_{c:03d}.ply"
+        write_ply(cell_ply, cloud.subset(idx))  # atomic (temporary file, then renamed)
     timings["partition"] = time.perf_counter() - t
 
+    t = stage("fit")
+    refs = tuple(FitViewRef(source.paths[i], cameras_fine[i], views[i].T_cam_world) for i in range(len(views)))
+    cell_tasks = [CellFitTask(c, str(work / "cells" / f"cell_{c:03d}.ply"), refs, fit_cfg, lm_cfg.near,
+                              cfg.render_backend, str(work / "cells" / f"cell_{c:03d}.fit.npz"))
+                  for c in range(len(bounds))]
+    cell_results = executor.map(fit_cell_task, cell_tasks, desc="fit cells", unit="cell", progress=cfg.progress)
+    features = np.zeros((N, extractor.dim), np.float16)
+    fitted = np.zeros(N, bool)
+    score_sum = np.zeros(N, np.float64)
+    score_count = np.zeros(N, np.int64)
+    visible_bits: list[list[np.ndarray]] = [[] for _ in views]  # [view][cell] packed bits of the cell's members
+    for c, r in enumerate(cell_results):
+        with np.load(r.path) as z:
+            features[members[c]] = z["features"]
+            fitted[members[c]] = z["fitted"]
+            score_sum[members[c]] = z["score_sum"]
+            score_count[members[c]] = z["score_count"]
+            for i, bits in enumerate(z["visible_bits"]):
+                visible_bits[i].append(bits)
+    fit_info = _fit_report([r.info for r in cell_results], fitted)
+    timings["fit_cells"] = time.perf_counter() - t  # wall time of the stage; the task times below are sums
+    timings["render_weights"] = fit_info["render_s"]
+    timings["accumulate"] = fit_info["accumulate_s"]
+    timings["fit_solve"] = fit_info["solve_s"]
+    log.info("build-map: fitted %d/%d Gaussians in %d cell(s), CG %d iterations, relative objective %.4f",
+             fit_info["num_fitted"], N, len(bounds), fit_info["cg_iterations"], fit_info["relative_objective"])
+
     def visible(i: int) -> np.ndarray:
-        return np.unpackbits(visible_bits[i], count=N).astype(bool)
+        vis = np.zeros(N, bool)
+        for c, bits in enumerate(visible_bits[i]):
+            vis[members[c]] = np.unpackbits(bits, count=members[c].size).astype(bool)
+        return vis
 
     t = stage("landmarks")
-    scoring_views = (
-        ViewForScoring(visible(i), source[i], source.cameras_fine[i], views[i].T_cam_world) for i in range(len(views))
-    )
-    landmarks, lm_info = sample_landmarks(
-        cloud.means, fit.features, scoring_views, lm_cfg, cell_ids=cell_of, cell_rows=cell_row,
-        progress=cfg.progress, num_views=len(views),
-    )
+    landmarks, lm_info = landmarks_from_scores(cloud.means, features, score_sum, score_count, lm_cfg,
+                                               cell_ids=cell_of, cell_rows=cell_row)
+    lm_info.update(views=len(views), scoring_s=fit_info["scoring_s"])
     lm_index = lm_info.pop("indices")
-    timings["landmarks"] = time.perf_counter() - t
+    timings["landmarks"] = time.perf_counter() - t + fit_info["scoring_s"]
 
     t = stage("detector")
     targets, target_uv = [], []
     for i in range(len(views)):
-        cf = source.cameras_fine[i]
+        cf = cameras_fine[i]
         uv = _project_visible(landmarks.positions, visible(i)[lm_index], cf, views[i].T_cam_world)
         target_uv.append(uv)
         targets.append(landmark_target(uv, cf.width, cf.height))
@@ -501,11 +515,11 @@ def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None) -
     timings["detector"] = time.perf_counter() - t
 
     t = stage("evaluate")
-    evaluation = _evaluate_fit(cfg, cloud, fit.features, views, holdout, source, extractor, fit_cfg.min_alpha)
+    evaluation = _evaluate_fit(cfg, cloud, features, views, holdout, source, extractor, fit_cfg.min_alpha)
     timings["evaluate"] = time.perf_counter() - t
 
     t = stage("write")
-    fine_cams = {views[i].camera_id: source.cameras_fine[i] for i in range(len(views))}
+    fine_cams = {views[i].camera_id: cameras_fine[i] for i in range(len(views))}
     cam_ids = sorted(undistorted_cams)
     first_fine = fine_cams[cam_ids[0]]
     extractor_info = {**extractor.info(), "input_width": int(first_fine.width), "input_height": int(first_fine.height),
@@ -514,13 +528,13 @@ def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None) -
     if cfg.geo_origin is not None:
         lat, lon, alt = (float(v) for v in cfg.geo_origin)
         frame["geo_origin"] = {"latitude": lat, "longitude": lon, "altitude": alt}
-    feature_info = dict(fit.info)
     built_by = {
         "tool": TOOL,
         "version": __version__,
         "command": cfg.command or "hi2gsloc_ros.mapping.build_map.build_map()",
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "timings_s": {k: round(float(v), 3) for k, v in timings.items()},
+        "executor": executor.info(),
         "inputs": {"gaussians": str(cfg.gaussians), "colmap": str(cfg.colmap), "images": str(cfg.images)},
         "settings": _plain_settings(cfg, fit_cfg, lm_cfg, det_cfg),
     }
@@ -529,15 +543,15 @@ def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None) -
         "camera_ids": cam_ids,
         "training_images": [v.name for v in views],
         "heldout_images": [v.name for v in holdout],
-        "feature_fit": feature_info,
+        "feature_fit": fit_info,
         "landmarks": lm_info,
         "evaluation": evaluation,
     }
     with MapWriter(cfg.out, overwrite=cfg.force) as writer:
-        for c in _bar(range(len(bounds)), cfg.progress, "write cells", "cell"):
+        for c in range(len(bounds)):
             sub = cloud.subset(members[c])
             cell_cloud = GaussianCloud(sub.means, sub.quats, sub.log_scales, sub.opacity_logits, sub.sh,
-                                       features=fit.features[members[c]])
+                                       features=features[members[c]])
             writer.add_cell(cell_cloud, *bounds[c])
         writer.set_landmarks(landmarks)
         writer.set_detector({k: v.detach().cpu() for k, v in det.detector.state_dict().items()}, det_info)
@@ -553,15 +567,23 @@ def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None) -
             grid=list(cfg.partition_grid),
         )
     log.info("build-map: wrote %s in %.1f s", out, timings["total"])
-    return BuildReport(out, timings, feature_info, lm_info, det_info, evaluation, N, len(views))
+    return BuildReport(out, timings, fit_info, lm_info, det_info, evaluation, N, len(views))
 
 
-def _bar(it, enabled: bool, desc: str, unit: str):
-    if not enabled:
-        return it
-    from tqdm import tqdm
-
-    return tqdm(it, desc=desc, unit=unit)
+def _fit_report(cells: list[dict], fitted: np.ndarray) -> dict:
+    """The cells' fit infos -> one map-wide summary (sums of counts and task seconds, worst CG) + per cell."""
+    summed = ("num_gaussians", "num_fitted", "num_filled", "pixels", "pairs", "normal_nnz", "solve_s", "render_s",
+              "accumulate_s", "scoring_s")
+    out: dict = {k: sum(c[k] for c in cells) for k in summed}
+    out["views"] = max(c["views"] for c in cells)
+    out["cg_iterations"] = max(c["cg_iterations"] for c in cells)
+    out["cg_relative_residual"] = max(c["cg_relative_residual"] for c in cells)
+    w = np.array([c["pixels"] for c in cells], np.float64)
+    rel = np.array([c["relative_objective"] for c in cells])
+    out["relative_objective"] = float((w * rel).sum() / max(w.sum(), 1.0))  # pixel-weighted over the cells
+    out["num_fitted"] = int(fitted.sum())
+    out["cells"] = cells
+    return out
 
 
 def _project_visible(positions: np.ndarray, vis: np.ndarray, cam: PinholeCamera, T: np.ndarray) -> np.ndarray:
@@ -573,7 +595,7 @@ def _project_visible(positions: np.ndarray, vis: np.ndarray, cam: PinholeCamera,
     return uv[ok]
 
 
-def _detector_report(det, source: FineMapSource, target_uv: list[np.ndarray], det_cfg: DetectorTrainConfig,
+def _detector_report(det, source: FineMapFiles, target_uv: list[np.ndarray], det_cfg: DetectorTrainConfig,
                      max_views: int = 5) -> dict:
     """Loss history summary + recall of the visible landmarks' pixels (detected within 2 / 4 fine px, top 2048)."""
     rec2, rec4, nk, base2 = [], [], [], []

@@ -258,8 +258,6 @@ def sample_landmarks(
     cell_ids [Q] int64, scores [Q] f32 significance) and info, a dict of counts and timings; info["indices"]
     holds the selected indices into ``means``.
     """
-    from hi2gsloc_ros.map.store import Landmarks  # the map format owns the dataclass
-
     cfg = config or LandmarkSamplingConfig()
     t0 = time.perf_counter()
     acc = SignificanceAccumulator(means, features, near=cfg.near)
@@ -270,7 +268,30 @@ def sample_landmarks(
         it = tqdm(views, total=num_views, desc="C.R-A.S scores", unit="view")
     for v in it:
         acc.add_view(v.visible, v.fine_map, v.camera_fine, v.T_cam_world)
-    sig = acc.significance()
+    t1 = time.perf_counter()
+    lm, info = landmarks_from_scores(means, features, acc.score_sum, acc.count, cfg, cell_ids, cell_rows)
+    info.update(views=int(acc.num_views), scoring_s=t1 - t0)
+    return lm, info
+
+
+def landmarks_from_scores(
+    means: np.ndarray,
+    features: np.ndarray,
+    score_sum: np.ndarray,
+    count: np.ndarray,
+    config: LandmarkSamplingConfig | None = None,
+    cell_ids: np.ndarray | None = None,
+    cell_rows: np.ndarray | None = None,
+):
+    """The selection step of C.R-A.S over the whole map from the scores (``SignificanceAccumulator.score_sum``
+    / ``count`` [N], summed over views, e.g. gathered from per-cell scoring tasks). Arguments and result as
+    ``sample_landmarks`` (without its "views" and "scoring_s")."""
+    from hi2gsloc_ros.map.store import Landmarks  # the map format owns the dataclass
+
+    cfg = config or LandmarkSamplingConfig()
+    count = np.asarray(count)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sig = np.where(count > 0, np.asarray(score_sum, np.float64) / count, np.nan).astype(np.float32)
     t1 = time.perf_counter()
     idx = select_landmarks(means, sig, cfg.num_landmarks, cfg.method, cfg.k, cfg.seed, cfg.batch_size)
     t2 = time.perf_counter()
@@ -287,11 +308,9 @@ def sample_landmarks(
         "method": cfg.method,
         "requested": int(cfg.num_landmarks),
         "selected": int(idx.size),
-        "eligible": int(acc.eligible.sum()),
-        "views": int(acc.num_views),
+        "eligible": int((count > 0).sum()),
         "mean_score_selected": float(np.mean(sig[idx])),
         "mean_score_eligible": float(np.nanmean(sig)),
-        "scoring_s": t1 - t0,
         "selection_s": t2 - t1,
         "indices": idx,
     }
@@ -304,6 +323,7 @@ __all__ = [
     "METHODS",
     "SignificanceAccumulator",
     "ViewForScoring",
+    "landmarks_from_scores",
     "sample_landmarks",
     "select_landmarks",
     "select_landmarks_bruteforce",

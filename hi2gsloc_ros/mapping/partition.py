@@ -20,14 +20,9 @@ Plan (``plan_partition``), on the ground plane of the map frame (ENU: x east, y 
 Training (``train_cell`` / ``train_partitioned``): every cell is trained independently from its own cameras and
 points. ``train_cell(plan, config) -> Path`` is a pure function of files (it reads the COLMAP model and images
 from disk and writes ``cell_XXX.ply``; a re-run resumes from its checkpoints or returns the finished file), so
-any executor can run it: ``concurrent.futures.ProcessPoolExecutor`` on one machine (the default here), or a
-cluster engine. With Ray, for example::
-
-    ray.init(address="auto")                        # the cluster; every node sees the same files
-    remote = ray.remote(num_cpus=4)(train_cell)
-    paths = ray.get([remote.remote(p, config) for p in plans])
-
-which is what ``train_partitioned(..., engine="ray")`` does when ``ray`` is importable (it is not a dependency).
+any executor of ``mapping.executor`` runs it: in this process or a pool of processes (``LocalExecutor``), or as
+Ray tasks on a local instance or a cluster whose nodes see the same files (``RayExecutor``), which is what
+``hi2gsloc-build-map --executor ray`` and ``train_partitioned(..., engine="ray")`` use.
 
 Merging (``merge_cells``): each cell keeps only the Gaussians whose centre lies in its owned rectangle on the
 ground plane, so the merged map has no duplicates in the overlap zones and no gaps between cells (seamless
@@ -36,11 +31,11 @@ merging). The merged cells are what ``MapWriter.add_cell`` takes, with ``box_min
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -380,7 +375,7 @@ def train_cell(plan: CellPlan, config: CellTrainConfig) -> str:
                     progress_desc=f"cell {plan.id}")
     result = train(model, config.image_dir, tc)
     os.makedirs(config.out_dir, exist_ok=True)
-    write_ply(out, result.cloud)
+    write_ply(out, result.cloud)  # atomic: a killed task leaves no PLY that looks finished
     return str(out)
 
 
@@ -388,28 +383,22 @@ def train_partitioned(plans: Sequence[CellPlan], config: CellTrainConfig, max_wo
                       engine: str = "process") -> list[str]:
     """Train every cell; returns the PLY paths in plan order.
 
-    engine "process": a ProcessPoolExecutor with max_workers processes (one machine); "serial": in this process;
-    "ray": Ray tasks (requires ``ray`` to be installed and initialised, e.g. on a cluster).
+    engine "process": ``LocalExecutor`` with max_workers spawned processes (one machine); "serial": in this
+    process; "ray": ``RayExecutor`` tasks (the instance ``ray.init`` already started, e.g. on a cluster, or a local
+    one with max_workers CPUs; needs the ``ray`` package).
     """
     if engine not in ENGINES:
         raise PartitionError(f"engine must be one of {ENGINES}, got {engine!r}")
     if max_workers < 1:
         raise PartitionError(f"max_workers must be >= 1, got {max_workers}")
     os.makedirs(config.out_dir, exist_ok=True)
-    if engine == "serial" or (engine == "process" and max_workers == 1):
-        return [train_cell(p, config) for p in plans]
-    if engine == "ray":
-        try:
-            import ray
-        except ImportError:
-            raise PartitionError("engine 'ray' needs the ray package, which is not installed") from None
-        if not ray.is_initialized():
-            ray.init(num_cpus=max_workers)
-        remote = ray.remote(num_cpus=max(1, int(config.num_threads)))(train_cell)
-        return list(ray.get([remote.remote(p, config) for p in plans]))
-    import multiprocessing as mp
+    from hi2gsloc_ros.mapping.executor import ExecutorError, LocalExecutor, RayExecutor
 
-    # "spawn": torch and fork do not mix well (thread pools inherited mid-state); workers import fresh.
-    with ProcessPoolExecutor(max_workers=max_workers, mp_context=mp.get_context("spawn")) as ex:
-        futures = [ex.submit(train_cell, p, config) for p in plans]
-        return [f.result() for f in futures]
+    try:
+        executor = (RayExecutor(num_cpus=max_workers, cpus_per_task=max(1, int(config.num_threads)))
+                    if engine == "ray" else LocalExecutor(1 if engine == "serial" else max_workers))
+    except ExecutorError as e:
+        raise PartitionError(f"engine 'ray': {e}") from e
+    with executor:
+        return executor.map(functools.partial(train_cell, config=config), list(plans), desc="train cells",
+                            unit="cell", progress=False)
