@@ -59,6 +59,7 @@ REQUIRED_KEYS = ("format_version", "frame", "extractor", "cameras", "partition",
 REQUIRED_EXTRACTOR_KEYS = ("name", "dim", "input_width", "input_height")
 DEFAULT_FRAME = {"name": "map", "convention": "ENU", "units": "m", "geo_origin": None}
 LOAD_LOG_LENGTH = 10_000  # cell loads remembered in MapStore.load_log
+PREFETCH_NICE = 10  # the prefetch thread's niceness above the process's
 
 log = logging.getLogger(__name__)
 
@@ -775,6 +776,13 @@ class MapStore:
         return None
 
     def _prefetch_loop(self) -> None:
+        # Why: on a small companion computer the tracker and the prefetch share the cores; a background read must
+        # not take CPU from the frame being tracked. Linux applies setpriority to one thread given its native id.
+        try:
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + PREFETCH_NICE))
+        except (OSError, AttributeError):  # not Linux, or not permitted: the thread runs at the process priority
+            pass
         while True:
             with self._cond:
                 job = None
@@ -880,8 +888,15 @@ class MapStore:
         T_cam_world: np.ndarray,
         max_distance: float | None = None,
         margin_px: float = 32.0,
+        crop: bool = True,
     ) -> GaussianCloud:
-        """All Gaussians of the cells in view, concatenated in cell order (float16 features).
+        """The Gaussians that can touch the view (T_cam_world [4, 4]), in cell order then row order (float16
+        features; copies, not the cached arrays).
+
+        crop: keep only the Gaussians whose 3.5 σ sphere (beyond the rasterizer's α ≥ 1/255 box) reaches into the
+        frustum grown by margin_px — a render of them is the render of the whole cells, at a fraction of the
+        copying and projection on a large map (cells hundreds of metres wide, a view a few hundred pixels);
+        crop=False: every Gaussian of the cells in view.
 
         A cell whose load fails is left out (logged, in ``failed_cells``; not retried here, so a corrupt cell does
         not cost a hash of its files on every frame): the view is served from the cells that load. When none of the
@@ -896,9 +911,11 @@ class MapStore:
             if i in failed:
                 continue
             try:
-                clouds.append(self.load_cell(i))
+                cloud = self.load_cell(i)
             except MapError as e:  # logged and recorded by the load
                 first_error = first_error or e
+                continue
+            clouds.append(self._crop_to_view(cloud, _pinhole(camera), T_cam_world, margin_px) if crop else cloud)
         if not clouds:
             if first_error is not None:
                 raise first_error
@@ -907,6 +924,27 @@ class MapStore:
             degree = int(self._cells[self._cell_order[0]]["sh_degree"])
             return GaussianCloud.empty(degree, self.feature_dim, np.float16)
         return GaussianCloud.concat(clouds)
+
+    @staticmethod
+    def _crop_to_view(cloud: GaussianCloud, cam: PinholeCamera, T_cam_world: np.ndarray,
+                      margin_px: float) -> GaussianCloud:
+        """The Gaussians of ``cloud`` whose sphere of 3.5 σ_max reaches into the frustum (the image grown by
+        margin_px, in front of the camera): a sphere wholly behind one plane of it cannot touch a pixel."""
+        T = np.asarray(T_cam_world, dtype=np.float64)
+        pc = cloud.means @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)  # [N, 3] camera frame
+        radius = 3.5 * np.exp(cloud.log_scales.max(axis=1))  # [N]
+        x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
+        keep = z > -radius
+        a_l = (-margin_px - cam.cx) / cam.fx
+        a_r = (cam.width + margin_px - cam.cx) / cam.fx
+        b_t = (-margin_px - cam.cy) / cam.fy
+        b_b = (cam.height + margin_px - cam.cy) / cam.fy
+        # signed distances to the four side planes (unit normals pointing into the frustum)
+        for sx, sy, a in ((1.0, 0.0, -a_l), (-1.0, 0.0, a_r), (0.0, 1.0, -b_t), (0.0, -1.0, b_b)):
+            keep &= (sx * x + sy * y + a * z) / math.sqrt(1.0 + a * a) > -radius
+        if keep.all():
+            return cloud
+        return cloud.subset(np.flatnonzero(keep))
 
     # --- landmarks and detector -----------------------------------------------------------------------------
     def landmarks(self) -> Landmarks:
