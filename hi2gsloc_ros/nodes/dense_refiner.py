@@ -12,13 +12,12 @@ Where the sparse stage's output comes from:
 - across processes it pairs the initial pose with the image of the same stamp (a small bounded buffer of raw
   image messages, ``image_buffer_size``; nearest stamp within ``pair_slop_s``), and recomputes the features
   (Localizer.localize_sparse) before refining from the received initial pose.
-Optional TF map -> base_link (tf2_msgs/TFMessage on /tf) with camera -> base extrinsics parameters; needs the
-tf2_msgs Python package, which has no Jazzy wheel on PyPI: without it ``publish_tf`` logs that it is skipped.
+TF (``publish_tf``, on by default): for each valid pose map -> camera optical frame and map -> base_link on /tf,
+stamped with the image stamp (nodes/tf.py; tf2_msgs is built by ``make venv``, without it a warning is logged).
 """
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -47,23 +46,16 @@ from hi2gsloc_ros.nodes.conversions import (
     ERROR,
     LEVEL_OF_STATUS,
     WARN,
-    T_base_cam_from_params,
     T_cam_world_from_pose_msg,
-    T_map_base,
     ns_to_stamp,
     stamp_to_ns,
-    transform_stamped,
     validity_from_result,
     validity_msg,
 )
 from hi2gsloc_ros.nodes.localizer_base import LocalizingNode
+from hi2gsloc_ros.nodes.tf import TfPublisher, tf_params
 
 NODE_NAME = "dense_refiner"
-
-try:  # tf2_msgs is not on PyPI for Jazzy; a colcon install has it
-    from tf2_msgs.msg import TFMessage  # type: ignore
-except ImportError:  # pragma: no cover - depends on the environment
-    TFMessage = None
 
 
 def dense_refiner_params() -> list[Param]:
@@ -81,12 +73,7 @@ def dense_refiner_params() -> list[Param]:
                                                "covariance", (1e-6, 1e4)),
         Param("default_rotation_sigma_deg", 1.0, "rotation standard deviation used when a result has no "
                                                  "covariance", (1e-6, 180.0)),
-        Param("publish_tf", False, "publish map -> base_link on /tf (needs tf2_msgs)"),
-        Param("base_frame", "base_link", "child frame of the published TF"),
-        Param("camera_to_base_xyz", [0.0, 0.0, 0.0], "camera optical frame origin in base_link (m)"),
-        Param("camera_to_base_rpy", [-math.pi / 2, 0.0, -math.pi / 2],
-              "camera optical -> base_link rotation as fixed-axis roll, pitch, yaw (rad); default = forward "
-              "camera (REP-103)"),
+        *tf_params(publish_default=True),
         *topic_params("image", "camera_info", "initial_pose", "sparse_status", "pose", "validity", "diagnostics"),
     ]
 
@@ -108,13 +95,12 @@ class DenseRefinerNode(LocalizingNode):
         super().__init__(dense_refiner_params(), shared=shared, **kwargs)
         self._subs: list = []
         self._pubs: dict[str, Any] = {}
-        self._tf_pub = None
+        self._tf = TfPublisher(self)
         self._worker: LatestOnlyWorker | None = None
         self._images: StampBuffer = StampBuffer(int(self.p["image_buffer_size"]))
         # (inliers, matches) of the sparse stage by image stamp, from /hi2gsloc/sparse_status: across processes
         # the initial pose alone does not carry them, and the gate checks the sparse inlier count.
         self._sparse_counts: StampBuffer = StampBuffer(32)
-        self._T_base_cam = T_base_cam_from_params(self.p["camera_to_base_xyz"], self.p["camera_to_base_rpy"])
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -125,12 +111,7 @@ class DenseRefinerNode(LocalizingNode):
             "pose": self.create_lifecycle_publisher(PoseWithCovarianceStamped, t("pose"), POSE_QOS),
             "validity": self.create_lifecycle_publisher(DiagnosticArray, t("validity"), VALIDITY_QOS),
         }
-        if self.p["publish_tf"]:
-            if TFMessage is None:
-                self.get_logger().warning("publish_tf is true but tf2_msgs is not installed: TF map -> "
-                                          f"{self.p['base_frame']} is skipped")
-            else:
-                self._tf_pub = self.create_lifecycle_publisher(TFMessage, "/tf", POSE_QOS)
+        self._tf.configure()
         self._subs = [
             self.create_subscription(PoseWithCovarianceStamped, t("initial_pose"), self._on_initial_pose, POSE_QOS),
             self.create_subscription(Image, t("image"), self._on_image, SENSOR_QOS),
@@ -150,9 +131,10 @@ class DenseRefinerNode(LocalizingNode):
 
     def release(self) -> None:
         self._stop_processing()
-        for p in list(self._pubs.values()) + ([self._tf_pub] if self._tf_pub is not None else []):
+        for p in self._pubs.values():
             self.destroy_lifecycle_publisher(p)
-        self._pubs, self._tf_pub = {}, None
+        self._pubs = {}
+        self._tf.release()
         self._images.clear()
         self._sparse_counts.clear()
         self.camera_infos.clear()
@@ -274,10 +256,7 @@ class DenseRefinerNode(LocalizingNode):
         self._publish("pose", self.floored_pose_msg(result.T_cam_world, result.covariance, stamp,
                                                     self.p["default_position_sigma_m"],
                                                     self.p["default_rotation_sigma_deg"]))
-        if self._tf_pub is not None:
-            tf = transform_stamped(T_map_base(result.T_cam_world, self._T_base_cam), stamp, self.p["map_frame"],
-                                   self.p["base_frame"])
-            self._publish_tf(TFMessage(transforms=[tf]))
+        self._tf.publish(result.T_cam_world, stamp, job.frame_id)
 
     def _process_error(self, job: _Job, e: BaseException) -> None:
         self.get_logger().error(f"dense refinement failed on image {job.stamp_ns}: {type(e).__name__}: {e}")
@@ -291,12 +270,6 @@ class DenseRefinerNode(LocalizingNode):
                 pub.publish(msg)
             except Exception as e:  # noqa: BLE001 - context shutting down during a late worker publish
                 self.get_logger().debug(f"{which} not published: {e}")
-
-    def _publish_tf(self, msg) -> None:
-        try:
-            self._tf_pub.publish(msg)
-        except Exception as e:  # noqa: BLE001
-            self.get_logger().debug(f"tf not published: {e}")
 
     def _fail(self, job: _Job, reason: str, stage: str, *, level: bytes = ERROR, count: str = "failed") -> None:
         self._fail_stamp(job.stamp_ns, job.frame_id, reason, stage, level=level, count=count)

@@ -10,6 +10,10 @@ record with reason "dropped". The worker runs Localizer.localize_sparse and publ
 when the sparse stage fails, the failed validity record is published here (the dense refiner never sees it),
 so every received image gets exactly one validity record from the two nodes together.
 
+TF (``publish_tf``, off by default here): the sparse pose on /tf (nodes/tf.py) for a sparse-only graph; in the
+cold graph the dense refiner publishes the gated pose's TF, and two nodes publishing the same frames at the same
+stamp with different values would contradict each other.
+
 Optional prior: /hi2gsloc/prior (PoseWithCovarianceStamped, camera or vehicle position in ``map``) or
 /hi2gsloc/prior_fix (NavSatFix, converted to ``map`` with the map's geo origin).
 """
@@ -55,11 +59,14 @@ from hi2gsloc_ros.nodes.conversions import (
     validity_msg,
 )
 from hi2gsloc_ros.nodes.localizer_base import LocalizingNode
+from hi2gsloc_ros.nodes.tf import TfPublisher, tf_params
 
 NODE_NAME = "sparse_localizer"
 
 
-def sparse_localizer_params() -> list[Param]:
+def sparse_localizer_params(publish_tf_default: bool = False) -> list[Param]:
+    """publish_tf_default: the node's default of ``publish_tf`` (the tracker, which reuses these, publishes TF by
+    default; the sparse localizer does not, see the module docstring)."""
     return [
         Param("camera_info_wait_s", 0.5, "an image with no matching camera info yet waits this long for one "
                                          "(drivers publish image and info in either order)", (0.0, 10.0)),
@@ -74,6 +81,7 @@ def sparse_localizer_params() -> list[Param]:
               (1e-6, 1e3)),
         Param("rotation_sigma_floor_deg", 0.1, "floor of every rotation standard deviation in the covariance",
               (1e-6, 180.0)),
+        *tf_params(publish_tf_default),
         *topic_params("image", "camera_info", "initial_pose", "sparse_status", "validity", "prior", "prior_fix",
                       "diagnostics"),
     ]
@@ -114,12 +122,15 @@ def _prior_orientation(msg: PoseWithCovarianceStamped, cov: np.ndarray) -> np.nd
 
 class SparseLocalizerNode(LocalizingNode):
     node_name = NODE_NAME
+    publishes_sparse_status = True  # the tracker, a subclass, has no sparse stage of its own to report
+    uses_odometry = False  # TF: map -> base_link (False) or map -> odom (True)
 
     def __init__(self, shared: SharedResources | None = None, params: list[Param] | None = None, **kwargs: Any):
         """params: the node's own parameters (default sparse_localizer_params(); the tracker node adds its own)."""
         super().__init__(sparse_localizer_params() if params is None else params, shared=shared, **kwargs)
         self._subs: list = []
         self._pubs: dict[str, Any] = {}
+        self._tf = TfPublisher(self, use_odometry=self.uses_odometry)
         self._worker: LatestOnlyWorker | None = None
         self._prior: tuple[Any, int] | None = None  # (PosePrior, stamp_ns)
         self._prior_lock = threading.Lock()
@@ -139,9 +150,12 @@ class SparseLocalizerNode(LocalizingNode):
         t = lambda k: self.p[f"topics.{k}"]  # noqa: E731
         self._pubs = {
             "initial_pose": self.create_lifecycle_publisher(PoseWithCovarianceStamped, t("initial_pose"), POSE_QOS),
-            "sparse_status": self.create_lifecycle_publisher(DiagnosticArray, t("sparse_status"), POSE_QOS),
             "validity": self.create_lifecycle_publisher(DiagnosticArray, t("validity"), VALIDITY_QOS),
         }
+        if self.publishes_sparse_status:
+            self._pubs["sparse_status"] = self.create_lifecycle_publisher(DiagnosticArray, t("sparse_status"),
+                                                                          POSE_QOS)
+        self._tf.configure()
         self._subs = [
             self.create_subscription(Image, t("image"), self._on_image, SENSOR_QOS),
             self.create_subscription(CameraInfo, t("camera_info"), self.on_camera_info, self.camera_info_qos()),
@@ -172,6 +186,7 @@ class SparseLocalizerNode(LocalizingNode):
         for p in self._pubs.values():
             self.destroy_lifecycle_publisher(p)
         self._pubs = {}
+        self._tf.release()
         self.camera_infos.clear()
         self._camera_cache.clear()
         self.drop_localizer()
@@ -330,6 +345,7 @@ class SparseLocalizerNode(LocalizingNode):
         self._publish("initial_pose", self.floored_pose_msg(est.T_cam_world, None, stamp,
                                                             self.p["sparse_position_sigma_m"],
                                                             self.p["sparse_rotation_sigma_deg"]))
+        self._tf.publish(est.T_cam_world, stamp, job.frame_id)
         self.stats.count("initial_poses")
         self.stats.set_last("sparse pose", f"{est.num_inliers} inliers / {est.num_matches} matches", OK)
 

@@ -17,13 +17,15 @@ frame gets a "failed"/"dropped" record):
 Exactly one validity record per image (stamp = image stamp) on /hi2gsloc/validity, with the tracker state,
 mode (track | cold) and reset counter; valid poses only on /hi2gsloc/pose (camera optical pose in ``map``,
 covariance floored); the sparse pose of a cold relocalization on /hi2gsloc/initial_pose; the state and its
-transitions on /diagnostics.
+transitions on /diagnostics. TF (``publish_tf``, on by default; nodes/tf.py): per valid pose map -> camera optical
+frame and map -> base_link, or map -> odom with ``use_odometry`` (from the odometry at the image stamp), on /tf.
+No /hi2gsloc/sparse_status: the tracker declares ``topics.sparse_status`` (parameter files of earlier releases
+set it) but has no publisher on it.
 """
 
 from __future__ import annotations
 
 import collections
-import math
 import threading
 import time
 from dataclasses import dataclass
@@ -50,7 +52,6 @@ from hi2gsloc_ros.nodes.conversions import (
     LEVEL_OF_STATUS,
     OK,
     WARN,
-    T_base_cam_from_params,
     T_world_frame_from_pose_msg,
     ns_to_stamp,
     stamp_to_ns,
@@ -66,7 +67,7 @@ BACKLOG_SPACING_S = 0.2  # under the catch-up step: 64 frames hold ~13 s, longer
 
 def tracker_params() -> list[Param]:
     return [
-        *sparse_localizer_params(),
+        *sparse_localizer_params(publish_tf_default=True),
         Param("topics.pose", "/hi2gsloc/pose", "topic name for pose (default /hi2gsloc/pose)"),
         Param("default_position_sigma_m", 0.5, "position standard deviation used when a result has no "
                                                "covariance", (1e-6, 1e4)),
@@ -77,12 +78,8 @@ def tracker_params() -> list[Param]:
         Param("use_odometry", False, "predict each frame's pose from the vehicle's odometry (topics.odometry: the "
                                      "autopilot's local position, visual-inertial odometry) instead of the "
                                      "constant-velocity model, when odometry covers both stamps"),
-        Param("odometry_slop_s", 0.05, "max |odometry stamp - image stamp| for the odometry of a frame", (0.0, 1.0)),
-        Param("camera_to_base_xyz", [0.0, 0.0, 0.0], "camera optical frame origin in the odometry's child frame "
-                                                     "(base_link), m"),
-        Param("camera_to_base_rpy", [-math.pi / 2, 0.0, -math.pi / 2],
-              "camera optical -> base_link rotation as fixed-axis roll, pitch, yaw (rad); default = forward camera "
-              "(REP-103), a nadir camera is [pi, 0, -pi/2]"),
+        Param("odometry_slop_s", 0.05, "max |odometry stamp - image stamp| for the odometry of a frame (the "
+                                       "prediction and map -> odom on /tf)", (0.0, 1.0)),
         Param("topics.odometry", "/hi2gsloc/odometry", "topic name for odometry (nav_msgs/Odometry: base_link "
                                                        "pose in an odometry frame)"),
     ]
@@ -96,6 +93,12 @@ class _ColdJob:
 
 class TrackerNode(SparseLocalizerNode):
     node_name = NODE_NAME
+    publishes_sparse_status = False  # no sparse stage of its own: the cold path's sparse pose is on initial_pose
+
+    @property
+    def uses_odometry(self) -> bool:  # type: ignore[override]
+        """TF: map -> odom instead of map -> base_link when the tracker is given odometry."""
+        return bool(self.p["use_odometry"])
 
     def __init__(self, shared: SharedResources | None = None, **kwargs: Any):
         super().__init__(shared=shared, params=tracker_params(), **kwargs)
@@ -106,7 +109,6 @@ class TrackerNode(SparseLocalizerNode):
         self._backlog: collections.deque = collections.deque(maxlen=BACKLOG_FRAMES)
         self._backlog_lock = threading.Lock()
         self._odometry: StampBuffer = StampBuffer(ODOMETRY_BUFFER)  # stamp -> T_odom_cam [4, 4]
-        self._T_base_cam = T_base_cam_from_params(self.p["camera_to_base_xyz"], self.p["camera_to_base_rpy"])
         self.diagnostics.register("tracking", self._tracking_check)
 
     # ------------------------------------------------------------------------------------------ lifecycle
@@ -240,7 +242,7 @@ class TrackerNode(SparseLocalizerNode):
         except ValueError:
             self.stats.count("odometry_rejected")
             return
-        self._odometry.put(stamp_to_ns(msg.header.stamp), T_odom_base @ self._T_base_cam)
+        self._odometry.put(stamp_to_ns(msg.header.stamp), T_odom_base @ self._tf.T_base_cam)
         self.stats.count("odometry")
 
     def _odometry_for(self, stamp_ns: int) -> tuple | None:
@@ -288,6 +290,9 @@ class TrackerNode(SparseLocalizerNode):
         self._publish("pose", self.floored_pose_msg(result.T_cam_world, result.covariance, stamp,
                                                     self.p["default_position_sigma_m"],
                                                     self.p["default_rotation_sigma_deg"]))
+        odometry = self._odometry.nearest(job.stamp_ns, int(self.p["odometry_slop_s"] * 1e9)) \
+            if self.p["use_odometry"] else None
+        self._tf.publish(result.T_cam_world, stamp, job.frame_id, None if odometry is None else odometry[1])
         self.stats.count("poses")
 
     def _tracking_check(self) -> tuple[bytes, str, dict]:

@@ -1,7 +1,6 @@
 """dense_refiner standalone in-process; the sparse localizer and the camera are faked by real publishers (and the
 in-process handoff), the MAVLink bridge by a real subscriber; the localizer is the deterministic FakeLocalizer."""
 
-import importlib.util
 import math
 import time
 
@@ -12,15 +11,17 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image
+from tf2_msgs.msg import TFMessage
 
 from hi2gsloc_ros.geometry.poses import invert_pose
 from hi2gsloc_ros.localize.result import StageEstimate
-from hi2gsloc_ros.nodes import dense_refiner as dense_mod
+from hi2gsloc_ros.nodes import tf as tf_mod
 from hi2gsloc_ros.nodes.common import POSE_QOS, SENSOR_QOS, VALIDITY_QOS, SharedResources
 from hi2gsloc_ros.nodes.conversions import (
     ERROR,
     OK,
     WARN,
+    T_base_cam_from_params,
     T_world_frame_from_pose_msg,
     covariance_with_floor,
     ns_to_stamp,
@@ -30,6 +31,7 @@ from hi2gsloc_ros.nodes.conversions import (
     stamp_to_ns,
 )
 from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
+from hi2gsloc_ros.nodes.tf import TF_QOS, T_parent_child_from_transform
 
 from ._harness import (
     TINY_CAMERA,
@@ -46,6 +48,8 @@ from ._harness import (
 )
 
 DOMAIN = 62
+# tf2_msgs/msg/TFMessage's type hash in ROS 2 Jazzy (as a full install's robot_state_publisher reports it)
+UPSTREAM_TF_MESSAGE_HASH = "RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087"
 T0 = 1_700_000_100_000_000_000
 COV = covariance_with_floor(None, 1.0, 0.1)
 
@@ -214,33 +218,58 @@ def test_flood_of_initial_poses_one_record_each_newest_kept(graph):
     assert len(shared.handoff) <= 4  # dropped handoff entries do not pile up
 
 
-def test_publish_tf_without_tf2_msgs_is_skipped(graph, monkeypatch):
-    """tf2_msgs has no Jazzy wheel on PyPI (it is not in requirements-dev.txt): the node imports it optionally
-    and sets TFMessage to None without it. That case is made here whether or not tf2_msgs is installed."""
-    monkeypatch.setattr(dense_mod, "TFMessage", None)
-    node, shared, io = _setup(graph, overrides=[Parameter("publish_tf", value=True)])
-    assert node._tf_pub is None  # skipped (warning logged), everything else works
+def test_publish_tf_without_tf2_msgs_logs_and_works_on(graph, monkeypatch):
+    """Without the tf2_msgs package (an environment that did not run tools/build_tf2_msgs.sh) the node makes no
+    /tf publisher and works on; made here by hiding the installed package from nodes/tf.py."""
+    monkeypatch.setattr(tf_mod, "TFMessage", None)
+    node, shared, io = _setup(graph)  # publish_tf is on by default
+    assert not node._tf.enabled
     io["initial"].publish(_handoff(shared, T0 + 3, "valid", x=3.0))
-    graph.wait_for(lambda: len(io["pose"]) == 1, what="pose with publish_tf")
+    graph.wait_for(lambda: len(io["pose"]) == 1, what="pose without tf2_msgs")
     _assert_refined_pose(io["pose"][0], T0 + 3, fake_pose(3.0))
+    assert graph.probe.count_publishers("/tf") == 0
 
 
-@pytest.mark.skipif(importlib.util.find_spec("tf2_msgs") is None,
-                    reason="tf2_msgs is not installed (no Jazzy wheel on PyPI, not in requirements-dev.txt; a "
-                           "colcon install has it): the TF output cannot be checked here")
-def test_publish_tf_with_tf2_msgs_sends_map_to_base_link(graph):  # pragma: no cover - only with a full ROS install
-    from tf2_msgs.msg import TFMessage
+def test_tf_is_the_published_pose_for_valid_poses_only(graph):
+    """On by default: for each valid pose one TFMessage on /tf (a real subscriber, tf2's QoS) with map -> camera
+    optical frame (the image's frame_id) = the published pose, and map -> base_link = that pose composed with the
+    extrinsics, stamped with the image stamp; nothing for an unreliable result. The type hash is upstream tf2_msgs'
+    (so tf2 nodes of a full ROS install read it)."""
+    tf = graph.collect(TFMessage, "/tf", TF_QOS)
+    xyz, rpy = [0.1, -0.05, 0.2], [math.pi, 0.0, -math.pi / 2]  # a nadir camera 0.2 m above the base origin
+    node, shared, io = _setup(graph, overrides=[Parameter("camera_to_base_xyz", value=xyz),
+                                                Parameter("camera_to_base_rpy", value=rpy)])
+    assert node._tf.enabled
+    graph.wait_for(lambda: graph.probe.count_publishers("/tf") == 1, what="the /tf publisher")
+    (info,) = graph.probe.get_publishers_info_by_topic("/tf")
+    assert str(info.topic_type_hash) == UPSTREAM_TF_MESSAGE_HASH
+    graph.wait_for(lambda: node._tf._pub.get_subscription_count() >= 1, what="/tf matched")
+    io["initial"].publish(_handoff(shared, T0 + 4, "unreliable", x=4.0))
+    io["initial"].publish(_handoff(shared, T0 + 5, "valid", x=5.0))
+    graph.wait_for(lambda: len(tf) >= 1 and len(io["pose"]) >= 1 and len(io["validity"]) >= 2, what="TF of T0 + 5")
+    _sentinel(graph, shared, io, T0 + 6)
+    graph.wait_for(lambda: len(tf) >= 2, what="TF of the sentinel")
+    msgs = graph.snapshot(tf)
+    assert [stamp_to_ns(m.transforms[0].header.stamp) for m in msgs] == [T0 + 5, T0 + 6]  # none for T0 + 4
+    m, pose = msgs[0], io["pose"][0]
+    assert [(t.header.frame_id, t.child_frame_id) for t in m.transforms] == [("map", "camera_optical"),
+                                                                            ("map", "base_link")]
+    assert all(stamp_to_ns(t.header.stamp) == T0 + 5 for t in m.transforms)
+    T_map_cam = T_parent_child_from_transform(m.transforms[0].transform)
+    np.testing.assert_allclose(T_map_cam, T_world_frame_from_pose_msg(pose.pose.pose), atol=1e-9)
+    np.testing.assert_allclose(T_map_cam, invert_pose(fake_refined(fake_pose(5.0))), atol=1e-9)
+    # base_link: the camera sits at xyz in base_link, so base_link's origin is the camera centre minus the
+    # extrinsic offset rotated into map; a nadir camera looking down means base_link's z is map up
+    T_map_base = T_parent_child_from_transform(m.transforms[1].transform)
+    T_base_cam = T_base_cam_from_params(xyz, rpy)
+    np.testing.assert_allclose(T_map_base @ T_base_cam, T_map_cam, atol=1e-9)
+    np.testing.assert_allclose(T_map_base[:3, 3], T_map_cam[:3, 3] - T_map_base[:3, :3] @ np.array(xyz), atol=1e-9)
+    np.testing.assert_allclose(T_map_base[:3, 2], [0.0, 0.0, 1.0], atol=1e-9)
+    assert node.stats.counts["tf"] == 2
 
-    tf = graph.collect(TFMessage, "/tf", POSE_QOS)
-    # the camera optical frame at the base_link origin: base_link's origin in map is the camera centre
-    node, shared, io = _setup(graph, overrides=[Parameter("publish_tf", value=True),
-                                                Parameter("camera_to_base_xyz", value=[0.0, 0.0, 0.0])])
-    assert node._tf_pub is not None
-    graph.wait_for(lambda: node._tf_pub.get_subscription_count() >= 1, what="/tf matched")
-    io["initial"].publish(_handoff(shared, T0 + 3, "valid", x=3.0))
-    graph.wait_for(lambda: len(tf) >= 1, what="map -> base_link on /tf")
-    t = tf[0].transforms[0]
-    assert stamp_to_ns(t.header.stamp) == T0 + 3 and t.header.frame_id == "map" and t.child_frame_id == "base_link"
-    centre = invert_pose(fake_refined(fake_pose(3.0)))[:3, 3]
-    np.testing.assert_allclose([t.transform.translation.x, t.transform.translation.y, t.transform.translation.z],
-                               centre, atol=1e-9)
+
+def test_publish_tf_false_publishes_no_tf(graph):
+    node, shared, io = _setup(graph, overrides=[Parameter("publish_tf", value=False)])
+    assert not node._tf.enabled
+    _sentinel(graph, shared, io, T0 + 7)
+    assert graph.probe.count_publishers("/tf") == 0 and "tf" not in node.stats.counts
