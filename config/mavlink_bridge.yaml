@@ -4,7 +4,7 @@ mavlink_bridge:
   ros__parameters:
     # --- link ---
     # udpout:HOST:PORT | udpin:HOST:PORT | tcp:HOST:PORT | /dev/ttyXXX (serial, needs pyserial)
-    # PX4 SITL: udpout:127.0.0.1:14540   ArduPilot SITL: tcp:127.0.0.1:5760 (or a MAVProxy --out udp port)
+    # PX4 SITL: udpout:127.0.0.1:14540   ArduPilot SITL: udpin:127.0.0.1:PORT with --serial1 udpclient:127.0.0.1:PORT
     # Jetson UART to the flight controller's TELEM2: /dev/ttyTHS1 with baud 921600
     connection: "udpout:127.0.0.1:14540"
     baud: 921600
@@ -49,7 +49,14 @@ mavlink_bridge:
     geoid_separation_m: 0.0    # N = ellipsoidal - AMSL height at the origin; 0 = not known (heights taken as equal)
     origin_period_s: 2.0
     origin_max_sends: 10
-    gps_input: false           # also send GPS_INPUT (ArduPilot GPS_TYPE = 14)
+    gps_input: false           # also send GPS_INPUT (ArduPilot GPS1_TYPE = 14)
+
+    # --- latency compensation (docs/MAVLINK.md) ---
+    latency_compensation: false          # propagate late poses to the send time with the autopilot's odometry
+    compensation_max_age_ms: 1500.0      # oldest pose that is propagated (with compensation on)
+    compensation_drift_mps: 0.1          # position std added per second of propagation
+    compensation_drift_deg_s: 1.0        # angle std added per second of propagation
+    compensation_odometry_rate_hz: 20.0  # LOCAL_POSITION_NED + ATTITUDE rate asked of the autopilot
 
     # --- node ---
     diagnostics_period_s: 1.0

@@ -16,6 +16,14 @@ Rules (each one is tested):
   the last sent pose exceeds ``invalid_gap_s`` (a relocalization), or when the tracker's own reset counter (in
   the validity record) changed since the last sent pose (it re-initialized from a cold relocalization). The EKF
   then resets to the vision pose instead of rejecting the jump.
+- Latency compensation (``latency_compensation``, off by default): a pose is carried from its capture time to the
+  send time with the vehicle's own odometry (LOCAL_POSITION_NED + ATTITUDE that the bridge asks the autopilot for
+  on the link, mavlink.odometry), its position / angle variances grown by ``compensation_drift_mps`` /
+  ``compensation_drift_deg_s`` per second of propagation, and stamped with the send time; poses up to
+  ``compensation_max_age_ms`` old are then usable. Without odometry covering the capture time a pose is sent
+  unpropagated if it is within ``max_age_ms``, else dropped ("no_odometry"). Off by default because it needs the
+  autopilot's telemetry on this link (it changes the link's stream rates) and a late pose is better fixed at its
+  source; on for a slow pipeline (cold relocalization) that still must reach the EKF.
 - With a geo origin, SET_GPS_GLOBAL_ORIGIN is sent once the autopilot is heard, every ``origin_period_s`` until
   the autopilot reports the same origin in GPS_GLOBAL_ORIGIN or ``origin_max_sends`` were sent; again after the
   autopilot reappears (it may have rebooted). Optionally every pose is also sent as GPS_INPUT.
@@ -39,6 +47,7 @@ from hi2gsloc_ros.mavlink.frames import extrinsics_T_body_cam
 from hi2gsloc_ros.mavlink.link import LinkConfig, LinkStatus, MavlinkLink
 from hi2gsloc_ros.mavlink.messages import (
     MESSAGE_TYPES,
+    ODOMETRY_STREAM_IDS,
     PROFILES,
     MavlinkConfigError,
     frame_ids,
@@ -46,10 +55,13 @@ from hi2gsloc_ros.mavlink.messages import (
     make_vehicle_estimate,
     odometry_message,
     origin_e7,
+    propagate_vehicle_estimate,
     quality_from_confidence,
     set_gps_global_origin_message,
+    set_message_interval_message,
     vision_position_estimate_message,
 )
+from hi2gsloc_ros.mavlink.odometry import VehicleOdometry
 
 # The slowest pose rate each autopilot fuses (ROS_MAVLINK.md): PX4 EKF2 wants samples < 200 ms apart,
 # ArduPilot EKF3 at least 4 Hz. Diagnostics warn below these.
@@ -87,6 +99,11 @@ class BridgeConfig:
     gps_input: bool = False
     origin_period_s: float = 2.0
     origin_max_sends: int = 10
+    latency_compensation: bool = False
+    compensation_max_age_ms: float = 1500.0
+    compensation_drift_mps: float = 0.1
+    compensation_drift_deg_s: float = 1.0
+    compensation_odometry_rate_hz: float = 20.0
 
     def validate(self) -> None:
         if self.profile not in PROFILES:
@@ -97,7 +114,8 @@ class BridgeConfig:
             raise MavlinkConfigError(f"max_age_ms must be >= 0 (0 = the profile's), got {self.max_age_ms!r}")
         for name in ("jump_threshold_m", "jump_threshold_deg", "invalid_gap_s", "validity_timeout_s",
                      "min_position_variance", "min_angle_variance", "fallback_position_std_m",
-                     "fallback_angle_std_deg", "origin_period_s"):
+                     "fallback_angle_std_deg", "origin_period_s", "compensation_max_age_ms",
+                     "compensation_drift_mps", "compensation_drift_deg_s", "compensation_odometry_rate_hz"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise MavlinkConfigError(f"{name} must be a positive number, got {v!r}")
@@ -111,6 +129,13 @@ class BridgeConfig:
     def max_age_s(self) -> float:
         """The age limit in use: ``max_age_ms``, or the profile's when it is 0."""
         return (self.max_age_ms or PROFILE_MAX_AGE_MS[self.profile]) / 1000.0
+
+    @property
+    def accept_age_s(self) -> float:
+        """The oldest pose still worth handling: the compensation's limit when it is on, else ``max_age_s``."""
+        if self.latency_compensation:
+            return max(self.compensation_max_age_ms / 1000.0, self.max_age_s)
+        return self.max_age_s
 
     @property
     def north_aligned(self) -> bool:
@@ -127,6 +152,7 @@ class BridgeStats:
     validity_received: int = 0
     invalid_results: int = 0
     poses_sent: int = 0  # handed to the link (ODOMETRY or VISION_POSITION_ESTIMATE)
+    poses_propagated: int = 0  # of those, carried to the send time with the vehicle's odometry
     gps_input_sent: int = 0
     dropped: dict[str, int] = field(default_factory=dict)  # reason -> count
     reset_counter: int = 0
@@ -180,6 +206,9 @@ class MavlinkBridge:
         self._origin_acked = False
         self._origin_note = ""
         self._last_error = ""
+        self.odometry = VehicleOdometry(clock_ns)
+        self._odom_epoch = 0
+        self._odom_last_request: float | None = None
         self.link = MavlinkLink(link_config, clock_ns=clock_ns, on_message=self._on_link_message)
 
     @property
@@ -267,6 +296,7 @@ class MavlinkBridge:
                 else:
                     self._emit(stamp, T, cov, None)
             self._poll_origin(now)
+            self._poll_odometry_streams(now)
 
     # ------------------------------------------------------------------ outputs
     def stats(self) -> BridgeStats:
@@ -283,6 +313,7 @@ class MavlinkBridge:
                 validity_received=self._counts["validity_received"],
                 invalid_results=self._counts["invalid_results"],
                 poses_sent=self._counts["poses_sent"],
+                poses_propagated=self._counts["poses_propagated"],
                 gps_input_sent=self._counts["gps_input_sent"],
                 dropped=dict(self._dropped),
                 reset_counter=self._reset_counter,
@@ -306,7 +337,7 @@ class MavlinkBridge:
         return f"dropped:{reason}"
 
     def _too_old(self, stamp_ns: int) -> bool:
-        return (self._clock_ns() - stamp_ns) > self.config.max_age_s * 1e9
+        return (self._clock_ns() - stamp_ns) > self.config.accept_age_s * 1e9
 
     def _emit(self, stamp_ns: int, T_map_cam: np.ndarray, covariance, confidence: float | None,
               tracker_reset: int | None = None) -> str:
@@ -322,6 +353,21 @@ class MavlinkBridge:
         except ValueError as e:  # e.g. a degenerate rotation
             self._last_error = f"pose at stamp {stamp_ns} not convertible: {e}"
             return self._drop("bad_pose")
+        capture_age_s = (self._clock_ns() - stamp_ns) / 1e9
+        propagated = False
+        if cfg.latency_compensation:
+            now_ns = self._clock_ns()
+            delta = self.odometry.delta_body(stamp_ns, now_ns)
+            if delta is not None:
+                est = propagate_vehicle_estimate(est, delta, now_ns, (now_ns - stamp_ns) / 1e9,
+                                                 cfg.compensation_drift_mps,
+                                                 math.radians(cfg.compensation_drift_deg_s),
+                                                 cfg.min_position_variance, cfg.min_angle_variance)
+                propagated = True
+            elif capture_age_s > cfg.max_age_s:
+                # Consumed: a later odometry sample must not make this pose usable out of order.
+                self._last_sent_stamp = stamp_ns
+                return self._drop("no_odometry")
 
         reason = self._reset_reason(stamp_ns, est.T_map_body, tracker_reset)
         if reason:
@@ -335,8 +381,9 @@ class MavlinkBridge:
                                    reset_counter=self._reset_counter, quality=quality)
         else:
             msg = vision_position_estimate_message(est, reset_counter=self._reset_counter)
-        # The link drops the message if it is still queued when the pose reaches max_age_s.
-        age_s = (self._clock_ns() - stamp_ns) / 1e9
+        # The link drops the message if it is still queued when the pose (propagated: its send stamp) reaches
+        # max_age_s.
+        age_s = (self._clock_ns() - est.time_usec * 1000) / 1e9
         expires_at = time.monotonic() + max(cfg.max_age_s - age_s, 0.0)
         queued = self.link.send(msg, expires_at)
         if queued and cfg.gps_input and cfg.geo_origin is not None:
@@ -346,13 +393,17 @@ class MavlinkBridge:
         self._last_sent_stamp = stamp_ns
         self._last_T_map_body = est.T_map_body
         self._last_quality = quality
-        self._last_tracker_reset = tracker_reset
+        if tracker_reset is not None:
+            # A pose sent without a validity record (require_validity false) says nothing about the tracker.
+            self._last_tracker_reset = tracker_reset
         # Records older than this stamp can no longer matter (older poses are dropped as out of order).
         for s in [s for s in self._validity if s < stamp_ns]:
             del self._validity[s]
         if not queued:
             return self._drop("link_down")
         self._counts["poses_sent"] += 1
+        if propagated:
+            self._counts["poses_propagated"] += 1
         now = time.monotonic()
         self._sent_times.append(now)
         self._latencies.append((now, (self._clock_ns() - stamp_ns) / 1e6))
@@ -400,8 +451,30 @@ class MavlinkBridge:
                 self._origin_note = (f"SET_GPS_GLOBAL_ORIGIN sent {self._origin_sends} times without a matching "
                                      f"GPS_GLOBAL_ORIGIN reply; stopped")
 
+    def _poll_odometry_streams(self, now: float) -> None:
+        """With latency compensation, ask the autopilot for LOCAL_POSITION_NED and ATTITUDE on this link (after
+        each (re)appearance, and again every 2 s while none arrive)."""
+        if not self.config.latency_compensation:
+            return
+        status = self.link.status()
+        if not status.autopilot_alive:
+            return
+        age = self.odometry.latest_age_s()
+        fresh = age is not None and age < 1.0
+        if status.autopilot_epoch == self._odom_epoch and (fresh or (
+                self._odom_last_request is not None and now - self._odom_last_request < 2.0)):
+            return
+        self._odom_epoch = status.autopilot_epoch
+        self._odom_last_request = now
+        interval_us = 1e6 / self.config.compensation_odometry_rate_hz
+        for msg_id in ODOMETRY_STREAM_IDS:
+            self.link.send(set_message_interval_message(status.autopilot_sysid or 1, status.autopilot_compid or 1,
+                                                        msg_id, interval_us))
+
     def _on_link_message(self, msg) -> None:
         """Runs on the link thread."""
+        if self.config.latency_compensation and self.odometry.on_message(msg):
+            return
         if msg.get_type() != "GPS_GLOBAL_ORIGIN" or self.config.geo_origin is None:
             return
         lat_e7, lon_e7, alt_mm = origin_e7(self.config.geo_origin)

@@ -43,6 +43,9 @@ MAV_FRAME_LOCAL_NED = mavlink2.MAV_FRAME_LOCAL_NED  # 1
 MAV_FRAME_BODY_FRD = mavlink2.MAV_FRAME_BODY_FRD  # 12
 MAV_FRAME_LOCAL_FRD = mavlink2.MAV_FRAME_LOCAL_FRD  # 20
 MAV_ESTIMATOR_TYPE_VISION = mavlink2.MAV_ESTIMATOR_TYPE_VISION  # 2
+MAV_CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL  # 511
+# The vehicle odometry latency compensation asks for (mavlink.odometry).
+ODOMETRY_STREAM_IDS = (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE)
 
 # GPS_INPUT: we measure no velocity, so the autopilot must ignore the velocity fields and their accuracy.
 GPS_INPUT_IGNORE_FLAGS = (
@@ -145,6 +148,33 @@ def make_vehicle_estimate(
         T_map_body=T_map_body,
         covariance_map=C_body,
     )
+
+
+def propagate_vehicle_estimate(est: VehicleEstimate, delta_body: np.ndarray, stamp_ns: int, dt_s: float,
+                               drift_mps: float, drift_rad_s: float, min_position_variance: float,
+                               min_angle_variance: float) -> VehicleEstimate:
+    """Carry ``est`` forward by the body-frame motion ``delta_body`` [4, 4] (ENU/FLU, T(new) = T(old) · Δ) that
+    took ``dt_s`` seconds, and restamp it ``stamp_ns``.
+
+    The covariance [6, 6] (map frame) grows by (drift · dt)² on the position and on the angle diagonals: the
+    odometry's own error over the span, which is unknown to us and set by the two drift rates. The pose's
+    uncertainty itself is carried unchanged (its rotation uncertainty moving the propagated position by
+    δθ × displacement is neglected: the displacement over a second is small against the map distances).
+    """
+    T_map_body = est.T_map_body @ np.asarray(delta_body, dtype=np.float64)
+    dt = max(float(dt_s), 0.0)
+    C_map = est.covariance_map + np.diag([(drift_mps * dt) ** 2] * 3 + [(drift_rad_s * dt) ** 2] * 3)
+    C_ned = floor_variances(covariance_enu_to_ned(C_map), min_position_variance, min_angle_variance)
+    p_ned, q_ned = pose_enu_flu_to_ned_frd(T_map_body)
+    return VehicleEstimate(time_usec=int(stamp_ns) // 1000, position_ned=p_ned, q_ned_frd=q_ned,
+                           covariance_ned=C_ned, T_map_body=T_map_body, covariance_map=C_map)
+
+
+def set_message_interval_message(target_system: int, target_component: int, message_id: int, interval_us: float):
+    """COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL: ask the autopilot to stream ``message_id`` on this link."""
+    return mavlink2.MAVLink_command_long_message(int(target_system), int(target_component),
+                                                 MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(message_id),
+                                                 float(interval_us), 0, 0, 0, 0, 0)
 
 
 _NAN = float("nan")

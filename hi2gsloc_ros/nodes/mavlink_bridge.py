@@ -122,6 +122,16 @@ def mavlink_bridge_params() -> list[Param]:
         Param("origin_max_sends", 10, "SET_GPS_GLOBAL_ORIGIN is sent at most this many times per autopilot boot",
               (1, 10000)),
         Param("gps_input", False, "GNSS-denied mode: also send each pose as GPS_INPUT (needs a geo origin)"),
+        Param("latency_compensation", False, "carry each pose from its capture time to the send time with the "
+              "autopilot's LOCAL_POSITION_NED + ATTITUDE (asked for on this link), covariance grown; off: poses "
+              "older than max_age_ms are dropped"),
+        Param("compensation_max_age_ms", 1500.0, "with latency_compensation: oldest pose that is propagated",
+              (1.0, 60000.0)),
+        Param("compensation_drift_mps", 0.1, "position std added per second of propagation (odometry drift)",
+              (1e-6, 100.0)),
+        Param("compensation_drift_deg_s", 1.0, "angle std added per second of propagation", (1e-6, 180.0)),
+        Param("compensation_odometry_rate_hz", 20.0, "LOCAL_POSITION_NED / ATTITUDE rate asked of the autopilot",
+              (0.5, 200.0)),
         Param("diagnostics_period_s", 1.0, "/diagnostics period", (0.05, 60.0)),
         Param("poll_period_s", 0.05, "period of the validity-timeout / geo-origin check", (0.005, 5.0)),
         Param("map_frame", "map", "expected header.frame_id of incoming poses; others are dropped"),
@@ -213,6 +223,11 @@ class MavlinkBridgeNode(ReleasingLifecycleNode):
             gps_input=bool(p["gps_input"]),
             origin_period_s=float(p["origin_period_s"]),
             origin_max_sends=int(p["origin_max_sends"]),
+            latency_compensation=bool(p["latency_compensation"]),
+            compensation_max_age_ms=float(p["compensation_max_age_ms"]),
+            compensation_drift_mps=float(p["compensation_drift_mps"]),
+            compensation_drift_deg_s=float(p["compensation_drift_deg_s"]),
+            compensation_odometry_rate_hz=float(p["compensation_odometry_rate_hz"]),
         )
         link_cfg = LinkConfig(
             connection=p["connection"],
@@ -324,9 +339,13 @@ class MavlinkBridgeNode(ReleasingLifecycleNode):
             self.get_logger().warn(f"validity record not usable: {e}", throttle_duration_sec=5.0)
 
     def _max_age_ms(self) -> float:
-        """max_age_ms, or the deprecated max_age_s of an older parameter file when only that one is set."""
+        """max_age_ms, or the deprecated max_age_s of an older parameter file when only that one is set; both set
+        is a configuration error (which one was meant cannot be known)."""
         ms, s = float(self.p["max_age_ms"]), float(self.p.get("max_age_s", 0.0))
-        if s > 0 and ms == 0:
+        if s > 0 and ms > 0:
+            raise MavlinkConfigError(f"both max_age_ms ({ms:g}) and the deprecated max_age_s ({s:g}) are set: "
+                                     f"keep only max_age_ms")
+        if s > 0:
             self.get_logger().warning(f"parameter max_age_s is deprecated: use max_age_ms ({s * 1000:g})")
             return s * 1000.0
         return ms
@@ -396,6 +415,7 @@ class MavlinkBridgeNode(ReleasingLifecycleNode):
             "validity_received": s.validity_received,
             "invalid_results": s.invalid_results,
             "poses_sent": s.poses_sent,
+            "poses_propagated": s.poses_propagated,
             "gps_input_sent": s.gps_input_sent,
             "pose_rate_hz": round(s.pose_rate_hz, 2),
             "latency_ms_p50": "" if s.latency_ms_p50 is None else round(s.latency_ms_p50, 1),

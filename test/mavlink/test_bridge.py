@@ -335,3 +335,64 @@ def test_50hz_stream_arrives_complete_in_order_and_fast(make_bridge, autopilot):
     assert median < 20.0 and worst < 200.0  # generous bounds for a loaded 2-core machine
     st = bridge.stats()
     assert st.poses_sent == n and st.link.queue_dropped == 0 and st.link.expired_dropped == 0
+
+
+def test_pose_without_validity_record_keeps_the_tracker_reset_counter(make_bridge, autopilot):
+    """A pose sent without its record (require_validity false) says nothing about the tracker: a change of the
+    tracker's counter across it still increments ours."""
+    bridge = make_bridge(validity_timeout_s=0.05, require_validity=False, invalid_gap_s=10.0, jump_threshold_m=50.0)
+    t0 = time.time_ns() - 2_000_000_000
+    for k, tracker_reset in enumerate([1, None, 2]):
+        stamp = t0 + k * 100_000_000
+        bridge.on_pose(stamp, cam_pose(yaw_pose(0.1 * k, 0, 10, 0)))
+        if tracker_reset is None:
+            autopilot.collect(0.3, types=POSE_TYPES, tick=bridge.poll)  # the record never comes
+        else:
+            bridge.on_validity(stamp, VALID, 0.5, tracker_reset)
+    got = [m for _, m in autopilot.received if m.get_type() in POSE_TYPES]
+    got += autopilot.collect(1.0, types=POSE_TYPES, until=lambda ms: len(got) + len(ms) >= 3)
+    assert [m.reset_counter for m in got] == [0, 0, 1]
+
+
+def test_latency_compensation_carries_a_late_pose_with_the_vehicle_odometry(make_bridge, autopilot):
+    """The autopilot reports the vehicle flying north at 1 m/s (LOCAL_POSITION_NED + ATTITUDE on the link, after
+    the bridge asked for them); a pose captured 1 s ago is sent 1 m further north, stamped now, its variance
+    grown by (0.1 m/s x 1 s)^2, instead of being dropped as too old."""
+    autopilot.autopilot = mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+    bridge = make_bridge(profile="ardupilot", max_age_ms=0.0, latency_compensation=True,
+                         compensation_drift_mps=0.1)
+    start = time.monotonic()
+    requests = []
+
+    def stream():  # 20 Hz odometry, heading north (NED yaw 0), moving north at 1 m/s
+        bridge.poll()
+        t = time.monotonic() - start
+        if int(t * 20) != getattr(stream, "k", -1):
+            stream.k = int(t * 20)
+            if stream.k % 20 == 0:
+                autopilot.heartbeat()
+            autopilot.conn.mav.attitude_send(int(t * 1000), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            autopilot.conn.mav.local_position_ned_send(int(t * 1000), 1.0 * t, 0.0, -10.0, 1.0, 0.0, 0.0)
+
+    requests = autopilot.collect(1.5, types={"COMMAND_LONG"}, tick=stream)
+    assert {int(m.param1) for m in requests if m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL} == {30, 32}
+    stamp = time.time_ns() - 1_000_000_000
+    cov = np.diag([0.01] * 3 + [1e-4] * 3)
+    assert feed(bridge, stamp, yaw_pose(0.0, 0.0, 10.0, 90.0), cov=cov, validity_first=True) == "sent"
+    got = autopilot.collect(1.0, types={"ODOMETRY"}, tick=stream, until=bool)
+    assert len(got) == 1
+    m = got[0]
+    assert abs(m.x - 1.0) < 0.1 and abs(m.y) < 0.05 and abs(m.z + 10.0) < 0.05  # NED: 1 m north of the capture
+    assert abs(m.time_usec - time.time_ns() // 1000) < 300_000  # stamped at the send time, not the capture
+    assert m.pose_covariance[0] == pytest.approx(0.01 + 0.1**2, rel=0.05)
+    st = bridge.stats()
+    assert st.poses_propagated == 1 and st.dropped == {}
+
+
+def test_latency_compensation_without_odometry_drops_late_poses(make_bridge, autopilot):
+    bridge = make_bridge(profile="ardupilot", max_age_ms=0.0, latency_compensation=True)
+    late = time.time_ns() - 1_000_000_000
+    assert feed(bridge, late, yaw_pose(0, 0, 10, 0), validity_first=True) == "dropped:no_odometry"
+    fresh = time.time_ns() - 50_000_000
+    assert feed(bridge, fresh, yaw_pose(0, 0, 10, 0), validity_first=True) == "sent"  # within max_age: as is
+    assert bridge.stats().poses_propagated == 0

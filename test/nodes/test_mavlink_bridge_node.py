@@ -298,3 +298,16 @@ def test_map_geo_origin_reader(tmp_path):
         read_map_geo_origin(tmp_path)
     with pytest.raises(MavlinkConfigError, match="cannot read the map manifest"):
         read_map_geo_origin(tmp_path / "missing")
+
+
+def test_max_age_s_and_max_age_ms_together_are_rejected(graph):
+    """The deprecated max_age_s beside max_age_ms: which one was meant cannot be known, so configure fails and says
+    so (max_age_s alone is still read, with a warning)."""
+    node = graph.add(MavlinkBridgeNode(context=graph.ctx, parameter_overrides=[
+        Parameter("max_age_s", value=0.5), Parameter("max_age_ms", value=200.0)]))
+    assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+    assert "both max_age_ms" in node.error and "max_age_s" in node.error
+    only_s = graph.add(MavlinkBridgeNode(node_name="bridge_only_s", context=graph.ctx, parameter_overrides=[
+        Parameter("max_age_s", value=0.5), Parameter("connection", value="udpout:127.0.0.1:9")]))
+    assert only_s.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    assert only_s._bridge.config.max_age_ms == 500.0

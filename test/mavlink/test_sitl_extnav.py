@@ -1,0 +1,246 @@
+"""ArduPilot SITL (EKF3) fuses the bridge's ODOMETRY: the bridge (mavlink.bridge + mavlink.link, the code the
+mavlink_bridge node runs) is the only position, velocity and yaw source (sitl.EXTNAV_PARAMS, GPS off).
+
+One SITL per module (a reboot costs seconds); the tests run in file order on it, each with a new bridge. The
+vehicle sits on the ground, disarmed; we move the pose and the EKF must follow. What EKF3 reported is printed
+(``pytest -s``) and recorded in docs/MAVLINK.md.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+
+import numpy as np
+import pytest
+
+from hi2gsloc_ros.geometry.geodesy import AMSL, GeoOrigin
+from hi2gsloc_ros.mavlink.bridge import BridgeConfig, MavlinkBridge
+from hi2gsloc_ros.mavlink.frames import extrinsics_T_body_cam
+from hi2gsloc_ros.mavlink.link import LinkConfig
+
+from .helpers import yaw_pose
+from .sitl import (
+    EKF_CONST_POS_MODE,
+    EKF_POSITION_FUSED,
+    EXTNAV_PARAMS,
+    ArduPilotSitl,
+    feed_poses,
+    ned_of_enu,
+    sitl_binary_or_skip_reason,
+)
+
+BINARY, SKIP_REASON = sitl_binary_or_skip_reason()
+pytestmark = pytest.mark.skipif(bool(SKIP_REASON), reason=SKIP_REASON)
+
+T_NADIR = extrinsics_T_body_cam("nadir")
+# SITL's home (the vehicle's simulated position) as the map's geo origin: the bridge sends it as
+# SET_GPS_GLOBAL_ORIGIN, which EKF3 needs before it uses external navigation.
+SITL_ORIGIN = GeoOrigin(-35.363262, 149.165237, 584.0, AMSL)
+POS_STD_M = 0.3  # the position sigma we send (ArduPilot takes max(its VISO_POS_M_NSE 0.2, what we send))
+COVARIANCE = np.diag([POS_STD_M**2] * 3 + [math.radians(2.0) ** 2] * 3)
+# The map point the vehicle is held at: ENU (-1, 2, 0) = NED (2, -1, 0), facing north. Height 0: see
+# docs/MAVLINK.md on EKF3's first ExtNav height.
+BASE = np.array([-1.0, 2.0, 0.0])
+# STATUSTEXT that would say EKF3 stopped using or rejected our feed.
+FAILURE_TEXT = re.compile(r"(?i)(ext.?nav|visual|viso).*(fail|lost|timeout|unhealthy|reject)|stopped aiding|"
+                          r"position lost|navigation failure")
+
+
+@pytest.fixture(scope="module")
+def sitl():
+    s = ArduPilotSitl(BINARY)
+    s.start()
+    try:
+        s.set_params(EXTNAV_PARAMS)
+        since = s.reboot()
+        s.wait_statustext("EKF3 active", since, 30.0)
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.fixture
+def make_bridge(sitl):
+    bridges = []
+
+    def make(**cfg):
+        cfg.setdefault("profile", "ardupilot")
+        cfg.setdefault("geo_origin", SITL_ORIGIN)
+        b = MavlinkBridge(BridgeConfig(**cfg), LinkConfig(connection=sitl.bridge_url, system_id=1))
+        b.start()
+        bridges.append(b)
+        sitl.wait_for(lambda: b.link.status().autopilot_alive, 5.0, "the bridge to hear the SITL heartbeat")
+        return b
+
+    yield make
+    for b in bridges:
+        b.close()
+
+
+def held(p_enu=BASE, yaw_deg=90.0):
+    return lambda t: yaw_pose(*p_enu, yaw_deg)
+
+
+def fused(flags: int) -> bool:
+    return (flags & EKF_POSITION_FUSED) == EKF_POSITION_FUSED and not flags & EKF_CONST_POS_MODE
+
+
+def horizontal_error(lpn, p_enu) -> float:
+    n, e, _ = ned_of_enu(p_enu)
+    return math.hypot(lpn.x - n, lpn.y - e)
+
+
+def ekf_flags_since(sitl, since: float) -> list[int]:
+    return [m.flags for _, m in sitl.messages("EKF_STATUS_REPORT", since)]
+
+
+def test_odometry_at_tracker_rate_is_fused_and_followed(sitl, make_bridge):
+    """(a) 10 Hz ODOMETRY, 40 ms capture latency: EKF3 starts using it, its flags show ExtNav position fusion, and
+    LOCAL_POSITION_NED follows a 1 m circle at 0.3 m/s within the 3 sigma we send."""
+    bridge = make_bridge()
+    start = time.monotonic()
+    radius, omega, hold_s = 1.0, 0.3, 4.0
+
+    def trajectory(t):
+        a = omega * max(t - hold_s, 0.0)
+        return yaw_pose(BASE[0] + radius * math.sin(a), BASE[1] + radius * (1 - math.cos(a)), BASE[2], 90.0)
+
+    feed_poses(bridge, hold_s + 11.0, trajectory, covariance=COVARIANCE, T_body_cam=T_NADIR)
+    texts = sitl.statustexts(start)
+    print("STATUSTEXT:", texts)
+    assert any("is using external nav data" in t for t in texts), texts
+    assert not [t for t in texts if FAILURE_TEXT.search(t)], texts
+    # From 2 s on (the EKF's alignment), every EKF_STATUS_REPORT shows the position fused.
+    flags = ekf_flags_since(sitl, start + 2.0)
+    print("EKF_STATUS_REPORT flags:", sorted({f"{f:#06x}" for f in flags}))
+    assert flags and all(fused(f) for f in flags), [f"{f:#06x}" for f in flags]
+    errs_h, errs_v = [], []
+    for t, lpn in sitl.messages("LOCAL_POSITION_NED", start + 2.0):
+        truth = trajectory(t - start)[:3, 3]
+        errs_h.append(horizontal_error(lpn, truth))
+        errs_v.append(abs(lpn.z - ned_of_enu(truth)[2]))
+    errs_h, errs_v = np.array(errs_h), np.array(errs_v)
+    print(f"LOCAL_POSITION_NED vs sent: {len(errs_h)} samples, horizontal median {np.median(errs_h):.3f} max "
+          f"{errs_h.max():.3f} m, vertical max {errs_v.max():.3f} m (sigma sent {POS_STD_M} m)")
+    assert len(errs_h) > 100
+    assert errs_h.max() < 3 * POS_STD_M and np.median(errs_h) < POS_STD_M
+    assert errs_v.max() < 3 * POS_STD_M
+    stats = bridge.stats()
+    assert stats.origin_acknowledged, stats.origin_note
+    assert stats.dropped == {}, stats.dropped
+
+
+def test_relocalization_jump_with_reset_counter_is_taken(sitl, make_bridge):
+    """(b) a 10 m relocalization jump: the bridge increments reset_counter and EKF3 resets to the new pose at once;
+    the same jump back without an incremented counter (jump detection off) is rejected by EKF3's innovation
+    gate, which is why the counter must change."""
+    bridge = make_bridge()
+    jumped = BASE + np.array([10.0, 0.0, 0.0])
+    feed_poses(bridge, 3.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
+    t_jump = time.monotonic()
+    feed_poses(bridge, 2.0, held(jumped), covariance=COVARIANCE, T_body_cam=T_NADIR)
+    stats = bridge.stats()
+    assert stats.resets == 1 and "jump" in stats.last_reset_reason, stats
+    lpns = sitl.messages("LOCAL_POSITION_NED", t_jump)
+    took = next((t - t_jump for t, m in lpns if horizontal_error(m, jumped) < 0.3), None)
+    print(f"jump of 10 m with reset_counter {stats.reset_counter}: LOCAL_POSITION_NED within 0.3 m after {took} s; "
+          f"flags {sorted({f'{f:#06x}' for f in ekf_flags_since(sitl, t_jump)})}")
+    assert took is not None and took < 1.0, [(round(t - t_jump, 2), m.x, m.y) for t, m in lpns[:20]]
+    assert all(fused(f) for f in ekf_flags_since(sitl, t_jump + 1.0))
+
+    # Control: the jump back, reset_counter unchanged.
+    bridge.close()
+    no_reset = make_bridge(jump_threshold_m=1000.0)
+    feed_poses(no_reset, 0.5, held(jumped), covariance=COVARIANCE, T_body_cam=T_NADIR)  # same counter as before
+    t_back = time.monotonic()
+    feed_poses(no_reset, 2.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
+    assert no_reset.stats().resets == 0
+    far = [horizontal_error(m, BASE) for _, m in sitl.messages("LOCAL_POSITION_NED", t_back + 0.5)]
+    print(f"jump back without reset: LOCAL_POSITION_NED stays {min(far):.2f}..{max(far):.2f} m from the new pose")
+    assert far and min(far) > 5.0
+    # Leave the EKF at BASE for the next test (a new bridge resets through its own counter).
+    no_reset.close()
+    feed_poses(make_bridge(), 2.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
+
+
+def test_feed_pause_degrades_and_recovers_nothing_stale(sitl, make_bridge):
+    """(c) 3 s of LOST (validity records 'failed', no pose): nothing is sent and EKF3 dead-reckons: its flags stay
+    0x033f for those 3 s (ArduPilot keeps them while dead reckoning, on the ground) but its horizontal position
+    variance grows; on resumption the bridge increments reset_counter and EKF3 fuses again at our pose, its
+    variance back down."""
+    bridge = make_bridge()
+    feed_poses(bridge, 3.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
+    var_before = sitl.latest("EKF_STATUS_REPORT").pos_horiz_variance
+    sent_before = bridge.link.status().sent.get("ODOMETRY", 0)
+    t_pause = time.monotonic()
+    feed_poses(bridge, 3.0, held(), status="failed")
+    sent_during = bridge.link.status().sent.get("ODOMETRY", 0) - sent_before
+    pause_flags = ekf_flags_since(sitl, t_pause)
+    var_pause = sitl.latest("EKF_STATUS_REPORT").pos_horiz_variance
+    t_resume = time.monotonic()
+    feed_poses(bridge, 4.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
+    texts = sitl.statustexts(t_pause)
+    var_after = sitl.latest("EKF_STATUS_REPORT").pos_horiz_variance
+    print(f"pause: pos_horiz_variance before {var_before:.4g}, at its end {var_pause:.4g}, 4 s after resumption "
+          f"{var_after:.4g}; ODOMETRY sent during it {sent_during}; flags during it "
+          f"{[f'{f:#06x}' for f in pause_flags[::5]]}; after resumption "
+          f"{sorted({f'{f:#06x}' for f in ekf_flags_since(sitl, t_resume + 1.0)})}; STATUSTEXT {texts}")
+    assert sent_during == 0
+    assert pause_flags and var_pause > 3 * var_before, (var_before, var_pause)
+    assert var_after < var_pause / 3, (var_pause, var_after)
+    stats = bridge.stats()
+    assert stats.resets == 1 and "relocalized" in stats.last_reset_reason, stats
+    after = ekf_flags_since(sitl, t_resume + 1.0)
+    assert after and all(fused(f) for f in after), [f"{f:#06x}" for f in after]
+    errs = [horizontal_error(m, BASE) for _, m in sitl.messages("LOCAL_POSITION_NED", t_resume + 1.0)]
+    assert errs and max(errs) < POS_STD_M
+
+
+def test_capture_stamps_within_the_delay_horizon_fused_older_not_sent(sitl, make_bridge):
+    """(e) VISO_DELAY_MS = 50 and poses stamped with their capture time 40 ms ago are fused (test (a)); a pose
+    older than EKF3's 250 ms delay horizon never leaves the bridge."""
+    assert sitl.get_param("VISO_DELAY_MS") == EXTNAV_PARAMS["VISO_DELAY_MS"]
+    bridge = make_bridge()
+    stamp = time.time_ns() - 400_000_000
+    assert bridge.on_pose(stamp, yaw_pose(*BASE, 90.0) @ T_NADIR, COVARIANCE) == "dropped:too_old"
+    bridge.on_validity(stamp, "valid", 0.8, 0)
+    time.sleep(0.3)
+    assert bridge.link.status().sent.get("ODOMETRY", 0) == 0
+    start = time.monotonic()
+    feed_poses(bridge, 2.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
+    assert bridge.stats().dropped == {"too_old": 1} and bridge.stats().poses_sent >= 18
+    errs = [horizontal_error(m, BASE) for _, m in sitl.messages("LOCAL_POSITION_NED", start + 0.5)]
+    assert errs and max(errs) < POS_STD_M
+
+
+def test_latency_compensation_with_our_feed_as_the_only_source_is_circular(sitl, make_bridge):
+    """Poses that come 1 s after their capture (an artificial processing delay). Without compensation all are
+    dropped as too old. With it they are carried to the send time with the vehicle's LOCAL_POSITION_NED +
+    ATTITUDE and sent, but here that odometry is EKF3's own estimate built from our feed: its velocity error is
+    then invisible in the propagated poses and EKF3 drifts away (measured: the horizontal error grows by more
+    than a metre in 4 s). This is why latency_compensation is off by default and needs an odometry that does
+    not come from our feed (VIO, optical flow, GNSS velocity): docs/MAVLINK.md."""
+    plain = make_bridge()
+    feed_poses(plain, 1.0, held(), latency_s=1.0, covariance=COVARIANCE, T_body_cam=T_NADIR)
+    s = plain.stats()
+    assert s.poses_sent == 0 and s.dropped.get("too_old", 0) >= 9, s
+    plain.close()
+
+    bridge = make_bridge(latency_compensation=True)
+    sitl.wait_for(lambda: bridge.odometry.latest_age_s() is not None, 5.0, "LOCAL_POSITION_NED on the bridge link",
+                  poll=bridge.poll)
+    start = time.monotonic()
+    feed_poses(bridge, 6.0, held(), latency_s=1.0, covariance=COVARIANCE, T_body_cam=T_NADIR)
+    s = bridge.stats()
+    flags = ekf_flags_since(sitl, start + 2.0)
+    errs = [horizontal_error(m, BASE) for _, m in sitl.messages("LOCAL_POSITION_NED", start + 2.0)]
+    print(f"1 s late poses with compensation: {s.poses_propagated} of {s.poses_sent} propagated, dropped "
+          f"{s.dropped}; flags {sorted({f'{f:#06x}' for f in flags})}; horizontal error {errs[0]:.3f} -> "
+          f"{errs[-1]:.3f} m")
+    assert s.poses_sent >= 45 and s.poses_propagated == s.poses_sent and not s.dropped.get("too_old"), s
+    assert errs[-1] > errs[0] + 0.5, errs
+    # Leave the EKF at BASE for whoever comes next.
+    bridge.close()
+    feed_poses(make_bridge(), 2.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
