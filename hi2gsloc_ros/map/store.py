@@ -649,34 +649,39 @@ class MapStore:
         entry = self._cell_entry(cell_id)
         need = _cloud_nbytes(int(entry["num_gaussians"]), int(entry["sh_degree"]), self.feature_dim)
         with self._cond:
-            while cell_id in self._reserved:
-                self._cond.wait()
-            if cell_id in self._cache:
-                self._cache.move_to_end(cell_id)
-                return self._cache[cell_id]
-            self._make_room(need, cell_id)
+            while True:
+                if cell_id in self._reserved:  # being read by another thread
+                    self._cond.wait()
+                    continue
+                if cell_id in self._cache:
+                    self._cache.move_to_end(cell_id)
+                    return self._cache[cell_id]
+                if self._make_room(need, cell_id):
+                    break
+                # _make_room waited (the lock was released): another thread may have loaded or reserved the cell
             self._reserved[cell_id] = need
             self._note_peak()
         return self._read_and_insert(cell_id, entry, "demand")
 
-    def _make_room(self, need: int, cell_id: int) -> None:
-        """Evict LRU cells until ``need`` more bytes fit (caller holds the lock); waits for in-flight loads when
-        only they hold the budget."""
+    def _make_room(self, need: int, cell_id: int) -> bool:
+        """Evict LRU cells until ``need`` more bytes fit (caller holds the lock). -> True when they fit now; False
+        after waiting once for an in-flight load (only such loads held the budget): the caller looks again."""
         if self.budget_bytes is None:
-            return
+            return True
         if need > self.budget_bytes:
+            if self._reserved:
+                self._cond.wait()
+                return False
             warnings.warn(f"{self.map_dir}: cell {cell_id} needs {need} bytes, more than the budget of "
                           f"{self.budget_bytes}; loading it alone", MapBudgetWarning, stacklevel=4)
-            while self._reserved:
-                self._cond.wait()
             self._cache.clear()
-            return
-        while True:
-            while self._cache and self._resident() + need > self.budget_bytes:
-                self._cache.popitem(last=False)
-            if self._resident() + need <= self.budget_bytes or not self._reserved:
-                return
-            self._cond.wait()  # in-flight loads hold the rest of the budget: once cached they can be evicted
+            return True
+        while self._cache and self._resident() + need > self.budget_bytes:
+            self._cache.popitem(last=False)
+        if self._resident() + need <= self.budget_bytes:
+            return True
+        self._cond.wait()  # in-flight loads hold the rest of the budget: once cached they can be evicted
+        return False
 
     def _read_and_insert(self, cell_id: int, entry: dict, source: str) -> GaussianCloud:
         """Read a cell whose bytes the caller reserved; cache it (or record the failure) and wake the waiters."""

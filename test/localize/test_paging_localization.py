@@ -71,13 +71,12 @@ def camera_model_of(poses) -> ColmapModel:
     return ColmapModel({1: CameraModel.from_pinhole(TRAIN_CAM)}, images, pts)
 
 
-@pytest.fixture(scope="module")
-def paged_map(tmp_path_factory):
-    root = tmp_path_factory.mktemp("paging")
-    tiny = build_tiny_map(root / "single")
+def write_partitioned_map(tiny, out_dir, grid=(3, 2)):
+    """``tiny``'s single-cell map re-written as a VastGaussian partition of ``grid`` cells (each keeps the
+    Gaussians of its owned rectangle, landmarks re-pointed into their cell's rows) -> the map directory."""
     single = MapStore(tiny.map_dir)
     lm = single.landmarks()
-    plans = plan_partition(camera_model_of(tiny.train_poses), (3, 2))
+    plans = plan_partition(camera_model_of(tiny.train_poses), grid)
     cloud = tiny.cloud
     cells = merge_cells([cloud] * len(plans), plans)  # each cell keeps its owned rectangle
     owner = owner_of(cloud.means[:, :2], plans)
@@ -87,12 +86,20 @@ def paged_map(tmp_path_factory):
         row[idx] = np.arange(idx.size)
     gid = np.asarray(lm.gaussian_ids)  # rows of the single-cell map = indices into tiny.cloud
     landmarks = Landmarks(lm.positions, lm.features, row[gid], owner[gid], lm.scores)
-    with MapWriter(root / "map") as w:
+    with MapWriter(out_dir) as w:
         for p, c in zip(plans, cells):
             w.add_cell(c, p.box_min, p.box_max)
         w.set_landmarks(landmarks)
-        w.finalize(single.extractor_info, [TRAIN_CAM], built_by={"tool": "test_paging_localization"}, grid=[3, 2])
-    return tiny, root / "map"
+        w.finalize(single.extractor_info, [TRAIN_CAM], built_by={"tool": "test_paging_localization"},
+                   grid=list(grid))
+    return out_dir
+
+
+@pytest.fixture(scope="module")
+def paged_map(tmp_path_factory):
+    root = tmp_path_factory.mktemp("paging")
+    tiny = build_tiny_map(root / "single")
+    return tiny, write_partitioned_map(tiny, root / "map")
 
 
 def test_partitioned_map_localizes_under_a_one_cell_budget(paged_map):

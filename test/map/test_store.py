@@ -15,6 +15,7 @@ from hi2gsloc_ros.map.store import (
     MapStore,
     MapWriter,
 )
+from hi2gsloc_ros.render.rasterizer import render_cloud
 
 D = 8
 CELL = 10.0  # 2 x 2 grid of 10 m cells over [0, 20] x [0, 20], ground z in [0, 1]
@@ -237,11 +238,39 @@ def test_cells_near(map_dir):
 def test_gaussians_for_view(map_dir):
     path, clouds, _ = map_dir
     store = MapStore(path)
-    g = store.gaussians_for_view(CAM, nadir(5, 10, 4))
-    assert len(g) == 80 and g.features.dtype == np.float16
-    np.testing.assert_array_equal(g.means, np.concatenate([clouds[0].means, clouds[1].means]))
+    T = nadir(5, 10, 4)
+    whole = store.gaussians_for_view(CAM, T, crop=False)
+    assert len(whole) == 80 and whole.features.dtype == np.float16
+    np.testing.assert_array_equal(whole.means, np.concatenate([clouds[0].means, clouds[1].means]))
+    g = store.gaussians_for_view(CAM, T)  # cropped to what can touch the view: a subset, in the same order
+    assert 0 < len(g) < 80
+    rows = [int(np.flatnonzero((whole.means == m).all(axis=1))[0]) for m in g.means]
+    assert rows == sorted(rows)
+    np.testing.assert_array_equal(g.features, whole.features[rows])
     empty = store.gaussians_for_view(CAM, nadir(50, 50, 4))
     assert len(empty) == 0 and empty.feature_dim == D and empty.sh_degree == 1
+
+
+def test_cropped_view_renders_like_the_whole_cells(map_dir):
+    """The crop keeps every Gaussian that reaches a pixel: rendering it gives the render of the whole cells."""
+    path, _, _ = map_dir
+    store = MapStore(path)
+    rng = np.random.default_rng(3)
+    cropped_any = 0
+    for _ in range(25):
+        eye = rng.uniform([0, 0, 2], [20, 20, 8])
+        target = np.append(eye[:2] + rng.uniform(-4, 4, 2), 0.0)
+        T = look_at(eye, target, up=[0, 1, 0])
+        whole = store.gaussians_for_view(CAM, T, crop=False)
+        crop = store.gaussians_for_view(CAM, T)
+        if len(whole) == 0:
+            continue
+        cropped_any += len(crop) < len(whole)
+        a = render_cloud(whole, CAM, T, with_rgb=True, with_features=True, backend="numba")
+        b = render_cloud(crop, CAM, T, with_rgb=True, with_features=True, backend="numba")
+        for name in ("rgb", "features", "depth", "alpha"):
+            np.testing.assert_allclose(getattr(b, name).numpy(), getattr(a, name).numpy(), atol=1e-5, err_msg=name)
+    assert cropped_any >= 10  # the poses did leave Gaussians out
 
 
 def test_truncated_file(map_dir):
