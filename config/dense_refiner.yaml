@@ -15,10 +15,15 @@ dense_refiner:
     rotation_sigma_floor_deg: 0.1
     default_position_sigma_m: 0.5 # used when a result carries no covariance
     default_rotation_sigma_deg: 1.0
-    publish_tf: false             # map -> base_frame on /tf (needs tf2_msgs; skipped with a warning otherwise)
+    # TF on /tf (docs/NODES.md "TF"; needs tf2_msgs, built by make venv): per valid pose map -> camera optical
+    # frame (tf_camera) and map -> base_frame; odom_frame: only with odometry (the tracker)
+    publish_tf: true
+    tf_camera: true               # false when the camera frame is already in your TF tree (URDF / static TF)
+    camera_frame: ""              # "" = the image's header.frame_id
     base_frame: "base_link"
-    camera_to_base_xyz: [0.0, 0.0, 0.0]
-    camera_to_base_rpy: [-1.5707963267948966, 0.0, -1.5707963267948966]  # forward camera (REP-103)
+    odom_frame: "odom"
+    camera_to_base_xyz: [0.0, 0.0, 0.0]  # camera optical frame origin in base_link (m)
+    camera_to_base_rpy: [-1.5707963267948966, 0.0, -1.5707963267948966]  # forward camera (REP-103); nadir: [pi, 0, -pi/2]
     diagnostics_period_s: 1.0
     autostart: true
     topics:

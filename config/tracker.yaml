@@ -20,6 +20,16 @@ tracker:
     default_rotation_sigma_deg: 1.0
     verify: true                  # cold re-localization of a tracked frame every localizer.tracking.verify_period_s
     use_odometry: false           # predict from nav_msgs/Odometry on topics.odometry (camera_to_base_* extrinsics)
+    odometry_slop_s: 0.05         # max |odometry stamp - image stamp| (prediction and map -> odom)
+    # TF on /tf (docs/NODES.md "TF"; needs tf2_msgs, built by make venv): per valid pose map -> camera optical
+    # frame (tf_camera) and map -> base_frame, or map -> odom_frame with use_odometry
+    publish_tf: true
+    tf_camera: true               # false when the camera frame is already in your TF tree (URDF / static TF)
+    camera_frame: ""              # "" = the image's header.frame_id
+    base_frame: "base_link"
+    odom_frame: "odom"
+    camera_to_base_xyz: [0.0, 0.0, 0.0]  # camera optical frame origin in base_link (m)
+    camera_to_base_rpy: [-1.5707963267948966, 0.0, -1.5707963267948966]  # forward camera (REP-103); nadir: [pi, 0, -pi/2]
     diagnostics_period_s: 1.0
     autostart: true
     topics:
@@ -28,7 +38,6 @@ tracker:
       initial_pose: "/hi2gsloc/initial_pose"
       pose: "/hi2gsloc/pose"
       odometry: "/hi2gsloc/odometry"
-      sparse_status: "/hi2gsloc/sparse_status"
       validity: "/hi2gsloc/validity"
       prior: "/hi2gsloc/prior"
       prior_fix: "/hi2gsloc/prior_fix"
