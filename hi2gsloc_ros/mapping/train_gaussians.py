@@ -34,8 +34,9 @@ unit (3DGS's train.py), kept together.
 - Progress: a tqdm bar (iteration, loss, PSNR, Gaussian count, ETA). Evaluation on held-out views:
   ``evaluate_views`` (PSNR / SSIM of renders at the views' poses against their undistorted images).
 
-Rendering uses ``render.rasterizer.render``: the differentiable torch backend on the CPU, gsplat with
-``backend="auto"`` on CUDA.
+Rendering uses ``render.rasterizer.render``; with ``backend="auto"`` the backend follows ``device``: the
+differentiable torch backend on the CPU, gsplat on CUDA when its check passes there, else the torch backend on
+CUDA. ``train`` logs the choice with its reason and returns it (``TrainResult.backend``).
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ from hi2gsloc_ros.formats.colmap import ColmapModel
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.map.gaussians import GaussianCloud
 from hi2gsloc_ros.mapping.ssim import psnr, ssim, ssim_map
-from hi2gsloc_ros.render.rasterizer import render, sh_to_rgb
+from hi2gsloc_ros.render.rasterizer import choose_backend, render, sh_to_rgb
 from hi2gsloc_ros.render.types import SH_C0
 
 log = logging.getLogger(__name__)
@@ -165,6 +166,7 @@ class TrainResult:
     train_psnr: float  # mean PSNR over the training views at the end (nan when the run did no iterations)
     extent: float
     history: list[dict] = field(default_factory=list)  # {"iteration", "loss", "psnr", "num_gaussians"}
+    backend: str = ""  # the rasterizer backend the training renders used, with why (BackendChoice.describe())
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -462,6 +464,9 @@ def train(model: ColmapModel, image_dir: str | os.PathLike, config: TrainConfig 
     ids = list(model.images) if image_ids is None else [int(i) for i in image_ids]
     if not ids:
         raise TrainError("no training images: the model (or image_ids) is empty")
+    # The backend the training renders really use (they need gradients), resolved once and passed on.
+    choice = choose_backend(config.backend, needs_grad=True, device=config.device)
+    log.info("training renders with the %s backend", choice.describe())
     views = [load_view(model, i, image_dir, config.long_edge, config.device) for i in ids]
     extent = scene_extent(model)
     init = init_from_points(model, config.sh_degree, config.init_opacity, config.drop_isolated, config.init_scale_cap)
@@ -499,7 +504,7 @@ def train(model: ColmapModel, image_dir: str | os.PathLike, config: TrainConfig 
             if not order:
                 order = list(gen.permutation(len(views)))
             view = views[order.pop()]
-            out, T = _render_view(params, view, degree, config.backend, bg)
+            out, T = _render_view(params, view, degree, choice.name, bg)
             m = view.mask
             l1 = (out.rgb - view.image).abs()[m].mean()
             loss = (1 - config.ssim_lambda) * l1 + config.ssim_lambda * (1 - ssim(out.rgb, view.image, m))
@@ -542,7 +547,7 @@ def train(model: ColmapModel, image_dir: str | os.PathLike, config: TrainConfig 
     if it > start:
         train_psnr = evaluate_loaded(cloud, views, config.backend)["psnr"]
     return TrainResult(cloud=cloud, start_iteration=start, iteration=it, seconds=time.perf_counter() - t_start,
-                       train_psnr=train_psnr, extent=extent, history=history)
+                       train_psnr=train_psnr, extent=extent, history=history, backend=choice.describe())
 
 
 def train_gaussians(model: ColmapModel, image_dir: str | os.PathLike,
