@@ -78,6 +78,18 @@ PAPER_THRESHOLDS = ((5.0, 10.0), (2.0, 5.0), (0.05, 5.0), (0.02, 2.0))  # metres
 WRONG_GSD, WRONG_DEG = 20.0, 5.0
 ABLATION_SCENE = "procedural_80m_nadir"
 T640_WIDTH, T640_HEIGHT = 640, 480
+# Families (--families): maps we did not make, on one base scene with a real orthophoto texture. "fine": the
+# scene's own map (Gaussians ~1.4 GSD apart, the matrix above); "coarse2"/"coarse4": Gaussians placed 2 / 4 query
+# GSD apart (a map trained at half / a quarter of the query's resolution); "trained": the Gaussians trained by
+# build_map from the survey images at half the query's resolution (what hi2gsloc-build-map does without
+# --gaussians); "appearance": the fine map, queries lit at another time of day (low sun, cast shadows, colour
+# temperature) with strong exposure / gamma / haze changes; "offset": the fine map, the dense + photometric
+# stages started from the true pose moved by OFFSET_GSD / OFFSET_DEG (do they converge or refuse?).
+FAMILY_BASE = "aukerman_80m_nadir"
+FAMILIES = ("fine", "coarse2", "coarse4", "trained", "appearance", "offset")
+TRAINED_LONG_EDGE = WIDTH // 2
+TRAINED_ITERATIONS = 600
+OFFSET_GSD, OFFSET_DEG = 4.0, 0.5
 
 
 def _json_default(o):
@@ -124,6 +136,8 @@ def scene_config(spec: dict, num_query: int):
     else:
         sx, sy = image_extent(spec["texture"], area)
     spacing = math.sqrt(sx * sy / TARGET_GAUSSIANS)
+    if spec.get("spacing_gsd"):  # a coarse map: Gaussians this many query GSDs apart
+        spacing = spec["spacing_gsd"] * spec["altitude"] / (0.8 * WIDTH)
     return SceneConfig(seed=SEED, texture=spec["texture"], area=area, altitude=spec["altitude"],
                        tilt_deg=spec["tilt"], width=WIDTH, height=HEIGHT, num_train=NUM_TRAIN, num_query=num_query,
                        spacing=spacing, prior_noise_m=None, progress=False)
@@ -132,7 +146,7 @@ def scene_config(spec: dict, num_query: int):
 def get_scene(work: Path, spec: dict, num_query: int):
     from hi2gsloc_ros.synthetic.scene import SceneError, generate_scene, load_scene
 
-    d = work / "scenes" / f"{spec['name']}_q{num_query}"
+    d = work / "scenes" / f"{spec.get('scene', spec['name'])}_q{num_query}"
     cfg = scene_config(spec, num_query)
     if (d / "scene.yaml").is_file():
         cached = yaml.safe_load((d / "scene.yaml").read_text())["gaussians"].get("depth_jitter", 0.0)
@@ -157,7 +171,7 @@ def get_map(work: Path, spec: dict, info, sampling: str = "cras") -> tuple[Path,
     """Map of the scene's training views; reused across query counts when the training poses are identical."""
     from hi2gsloc_ros.mapping.build_map import BuildConfig, build_map
 
-    d = work / "maps" / (spec["name"] + ("" if sampling == "cras" else f"_{sampling}"))
+    d = work / "maps" / (spec.get("map", spec["name"]) + ("" if sampling == "cras" else f"_{sampling}"))
     poses_file = d.parent / f"{d.name}.train_poses.npy"
     train = np.stack([T for _, T in info.train])
     canonical = BUILD.get("canonical_heading", True)
@@ -174,9 +188,11 @@ def get_map(work: Path, spec: dict, info, sampling: str = "cras") -> tuple[Path,
         log(f"{d.name}: training poses, scene or canonical_heading changed, rebuilding the map")
     d.parent.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
+    trained = bool(spec.get("trained"))  # train the Gaussians from the images (no --gaussians), as a user does
+    extra = {"train_long_edge": TRAINED_LONG_EDGE, "train_iterations": TRAINED_ITERATIONS} if trained else {}
     rep = build_map(BuildConfig(colmap=info.paths["sparse"], images=info.paths["images"], out=d,
-                                gaussians=info.paths["ply"], landmark_sampling=sampling, seed=SEED, force=True,
-                                progress=False, **BUILD))
+                                gaussians=None if trained else info.paths["ply"], landmark_sampling=sampling,
+                                seed=SEED, force=True, progress=False, **BUILD, **extra))
     np.save(poses_file, train)
     scene_file.write_text(scene_text)
     return d, time.perf_counter() - t, {k: round(float(v), 2) for k, v in rep.timings_s.items()}
@@ -188,26 +204,58 @@ def _map_inputs(scene_yaml: str) -> dict:
     return {k: doc.get(k) for k in ("texture", "terrain", "gaussians", "camera")}
 
 
+FAMILY_NOTES = {
+    "fine": "the scene's own map (Gaussians placed on the surface ~1.4 GSD apart, σ 0.6 spacing)",
+    "coarse2": "Gaussians placed 2 query GSD apart (σ 1.2 GSD)",
+    "coarse4": "Gaussians placed 4 query GSD apart (σ 2.4 GSD)",
+    "trained": (f"Gaussians trained by build_map from the 16 survey images at {TRAINED_LONG_EDGE} px "
+                f"({WIDTH // TRAINED_LONG_EDGE}x coarser than the query), {TRAINED_ITERATIONS} iterations, "
+                "initialised from the COLMAP points (no --gaussians)"),
+    "appearance": ("the fine map; every query at another time of day (sun 15-35° elevation from any azimuth with "
+                   "cast shadows, warm or cool colour temperature, bluish skylight) and Photometric.random at 1.5x "
+                   "strength (±45 % exposure, gamma 0.72-1.39, haze, vignetting, blur, noise)"),
+    "offset": (f"the fine map; dense + photometric started at the true pose moved by {OFFSET_GSD:g} GSD and turned "
+               f"by {OFFSET_DEG:g}° (the 'sparse' row is that start)"),
+}
+
+
+def family_spec(base: dict, family: str) -> dict:
+    """The scene spec of a family: its run name, the scene and map it uses and how they differ from ``base``."""
+    name = f"{base['name']}_{family}"
+    spec = dict(base, name=name, scene=base["name"], map=base["name"], family=family)
+    if family.startswith("coarse"):
+        spec.update(scene=name, map=name, spacing_gsd=float(family[len("coarse"):]))
+    elif family == "trained":
+        spec.update(map=name, trained=True)
+    elif family == "appearance":
+        spec.update(appearance=True)
+    return spec
+
+
 def query_images(work: Path, spec: dict, info, indices) -> list[tuple[str, np.ndarray, np.ndarray, bool]]:
     """(name, image RGB, T_cam_world ground truth, photometric?) for the queries at ``indices``; odd indices of
-    the flight are photometric."""
-    from hi2gsloc_ros.synthetic.render import Photometric, render_view
+    the flight are photometric. An "appearance" spec changes every query: another time of day
+    (``Illumination.time_of_day``) and a strong photometric change (``Photometric.random`` at 1.5x strength)."""
+    from hi2gsloc_ros.synthetic.render import Illumination, Photometric, render_view
     from hi2gsloc_ros.synthetic.scene import build_world
 
-    photo_dir = work / "photometric" / info.out_dir.name
+    appearance = bool(spec.get("appearance"))
+    photo_dir = work / ("appearance" if appearance else "photometric") / info.out_dir.name
     out, world = [], None
     for k in indices:
         name, T, _stamp = info.queries[k]
         k = int(k)
-        photometric = bool(k % 2 == 1)
+        photometric = appearance or bool(k % 2 == 1)
         if photometric:
             p = photo_dir / f"{name}.png"
             if not p.is_file():
                 if world is None:
                     world = build_world(info.config)
-                ph = Photometric.random(np.random.default_rng([SEED, k, 0xF07]))
+                rng = np.random.default_rng([SEED, k, 0xF07])
+                ph = Photometric.random(rng, strength=1.5 if appearance else 1.0)
+                light = Illumination.time_of_day(rng) if appearance else None
                 r = render_view(world.terrain, world.texture, info.camera, T, supersample=info.config.supersample,
-                                photometric=ph)
+                                photometric=ph, illumination=light)
                 photo_dir.mkdir(parents=True, exist_ok=True)
                 cv2.imwrite(str(p), r.rgb[:, :, ::-1])
         else:
@@ -273,20 +321,34 @@ def record_from(result, T_gt, gsd, name, photometric, wall_ms, cpu_ms, num_dense
             "cpu_ms": cpu_ms, "gsd_m": gsd}
 
 
-def run_queries(localizer, queries, camera, gsd, variants=None, warmup=True, from_gt=False):
+def offset_pose(T_gt: np.ndarray, gsd: float, key: int) -> np.ndarray:
+    """T_gt [4, 4] with its camera centre moved by OFFSET_GSD GSDs and its rotation turned by OFFSET_DEG about
+    random (seeded by ``key``) directions: a prior that is off."""
+    from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, camera_center, make_pose
+
+    rng = np.random.default_rng([SEED, key, 0x0FF])
+    d, a = rng.normal(size=3), rng.normal(size=3)
+    C = camera_center(T_gt) + OFFSET_GSD * gsd * d / np.linalg.norm(d)
+    R = axis_angle_to_rotmat(math.radians(OFFSET_DEG) * a / np.linalg.norm(a)) @ T_gt[:3, :3]
+    return make_pose(R, -R @ C)
+
+
+def run_queries(localizer, queries, camera, gsd, variants=None, warmup=True, from_gt=False, from_offset=False):
     """Localize every query; -> {variant: [records]}. variants: {name: num_dense} to derive from one run.
     from_gt: skip the sparse stage and start the dense iterations at the ground-truth pose (a diagnostic: a
-    correct dense stage keeps the true pose within noise)."""
+    correct dense stage keeps the true pose within noise). from_offset: start them at ``offset_pose`` instead
+    (the 'sparse' stage of the record is then that start)."""
     cfg = localizer.config
     variants = variants or {"main": None}
     out = {v: [] for v in variants}
     if warmup and queries:  # first call pays one-off costs (numba / torch initialisation, page-in of the map)
         localizer.localize(queries[0][1], camera)
-    for name, img, T_gt, photometric in queries:
+    for qi, (name, img, T_gt, photometric) in enumerate(queries):
         w0, c0 = time.perf_counter(), time.process_time()
-        if from_gt:
-            start = localizer.sparse_output_from_pose(img, camera, T_gt, name="gt_start", num_matches=1000,
-                                                      num_inliers=1000)
+        if from_gt or from_offset:
+            T0 = offset_pose(T_gt, gsd, qi) if from_offset else T_gt
+            start = localizer.sparse_output_from_pose(img, camera, T0, name="offset_start" if from_offset else
+                                                      "gt_start", num_matches=1000, num_inliers=1000)
             res = localizer.refine_dense(start)
         else:
             res = localizer.localize(img, camera)
@@ -368,7 +430,44 @@ def summarize(records: list[dict]) -> dict:
     out["latency"] = lat
     sp, fi = out["stages"]["sparse"].get("median_te_m"), out["stages"]["final_ungated"].get("median_te_m")
     out["dense_over_sparse_te"] = (fi / sp) if sp and fi is not None else None
+    dense_names = [st for st in stage_names if st.startswith("dense_")]
+    if dense_names:  # the dense stage by itself: its last iterate against the sparse pose
+        de = out["stages"][dense_names[-1]].get("median_te_m")
+        out["dense_alone_over_sparse_te"] = (de / sp) if sp and de is not None else None
+    out["final_stage"] = final_stage_stats(records, gsd, dense_names[-1] if dense_names else "sparse")
     return out
+
+
+def _reason_key(reason: str) -> str:
+    """A refusal reason with its numbers replaced by '#', so equal causes count together."""
+    import re
+
+    return re.sub(r"[-+]?\d+(\.\d+)?", "#", reason)[:80]
+
+
+def final_stage_stats(records: list[dict], gsd: float, start_stage: str) -> dict:
+    """The photometric (final) stage: on how many queries it ran and gave the pose, why it refused, and whether
+    an accepted pose ended worse than the pose it started from (``start_stage``'s) by more than 0.1 GSD."""
+    ran = [r for r in records if "photometric" in r["stages"]]
+    acc = [r for r in ran if r["stages"]["photometric"]["produced"]]
+    reasons: dict[str, int] = {}
+    for r in ran:
+        if not r["stages"]["photometric"]["produced"]:
+            k = _reason_key(r["stages"]["photometric"]["reason"])
+            reasons[k] = reasons.get(k, 0) + 1
+    worse = 0
+    for r in acc:
+        e0, e1 = r["stages"].get(start_stage, {}).get("err"), r["stages"]["photometric"]["err"]
+        if e0 and e1 and e1[0] > e0[0] + 0.1 * gsd:
+            worse += 1
+    valid_worse = 0  # the offset family: valid results that end further from the truth than their start
+    for r in records:
+        e0, e1 = r["stages"]["sparse"]["err"], r["final_err"]
+        if r["status"] == VALID and e0 and e1 and e1[0] > e0[0]:
+            valid_worse += 1
+    return {"ran": len(ran), "accepted": len(acc), "accepted_share": len(acc) / len(records) if records else None,
+            "refusals": dict(sorted(reasons.items(), key=lambda kv: -kv[1])), "worse_than_start": worse,
+            "valid_worse_than_sparse_pose": valid_worse}
 
 
 # ------------------------------------------------------------------------------------------------ report
@@ -404,6 +503,34 @@ def render_md(doc: dict) -> str:
     for t in doc.get("targets", []):
         L.append(f"| {t['target']} | {t['measured']} | {t['met']} |")
     L.append("")
+
+    fam_runs = [r for r in doc["runs"].values() if r.get("variant") == "family" and r["summary"].get("n")]
+    if fam_runs:
+        L += ["## Families: maps we did not make", "", doc.get("family_note", ""), "",
+              "| family | queries | valid / unrel / failed | VBW | sparse med TE GSD | dense med TE GSD | "
+              "dense/sparse | final stage accepted | final med TE GSD | final med AE ° | 5GSD/1° | 1GSD/0.2° | "
+              "final stage worse than its start | total ms p50 | photometric ms p50 |", "|" + "---|" * 15]
+        for run in fam_runs:
+            s, c, fs = run["summary"], run["summary"]["counts"], run["summary"]["stages"]["final"]
+            dn = [k for k in s["stages"] if k.startswith("dense_")]
+            ds = s["stages"][dn[-1]] if dn else {}
+            fst = s["final_stage"]
+            L.append(f"| {run['scene']} | {s['n']} | {c['valid']} / {c['unreliable']} / {c['failed']} | "
+                     f"{c['valid_but_wrong']} | {f(s['stages']['sparse'].get('median_te_gsd'))} | "
+                     f"{f(ds.get('median_te_gsd'))} | {f(s.get('dense_alone_over_sparse_te'))} | "
+                     f"{fst['accepted']}/{s['n']} ({pc(fst['accepted_share'])}) | {f(fs.get('median_te_gsd'))} | "
+                     f"{f(fs.get('median_ae_deg'), '{:.3f}')} | {pc(fs['recall']['5gsd_1deg'])} | "
+                     f"{pc(fs['recall']['1gsd_0.2deg'])} | {fst['worse_than_start']} | "
+                     f"{f(s['latency']['total']['median_ms'], '{:.0f}')} | "
+                     f"{f(s['latency'].get('photometric', {}).get('median_ms'), '{:.0f}')} |")
+        L += ["", "Final stage = the photometric stage; 'worse than its start' = accepted and > 0.1 GSD further from "
+              "the truth than the last dense pose it started from. In the offset family the 'sparse' columns are "
+              "the offset start.", "", "Why the final stage refused (numbers replaced by #):", ""]
+        for run in fam_runs:
+            fst = run["summary"]["final_stage"]
+            why = "; ".join(f"{n}× {k}" for k, n in fst["refusals"].items()) or "never refused"
+            L.append(f"- {run['scene']}: {why}")
+        L.append("")
 
     # Main table
     L += ["## Final pose (after the gate), per scene", "",
@@ -531,9 +658,51 @@ def render_md(doc: dict) -> str:
     return "\n".join(L)
 
 
+def family_targets(doc: dict) -> list[dict]:
+    """The targets of the families (issue 13): acceptance, accuracy per kind of map, no valid-but-wrong, dense
+    alone halves the sparse error, and a final stage that never ends valid and worse than its start."""
+    runs = {r["summary"].get("family") or r["scene"].rsplit("_", 1)[-1]: r for r in doc["runs"].values()
+            if r.get("variant") == "family" and r["summary"].get("n")}
+    if not runs:
+        return []
+    out = []
+
+    def row(target, fams, measure, pred):
+        fams = [k for k in fams if k in runs]
+        if not fams:
+            return
+        ok = [pred(runs[k]["summary"]) for k in fams]
+        out.append({"target": target, "measured": ", ".join(f"{k} {measure(runs[k]['summary'])}" for k in fams),
+                    "met": f"{sum(ok)}/{len(ok)} families" + (" — met" if all(ok) else " — NOT met")})
+
+    fin = lambda s: s["stages"]["final"]  # noqa: E731
+    row("final stage accepted on ≥ 90 % of queries", list(runs), lambda s: pc(s["final_stage"]["accepted_share"]),
+        lambda s: (s["final_stage"]["accepted_share"] or 0) >= 0.9)
+    row("fine map: median ≤ 0.3 GSD", ["fine", "appearance", "offset"], lambda s: f(fin(s).get("median_te_gsd")),
+        lambda s: (fin(s).get("median_te_gsd") or 1e9) <= 0.3)
+    row("fine map: median ≤ 0.05°", ["fine", "appearance", "offset"],
+        lambda s: f(fin(s).get("median_ae_deg"), "{:.3f}"), lambda s: (fin(s).get("median_ae_deg") or 1e9) <= 0.05)
+    coarse = ["coarse2", "coarse4", "trained"]
+    row("coarse / trained maps: median ≤ 1 GSD", coarse, lambda s: f(fin(s).get("median_te_gsd")),
+        lambda s: (fin(s).get("median_te_gsd") or 1e9) <= 1.0)
+    row("coarse / trained maps: median ≤ 0.1°", coarse, lambda s: f(fin(s).get("median_ae_deg"), "{:.3f}"),
+        lambda s: (fin(s).get("median_ae_deg") or 1e9) <= 0.1)
+    row("coarse / trained maps: recall (5 GSD, 1°) ≥ 98 %", coarse, lambda s: pc(fin(s)["recall"]["5gsd_1deg"]),
+        lambda s: fin(s)["recall"]["5gsd_1deg"] >= 0.98)
+    row("zero valid-but-wrong", list(runs), lambda s: str(s["counts"]["valid_but_wrong"]),
+        lambda s: s["counts"]["valid_but_wrong"] == 0)
+    row("dense alone ≤ 0.5 × sparse median TE", [k for k in runs if k != "offset"],
+        lambda s: f(s.get("dense_alone_over_sparse_te")),
+        lambda s: s.get("dense_alone_over_sparse_te") is not None and s["dense_alone_over_sparse_te"] <= 0.5)
+    row("offset prior: never valid and worse than the start", ["offset"],
+        lambda s: f"{s['final_stage']['valid_worse_than_sparse_pose']} of {s['n']}",
+        lambda s: s["final_stage"]["valid_worse_than_sparse_pose"] == 0)
+    return out
+
+
 def targets(doc: dict) -> list[dict]:
     mains = [r for r in doc["runs"].values() if r.get("variant") == "main" and r["summary"].get("n")]
-    out = []
+    out = family_targets(doc)
     if not mains:
         return out
 
@@ -596,6 +765,11 @@ def main(argv=None) -> int:
     ap.add_argument("--deadline", default=None, help="UTC HH:MM after which no new step starts")
     ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     ap.add_argument("--no-ablations", action="store_true")
+    ap.add_argument("--families", default=None,
+                    help=f"comma-separated families of maps we did not make ({','.join(FAMILIES)}, or 'all') on "
+                         f"{FAMILY_BASE}; given, only the families run (no scene matrix, no ablations)")
+    ap.add_argument("--family-queries", type=int, default=30,
+                    help="queries per family (8 for a quick look; the scenes have 30 either way)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "localizer")
     ap.add_argument("--merge-previous", action="store_true",
                     help="keep start time, command and build times of the existing --out JSON (re-render from caches)")
@@ -671,16 +845,18 @@ def main(argv=None) -> int:
 
     nq_gen = max(a.queries, a.extend_to, a.ablation_queries, a.timing_640)
 
-    def do_run(spec, nq, variant, loc_cfg=None, sampling="cras", variants=None, from_gt=False):
+    def do_run(spec, nq, variant, loc_cfg=None, sampling="cras", variants=None, from_gt=False, from_offset=False,
+               scene_queries=None):
         """Localize nq of the scene's queries (evenly spaced over its nq_gen-query flight) with a config; each
         query's record is cached per (scene, variant), so a larger nq only localizes the queries not yet done."""
         cache = runs_dir / f"{spec['name']}__{variant}{a.tag}.json"
         recs = json.loads(cache.read_text()) if cache.is_file() else {}
         if a.cached_only and not recs:
             return
-        info, t_gen = get_scene(a.work, spec, nq_gen)
+        n_gen = scene_queries or nq_gen
+        info, t_gen = get_scene(a.work, spec, n_gen)
         if t_gen:
-            doc["build_times"][f"scene {spec['name']} ({nq_gen} queries)"] = round(t_gen, 1)
+            doc["build_times"][f"scene {spec.get('scene', spec['name'])} ({n_gen} queries)"] = round(t_gen, 1)
             log(f"generated {spec['name']} in {t_gen:.0f} s ({info.num_gaussians} Gaussians)")
         idx = sorted(set(np.round(np.linspace(0, len(info.queries) - 1, min(nq, len(info.queries)))).astype(int)))
         names = [info.queries[i][0] for i in idx]
@@ -700,7 +876,7 @@ def main(argv=None) -> int:
             qs = query_images(a.work, spec, info, todo)
             loc = Localizer(MapStore(map_dir), loc_cfg or LocalizerConfig())
             t = time.perf_counter()
-            new = run_queries(loc, qs, info.pinhole, info.gsd_m, variants, from_gt=from_gt)
+            new = run_queries(loc, qs, info.pinhole, info.gsd_m, variants, from_gt=from_gt, from_offset=from_offset)
             for v, rs in new.items():
                 recs.setdefault(v, {}).update({r["name"]: r for r in rs})
             tmp = cache.with_suffix(".tmp")
@@ -710,8 +886,11 @@ def main(argv=None) -> int:
         for v in vnames:
             rs = [recs[v][n] for n in names]
             key_variant = variant if v == "main" else v
+            summary = summarize(rs)
+            if spec.get("family"):
+                summary["family"] = spec["family"]
             doc["runs"][f"{spec['name']}::{key_variant}"] = {
-                "scene": spec["name"], "variant": key_variant, "queries": len(rs), "summary": summarize(rs),
+                "scene": spec["name"], "variant": key_variant, "queries": len(rs), "summary": summary,
                 "records": rs}
         save()
 
@@ -728,6 +907,27 @@ def main(argv=None) -> int:
         if s["skip"]:
             doc["skipped"][s["name"]] = s["skip"]
     live = [s for s in specs if not s["skip"]]
+
+    if a.families:
+        fams = FAMILIES if a.families == "all" else tuple(a.families.split(","))
+        bad = [x for x in fams if x not in FAMILIES]
+        if bad:
+            ap.error(f"unknown families {bad}; known: {FAMILIES}")
+        base = next((s for s in scene_specs() if s["name"] == FAMILY_BASE), None)
+        if base is None or base["skip"]:
+            ap.error(f"family base scene {FAMILY_BASE}: {base and base['skip']}")
+        doc["family_note"] = (f"Families on {FAMILY_BASE} ({a.family_queries} of its 30 queries each): " + "; ".join(
+            f"{k}: {v}" for k, v in FAMILY_NOTES.items() if k in fams))
+        for fam in fams:
+            if not time_left():
+                break
+            spec = family_spec(base, fam)
+            guarded(f"family {fam}", do_run, spec, a.family_queries, "family", from_offset=fam == "offset",
+                    scene_queries=max(30, a.family_queries))
+        save()
+        log(f"done in {time.perf_counter() - t_start:.0f} s; wrote {out_md} and {out_json}")
+        print(out_md.read_text())
+        return 0
 
     # 1. the ablation scene first: its ablations, among them the dense-iteration sweep (one run with 5 dense
     # iterations and no photometric stage -> k = 0..5 derived: the dense stage alone). Its main run (the default

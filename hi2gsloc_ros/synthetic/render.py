@@ -1,4 +1,5 @@
-"""CPU ray caster of the true textured surface (not the Gaussians), with lens distortion, supersampling and
+"""CPU ray caster of the true textured surface (not the Gaussians), with lens distortion, supersampling,
+sun illumination (a different time of day than the map's: shading, cast shadows, colour temperature) and
 photometric changes.
 
 Rays are marched through the height field: a safe skip while the ray is above the (dilated) per-tile maximum
@@ -94,6 +95,80 @@ class Photometric:
             rng = np.random.default_rng(self.seed)
             img = img + rng.normal(0, self.noise_sigma, img.shape).astype(np.float32)
         return np.clip(img, 0, 1).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class Illumination:
+    """Sun and sky light on the surface's albedo (the texture, which is what the map's Gaussians carry): the
+    light of another time of day. Per pixel-centre hit P with normal n and unit sun direction l, the colour is
+    albedo × (ambient · ambient_color + (1 − ambient) · sun_color · max(n·l, 0) · lit(P)) / E_flat, where lit(P)
+    is False when the terrain (hills, raised buildings) blocks the sun (a shadow ray marched towards it) and
+    E_flat = ambient + (1 − ambient) · sin(elevation) keeps sunlit flat ground at its albedo, so exposure stays
+    ``Photometric``'s job. ``sun_azimuth_deg``: direction towards the sun, counter-clockwise from world +x."""
+
+    sun_azimuth_deg: float = 135.0
+    sun_elevation_deg: float = 45.0
+    ambient: float = 0.35
+    sun_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    ambient_color: tuple[float, float, float] = (0.85, 0.93, 1.12)
+    shadows: bool = True
+    shadow_step_m: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.sun_elevation_deg <= 90.0):
+            raise RenderError(f"sun_elevation_deg must be in (0, 90], got {self.sun_elevation_deg}")
+        if not (0.0 <= self.ambient <= 1.0):
+            raise RenderError(f"ambient must be in [0, 1], got {self.ambient}")
+        if self.shadow_step_m <= 0:
+            raise RenderError(f"shadow_step_m must be > 0, got {self.shadow_step_m}")
+
+    @classmethod
+    def time_of_day(cls, rng: np.random.Generator) -> Illumination:
+        """Low sun from any direction (15-35° elevation: long shadows on the lee slopes) with a warm (evening)
+        or cool (morning haze) colour temperature and bluish skylight."""
+        warm = bool(rng.integers(2))
+        k = float(rng.uniform(0.5, 1.0))
+        sun = (1.0 + 0.12 * k, 1.0 - 0.05 * k, 1.0 - 0.35 * k) if warm else (1.0 - 0.12 * k, 1.0, 1.0 + 0.15 * k)
+        return cls(sun_azimuth_deg=float(rng.uniform(0.0, 360.0)), sun_elevation_deg=float(rng.uniform(15.0, 35.0)),
+                   ambient=float(rng.uniform(0.25, 0.45)), sun_color=sun)
+
+    def sun_direction(self) -> np.ndarray:
+        a, e = np.radians(self.sun_azimuth_deg), np.radians(self.sun_elevation_deg)
+        return np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+
+    def factors(self, terrain: HeightField, xyz: np.ndarray) -> np.ndarray:
+        """xyz [N, 3] world surface points (nan = no hit) -> RGB light factors [N, 3] (1 where no hit)."""
+        out = np.ones((len(xyz), 3), np.float64)
+        hit = np.all(np.isfinite(xyz), axis=1)
+        if not hit.any():
+            return out
+        P = xyz[hit]
+        n = terrain.normal(P[:, 0], P[:, 1])
+        sun = self.sun_direction()
+        direct = np.clip(n @ sun, 0.0, None)
+        if self.shadows:
+            direct = direct * ~self._shadowed(terrain, P + 0.05 * n, sun)
+        e_flat = self.ambient + (1 - self.ambient) * float(sun[2])
+        light = (self.ambient * np.asarray(self.ambient_color)[None, :]
+                 + (1 - self.ambient) * direct[:, None] * np.asarray(self.sun_color)[None, :])
+        out[hit] = light / e_flat
+        return out
+
+    def _shadowed(self, terrain: HeightField, P: np.ndarray, sun: np.ndarray) -> np.ndarray:
+        """[N] True where the terrain rises above the ray P + t·sun (marched in shadow_step_m horizontal steps until
+        the ray is above the highest terrain)."""
+        horiz = max(float(np.hypot(sun[0], sun[1])), 1e-9)
+        dt = self.shadow_step_m / horiz
+        shadow = np.zeros(len(P), bool)
+        idx = np.arange(len(P))
+        t = dt
+        while idx.size:
+            q = P[idx] + t * sun
+            blocked = terrain.height(q[:, 0], q[:, 1]) > q[:, 2]
+            shadow[idx[blocked]] = True
+            idx = idx[~blocked & (q[:, 2] <= terrain.hmax)]
+            t += dt
+        return shadow
 
 
 @dataclass
@@ -235,12 +310,15 @@ def render_view(
     supersample: int = 2,
     photometric: Photometric | None = None,
     detail: bool = True,
+    illumination: Illumination | None = None,
 ) -> RenderResult:
     """Render the textured surface for ``camera`` (PinholeCamera, or CameraModel: its distortion is applied by
     casting each distorted pixel's undistorted ray) at pose ``T_cam_world`` [4, 4].
 
     ``supersample`` s: s x s rays per pixel on a regular sub-grid, box-averaged (anti-aliasing, and it makes
     queries differ from plain point-sampled renders). Depth and xyz come from the pixel-centre rays.
+    ``illumination``: sun and sky light of another time of day (None: the albedo, as the map sees it), applied
+    before ``photometric``.
     """
     if int(supersample) != supersample or supersample < 1:
         raise RenderError(f"supersample must be a positive integer, got {supersample}")
@@ -282,6 +360,8 @@ def render_view(
                     t[full] = cast_rays(terrain, origin, dirs[full])
             acc += _shade(terrain, texture, origin, dirs, t, detail)
     rgb = (acc / (s * s)).reshape(h, w, 3).astype(np.float32)
+    if illumination is not None:  # light at the pixel-centre hit (shadow edges are pixel-sharp, not supersampled)
+        rgb = rgb * illumination.factors(terrain, xyz).reshape(h, w, 3).astype(np.float32)
     if photometric is not None and not photometric.is_identity:
         rgb = photometric.apply(rgb, depth)
     img = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)

@@ -11,7 +11,15 @@ import pytest
 from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
 from hi2gsloc_ros.geometry.poses import look_at
 from hi2gsloc_ros.synthetic.layout import generate_layout
-from hi2gsloc_ros.synthetic.render import Photometric, RenderError, cast_rays, pixel_rays, render_view, with_photometric
+from hi2gsloc_ros.synthetic.render import (
+    Illumination,
+    Photometric,
+    RenderError,
+    cast_rays,
+    pixel_rays,
+    render_view,
+    with_photometric,
+)
 from hi2gsloc_ros.synthetic.terrain import HeightField, TerrainConfig, flat_terrain, make_terrain
 from hi2gsloc_ros.synthetic.texture import Texture, procedural_texture
 
@@ -156,3 +164,46 @@ def test_height_field_is_mirrored_outside_the_grid() -> None:
     h = hf.height(x, y)
     assert h[0] == h[1] and h[2] == h[3]  # mirror images about the grid edges x = 0 and x = 3
     assert hf.tile_max_at(np.array([1.0]), np.array([1.0]))[0] >= hf.hmax - 1e-12
+
+
+def test_illumination_keeps_sunlit_flat_ground_at_its_albedo_and_shades_a_wall_s_lee_side() -> None:
+    """A 10 m high block (x in [0, 10]) on flat ground, the sun due east (+x) at 30° elevation: ground west of the
+    block (x in [-17.3, 0]: 10 m / tan 30°) is in its shadow and gets only the ambient share; sunlit flat ground
+    east of it keeps its albedo (white light: the factor is exactly 1)."""
+    res = 0.5
+    xs = np.arange(-50, 50 + res, res)
+    heights = np.zeros((len(xs), len(xs)))
+    heights[:, (xs >= 0) & (xs <= 10)] = 10.0
+    terrain = HeightField(heights, -50.0, -50.0, res)
+    light = Illumination(sun_azimuth_deg=0.0, sun_elevation_deg=30.0, ambient=0.3, sun_color=(1, 1, 1),
+                         ambient_color=(1, 1, 1))
+    y = np.zeros(5)
+    sunlit = np.stack([np.array([15.0, 20.0, 30.0, 40.0, 45.0]), y, np.zeros(5)], axis=1)
+    shadowed = np.stack([np.array([-2.0, -5.0, -10.0, -15.0, -16.5]), y, np.zeros(5)], axis=1)
+    far = np.stack([np.array([-19.0, -25.0, -30.0, -40.0, -45.0]), y, np.zeros(5)], axis=1)
+    e_flat = 0.3 + 0.7 * math.sin(math.radians(30.0))
+    np.testing.assert_allclose(light.factors(terrain, sunlit), 1.0, atol=1e-9)
+    np.testing.assert_allclose(light.factors(terrain, shadowed), 0.3 / e_flat, atol=1e-9)
+    np.testing.assert_allclose(light.factors(terrain, far), 1.0, atol=1e-9)
+    # no hit (nan) -> unchanged; coloured light tints the sunlit ground by its sun colour
+    assert np.all(light.factors(terrain, np.full((2, 3), np.nan)) == 1.0)
+    warm = Illumination(sun_azimuth_deg=0.0, sun_elevation_deg=90.0, ambient=0.0, sun_color=(1.1, 1.0, 0.7),
+                        shadows=False)
+    np.testing.assert_allclose(warm.factors(terrain, sunlit[:1]), [[1.1, 1.0, 0.7]], atol=1e-9)
+
+
+def test_render_view_with_illumination_changes_the_image_but_not_the_geometry(tex) -> None:
+    terrain = make_terrain(generate_layout(100, 100, 2), TerrainConfig(hill_amplitude=6.0, hill_wavelength=40.0,
+                                                                       resolution=0.5))
+    T = look_at(np.array([0.0, 0.0, 60.0]), np.array([0.0, 0.0, 0.0]), up=(0, 1, 0))
+    plain = render_view(terrain, tex, CAM, T, supersample=1)
+    lit = render_view(terrain, tex, CAM, T, supersample=1,
+                      illumination=Illumination(sun_azimuth_deg=200.0, sun_elevation_deg=12.0))
+    np.testing.assert_array_equal(plain.depth, lit.depth)
+    diff = np.abs(lit.rgb.astype(float) - plain.rgb.astype(float)).mean(axis=2)
+    assert diff.mean() > 5.0  # low sun over 6 m hills: shading and shadows everywhere, not a no-op
+    # time_of_day is seeded and stays within its documented range
+    a = Illumination.time_of_day(np.random.default_rng(5))
+    assert a == Illumination.time_of_day(np.random.default_rng(5)) and 15.0 <= a.sun_elevation_deg <= 35.0
+    with pytest.raises(RenderError, match="sun_elevation_deg"):
+        Illumination(sun_elevation_deg=0.0)
