@@ -1,4 +1,4 @@
-"""The localizing nodes warm their localizer up in on_configure (nodes.localizer_base.warm_up_localizer): the
+"""The localizing nodes warm their localizer up in on_configure (localize.warm_up.warm_up_localizer): the
 render backend is chosen (with its reason) and its kernels are loaded, one render and one XFeat extraction run,
 so that no node pays for them on its first image; a configured render backend that cannot run fails the
 configure transition with the reason instead of failing every image. Real nodes, a real (tiny) map, the real
@@ -8,7 +8,7 @@ import pytest
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 
-import hi2gsloc_ros.nodes.localizer_base as lb
+import hi2gsloc_ros.localize.warm_up as wu
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode
 from hi2gsloc_ros.render import backend_numba as rn
 
@@ -37,13 +37,13 @@ def _node(graph, map_dir, **params):
 
 def test_configure_warms_the_localizer_up(graph, map_dir, monkeypatch):
     lines = []
-    real = lb.warm_up_localizer
+    real = wu.warm_up_localizer
 
     def recording(localizer):  # the real warm-up; only its log line is kept for the assertions
         lines.append(real(localizer))
         return lines[-1]
 
-    monkeypatch.setattr(lb, "warm_up_localizer", recording)
+    monkeypatch.setattr(wu, "warm_up_localizer", recording)
     node = _node(graph, map_dir)
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS, node.error
     assert len(lines) == 1
