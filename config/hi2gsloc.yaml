@@ -144,7 +144,7 @@ mavlink_bridge:
     # --- latency compensation (docs/MAVLINK.md) ---
     latency_compensation: false          # propagate late poses to the send time with the autopilot's odometry
     compensation_max_age_ms: 1500.0      # oldest pose that is propagated (with compensation on)
-    compensation_drift_mps: 0.1          # position std added per second of propagation
+    compensation_drift_mps: 1.0          # position std added per second of propagation (docs/MAVLINK.md)
     compensation_drift_deg_s: 1.0        # angle std added per second of propagation
     compensation_odometry_rate_hz: 20.0  # LOCAL_POSITION_NED + ATTITUDE rate asked of the autopilot
 

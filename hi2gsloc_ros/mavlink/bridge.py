@@ -101,7 +101,7 @@ class BridgeConfig:
     origin_max_sends: int = 10
     latency_compensation: bool = False
     compensation_max_age_ms: float = 1500.0
-    compensation_drift_mps: float = 0.1
+    compensation_drift_mps: float = 1.0
     compensation_drift_deg_s: float = 1.0
     compensation_odometry_rate_hz: float = 20.0
 

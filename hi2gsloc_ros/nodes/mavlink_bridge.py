@@ -127,7 +127,8 @@ def mavlink_bridge_params() -> list[Param]:
               "older than max_age_ms are dropped"),
         Param("compensation_max_age_ms", 1500.0, "with latency_compensation: oldest pose that is propagated",
               (1.0, 60000.0)),
-        Param("compensation_drift_mps", 0.1, "position std added per second of propagation (odometry drift)",
+        Param("compensation_drift_mps", 1.0, "position std added per second of propagation (odometry error; 1.0 "
+              "keeps EKF3 stable when the odometry is its own estimate, docs/MAVLINK.md)",
               (1e-6, 100.0)),
         Param("compensation_drift_deg_s", 1.0, "angle std added per second of propagation", (1e-6, 180.0)),
         Param("compensation_odometry_rate_hz", 20.0, "LOCAL_POSITION_NED / ATTITUDE rate asked of the autopilot",

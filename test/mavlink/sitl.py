@@ -14,7 +14,7 @@ The process is stopped by its PID, always (``close()``, also from ``__exit__`` a
 
 A background thread reads SERIAL0, keeps every message with its arrival time (``messages()``), sends a
 ground-station HEARTBEAT at 1 Hz and, after each boot, asks for the telemetry the tests read
-(EKF_STATUS_REPORT, LOCAL_POSITION_NED, ATTITUDE, GPS_RAW_INT, GLOBAL_POSITION_INT at 10 Hz).
+(EKF_STATUS_REPORT, LOCAL_POSITION_NED, ATTITUDE, GPS_RAW_INT, GLOBAL_POSITION_INT at 10 Hz, SYS_STATUS at 5 Hz).
 """
 
 from __future__ import annotations
@@ -83,6 +83,7 @@ _TELEMETRY_HZ = {
     apm.MAVLINK_MSG_ID_ATTITUDE: 10.0,
     apm.MAVLINK_MSG_ID_GPS_RAW_INT: 10.0,
     apm.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+    apm.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
 }
 
 
@@ -256,6 +257,15 @@ class ArduPilotSitl:
         """(arrival time.monotonic(), message) received at or after ``since``, of ``mtype`` (all when None)."""
         with self._lock:
             return [(t, m) for t, m in self._messages if t >= since and (mtype is None or m.get_type() == mtype)]
+
+    def sim_time_ratio(self, since: float) -> float | None:
+        """SITL's own clock (ATTITUDE.time_boot_ms) against ours since ``since``: 1.0 = it keeps real time; below
+        1 it was starved of CPU (speedup 1 is a target, not a guarantee, on a loaded machine)."""
+        msgs = self.messages("ATTITUDE", since)
+        if len(msgs) < 2 or msgs[-1][0] - msgs[0][0] < 1.0:
+            return None
+        (t0, m0), (t1, m1) = msgs[0], msgs[-1]
+        return (m1.time_boot_ms - m0.time_boot_ms) / 1000.0 / (t1 - t0)
 
     def statustexts(self, since: float = 0.0) -> list[str]:
         return [m.text for _, m in self.messages("STATUSTEXT", since)]

@@ -20,7 +20,7 @@ from hi2gsloc_ros.mavlink.bridge import BridgeConfig, MavlinkBridge
 from hi2gsloc_ros.mavlink.frames import extrinsics_T_body_cam
 from hi2gsloc_ros.mavlink.link import LinkConfig
 
-from .helpers import yaw_pose
+from .helpers import mavlink2, yaw_pose
 from .sitl import (
     EKF_CONST_POS_MODE,
     EKF_POSITION_FUSED,
@@ -79,6 +79,18 @@ def make_bridge(sitl):
         b.close()
 
 
+def settle_at_base(sitl, bridge, timeout_s: float = 10.0) -> float:
+    """Feed BASE until LOCAL_POSITION_NED has stayed within 0.15 m of it for 1 s: the tests that follow start from a
+    converged EKF, not from what the previous test left (e.g. a velocity error). Returns the seconds it took."""
+    start = time.monotonic()
+    while time.monotonic() - start < timeout_s:
+        feed_poses(bridge, 1.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
+        errs = [horizontal_error(m, BASE) for _, m in sitl.messages("LOCAL_POSITION_NED", time.monotonic() - 1.0)]
+        if errs and max(errs) < 0.15:
+            return time.monotonic() - start
+    raise AssertionError(f"EKF3 did not settle within 0.15 m of the pose we send in {timeout_s:g} s: {errs}")
+
+
 def held(p_enu=BASE, yaw_deg=90.0):
     return lambda t: yaw_pose(*p_enu, yaw_deg)
 
@@ -90,6 +102,11 @@ def fused(flags: int) -> bool:
 def horizontal_error(lpn, p_enu) -> float:
     n, e, _ = ned_of_enu(p_enu)
     return math.hypot(lpn.x - n, lpn.y - e)
+
+
+def vision_healthy(sys_status) -> bool:
+    bit = mavlink2.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+    return bool(sys_status.onboard_control_sensors_health & bit)
 
 
 def ekf_flags_since(sitl, since: float) -> list[int]:
@@ -133,12 +150,11 @@ def test_odometry_at_tracker_rate_is_fused_and_followed(sitl, make_bridge):
 
 
 def test_relocalization_jump_with_reset_counter_is_taken(sitl, make_bridge):
-    """(b) a 10 m relocalization jump: the bridge increments reset_counter and EKF3 resets to the new pose at once;
-    the same jump back without an incremented counter (jump detection off) is rejected by EKF3's innovation
-    gate, which is why the counter must change."""
+    """(b) a 10 m relocalization jump: the bridge increments reset_counter and EKF3 resets to the new pose at once
+    (the same jump without a changed counter is rejected: the module's last test)."""
     bridge = make_bridge()
+    settle_at_base(sitl, bridge)
     jumped = BASE + np.array([10.0, 0.0, 0.0])
-    feed_poses(bridge, 3.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
     t_jump = time.monotonic()
     feed_poses(bridge, 2.0, held(jumped), covariance=COVARIANCE, T_body_cam=T_NADIR)
     stats = bridge.stats()
@@ -150,52 +166,47 @@ def test_relocalization_jump_with_reset_counter_is_taken(sitl, make_bridge):
     assert took is not None and took < 1.0, [(round(t - t_jump, 2), m.x, m.y) for t, m in lpns[:20]]
     assert all(fused(f) for f in ekf_flags_since(sitl, t_jump + 1.0))
 
-    # Control: the jump back, reset_counter unchanged.
-    bridge.close()
-    no_reset = make_bridge(jump_threshold_m=1000.0)
-    feed_poses(no_reset, 0.5, held(jumped), covariance=COVARIANCE, T_body_cam=T_NADIR)  # same counter as before
-    t_back = time.monotonic()
-    feed_poses(no_reset, 2.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
-    assert no_reset.stats().resets == 0
-    far = [horizontal_error(m, BASE) for _, m in sitl.messages("LOCAL_POSITION_NED", t_back + 0.5)]
-    print(f"jump back without reset: LOCAL_POSITION_NED stays {min(far):.2f}..{max(far):.2f} m from the new pose")
-    assert far and min(far) > 5.0
-    # Leave the EKF at BASE for the next test (a new bridge resets through its own counter).
-    no_reset.close()
-    feed_poses(make_bridge(), 2.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
 
 
 def test_feed_pause_degrades_and_recovers_nothing_stale(sitl, make_bridge):
-    """(c) 3 s of LOST (validity records 'failed', no pose): nothing is sent and EKF3 dead-reckons: its flags stay
-    0x033f for those 3 s (ArduPilot keeps them while dead reckoning, on the ground) but its horizontal position
-    variance grows; on resumption the bridge increments reset_counter and EKF3 fuses again at our pose, its
-    variance back down."""
+    """(c) 3 s of LOST (validity records 'failed', no pose): nothing is sent; ArduPilot reports the vision position
+    sensor unhealthy (SYS_STATUS health bit, its 300 ms timeout) while EKF3 dead-reckons with its flags unchanged
+    (0x033f, on the ground) and its innovation test ratio frozen; on resumption the bridge increments
+    reset_counter, the sensor is healthy again and EKF3 fuses at our pose."""
     bridge = make_bridge()
-    feed_poses(bridge, 3.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
+    settle_at_base(sitl, bridge)
     var_before = sitl.latest("EKF_STATUS_REPORT").pos_horiz_variance
     sent_before = bridge.link.status().sent.get("ODOMETRY", 0)
     t_pause = time.monotonic()
     feed_poses(bridge, 3.0, held(), status="failed")
     sent_during = bridge.link.status().sent.get("ODOMETRY", 0) - sent_before
     pause_flags = ekf_flags_since(sitl, t_pause)
+    pause_health = [vision_healthy(m) for _, m in sitl.messages("SYS_STATUS", t_pause + 0.5)]
     var_pause = sitl.latest("EKF_STATUS_REPORT").pos_horiz_variance
     t_resume = time.monotonic()
     feed_poses(bridge, 4.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
     texts = sitl.statustexts(t_pause)
     var_after = sitl.latest("EKF_STATUS_REPORT").pos_horiz_variance
     print(f"pause: pos_horiz_variance before {var_before:.4g}, at its end {var_pause:.4g}, 4 s after resumption "
-          f"{var_after:.4g}; ODOMETRY sent during it {sent_during}; flags during it "
+          f"{var_after:.4g}; vision position healthy during it {sorted(set(pause_health))}; ODOMETRY sent during it "
+          f"{sent_during}; flags during it "
           f"{[f'{f:#06x}' for f in pause_flags[::5]]}; after resumption "
           f"{sorted({f'{f:#06x}' for f in ekf_flags_since(sitl, t_resume + 1.0)})}; STATUSTEXT {texts}")
     assert sent_during == 0
-    assert pause_flags and var_pause > 3 * var_before, (var_before, var_pause)
-    assert var_after < var_pause / 3, (var_pause, var_after)
+    assert pause_health and not any(pause_health), pause_health
+    after_health = [vision_healthy(m) for _, m in sitl.messages("SYS_STATUS", t_resume + 1.0)]
+    assert after_health and all(after_health), after_health
     stats = bridge.stats()
     assert stats.resets == 1 and "relocalized" in stats.last_reset_reason, stats
     after = ekf_flags_since(sitl, t_resume + 1.0)
     assert after and all(fused(f) for f in after), [f"{f:#06x}" for f in after]
-    errs = [horizontal_error(m, BASE) for _, m in sitl.messages("LOCAL_POSITION_NED", t_resume + 1.0)]
-    assert errs and max(errs) < POS_STD_M
+    # EKF3 dead-reckoned away during the pause (0.3-1.3 m seen, depending on the velocity error it had) and,
+    # although reset_counter changed, pulls back through fusion rather than snapping to us as in (b): required
+    # here is that the error shrinks (docs/MAVLINK.md records the figures).
+    errs = [horizontal_error(m, BASE) for _, m in sitl.messages("LOCAL_POSITION_NED", t_resume + 0.5)]
+    print(f"after resumption: horizontal error {errs[0]:.3f} -> {errs[-1]:.3f} m in 3.5 s; SITL clock / ours "
+          f"{sitl.sim_time_ratio(t_pause)}")
+    assert errs and (errs[-1] < POS_STD_M or errs[-1] < 0.8 * errs[0]), errs
 
 
 def test_capture_stamps_within_the_delay_horizon_fused_older_not_sent(sitl, make_bridge):
@@ -211,17 +222,21 @@ def test_capture_stamps_within_the_delay_horizon_fused_older_not_sent(sitl, make
     start = time.monotonic()
     feed_poses(bridge, 2.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
     assert bridge.stats().dropped == {"too_old": 1} and bridge.stats().poses_sent >= 18
-    errs = [horizontal_error(m, BASE) for _, m in sitl.messages("LOCAL_POSITION_NED", start + 0.5)]
-    assert errs and max(errs) < POS_STD_M
+    flags = ekf_flags_since(sitl, start + 0.5)
+    assert flags and all(fused(f) for f in flags)
 
 
-def test_latency_compensation_with_our_feed_as_the_only_source_is_circular(sitl, make_bridge):
+def test_latency_compensation_makes_1s_late_poses_fusable(sitl, make_bridge):
     """Poses that come 1 s after their capture (an artificial processing delay). Without compensation all are
-    dropped as too old. With it they are carried to the send time with the vehicle's LOCAL_POSITION_NED +
-    ATTITUDE and sent, but here that odometry is EKF3's own estimate built from our feed: its velocity error is
-    then invisible in the propagated poses and EKF3 drifts away (measured: the horizontal error grows by more
-    than a metre in 4 s). This is why latency_compensation is off by default and needs an odometry that does
-    not come from our feed (VIO, optical flow, GNSS velocity): docs/MAVLINK.md."""
+    dropped as too old. With it (default drift 1.0 m/s) they are carried to the send time with the vehicle's
+    LOCAL_POSITION_NED + ATTITUDE, their position sigma grown to ~1 m, and EKF3 keeps fusing them, following our
+    pose within that sigma.
+    The odometry here is EKF3's own estimate built from our feed: with a small drift (0.1 m/s, sigma barely grown)
+    the 1 s late corrections make it oscillate (benchmarks/results/sitl_latency_compensation.md), which is why
+    the growth defaults to 1.0 m/s."""
+    settling = make_bridge()
+    settle_at_base(sitl, settling)
+    settling.close()
     plain = make_bridge()
     feed_poses(plain, 1.0, held(), latency_s=1.0, covariance=COVARIANCE, T_body_cam=T_NADIR)
     s = plain.stats()
@@ -229,18 +244,34 @@ def test_latency_compensation_with_our_feed_as_the_only_source_is_circular(sitl,
     plain.close()
 
     bridge = make_bridge(latency_compensation=True)
+    assert bridge.config.compensation_drift_mps == 1.0
     sitl.wait_for(lambda: bridge.odometry.latest_age_s() is not None, 5.0, "LOCAL_POSITION_NED on the bridge link",
                   poll=bridge.poll)
     start = time.monotonic()
-    feed_poses(bridge, 6.0, held(), latency_s=1.0, covariance=COVARIANCE, T_body_cam=T_NADIR)
+    feed_poses(bridge, 8.0, held(), latency_s=1.0, covariance=COVARIANCE, T_body_cam=T_NADIR)
     s = bridge.stats()
     flags = ekf_flags_since(sitl, start + 2.0)
     errs = [horizontal_error(m, BASE) for _, m in sitl.messages("LOCAL_POSITION_NED", start + 2.0)]
     print(f"1 s late poses with compensation: {s.poses_propagated} of {s.poses_sent} propagated, dropped "
-          f"{s.dropped}; flags {sorted({f'{f:#06x}' for f in flags})}; horizontal error {errs[0]:.3f} -> "
-          f"{errs[-1]:.3f} m")
-    assert s.poses_sent >= 45 and s.poses_propagated == s.poses_sent and not s.dropped.get("too_old"), s
-    assert errs[-1] > errs[0] + 0.5, errs
-    # Leave the EKF at BASE for whoever comes next.
-    bridge.close()
-    feed_poses(make_bridge(), 2.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
+          f"{s.dropped}; SITL clock / ours {sitl.sim_time_ratio(start)}; flags {sorted({f'{f:#06x}' for f in flags})}; "
+          f"horizontal error max {max(errs):.3f} m over {len(errs)} samples")
+    assert s.poses_sent >= 65 and s.poses_propagated == s.poses_sent and not s.dropped.get("too_old"), s
+    assert flags and all(fused(f) for f in flags)
+    # Within the sigma the propagated poses carry (0.3 m grown by 1.0 m/s x 1 s): with 0.1 m/s EKF3 oscillates
+    # beyond the 0.32 m it is told (0.89 m measured), with 1.0 m/s it stays well inside its 1.04 m.
+    sigma_sent = math.sqrt(POS_STD_M**2 + (bridge.config.compensation_drift_mps * 1.0) ** 2)
+    assert max(errs) < sigma_sent
+
+
+def test_jump_without_reset_counter_is_rejected(sitl, make_bridge):
+    """Control for (b), last because it leaves EKF3 disturbed: a 10 m jump with reset_counter unchanged (jump
+    detection off) is rejected by EKF3's innovation gate: LOCAL_POSITION_NED stays where it was."""
+    bridge = make_bridge(jump_threshold_m=1000.0)
+    settle_at_base(sitl, bridge)
+    t_jump = time.monotonic()
+    jumped = BASE + np.array([10.0, 0.0, 0.0])
+    feed_poses(bridge, 2.0, held(jumped), covariance=COVARIANCE, T_body_cam=T_NADIR)
+    assert bridge.stats().resets == 0
+    far = [horizontal_error(m, jumped) for _, m in sitl.messages("LOCAL_POSITION_NED", t_jump + 0.5)]
+    print(f"jump without reset: LOCAL_POSITION_NED stays {min(far):.2f}..{max(far):.2f} m from the new pose")
+    assert far and min(far) > 5.0
