@@ -83,17 +83,36 @@ class PhotometricConfig:
     norm_sigma_px: float = 6.0  # Gaussian window of the local normalisation
     norm_std_floor: float = 4.0  # grey levels (0..255): below this local std a region counts as flat
     pre_blur_sigma_px: float = 0.7  # a light blur on both sides suppresses sensor noise and aliasing differences
+    # Map resolution. A map's render is as blurred as its Gaussians are wide (their projected standard deviation,
+    # ``gaussian_footprint_px``): a map trained at a quarter of the query's resolution renders ~2.5 px wide
+    # Gaussians, and flow between that and a sharp query locks onto the query's fine detail the render lacks.
+    # The flow runs on a working grid reduced until the map's Gaussians are ``target_sigma_px`` wide (at most
+    # ``max_reduction`` x), the query blurred to the map's blur first (its own is ``query_sigma_px``); every pixel
+    # threshold below is in working-grid pixels, the PnP threshold and converge_px in camera pixels x reduction.
+    target_sigma_px: float = 1.0
+    max_reduction: float = 4.0
+    query_sigma_px: float = 0.5
     grid_step: int = 4  # one correspondence per grid_step x grid_step cell
     # At most this many textured grid points are tracked (evenly thinned): LK's cost is per point and PnP gains
     # little beyond a few thousand correspondences with ~0.05 px noise.
     max_points: int = 2500
     border_px: int = 8  # ignore this band at the image borders (both images)
-    min_alpha: float = 0.98  # render pixels less covered than this mix map content with background
-    max_depth_step: float = 0.02  # max relative depth change to the 8 neighbours (edges are not lifted)
+    # render pixels less covered than this are not used (their colour is divided by alpha: a pixel covered 85 %
+    # still shows the surface, not a mix with the background)
+    min_alpha: float = 0.85
+    # Max depth change to the 8 neighbours (edges are not lifted): relative, plus depth_noise_sigmas x the
+    # Gaussians' footprint in metres (overlapping Gaussians at slightly different depths make the rendered depth
+    # of a valid surface noisy by about their size; a fixed relative step drops most of a coarse map's surface).
+    max_depth_step: float = 0.02
+    depth_noise_sigmas: float = 3.0
     min_eig: float = 0.02  # min eigenvalue of the structure tensor of the normalised render (3x3 window)
     fb_max_px: float = 0.3  # forward-backward consistency threshold
     max_flow_px: float = 40.0  # flows beyond this are not trusted (the stage assumes a near-correct pose)
+    # Enough evidence: at least min_matches flow vectors / min_inliers PnP inliers, lowered in proportion to the
+    # grid points a smaller (reduced) working grid has against a 320x240 one (4800 points at grid_step 4), never
+    # below min_count_floor.
     min_matches: int = 30
+    min_count_floor: int = 12
     pnp_threshold_px: float = 2.0
     pnp_max_iterations: int = 10_000
     pnp_min_iterations: int = 200
@@ -102,6 +121,11 @@ class PhotometricConfig:
     min_inliers: int = 30
     max_iterations: int = 2  # render -> flow -> PnP rounds (rounds after the first need render_fn)
     converge_px: float = 0.05  # stop when the pose moved the inlier points by less than this (mean, px)
+    # Converge or refuse: a last round that still moved the points by more than this (mean, px x reduction) and
+    # by more than half the round before it did not contract towards a fixed point: the flow does not agree
+    # with itself from one render to the next (a wrong lock, a map that does not render what the pose sees), and
+    # the stage gives no pose rather than one that may have walked away from its start.
+    max_final_move_px: float = 0.5
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -116,10 +140,13 @@ class PhotometricConfig:
         for name in ("grid_step", "max_iterations", "lk_window", "lk_levels", "max_points"):
             if int(getattr(self, name)) < 1:
                 raise PhotometricError(f"PhotometricConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("fb_max_px", "pnp_threshold_px", "norm_sigma_px", "max_flow_px"):
+        for name in ("fb_max_px", "pnp_threshold_px", "norm_sigma_px", "max_flow_px", "target_sigma_px",
+                     "max_reduction", "max_final_move_px"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0):
                 raise PhotometricError(f"PhotometricConfig.{name} must be finite and > 0, got {v}")
+        if self.max_reduction < 1:
+            raise PhotometricError(f"PhotometricConfig.max_reduction must be >= 1, got {self.max_reduction}")
 
 
 @dataclass
@@ -229,8 +256,9 @@ def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out.reshape(len(x), -1)
 
 
-def _depth_ok(depth: np.ndarray, max_step: float) -> np.ndarray:
-    """[H, W] True where depth is finite, > 0 and within max_step (relative) of its 8 neighbours."""
+def _depth_ok(depth: np.ndarray, max_step: float, noise_m: float = 0.0) -> np.ndarray:
+    """[H, W] True where depth is finite, > 0 and within max_step (relative) + noise_m (metres) of its 8
+    neighbours."""
     import cv2
 
     d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
@@ -239,7 +267,49 @@ def _depth_ok(depth: np.ndarray, max_step: float) -> np.ndarray:
     # pixels see a replicated border, and a 0 (nothing rendered) neighbour makes the min 0, so it is rejected.
     lo = cv2.erode(d, k, borderType=cv2.BORDER_REPLICATE)
     hi = cv2.dilate(d, k, borderType=cv2.BORDER_REPLICATE)
-    return (lo > 0) & ((hi - lo) <= max_step * d)
+    return (lo > 0) & ((hi - lo) <= max_step * d + noise_m)
+
+
+def gaussian_footprint_px(cloud, camera: PinholeCamera, T_cam_world: np.ndarray, max_samples: int = 20000) -> float:
+    """Median projected standard deviation [camera px] of the map's Gaussians in view: sqrt of the product of
+    each Gaussian's two largest axis scales (a flat surface Gaussian's in-surface size) x fx / z, over Gaussians
+    in front of the camera, inside the image and at least half opaque (evenly thinned to ``max_samples``).
+    0.0 when none qualifies (the caller then aligns at the camera's resolution)."""
+    n = len(cloud)
+    if n == 0:
+        return 0.0
+    pick = np.arange(n) if n <= max_samples else np.linspace(0, n - 1, max_samples).astype(int)
+    T = np.asarray(T_cam_world, dtype=np.float64)
+    Xc = cloud.means[pick].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    z = Xc[:, 2]
+    front = z > 1e-3
+    u = camera.fx * Xc[:, 0] / np.where(front, z, 1.0) + camera.cx
+    v = camera.fy * Xc[:, 1] / np.where(front, z, 1.0) + camera.cy
+    sc = np.sort(cloud.scales()[pick], axis=1)
+    keep = front & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height) & (cloud.opacities()[pick] >= 0.5)
+    if not keep.any():
+        return 0.0
+    size = np.sqrt(sc[keep, 1] * sc[keep, 2])
+    return float(np.median(size * camera.fx / z[keep]))
+
+
+def working_reduction(map_sigma_px: float, config: PhotometricConfig) -> float:
+    """How much coarser than the camera's grid the flow runs: the map's Gaussians (``map_sigma_px`` wide in camera
+    pixels) become ``target_sigma_px`` wide, within [1, max_reduction]; 1 below a 15 % reduction (not worth the
+    resampling)."""
+    f = float(np.clip(map_sigma_px / config.target_sigma_px, 1.0, config.max_reduction))
+    return 1.0 if f < 1.15 else f
+
+
+def min_counts(grid_points: int, config: PhotometricConfig) -> tuple[int, int]:
+    """(min matches, min inliers) for a working grid with ``grid_points`` candidate points (see the config)."""
+    share = min(1.0, grid_points / _REFERENCE_GRID_POINTS)
+    lo = int(config.min_count_floor)
+    return (max(lo, min(int(config.min_matches), round(config.min_matches * share))),
+            max(lo, min(int(config.min_inliers), round(config.min_inliers * share))))
+
+
+_REFERENCE_GRID_POINTS = 4800  # a 320x240 grid at grid_step 4
 
 
 def photometric_correspondences(
@@ -251,6 +321,7 @@ def photometric_correspondences(
     T_cam_world: np.ndarray,
     config: PhotometricConfig | None = None,
     query_valid: np.ndarray | None = None,
+    map_sigma_px: float = 0.0,
 ) -> PhotometricMatches:
     """2D-3D correspondences from optical flow between the map render and the query.
 
@@ -258,7 +329,10 @@ def photometric_correspondences(
     torch); rendered_depth [H, W] camera z (0 / non-finite = nothing rendered); rendered_alpha [H, W];
     camera: the PinholeCamera of both images (H = camera.height, W = camera.width); T_cam_world [4, 4]: the
     pose the render was made at. query_valid [H, W] bool | None: False where the query has no content
-    (undistortion fill). -> PhotometricMatches (no exception for bad data: an empty result with a reason).
+    (undistortion fill). map_sigma_px: the map's Gaussians' projected size in camera pixels
+    (``gaussian_footprint_px``; 0 = unknown: the flow runs at the camera's resolution). -> PhotometricMatches
+    (no exception for bad data: an empty result with a reason); its stats carry the working "reduction" and the
+    count thresholds "min_matches" / "min_inliers" that fit its grid.
     Raises PhotometricError only for arrays whose shape does not fit the camera.
     """
     import cv2
@@ -276,21 +350,43 @@ def photometric_correspondences(
     T = np.asarray(T_cam_world, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         return _empty("render pose is not a finite 4x4 matrix")
-    stats: dict = {}
+    sigma = float(map_sigma_px) if math.isfinite(map_sigma_px) and map_sigma_px > 0 else 0.0
+    red = working_reduction(sigma, cfg)
+    Hw, Ww = max(8, round(H / red)), max(8, round(W / red))
+    sx, sy = W / Ww, H / Hw  # camera pixels per working pixel (continuous coordinates scale by these)
+    stats: dict = {"reduction": red, "map_sigma_px": sigma}
 
-    # --- masks on the render side ---------------------------------------------------------------------------
+    # --- masks on the render side (camera grid, then the working grid) --------------------------------------
     covered = np.nan_to_num(alpha) >= cfg.min_alpha
-    valid_r = covered & _depth_ok(depth, cfg.max_depth_step)
+    zmed = float(np.median(depth[covered & np.isfinite(depth) & (depth > 0)])) if covered.any() else 0.0
+    noise_m = cfg.depth_noise_sigmas * sigma * zmed / camera.fx  # the Gaussians' footprint in metres
+    valid_r = covered & _depth_ok(depth, cfg.max_depth_step, noise_m)
     stats["render_valid_fraction"] = float(valid_r.mean())
     if not valid_r.any():
         return _empty(f"render is empty: no pixel with alpha >= {cfg.min_alpha:.2f} and a valid depth", stats)
-    b = int(cfg.border_px)
-    inner = np.zeros((H, W), bool)
-    inner[b:H - b, b:W - b] = True
 
-    gq = _grey(q)
-    gr = _grey(rgb)
+    gq: np.ndarray = _grey(q)  # cv2 returns its own array type
+    # The render's colour is premultiplied by its alpha (nothing behind the map): where coarse or trained
+    # Gaussians leave the cover a little below 1 between them, dividing by alpha restores the surface's colour
+    # instead of printing the gaps as dark texture.
+    gr: np.ndarray = np.where(covered, _grey(rgb) / np.maximum(np.nan_to_num(alpha), cfg.min_alpha),
+                              0.0).astype(np.float32)
     qvalid = None if query_valid is None else np.asarray(query_valid, bool)
+    if red > 1.0:
+        # The query to the map's blur, then both to the working grid (area averaging: no aliasing).
+        eq = math.sqrt(max(sigma * sigma - cfg.query_sigma_px ** 2, 0.0))
+        if eq > 0.3:
+            gq = cv2.GaussianBlur(gq, (0, 0), eq)
+        gq = cv2.resize(gq, (Ww, Hw), interpolation=cv2.INTER_AREA)
+        gr = cv2.resize(gr, (Ww, Hw), interpolation=cv2.INTER_AREA)
+        # a working pixel is valid when every camera pixel it covers is (min over its footprint)
+        valid_r = cv2.resize(valid_r.astype(np.float32), (Ww, Hw), interpolation=cv2.INTER_AREA) > 0.999
+        covered = cv2.resize(covered.astype(np.float32), (Ww, Hw), interpolation=cv2.INTER_AREA) > 0.999
+        if qvalid is not None:
+            qvalid = cv2.resize(qvalid.astype(np.float32), (Ww, Hw), interpolation=cv2.INTER_AREA) > 0.999
+    b = max(2, round(cfg.border_px / red))
+    inner = np.zeros((Hw, Ww), bool)
+    inner[b:Hw - b, b:Ww - b] = True
     nq = normalize_image(gq, cfg, qvalid)
     nr = normalize_image(gr, cfg, covered)
     # Texture: the min eigenvalue of the structure tensor of the normalised render, so "textured" means the
@@ -298,10 +394,11 @@ def photometric_correspondences(
     eig = cv2.cornerMinEigenVal(nr, 3, ksize=3)
     textured = eig >= cfg.min_eig
 
-    # --- grid of candidate render pixels ---------------------------------------------------------------------
+    # --- grid of candidate render pixels (working grid) ------------------------------------------------------
     s = int(cfg.grid_step)
-    vv, uu = np.mgrid[s // 2:H:s, s // 2:W:s]
+    vv, uu = np.mgrid[s // 2:Hw:s, s // 2:Ww:s]
     uu, vv = uu.ravel(), vv.ravel()
+    stats["min_matches"], stats["min_inliers"] = min_counts(int(uu.size), cfg)
     cand = valid_r[vv, uu] & inner[vv, uu]
     stats["grid_points"] = int(uu.size)
     stats["after_render_mask"] = int(cand.sum())
@@ -316,7 +413,7 @@ def photometric_correspondences(
     stats["tracked"] = int(len(uu))
     eig_c = eig[vv, uu]
 
-    # --- flow render -> query, with a forward-backward check -------------------------------------------------
+    # --- flow render -> query, with a forward-backward check (working grid) ----------------------------------
     ir, iq = _to_u8(nr), _to_u8(nq)
     if cfg.method == "dis":
         dis = _dis(cfg)
@@ -341,13 +438,13 @@ def photometric_correspondences(
         xq, yq = p1[:, 0], p1[:, 1]
         fb = np.hypot(p2[:, 0] - uu, p2[:, 1] - vv)
     mag = np.hypot(f[:, 0], f[:, 1])
-    keep = tracked & np.isfinite(fb) & (fb <= cfg.fb_max_px) & (mag <= cfg.max_flow_px)
+    keep = tracked & np.isfinite(fb) & (fb <= cfg.fb_max_px) & (mag <= cfg.max_flow_px / red)
     stats["after_fb"] = int(keep.sum())
     # Query side: inside the image away from the border, and on query content.
-    keep &= (xq >= b) & (xq <= W - 1 - b) & (yq >= b) & (yq <= H - 1 - b)
+    keep &= (xq >= b) & (xq <= Ww - 1 - b) & (yq >= b) & (yq <= Hw - 1 - b)
     if qvalid is not None:
-        xi = np.clip(np.round(xq), 0, W - 1).astype(int)
-        yi = np.clip(np.round(yq), 0, H - 1).astype(int)
+        xi = np.clip(np.round(xq), 0, Ww - 1).astype(int)
+        yi = np.clip(np.round(yq), 0, Hw - 1).astype(int)
         keep &= qvalid[yi, xi]
     stats["after_query_mask"] = int(keep.sum())
     if keep.sum() < 4:
@@ -361,17 +458,19 @@ def photometric_correspondences(
     )
 
     # --- lift the render pixels -------------------------------------------------------------------------------
-    ur = uu + 0.5  # pixel centres in the project's continuous coordinates
-    vr = vv + 0.5
-    z = depth[vv, uu]
+    # working pixel centres in the project's continuous coordinates, scaled to the camera's grid
+    ur = (uu + 0.5) * sx
+    vr = (vv + 0.5) * sy
+    z = depth[np.clip(vr.astype(int), 0, H - 1), np.clip(ur.astype(int), 0, W - 1)]  # the camera pixel it lies in
     Xc = np.stack([(ur - camera.cx) / camera.fx * z, (vr - camera.cy) / camera.fy * z, z], axis=1)
     T_wc = invert_pose(T)
     p3 = Xc @ T_wc[:3, :3].T + T_wc[:3, 3]
-    query_uv = np.stack([ur + f[:, 0], vr + f[:, 1]], axis=1)
+    query_uv = np.stack([ur + f[:, 0] * sx, vr + f[:, 1] * sy], axis=1)
     render_uv = np.stack([ur, vr], axis=1)
     # Weight: forward-backward agreement times texture strength (saturating), both in (0, 1].
     w = (1.0 / (1.0 + (fb / (0.5 * cfg.fb_max_px)) ** 2)) * (eig_c / (eig_c + cfg.min_eig))
-    return PhotometricMatches(query_uv, render_uv, p3, w, stats)
+    ok = np.isfinite(z) & (z > 0)
+    return PhotometricMatches(query_uv[ok], render_uv[ok], p3[ok], w[ok], stats)
 
 
 def _mean_motion_px(T_a: np.ndarray, T_b: np.ndarray, p3: np.ndarray, camera: PinholeCamera) -> float:
@@ -402,9 +501,12 @@ def refine_pose_photometric(
 ) -> tuple[StageEstimate, dict]:
     """Refine T_init [4, 4] (world-to-camera) by flow against the map's RGB render, PnP + RANSAC on the result.
 
-    query_rgb [H, W, 3] uint8 on ``camera``'s grid. rendered: (rgb, depth, alpha) rendered at T_init on the same
-    grid; or render_fn(T) -> (rgb, depth, alpha), called at T_init and again after each pose update (up to
-    config.max_iterations rounds; without render_fn only one round is possible). query_valid [H, W] bool | None.
+    query_rgb [H, W, 3] uint8 on ``camera``'s grid. rendered: (rgb, depth, alpha[, map_sigma_px]) rendered at
+    T_init on the same grid; or render_fn(T) -> the same tuple, called at T_init and again after each pose update
+    (up to config.max_iterations rounds; without render_fn only one round is possible). map_sigma_px: the map's
+    Gaussians' size in the view (``gaussian_footprint_px``; absent = align at the camera's resolution).
+    query_valid [H, W] bool | None. With several rounds the stage converges or refuses: a last round that still
+    moves the points by more than ``max_final_move_px`` gives no pose.
 
     -> (StageEstimate(name, T or None, num_matches, num_inliers, reason), info). T is None (with the reason)
     when the first round finds no pose; a failure in a later round keeps the previous round's pose and says so
@@ -445,23 +547,28 @@ def refine_pose_photometric(
             best.reason = f"round {k + 1}: {reason}; kept round {k}"
             break
         tf = time.perf_counter()
-        m = photometric_correspondences(query_rgb, img[0], img[1], img[2], camera, T, cfg, query_valid)
+        sigma = float(img[3]) if len(img) > 3 and img[3] is not None else 0.0
+        m = photometric_correspondences(query_rgb, img[0], img[1], img[2], camera, T, cfg, query_valid, sigma)
         rinfo["flow_ms"] = (time.perf_counter() - tf) * 1e3
         rinfo.update(m.stats)
         rinfo["num_matches"] = len(m)
+        red = float(m.stats.get("reduction", 1.0))
+        min_m = int(m.stats.get("min_matches", cfg.min_matches))
+        min_i = int(m.stats.get("min_inliers", cfg.min_inliers))
         fail = ""
         pnp = None
-        if len(m) < cfg.min_matches:
-            fail = m.reason or f"only {len(m)} photometric matches < {cfg.min_matches}"
+        if len(m) < min_m:
+            fail = m.reason or f"only {len(m)} photometric matches < {min_m}"
         else:
             tp = time.perf_counter()
-            pnp = solve_pnp_ransac(m.query_uv, m.points3d, camera, cfg.pnp_threshold_px, cfg.pnp_max_iterations,
-                                   cfg.pnp_min_iterations, cfg.pnp_confidence, cfg.pnp_backend, cfg.seed)
+            pnp = solve_pnp_ransac(m.query_uv, m.points3d, camera, cfg.pnp_threshold_px * red,
+                                   cfg.pnp_max_iterations, cfg.pnp_min_iterations, cfg.pnp_confidence,
+                                   cfg.pnp_backend, cfg.seed)
             rinfo["pnp_ms"] = (time.perf_counter() - tp) * 1e3
             if not pnp.success:
                 fail = pnp.reason
-            elif pnp.num_inliers < cfg.min_inliers:
-                fail = f"{pnp.num_inliers} photometric inliers < {cfg.min_inliers}"
+            elif pnp.num_inliers < min_i:
+                fail = f"{pnp.num_inliers} photometric inliers < {min_i}"
         if fail:
             rinfo["reason"] = fail
             info["rounds"].append(rinfo)
@@ -482,10 +589,17 @@ def refine_pose_photometric(
         info["inlier_weights"] = m.weights[pnp.inliers]
         info["rms_reproj_px"] = rinfo["rms_reproj_px"]
         # Converged: re-rendering would move the points by less than the flow's own noise.
-        if moved < cfg.converge_px:
+        if moved < cfg.converge_px * red:
             break
     # max_iterations >= 1 (PhotometricConfig checks it) and every round returns, breaks with best set, or sets it
     assert best is not None
+    moves = [r["moved_px"] for r in info["rounds"] if "moved_px" in r]
+    if len(moves) >= 2 and len(moves) == len(info["rounds"]):
+        limit = cfg.max_final_move_px * float(info["rounds"][-1].get("reduction", 1.0))
+        if moves[-1] > limit and moves[-1] > 0.5 * moves[-2]:
+            why = (f"did not converge: round {len(moves)} moved the points {moves[-1]:.2f} px (> {limit:.2f} px and "
+                   f"> half of round {len(moves) - 1}'s {moves[-2]:.2f} px)")
+            return StageEstimate(name, None, best.num_matches, best.num_inliers, why), _finish(info, t_start, T0, None)
     return best, _finish(info, t_start, T0, best.T_cam_world)
 
 
@@ -527,6 +641,7 @@ class PhotometricStage:
         cfg = self.config
         if overrides:
             cfg = dataclasses.replace(cfg, **overrides)
+        footprint: list[float] = []
 
         def render_rgb(T):
             cloud = self.map_store.gaussians_for_view(camera, T)
@@ -540,7 +655,9 @@ class PhotometricStage:
             if coverage_out is not None and not coverage_out:
                 coverage_out.append(float((alpha > 0.5).mean()))
             assert out.rgb is not None and out.depth is not None  # with_rgb=True; depth is render's default
-            return out.rgb.cpu().numpy(), out.depth.cpu().numpy(), alpha
+            if not footprint:  # the map's resolution in this view, once per query (the pose changes by pixels)
+                footprint.append(gaussian_footprint_px(cloud, camera, T))
+            return out.rgb.cpu().numpy(), out.depth.cpu().numpy(), alpha, footprint[0]
 
         try:
             st, info = refine_pose_photometric(image_fine, camera, T_cam_world, render_fn=render_rgb, config=cfg,

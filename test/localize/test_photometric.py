@@ -27,8 +27,11 @@ from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, invert_pose, pose_
 from hi2gsloc_ros.localize.photometric import (
     PhotometricConfig,
     PhotometricError,
+    gaussian_footprint_px,
+    min_counts,
     photometric_correspondences,
     refine_pose_photometric,
+    working_reduction,
 )
 from hi2gsloc_ros.render.rasterizer import numba_available, render_cloud
 from hi2gsloc_ros.synthetic import Photometric, SceneConfig, build_world
@@ -186,3 +189,85 @@ def test_bad_config_raises_naming_the_field():
             PhotometricConfig(**kw)
     with pytest.raises(PhotometricError, match="render_fn"):
         refine_pose_photometric(np.zeros((CAM.height, CAM.width, 3), np.uint8), CAM, np.eye(4))
+
+
+@pytest.fixture(scope="module")
+def coarse_map(scene):
+    """The same surface mapped by Gaussians 4 GSD apart (σ 2.4 GSD, depths jittered as generate_scene does): a map
+    trained at a quarter of the query's resolution. render_fn also gives the Gaussians' footprint in the view."""
+    world = scene[0]
+    cloud = sample_surface_gaussians(world.terrain, world.texture, (-28.0, -24.0, 28.0, 24.0), 4 * GSD,
+                                     depth_jitter=0.75)
+
+    def render_fn(T):
+        r = render_cloud(cloud, CAM, T, with_features=False, backend=BACKEND)
+        return r.rgb.numpy(), r.depth.numpy(), r.alpha.numpy(), gaussian_footprint_px(cloud, CAM, T)
+
+    return cloud, render_fn
+
+
+def test_gaussian_footprint_is_the_projected_size_of_the_maps_gaussians(scene, coarse_map):
+    """σ = 0.6 × spacing on the surface, seen from 40 m with fx 256: 0.15 m spacing -> 0.58 px, 4 GSD -> 2.4 px
+    (the hills and the jitter change the distance by a few per cent)."""
+    world, cloud, _ = scene
+    T = _pose(world, 0.0, 0.0, 0.0, 0.0)
+    assert gaussian_footprint_px(cloud, CAM, T) == pytest.approx(0.6 * 0.15 * CAM.fx / ALT, rel=0.1)
+    assert gaussian_footprint_px(coarse_map[0], CAM, T) == pytest.approx(0.6 * 4 * GSD * CAM.fx / ALT, rel=0.1)
+    behind = np.diag([1.0, -1.0, -1.0, 1.0])  # looking up: nothing in view
+    behind[2, 3] = -ALT
+    assert gaussian_footprint_px(cloud, CAM, behind) == 0.0
+
+
+def test_working_grid_and_counts_follow_the_map_resolution():
+    cfg = PhotometricConfig()
+    assert working_reduction(0.0, cfg) == 1.0 and working_reduction(1.1, cfg) == 1.0  # fine maps: camera grid
+    assert working_reduction(2.4, cfg) == pytest.approx(2.4) and working_reduction(9.0, cfg) == cfg.max_reduction
+    assert min_counts(4800, cfg) == (cfg.min_matches, cfg.min_inliers)  # a 320x240 grid: the configured counts
+    assert min_counts(19200, cfg) == (cfg.min_matches, cfg.min_inliers)  # larger images never ask for more
+    assert min_counts(800, cfg) == (cfg.min_count_floor, cfg.min_count_floor)  # a 2.4x reduced grid: the floor
+
+
+def test_coarse_map_is_aligned_at_its_own_resolution(scene, coarse_map):
+    """Ray-cast query against the 4 GSD map, 3 GSD / 0.5° off. The flow runs on a grid reduced ~2.4x (the map's
+    Gaussians 1 px wide there), so the stage gives a pose and all its matches agree. Measured over 3 views: 1.5-1.8
+    GSD / 0.14-0.19° (at the camera's grid instead: 2.1-3.1 GSD / 0.09-0.55°, 10 % outliers); the floor is this
+    map's own displacement against the truth (module doc: it grows with the discs' size)."""
+    world = scene[0]
+    T_gt = _pose(world, -2.0, 1.0, 0.0, 0.0)
+    query = world.render(CAM, T_gt).rgb
+    T0 = _perturb(T_gt, np.random.default_rng(0), 3 * GSD, 0.5)
+    st, info = refine_pose_photometric(query, CAM, T0, render_fn=coarse_map[1])
+    assert st.T_cam_world is not None, st.reason
+    assert all(r["reduction"] == pytest.approx(2.4, abs=0.2) for r in info["rounds"])
+    dt, dr = pose_errors(st.T_cam_world, T_gt)
+    assert dt <= 2.0 * GSD and dr <= 0.25, (dt / GSD, dr)
+    assert st.num_inliers >= 0.95 * st.num_matches
+
+
+def test_a_render_that_does_not_follow_the_pose_is_refused_not_accepted(scene):
+    """Converge or refuse: a render_fn that always renders the view 4 GSD away, whatever pose it is asked for,
+    makes every round find the same motion again (measured: 1.36 px twice, the pose would end 5.8 GSD / 1.0° off
+    from a 4 GSD / 0.2° start); the last round does not contract, so the
+    stage gives no pose (and says why) instead of a pose that walked away from its start."""
+    world, _, render_fn = scene
+    T_gt = _pose(world, 1.0, 2.0, 30.0, 0.0)
+    query = world.render(CAM, T_gt).rgb
+    T_off = _perturb(T_gt, np.random.default_rng(4), 4 * GSD, 0.2)
+    st, info = refine_pose_photometric(query, CAM, T_off, render_fn=lambda _T: render_fn(T_off))
+    assert st.T_cam_world is None and "did not converge" in st.reason, (st.reason, info["rounds"])
+    assert len(info["rounds"]) == 2 and info["rounds"][-1]["moved_px"] > 0.5
+
+
+def test_partly_covered_render_keeps_its_colour(scene):
+    """Alpha 0.9 everywhere (a coarse map's cover between its Gaussians): the colour is premultiplied, so it is
+    divided by alpha and the pixels stay usable: the pure shift is recovered as with full cover."""
+    world, _, render_fn = scene
+    T = _pose(world, 0.0, 0.0, 0.0, 0.0)
+    rgb, depth, alpha = render_fn(T)
+    shift = np.array([1.3, -0.7])
+    M = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
+    query = cv2.warpAffine(_to_u8(rgb), M, (CAM.width, CAM.height), flags=cv2.INTER_CUBIC,
+                           borderMode=cv2.BORDER_REFLECT)
+    m = photometric_correspondences(query, rgb * 0.9, depth, alpha * 0.9, CAM, T)
+    assert len(m) > 500, m.stats
+    np.testing.assert_allclose(np.median(m.query_uv - m.render_uv, axis=0), shift, atol=0.1)
