@@ -436,16 +436,16 @@ def timings(cuda: bool) -> dict:
         if cuda:
             torch.cuda.synchronize()
 
-    def timed(fn) -> dict:
+    def timed(fn, runs: int = repeats) -> dict:
         fn()
         sync()
         ts = []
-        for _ in range(repeats):
+        for _ in range(runs):
             t0 = time.perf_counter()
             fn()
             sync()
             ts.append((time.perf_counter() - t0) * 1e3)
-        return {"median_ms": round(statistics.median(ts), 2), "min_ms": round(min(ts), 2), "runs": repeats}
+        return {"median_ms": round(statistics.median(ts), 2), "min_ms": round(min(ts), 2), "runs": runs}
 
     fast = "gsplat" if cuda else "numba"
     rgb = {**scene, "features": None}
@@ -468,10 +468,11 @@ def timings(cuda: bool) -> dict:
     out: dict[str, Any] = {"size": f"{cam.width}x{cam.height}", "gaussians": n, "device": dev}
     out[f"{fast}_rgb_depth_fwd"] = timed(fwd(rgb, fast))
     out[f"{fast}_64ch_depth_fwd"] = timed(fwd(feat, fast))
-    out["cpu_backend_rgb_depth_fwd"] = timed(fwd(rgb, "cpu"))
+    # The torch backend on the same device: what a node renders with when gsplat is not usable.
+    out["cpu_backend_rgb_depth_fwd"] = timed(fwd(rgb, "cpu"), 3)
     if cuda:
         out["gsplat_rgb_fwd_bwd_visibility"] = timed(train_step("gsplat"))
-        out["cpu_backend_64ch_depth_fwd"] = timed(fwd(feat, "cpu"))
+        out["cpu_backend_64ch_depth_fwd"] = timed(fwd(feat, "cpu"), 3)
     else:
         out["cpu_backend_rgb_fwd_bwd_visibility"] = timed(train_step("cpu"))
     return out
