@@ -7,18 +7,25 @@ Stages (each a module of its own; this file only chains them and writes the map 
 
 1. validate   every input before any long work (PLY readable, COLMAP model non-empty with supported cameras,
               an image file for every registered image, output folder free unless ``force``)
-2. views      per training image: undistort to pinhole with its real K (``CameraModel.undistort_image``),
-              dense features (``localize.features``), one render of the Gaussians at the fine grid for blend weights +
-              visibility (``render.rasterizer``), added to the least-squares normal equations and then dropped
-3. fit        solve for every Gaussian's feature (``mapping.feature_fitting``)
+2. train      without --gaussians: one model, or per cell (a task each) and merged (``mapping.partition``)
+3. views      per training image (a task each, ``build_tasks.extract_view_task``): undistort to pinhole with its
+              real K, dense features (``localize.features``) -> the view's float16 fine map in the build folder
 4. partition  m x n cells over the ground plane (x, y of the ENU map frame) of the Gaussian means
-5. landmarks  C.R-A.S over the training views (``mapping.landmarks``)
-6. detector   L-G.D trained on the views' fine maps -> targets at the visible landmarks' projections
-7. evaluate   mean cosine of rendered vs. extracted fine features on a few training views (and held-out views)
-8. write      through ``MapWriter`` (temporary sibling folder, renamed at the end: never a half-written map)
+5. fit        per cell (a task each, ``build_tasks.fit_cell_task``): renders of the cell's Gaussians at the fine
+              grid for blend weights + visibility (``render.rasterizer``), the cell's least-squares feature fit
+              (``mapping.feature_fitting``) and its C.R-A.S scores (``mapping.landmarks``)
+6. landmarks  C.R-A.S selection over the whole map from the cells' scores
+7. detector   L-G.D trained on the views' fine maps -> targets at the visible landmarks' projections
+8. evaluate   mean cosine of rendered vs. extracted fine features on a few training views (and held-out views)
+9. write      through ``MapWriter`` (temporary sibling folder, renamed at the end: never a half-written map)
+
+The tasks run on an executor (``mapping.executor``: this process, a local process pool, or Ray); what they
+exchange are files in the build folder ``.<out>.build`` beside the output (removed when the build ends), so the
+executors run the same code on the same inputs. A cell is fitted on its own Gaussians (rendered without the other
+cells): its normal matrix is bounded by the cell, not the map; with one cell this is the whole-map fit.
 
 Memory: per view only a packed visibility bit-set (N/8 bytes) is kept across stages. The views' fine feature maps
-are cached in float16 up to ``feature_cache_bytes`` and re-extracted on demand beyond that.
+are read from their files, and kept in memory up to ``feature_cache_bytes``.
 
 ``build_map(BuildConfig(...))`` is what the CLI (``cli/build_map.py``), the demo and the tests call.
 """
@@ -391,6 +398,10 @@ def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None,
     ``executor``: where the tasks run (default: the one ``cfg.executor`` names, closed at the end; one given is
     left open). Raises BuildError for bad inputs (before long work), MapError / FeatureFittingError /
     ExecutorError / ... for failures later; in every failure case no map appears at ``cfg.out``."""
+    t_all = time.perf_counter()
+    if on_stage is not None:
+        on_stage("validate")
+    log.info("build-map: validate")
     cloud, model, views, holdout = validate_inputs(cfg)
     own = executor is None
     ex = _executor_for(cfg) if executor is None else executor
@@ -398,16 +409,16 @@ def build_map(cfg: BuildConfig, on_stage: Callable[[str], None] | None = None,
     if work.exists():
         shutil.rmtree(work)
     try:
-        return _build(cfg, on_stage, ex, work, cloud, model, views, holdout)
+        return _build(cfg, on_stage, ex, work, t_all, cloud, model, views, holdout)
     finally:
         shutil.rmtree(work, ignore_errors=True)
         if own:
             ex.close()
 
 
-def _build(cfg: BuildConfig, on_stage, executor: Executor, work: Path, cloud, model, views, holdout) -> BuildReport:
+def _build(cfg: BuildConfig, on_stage, executor: Executor, work: Path, t_all: float, cloud, model, views,
+           holdout) -> BuildReport:
     timings: dict[str, float] = {}
-    t_all = time.perf_counter()
 
     def stage(name: str):
         if on_stage is not None:
@@ -415,7 +426,7 @@ def _build(cfg: BuildConfig, on_stage, executor: Executor, work: Path, cloud, mo
         log.info("build-map: %s", name)
         return time.perf_counter()
 
-    t = stage("validate")
+    t = t_all
     if cloud is None:
         timings["validate"] = time.perf_counter() - t
         t = stage("train-gaussians")

@@ -32,7 +32,8 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterable
+import warnings
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,7 +87,7 @@ class FitResult:
 
 
 class NormalEquations:
-    """Accumulates AᵀA [N, N] (scipy csr, float64) and AᵀY [N, D] (float64) view by view."""
+    """Accumulates AᵀA [N, N] (scipy csr, float64; ``AtA``) and AᵀY [N, D] (float64) view by view."""
 
     def __init__(self, num_gaussians: int, dim: int, config: FeatureFitConfig | None = None) -> None:
         self.n = int(num_gaussians)
@@ -98,7 +99,9 @@ class NormalEquations:
             raise FeatureFittingError(f"prior must be 'zero' or 'splat', got {self.cfg.prior!r}")
         if self.cfg.pixel_stride < 1:
             raise FeatureFittingError(f"pixel_stride must be >= 1, got {self.cfg.pixel_stride}")
-        self.AtA = sp.csr_matrix((self.n, self.n), dtype=np.float64)
+        self._AtA = sp.csr_matrix((self.n, self.n), dtype=np.float64)
+        self._pending: list[sp.coo_matrix] = []  # views' AᵢᵀAᵢ not yet summed into _AtA
+        self._pending_nnz = 0
         self.AtY = np.zeros((self.n, self.dim), np.float64)
         self.col_sum = np.zeros(self.n, np.float64)  # Σ_p w_pj: the splat prior's normaliser
         self.YtY = 0.0  # Σ ||y||², for the relative objective
@@ -150,19 +153,45 @@ class NormalEquations:
         if self.cfg.target == TARGET_ALPHA:
             Y = Y * a[kept, None]
         At = A.T.tocsr()
-        self.AtA = self.AtA + (At @ A)
+        self._add_normal(At @ A)
         self.AtY += At @ Y
         self.col_sum += np.bincount(gid, weights=w, minlength=self.n)
         self.YtY += float((Y * Y).sum())
         self.num_pixels += int(kept.size)
         self.num_pairs += int(rows.size)
-        if self.AtA.nnz > self.cfg.max_normal_nnz:
+        if self._AtA.nnz + self._pending_nnz > self.cfg.max_normal_nnz and self.AtA.nnz > self.cfg.max_normal_nnz:
             raise FeatureFittingError(
                 f"the normal matrix has {self.AtA.nnz} entries after {self.num_views} views, above max_normal_nnz="
                 f"{self.cfg.max_normal_nnz} (~{self.AtA.nnz * 12 / 1e9:.1f} GB); partition the map into more cells "
                 f"or raise the budget"
             )
         return int(kept.size)
+
+    def _add_normal(self, AtA_i: sp.csr_matrix) -> None:
+        """Queue one view's AᵢᵀAᵢ; the queue is summed into AᵀA once it holds as many entries as AᵀA itself.
+        Adding view by view rewrote the whole (growing) AᵀA for every view, which took longer than all the
+        products; summing a batch at once (one COO -> CSR pass) makes that cost grow like log(views), and the
+        queue never holds more than AᵀA's own size."""
+        self._pending.append(AtA_i.tocoo())
+        self._pending_nnz += AtA_i.nnz
+        if self._pending_nnz >= max(self._AtA.nnz, 1 << 20):
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        parts = [self._AtA.tocoo(), *self._pending]
+        self._AtA = sp.coo_matrix(
+            (np.concatenate([p.data for p in parts]),
+             (np.concatenate([p.row for p in parts]), np.concatenate([p.col for p in parts]))),
+            shape=(self.n, self.n)).tocsr()  # duplicates are summed
+        self._pending, self._pending_nnz = [], 0
+
+    @property
+    def AtA(self) -> sp.csr_matrix:
+        """Σ_i AᵢᵀAᵢ [N, N] csr float64 over the views added so far."""
+        self._flush()
+        return self._AtA
 
     def solve(self, means: np.ndarray | None = None, x0: np.ndarray | None = None) -> FitResult:
         """Solve for f [N, D]. ``means`` [N, 3] (world) enables the neighbour fill of unconstrained Gaussians."""
@@ -209,16 +238,40 @@ class NormalEquations:
         return FitResult(features=Xf.astype(np.float16), features_f32=Xf, fitted=fitted, info=info)
 
 
-def _block_pcg(M: sp.csr_matrix, B: np.ndarray, max_iter: int, tol: float, x0: np.ndarray | None):
+def sparse_matmul(M: sp.csr_matrix) -> Callable[[np.ndarray], np.ndarray]:
+    """P [N, D] float64 -> M @ P [N, D] float64 on all of torch's threads (``torch.get_num_threads()``).
+
+    scipy's sparse x dense product runs on one core, and it is most of the conjugate gradient's time; torch's CSR
+    product splits the rows over its threads and gives the same sums (each row is one dot product over the same
+    entries in the same order). The returned function shares M's arrays (no copy when M is float64 csr)."""
+    M = M.tocsr()
+    index = np.int32 if M.indices.dtype == np.int32 and M.indptr.dtype == np.int32 else np.int64
+    with warnings.catch_warnings():  # "sparse CSR support is in beta": the product used here is long-standing
+        warnings.simplefilter("ignore", UserWarning)
+        T = torch.sparse_csr_tensor(torch.from_numpy(M.indptr.astype(index, copy=False)),
+                                    torch.from_numpy(M.indices.astype(index, copy=False)),
+                                    torch.from_numpy(np.ascontiguousarray(M.data, np.float64)), size=M.shape)
+
+    def matmul(P: np.ndarray) -> np.ndarray:
+        return (T @ torch.from_numpy(np.ascontiguousarray(P))).numpy()
+
+    return matmul
+
+
+def _block_pcg(M: sp.csr_matrix, B: np.ndarray, max_iter: int, tol: float, x0: np.ndarray | None,
+               matmul: Callable[[np.ndarray], np.ndarray] | None = None):
     """Jacobi-preconditioned CG on M X = B for every column of B [N, D] at once (M SPD).
-    Returns (X, iterations, max relative residual).
+    Returns (X, iterations, max relative residual). ``matmul``: P -> M @ P (default ``sparse_matmul(M)``, on all
+    of torch's threads; ``M.__matmul__`` is scipy's single-threaded product, the reference in the tests).
 
     Every dense update is in place into preallocated [N, D] buffers and column dot products use einsum: with
     N ~ 1e5..1e6 and D = 64 the temporaries of the naive expressions cost more than the sparse products.
     """
+    if matmul is None:
+        matmul = sparse_matmul(M)
     inv_d = (1.0 / M.diagonal())[:, None]
     X = np.zeros_like(B) if x0 is None else np.array(x0, dtype=np.float64)
-    R = B - M @ X if x0 is not None else B.copy()
+    R = B - matmul(X) if x0 is not None else B.copy()
     Z = R * inv_d
     P = Z.copy()
     tmp = np.empty_like(B)
@@ -228,7 +281,7 @@ def _block_pcg(M: sp.csr_matrix, B: np.ndarray, max_iter: int, tol: float, x0: n
     rel = float((np.sqrt(np.einsum("ij,ij->j", R, R)) / bnorm).max())
     it = 0
     while it < max_iter and rel > tol:
-        MP = M @ P
+        MP = matmul(P)
         pmp = np.einsum("ij,ij->j", P, MP)
         active = pmp > 0
         alpha = np.where(active, rz / np.where(active, pmp, 1.0), 0.0)

@@ -3,6 +3,7 @@ target, budgets and errors."""
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 import torch
 
 from hi2gsloc_ros.geometry.camera import PinholeCamera
@@ -123,3 +124,48 @@ def test_pixel_stride_and_errors():
         FeatureFitConfig.from_dict({"lambda": 1})
     with pytest.raises(FeatureFittingError, match="no training view"):
         fit_features(cloud, [])
+
+
+def test_multithreaded_solve_gives_the_single_threaded_result():
+    # The CG's sparse product runs on torch's threads (feature_fitting.sparse_matmul); scipy's single-threaded
+    # product is the reference. Each row is the same dot product either way, so the solutions agree to rounding.
+    from hi2gsloc_ros.mapping.feature_fitting import _block_pcg, sparse_matmul
+
+    rng = np.random.default_rng(5)
+    cloud = random_cloud(rng, 1500)
+    ne = NormalEquations(len(cloud), 16, FeatureFitConfig(min_alpha=0.0))
+    for i in range(4):
+        out = render_weights(cloud, CAM, pose(i))
+        ne.add_view(out.weights, torch.nn.functional.normalize(torch.randn(16, CAM.height, CAM.width), dim=0),
+                    out.alpha)
+    M = ne.AtA + 1e-2 * ne.AtA.diagonal().mean() * sp.eye(len(cloud), format="csr")
+    P = rng.standard_normal((len(cloud), 16))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        np.testing.assert_allclose(sparse_matmul(M)(P), M @ P, rtol=1e-13, atol=1e-13)
+        B = ne.AtY
+        X_ref, it_ref, rel_ref = _block_pcg(M, B, 200, 1e-8, None, matmul=M.__matmul__)
+        X, it, rel = _block_pcg(M, B, 200, 1e-8, None)
+    finally:
+        torch.set_num_threads(threads)
+    assert it == it_ref and it > 5 and rel <= 1e-8
+    np.testing.assert_allclose(X, X_ref, rtol=1e-9, atol=1e-12)
+
+
+def test_batched_normal_matrix_equals_the_view_by_view_sum():
+    # AᵀA is summed in batches (NormalEquations._add_normal); the plain sum of the views' AᵢᵀAᵢ is the reference.
+    rng = np.random.default_rng(6)
+    cloud = random_cloud(rng, 800)
+    ne = NormalEquations(len(cloud), 4, FeatureFitConfig(min_alpha=0.0))
+    ref = sp.csr_matrix((len(cloud), len(cloud)))
+    for i in range(7):
+        out = render_weights(cloud, CAM, pose(i))
+        ne.add_view(out.weights, torch.nn.functional.normalize(torch.randn(4, CAM.height, CAM.width), dim=0),
+                    out.alpha)
+        w = out.weights
+        A = sp.csr_matrix((w.weight.numpy().astype(np.float64), (w.pixel.numpy(), w.gaussian.numpy())),
+                          shape=(CAM.height * CAM.width, len(cloud)))
+        ref = ref + A.T @ A
+    diff = abs(ne.AtA - ref)
+    assert ne.AtA.nnz == ref.nnz and diff.max() <= 1e-12 * abs(ref).max()
