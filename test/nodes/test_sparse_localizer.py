@@ -138,26 +138,24 @@ def test_sparse_failure_gives_failed_validity_and_no_pose(graph):
     _assert_initial_pose(io["initial"][0], T0 + 6, 6)
 
 
-def test_tf_is_off_by_default_and_with_publish_tf_is_the_sparse_pose(graph):
-    """Off by default (in the cold graph the dense refiner publishes the gated pose's TF); with publish_tf one
-    TFMessage per sparse pose on /tf (a real subscriber), map -> camera = the published initial pose and
-    map -> base_link, stamped with the image stamp; none for an image whose sparse stage fails."""
+def test_tf_is_off_by_default(graph):
+    """In the cold graph the dense refiner publishes the gated pose's TF: the sparse localizer does not."""
     node, _, io = _setup(graph)
     assert not node._tf.enabled and graph.probe.count_publishers("/tf") == 0
-    node.trigger_deactivate()
-    node.trigger_cleanup()
+
+
+def test_with_publish_tf_the_sparse_pose_is_on_tf(graph):
+    """With publish_tf one TFMessage per sparse pose on /tf (a real subscriber): map -> camera (camera_frame) = the
+    published initial pose and map -> base_link, stamped with the image stamp; none for a failed sparse stage."""
     tf = graph.collect(TFMessage, "/tf", TF_QOS)
-    node2 = graph.add(SparseLocalizerNode(shared=SharedResources(map_store=FakeMapStore(), localizer=FakeLocalizer()),
-                                          context=graph.ctx, parameter_overrides=[
-                                              Parameter("publish_tf", value=True),
-                                              Parameter("camera_frame", value="downward_camera_optical")]))
-    assert node2.trigger_configure() == TransitionCallbackReturn.SUCCESS
-    assert node2.trigger_activate() == TransitionCallbackReturn.SUCCESS
-    assert node2._tf.enabled
-    graph.wait_for(lambda: node2._tf._pub.get_subscription_count() >= 1 and io_matched(node2), what="outputs")
+    node, _, io = _setup(graph, overrides=[Parameter("publish_tf", value=True),
+                                           Parameter("camera_frame", value="downward_camera_optical")])
+    assert node._tf.enabled
+    graph.wait_for(lambda: node._tf._pub.get_subscription_count() >= 1, what="/tf matched")
     io["info"].publish(camera_info_msg(TINY_CAMERA, T0))
     time.sleep(0.1)
     io["image"].publish(image_msg(tagged_image("sparse_fail"), T0 + 8))
+    graph.wait_for(lambda: len(io["validity"]) >= 1, what="the failed record")
     io["image"].publish(image_msg(tagged_image("valid", x=9), T0 + 9))
     graph.wait_for(lambda: len(tf) >= 1 and len(io["initial"]) >= 1, what="TF of the sparse pose")
     time.sleep(0.2)
@@ -168,7 +166,7 @@ def test_tf_is_off_by_default_and_with_publish_tf_is_the_sparse_pose(graph):
     T_map_cam = T_parent_child_from_transform(m.transforms[0].transform)
     np.testing.assert_allclose(T_map_cam, T_world_frame_from_pose_msg(io["initial"][0].pose.pose), atol=1e-9)
     np.testing.assert_allclose(T_map_cam, invert_pose(fake_pose(9)), atol=1e-9)
-    np.testing.assert_allclose(T_parent_child_from_transform(m.transforms[1].transform) @ node2._tf.T_base_cam,
+    np.testing.assert_allclose(T_parent_child_from_transform(m.transforms[1].transform) @ node._tf.T_base_cam,
                                T_map_cam, atol=1e-9)
 
 
