@@ -19,6 +19,7 @@ ground-station HEARTBEAT at 1 Hz and, after each boot, asks for the telemetry th
 
 from __future__ import annotations
 
+import ctypes
 import os
 import re
 import shutil
@@ -133,6 +134,15 @@ def _free_instance() -> int:
     raise RuntimeError("no free ArduPilot SITL instance (-I) found between 20 and 250")
 
 
+def _terminate_with_parent() -> None:
+    """In the child before exec: SIGTERM when the test process dies without reaching close() (Linux
+    PR_SET_PDEATHSIG), so a killed test run leaves no simulator behind."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
 class SitlError(RuntimeError):
     pass
 
@@ -174,7 +184,8 @@ class ArduPilotSitl:
                "--serial2", f"udpclient:127.0.0.1:{self.spare_port}"]
         try:
             self.proc = subprocess.Popen(cmd, cwd=self.workdir, stdout=self._log, stderr=subprocess.STDOUT,
-                                         stdin=subprocess.DEVNULL, start_new_session=True)
+                                         stdin=subprocess.DEVNULL, start_new_session=True,
+                                         preexec_fn=_terminate_with_parent)
             self._thread = threading.Thread(target=self._run, name="sitl-gcs", daemon=True)
             self._thread.start()
             self.wait_for(lambda: self.messages("HEARTBEAT"), timeout, "the SITL heartbeat")

@@ -14,11 +14,18 @@ import time
 
 import numpy as np
 import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.lifecycle import TransitionCallbackReturn
+from rclpy.parameter import Parameter
 
 from hi2gsloc_ros.geometry.geodesy import AMSL, GeoOrigin
 from hi2gsloc_ros.mavlink.bridge import BridgeConfig, MavlinkBridge
 from hi2gsloc_ros.mavlink.frames import extrinsics_T_body_cam
 from hi2gsloc_ros.mavlink.link import LinkConfig
+from hi2gsloc_ros.nodes.mavlink_bridge import MavlinkBridgeNode
+from test.nodes._harness import Graph
+from test.nodes.test_mavlink_bridge_node import RELIABLE10, RELIABLE50, pose_msg, validity
 
 from .helpers import mavlink2, yaw_pose
 from .sitl import (
@@ -35,6 +42,7 @@ BINARY, SKIP_REASON = sitl_binary_or_skip_reason()
 pytestmark = pytest.mark.skipif(bool(SKIP_REASON), reason=SKIP_REASON)
 
 T_NADIR = extrinsics_T_body_cam("nadir")
+NODE_DOMAIN_ID = 88  # this file's own DDS domain for the node test
 # SITL's home (the vehicle's simulated position) as the map's geo origin: the bridge sends it as
 # SET_GPS_GLOBAL_ORIGIN, which EKF3 needs before it uses external navigation.
 SITL_ORIGIN = GeoOrigin(-35.363262, 149.165237, 584.0, AMSL)
@@ -115,16 +123,18 @@ def ekf_flags_since(sitl, since: float) -> list[int]:
 
 def test_odometry_at_tracker_rate_is_fused_and_followed(sitl, make_bridge):
     """(a) 10 Hz ODOMETRY, 40 ms capture latency: EKF3 starts using it, its flags show ExtNav position fusion, and
-    LOCAL_POSITION_NED follows a 1 m circle at 0.3 m/s within the 3 sigma we send."""
+    LOCAL_POSITION_NED follows a 0.5 m radius circle at 0.2 m/s within the 3 sigma we send (median within 1)."""
     bridge = make_bridge()
     start = time.monotonic()
-    radius, omega, hold_s = 1.0, 0.3, 4.0
+    # One full circle at 0.2 m/s, ending at BASE. The simulated vehicle does not move (its IMU says so), so EKF3
+    # lags a pose that does: a 10 s circle at 0.31 m/s gave a 0.25 m median error, this one ~0.13 m.
+    radius, omega, hold_s = 0.5, 2 * math.pi / 16.0, 3.0
 
     def trajectory(t):
         a = omega * max(t - hold_s, 0.0)
         return yaw_pose(BASE[0] + radius * math.sin(a), BASE[1] + radius * (1 - math.cos(a)), BASE[2], 90.0)
 
-    feed_poses(bridge, hold_s + 11.0, trajectory, covariance=COVARIANCE, T_body_cam=T_NADIR)
+    feed_poses(bridge, hold_s + 16.5, trajectory, covariance=COVARIANCE, T_body_cam=T_NADIR)
     texts = sitl.statustexts(start)
     print("STATUSTEXT:", texts)
     assert any("is using external nav data" in t for t in texts), texts
@@ -147,6 +157,45 @@ def test_odometry_at_tracker_rate_is_fused_and_followed(sitl, make_bridge):
     stats = bridge.stats()
     assert stats.origin_acknowledged, stats.origin_note
     assert stats.dropped == {}, stats.dropped
+
+
+def test_the_node_over_dds_feeds_ekf3(sitl):
+    """The mavlink_bridge node itself: PoseWithCovarianceStamped + validity records over DDS (real rclpy, own
+    domain) -> the node -> ODOMETRY to SITL. A pose held 0.5 m east of where (a) left EKF3: LOCAL_POSITION_NED
+    moves there and the flags stay fused."""
+    graph = Graph(NODE_DOMAIN_ID)
+    try:
+        node = graph.add(MavlinkBridgeNode(context=graph.ctx, parameter_overrides=[
+            Parameter("connection", value=sitl.bridge_url), Parameter("profile", value="ardupilot"),
+            Parameter("geo_origin_source", value="parameters"),
+            Parameter("geo_origin_lat_deg", value=SITL_ORIGIN.lat_deg),
+            Parameter("geo_origin_lon_deg", value=SITL_ORIGIN.lon_deg),
+            Parameter("geo_origin_alt_m", value=SITL_ORIGIN.amsl_alt_m)]))
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        pose_pub = graph.publisher(PoseWithCovarianceStamped, "/hi2gsloc/pose", RELIABLE10)
+        val_pub = graph.publisher(DiagnosticArray, "/hi2gsloc/validity", RELIABLE50)
+        graph.wait_matched(pose_pub)
+        graph.wait_matched(val_pub)
+        sitl.wait_for(lambda: node._bridge.link.status().autopilot_alive, 5.0, "the node's link to hear SITL")
+        target = BASE + np.array([0.5, 0.0, 0.0])
+        start = time.monotonic()
+        while time.monotonic() - start < 6.0:
+            stamp = node.get_clock().now().nanoseconds - 40_000_000
+            pose_pub.publish(pose_msg(stamp, yaw_pose(*target, 90.0) @ T_NADIR,
+                                      cov_diag=[POS_STD_M**2] * 3 + [math.radians(2.0) ** 2] * 3))
+            val_pub.publish(validity(stamp, b"\x00", 0.8))
+            time.sleep(0.1)
+        stats = node._bridge.stats()
+        errs = [horizontal_error(m, target) for _, m in sitl.messages("LOCAL_POSITION_NED", start + 4.0)]
+        flags = ekf_flags_since(sitl, start)
+        print(f"node: {stats.poses_sent} poses sent, dropped {stats.dropped}; LOCAL_POSITION_NED over the last 2 s "
+              f"{min(errs):.3f}..{max(errs):.3f} m from the pose; flags {sorted({f'{f:#06x}' for f in flags})}")
+        assert stats.poses_sent >= 50 and stats.dropped == {}, stats
+        assert flags and all(fused(f) for f in flags)
+        assert errs and max(errs) < POS_STD_M
+    finally:
+        graph.close()
 
 
 def test_relocalization_jump_with_reset_counter_is_taken(sitl, make_bridge):
