@@ -270,7 +270,12 @@ def test_capture_stamps_within_the_delay_horizon_fused_older_not_sent(sitl, make
     assert bridge.link.status().sent.get("ODOMETRY", 0) == 0
     start = time.monotonic()
     feed_poses(bridge, 2.0, held(), covariance=COVARIANCE, T_body_cam=T_NADIR)
-    assert bridge.stats().dropped == {"too_old": 1} and bridge.stats().poses_sent >= 18
+    st = bridge.stats()
+    assert st.dropped == {"too_old": 1} and st.poses_sent >= 18
+    # The latency the bridge measures (capture stamp -> link) is what VISO_DELAY_MS is set from.
+    print(f"measured capture -> send latency p50 {st.latency_ms_p50:.1f} ms, p90 {st.latency_ms_p90:.1f} ms; "
+          f"VISO_DELAY_MS {EXTNAV_PARAMS['VISO_DELAY_MS']}")
+    assert 40.0 <= st.latency_ms_p50 <= EXTNAV_PARAMS["VISO_DELAY_MS"]
     flags = ekf_flags_since(sitl, start + 0.5)
     assert flags and all(fused(f) for f in flags)
 
