@@ -62,6 +62,11 @@ tracker:
     default_rotation_sigma_deg: 1.0
     verify: true                  # cold re-localization of a tracked frame every localizer.tracking.verify_period_s
     use_odometry: false           # predict from nav_msgs/Odometry on topics.odometry (camera_to_base_* extrinsics)
+    publish_tf: true              # map -> camera and map -> base_link (map -> odom with use_odometry) on /tf
+    base_frame: "base_link"
+    odom_frame: "odom"
+    camera_to_base_xyz: [0.0, 0.0, 0.0]
+    camera_to_base_rpy: [3.141592653589793, 0.0, -1.5707963267948966]  # nadir, image top forward
 
 sparse_localizer:
   ros__parameters:
@@ -84,10 +89,10 @@ dense_refiner:
     rotation_sigma_floor_deg: 0.1
     default_position_sigma_m: 0.5
     default_rotation_sigma_deg: 1.0
-    publish_tf: false
+    publish_tf: true
     base_frame: "base_link"
     camera_to_base_xyz: [0.0, 0.0, 0.0]
-    camera_to_base_rpy: [-1.5707963267948966, 0.0, -1.5707963267948966]
+    camera_to_base_rpy: [3.141592653589793, 0.0, -1.5707963267948966]  # nadir, image top forward
 
 # MAVLink bridge: the keys and defaults of config/mavlink_bridge.yaml (docs/MAVLINK.md), kept in sync with it.
 mavlink_bridge:

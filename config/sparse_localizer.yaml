@@ -24,7 +24,7 @@ sparse_localizer:
     base_frame: "base_link"
     odom_frame: "odom"
     camera_to_base_xyz: [0.0, 0.0, 0.0]  # camera optical frame origin in base_link (m)
-    camera_to_base_rpy: [-1.5707963267948966, 0.0, -1.5707963267948966]  # forward camera (REP-103); nadir: [pi, 0, -pi/2]
+    camera_to_base_rpy: [3.141592653589793, 0.0, -1.5707963267948966]  # nadir, image top forward (the bridge's nadir preset); forward camera (REP-103): [-pi/2, 0, -pi/2]
     diagnostics_period_s: 1.0
     autostart: true
     topics:

@@ -53,9 +53,10 @@ def tf_params(publish_default: bool) -> list[Param]:
                                     "instead of map -> base_frame, odom -> base_link being the odometry source's"),
         Param("camera_to_base_xyz", [0.0, 0.0, 0.0], "camera optical frame origin in base_link (m); for "
                                                      "map -> base_link and the tracker's odometry"),
-        Param("camera_to_base_rpy", [-math.pi / 2, 0.0, -math.pi / 2],
-              "camera optical -> base_link rotation as fixed-axis roll, pitch, yaw (rad); default = forward camera "
-              "(REP-103), a nadir camera with the image top forward is [pi, 0, -pi/2]"),
+        # Default: the nadir mount the MAVLink bridge assumes (extrinsics_preset "nadir"), the usual mapping camera.
+        Param("camera_to_base_rpy", [math.pi, 0.0, -math.pi / 2],
+              "camera optical -> base_link rotation as fixed-axis roll, pitch, yaw (rad); default = nadir camera with "
+              "the image top forward (the bridge's nadir preset), a forward camera (REP-103) is [-pi/2, 0, -pi/2]"),
     ]
 
 

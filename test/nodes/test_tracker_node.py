@@ -135,11 +135,11 @@ def test_streamed_flight_is_tracked_and_a_flood_gets_one_record_per_image(graph,
         errs = [pose_errors(T, gt[s]) for s, T in got.items()]
         assert max(e[0] for e in errs) < 1.0 * GSD and max(e[1] for e in errs) < 0.15, errs
         # TF: for each valid pose (and no other image) map -> camera optical frame (the image's frame_id) = the
-        # published pose, and map -> base_link = it composed with the default extrinsics (forward camera)
+        # published pose, and map -> base_link = it composed with the default extrinsics (nadir camera)
         graph.wait_for(lambda: len(tf) >= len(got), timeout=10, what="the TF of each valid pose")
         tfs = _tf_by_stamp(graph, tf)
         assert set(tfs) == set(got)
-        T_base_cam = T_base_cam_from_params([0.0, 0.0, 0.0], [-math.pi / 2, 0.0, -math.pi / 2])
+        T_base_cam = T_base_cam_from_params([0.0, 0.0, 0.0], [math.pi, 0.0, -math.pi / 2])
         for p in graph.snapshot(poses):
             t = tfs[stamp_to_ns(p.header.stamp)]
             assert set(t) == {("map", "camera_optical"), ("map", "base_link")}
