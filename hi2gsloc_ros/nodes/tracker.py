@@ -123,24 +123,7 @@ class TrackerNode(SparseLocalizerNode):
                                                        SENSOR_QOS))
         self.tracker = Tracker(self.localizer)
         self._cold = LatestOnlyWorker(f"{NODE_NAME}_cold", self._process_cold, self._cold_error)
-        self._warm_up()
         return TransitionCallbackReturn.SUCCESS
-
-    def _warm_up(self) -> None:
-        """Compile the render kernels now, not on the first frame (numba JIT, gsplat's CUDA module)."""
-        t0 = time.perf_counter()
-        try:
-            from hi2gsloc_ros.render.rasterizer import resolve_backend
-
-            backend = resolve_backend(self.localizer.config.render_backend, needs_grad=False,
-                                      device=self.localizer.device)
-            if backend == "numba":
-                from hi2gsloc_ros.render.backend_numba import warm_up
-
-                warm_up()
-            self.get_logger().info(f"render backend {backend!r} ready in {ms_since(t0):.0f} ms")
-        except Exception as e:  # noqa: BLE001 - a failed warm-up is reported, the first frame retries it
-            self.get_logger().warning(f"render warm-up failed: {type(e).__name__}: {e}")
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         if self._cold is not None:
