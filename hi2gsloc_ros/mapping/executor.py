@@ -134,6 +134,10 @@ class RayExecutor(Executor):
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None, cpus_per_task: int = 1,
                  max_retries: int = 3, init_kwargs: dict | None = None) -> None:
+        if address is None:
+            # A private instance on this machine stays on loopback: Ray otherwise binds its services to the
+            # machine's address on every interface. Ray reads this when it is first imported.
+            os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         try:
             import ray
         except ImportError:
@@ -146,9 +150,6 @@ class RayExecutor(Executor):
         if not ray.is_initialized():
             kwargs: dict[str, Any] = {"log_to_driver": False, **(init_kwargs or {})}
             if address is None:
-                # A private instance on this machine: loopback only (Ray otherwise binds its services to the
-                # machine's address on every interface) and no dashboard.
-                os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
                 kwargs.setdefault("include_dashboard", False)
                 kwargs.setdefault("num_cpus", num_cpus)
             try:
@@ -157,6 +158,9 @@ class RayExecutor(Executor):
                 raise ExecutorError(f"cannot start or reach Ray at {address or 'a local instance'}: "
                                     f"{' '.join(str(e).split())}") from e
             self._started = True
+            if address is None and not ray.util.get_node_ip_address().startswith("127."):
+                log.warning("the local Ray instance listens on %s, not only on loopback (ray was imported before "
+                            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 could be set)", ray.util.get_node_ip_address())
         self._ray = ray
         self.address = address
 

@@ -20,6 +20,8 @@ from hi2gsloc_ros.mapping.build_tasks import fit_cell_task
 from hi2gsloc_ros.mapping.executor import ExecutorError, LocalExecutor, RayExecutor, create_executor
 from hi2gsloc_ros.synthetic.scene import SceneConfig, generate_scene
 
+# Loopback only: Ray otherwise binds its services to the machine's address; read when ray is first imported.
+os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
 ray = pytest.importorskip("ray", reason="ray is an optional extra ([ray]); it is in requirements-dev.txt")
 
 torch.set_num_threads(1)  # 2 threads on this oversubscribed box spin-wait: 10x slower
@@ -37,11 +39,11 @@ def scene(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def ray_instance(tmp_path_factory):
-    # Loopback only: Ray otherwise binds its services to the machine's address (see RayExecutor). Session files
-    # under a short pytest folder (Ray's unix sockets live there; their paths must stay under ~107 characters).
-    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    # Session files under a short pytest folder (Ray's unix sockets live there; their paths must stay under ~107
+    # characters).
     temp = tmp_path_factory.mktemp("ray")
     ray.init(num_cpus=2, include_dashboard=False, _temp_dir=str(temp), log_to_driver=False)
+    assert ray.util.get_node_ip_address() == "127.0.0.1"
     # This module's helpers go to the workers by value (the test folder is not importable there).
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     yield
@@ -51,7 +53,9 @@ def ray_instance(tmp_path_factory):
 def config(scene: Path, out: Path) -> BuildConfig:
     return BuildConfig(gaussians=scene / "scene.ply", colmap=scene / "sparse" / "0", images=scene / "images", out=out,
                        fine_long_edge=128, num_landmarks=200, detector_iterations=5, partition_grid=(2, 1),
-                       detector={"crop": 32}, eval_views=0, progress=False)
+                       detector={"crop": 32}, eval_views=0, progress=False,
+                       # The torch rasterizer: numba's would be compiled again in every new Ray worker process.
+                       render_backend="cpu")
 
 
 def _die_on_first_attempt(fn, marker: str, task):
@@ -82,16 +86,21 @@ def _cells(out: Path):
 
 
 def test_ray_and_local_executors_build_the_same_map_and_a_killed_task_is_retried(scene, tmp_path, ray_instance):
-    local_out, ray_out, killed_out = tmp_path / "local", tmp_path / "ray", tmp_path / "killed"
+    # One Ray build, in which the worker running cell 0's fitting task is killed on its first attempt: the task
+    # is retried, and the map is complete and the same as the local executor's (Ray builds cost ~1 min here).
+    local_out, ray_out = tmp_path / "local", tmp_path / "ray"
     with LocalExecutor() as ex:
         build_map(config(scene, local_out), executor=ex)
-    with RayExecutor(cpus_per_task=1) as ex:
+    marker = tmp_path / "killed_once"
+    with KillingRayExecutor(marker, max_retries=2, cpus_per_task=1) as ex:
         assert ex.info()["cluster_cpus"] == 2
         report = build_map(config(scene, ray_out), executor=ex)
+    assert marker.is_file() and int(marker.read_text()) != os.getpid()  # it was a worker that died
     assert report.timings_s["fit_cells"] > 0
     store_l, cells_l = _cells(local_out)
     store_r, cells_r = _cells(ray_out)
     assert store_r.manifest["built_by"]["executor"]["name"] == "ray"
+    assert store_l.manifest["built_by"]["executor"]["name"] == "local"
     assert store_l.cell_ids == store_r.cell_ids and len(store_l.cell_ids) == 2
     for a, b in zip(cells_l, cells_r):
         assert len(a) == len(b) > 0
@@ -103,18 +112,7 @@ def test_ray_and_local_executors_build_the_same_map_and_a_killed_task_is_retried
     lm_l, lm_r = store_l.landmarks(), store_r.landmarks()
     assert len(lm_l) == len(lm_r) == 200
     assert np.mean(lm_l.gaussian_ids * 10 + lm_l.cell_ids == lm_r.gaussian_ids * 10 + lm_r.cell_ids) > 0.95
-
-    # A worker killed in the middle of a fitting task: the task is retried, and the map is complete.
-    marker = tmp_path / "killed_once"
-    with KillingRayExecutor(marker, max_retries=2) as ex:
-        build_map(config(scene, killed_out), executor=ex)
-    assert marker.is_file() and int(marker.read_text()) != os.getpid()
-    store_k, cells_k = _cells(killed_out)
-    assert [len(c) for c in cells_k] == [len(c) for c in cells_l]
-    for a, b in zip(cells_l, cells_k):
-        np.testing.assert_allclose(a.features.astype(np.float32), b.features.astype(np.float32), rtol=2e-3,
-                                   atol=2e-3)
-    assert len(store_k.landmarks()) == 200
+    assert store_r.manifest["extra"]["training_images"] == store_l.manifest["extra"]["training_images"]
 
     # Without retries the same kill fails the build with the task named, and no map appears.
     marker.unlink()
