@@ -5,15 +5,16 @@ are trained, then features, fitting and landmarks) with a 2x2 partition, by the 
 and by Ray with 1 and 2 workers (a fresh local Ray instance of that many CPUs each; its start-up is timed apart).
 Reported per run: the stage wall times, and the per-cell time = (cell training + cell fitting stage) / cells.
 
-Part "fit" (``--fit-map MAP_DIR``): the feature-fitting step alone on a built map's Gaussians (e.g. the Caliterra
-map built with the CLI defaults) and its training images: the views' features are extracted and their blend
+Part "fit" (``--fit-map MAP_DIR or PLY``): the feature-fitting step alone on a built map's Gaussians and its
+training images, or on a PLY of trained Gaussians and all images of the COLMAP model (e.g. the Caliterra
+Gaussians trained with the CLI defaults): the views' features are extracted and their blend
 weights rendered once, then the normal equations are summed view by view (before: AᵀA rewritten for every view)
 and in batches (after), and the conjugate gradient runs with scipy's single-threaded sparse product (before) and
 torch's on all threads (after), for the same number of iterations; the solutions are compared.
 
 Usage:
-  .venv/bin/python benchmarks/bench_build.py [--work /tmp/bench_build] [--train-iterations 150]
-  .venv/bin/python benchmarks/bench_build.py --part fit --fit-map MAP --colmap SPARSE --images IMAGES [--views 60]
+  .venv/bin/python benchmarks/bench_build.py [--work /tmp/bench_build] [--train-iterations 60]
+  .venv/bin/python benchmarks/bench_build.py --part fit --fit-map MAP|PLY --colmap SPARSE --images IMAGES [--views 60]
 Results: benchmarks/results/build.md / build.json (part cells), build_fit.md / build_fit.json (part fit).
 """
 
@@ -75,7 +76,7 @@ def run_cells(a) -> dict:
         cfg = BuildConfig(colmap=root / "sparse" / "0", images=root / "images", out=out, fine_long_edge=192,
                           num_landmarks=1000, detector_iterations=20, partition_grid=(2, 2),
                           train_iterations=a.train_iterations, train_long_edge=192, eval_views=0, progress=False,
-                          force=True, train={"max_gaussians": 40_000})
+                          force=True, train={"max_gaussians": 20_000})
         t0 = time.perf_counter()
         ex = LocalExecutor(1) if name == "local" else RayExecutor(num_cpus=workers, cpus_per_task=1,
                                                                   init_kwargs={"_temp_dir": str(a.work / "ray")})
@@ -126,15 +127,19 @@ def run_fit(a) -> dict:
     import scipy.sparse as sp
 
     from hi2gsloc_ros.formats.colmap import read_model
-    from hi2gsloc_ros.map.gaussians import GaussianCloud
+    from hi2gsloc_ros.map.gaussians import GaussianCloud, read_ply
     from hi2gsloc_ros.map.store import MapStore
     from hi2gsloc_ros.mapping.build_tasks import _View, cached_extractor, extract_view, load_undistorted
     from hi2gsloc_ros.mapping.feature_fitting import FeatureFitConfig, NormalEquations, _block_pcg, render_weights
 
-    store = MapStore(a.fit_map)
-    cloud = GaussianCloud.concat([store.load_cell(c) for c in store.cell_ids])
     model = read_model(a.colmap)
-    names = store.manifest["extra"]["training_images"][: a.views]
+    if a.fit_map.is_dir():  # a built map: its Gaussians and its training images
+        store = MapStore(a.fit_map)
+        cloud = GaussianCloud.concat([store.load_cell(c) for c in store.cell_ids])
+        names = store.manifest["extra"]["training_images"][: a.views]
+    else:  # a PLY of trained Gaussians: every image of the model, by name, as the CLI trains and fits on
+        cloud = read_ply(a.fit_map)
+        names = sorted(im.name for im in model.images.values())[: a.views]
     by_name = {im.name: im for im in model.images.values()}
     extractor = cached_extractor("xfeat", "cpu", a.fine_long_edge)
     cfg = FeatureFitConfig()
@@ -219,7 +224,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--part", choices=("cells", "fit"), default="cells")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_build"))
-    ap.add_argument("--train-iterations", type=int, default=150)
+    ap.add_argument("--train-iterations", type=int, default=60)
     ap.add_argument("--fit-map", type=Path)
     ap.add_argument("--colmap", type=Path)
     ap.add_argument("--images", type=Path)

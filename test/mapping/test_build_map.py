@@ -150,6 +150,12 @@ def test_cli_errors_are_one_line_exit_2(scene, tmp_path, capsys):
     assert code == 2 and "empty COLMAP model" in err
     imgs.write_text(good_imgs)
 
+    # The executor options (mapping/executor.py) are checked before any work.
+    code, err = run_cli([*base, "--ray-address", "127.0.0.1:6379"], capsys)
+    assert code == 2 and "--ray-address needs --executor ray" in err
+    code, err = run_cli([*base, "--workers", "0"], capsys)
+    assert code == 2 and "--workers must be >= 1" in err
+
     out.mkdir()
     (out / "something").write_text("x")
     code, err = run_cli(base, capsys)
