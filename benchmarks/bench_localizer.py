@@ -219,6 +219,34 @@ FAMILY_NOTES = {
 }
 
 
+def map_depth_bias(work: Path, spec: dict, num_views: int = 3) -> dict:
+    """How far the map's rendered surface lies from the true one, at the ground-truth pose of ``num_views``
+    queries: median over covered pixels of (rendered depth - ray-cast depth), in metres and GSD (negative = the map
+    renders the ground nearer the camera). A map whose surface is off by d puts every pose estimate about d off
+    along the view axis: the floor no alignment against that map can beat."""
+    from hi2gsloc_ros.render.rasterizer import render_cloud
+    from hi2gsloc_ros.synthetic.render import render_view
+    from hi2gsloc_ros.synthetic.scene import build_world
+
+    info, _ = get_scene(work, spec, 30)
+    map_dir, _, _ = get_map(work, spec, info)
+    store, world, cam = MapStore(map_dir), build_world(info.config), info.pinhole
+    meds = []
+    for k in np.round(np.linspace(0, len(info.queries) - 1, num_views)).astype(int):
+        _, T, _ = info.queries[k]
+        truth = render_view(world.terrain, world.texture, cam, T, supersample=1).depth
+        out = render_cloud(store.gaussians_for_view(cam, T), cam, T, with_rgb=False, with_features=False)
+        d, alpha = out.depth.cpu().numpy(), out.alpha.cpu().numpy()
+        ok = (alpha > 0.85) & np.isfinite(truth) & (d > 0)
+        meds.append(float(np.median(d[ok] - truth[ok])))
+    m = float(np.median(meds))
+    return {"median_m": m, "median_gsd": m / info.gsd_m, "views": len(meds)}
+
+
+def add_map_bias(summary: dict, work: Path, spec: dict) -> None:
+    summary["map_bias"] = map_depth_bias(work, spec)
+
+
 def family_spec(base: dict, family: str) -> dict:
     """The scene spec of a family: its run name, the scene and map it uses and how they differ from ``base``."""
     name = f"{base['name']}_{family}"
@@ -509,7 +537,8 @@ def render_md(doc: dict) -> str:
         L += ["## Families: maps we did not make", "", doc.get("family_note", ""), "",
               "| family | queries | valid / unrel / failed | VBW | sparse med TE GSD | dense med TE GSD | "
               "dense/sparse | final stage accepted | final med TE GSD | final med AE ° | 5GSD/1° | 1GSD/0.2° | "
-              "final stage worse than its start | total ms p50 | photometric ms p50 |", "|" + "---|" * 15]
+              "final stage worse than its start | map surface bias GSD | total ms p50 | photometric ms p50 |",
+              "|" + "---|" * 16]
         for run in fam_runs:
             s, c, fs = run["summary"], run["summary"]["counts"], run["summary"]["stages"]["final"]
             dn = [k for k in s["stages"] if k.startswith("dense_")]
@@ -521,11 +550,15 @@ def render_md(doc: dict) -> str:
                      f"{fst['accepted']}/{s['n']} ({pc(fst['accepted_share'])}) | {f(fs.get('median_te_gsd'))} | "
                      f"{f(fs.get('median_ae_deg'), '{:.3f}')} | {pc(fs['recall']['5gsd_1deg'])} | "
                      f"{pc(fs['recall']['1gsd_0.2deg'])} | {fst['worse_than_start']} | "
+                     f"{f(s.get('map_bias', {}).get('median_gsd'))} | "
                      f"{f(s['latency']['total']['median_ms'], '{:.0f}')} | "
                      f"{f(s['latency'].get('photometric', {}).get('median_ms'), '{:.0f}')} |")
         L += ["", "Final stage = the photometric stage; 'worse than its start' = accepted and > 0.1 GSD further from "
               "the truth than the last dense pose it started from. In the offset family the 'sparse' columns are "
-              "the offset start.", "", "Why the final stage refused (numbers replaced by #):", ""]
+              "the offset start. 'map surface bias' = median (rendered − true depth) at the ground-truth pose of 3 "
+              "queries: a map whose ground renders nearer the camera by d places every pose about d too high, a "
+              "floor no alignment against it can beat.", "", "Why the final stage refused (numbers replaced by #):",
+              ""]
         for run in fam_runs:
             fst = run["summary"]["final_stage"]
             why = "; ".join(f"{n}× {k}" for k, n in fst["refusals"].items()) or "never refused"
@@ -770,7 +803,9 @@ def main(argv=None) -> int:
                          f"{FAMILY_BASE}; given, only the families run (no scene matrix, no ablations)")
     ap.add_argument("--family-queries", type=int, default=30,
                     help="queries per family (8 for a quick look; the scenes have 30 either way)")
-    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "localizer")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="result files without suffix (default benchmarks/results/localizer, with --families "
+                         "benchmarks/results/localizer_families)")
     ap.add_argument("--merge-previous", action="store_true",
                     help="keep start time, command and build times of the existing --out JSON (re-render from caches)")
     ap.add_argument("--tag", default="", help="suffix of the per-query result caches (e.g. one per localizer version)")
@@ -780,6 +815,8 @@ def main(argv=None) -> int:
                     help="only print, for N queries of the cached ablation scene, the feature alignment at the "
                          "ground-truth pose (best integer shift of the rendered feature map and of the RGB render)")
     a = ap.parse_args(argv)
+    if a.out is None:
+        a.out = REPO / "benchmarks" / "results" / ("localizer_families" if a.families else "localizer")
     if a.diagnose:
         return diagnose(a.work, a.diagnose)
     t_start = time.perf_counter()
@@ -924,6 +961,10 @@ def main(argv=None) -> int:
             spec = family_spec(base, fam)
             guarded(f"family {fam}", do_run, spec, a.family_queries, "family", from_offset=fam == "offset",
                     scene_queries=max(30, a.family_queries))
+            run = doc["runs"].get(f"{spec['name']}::family")
+            if run is not None and fam in ("fine", "coarse2", "coarse4", "trained"):
+                guarded(f"map bias {fam}", add_map_bias, run["summary"], a.work, spec)
+                save()
         save()
         log(f"done in {time.perf_counter() - t_start:.0f} s; wrote {out_md} and {out_json}")
         print(out_md.read_text())

@@ -92,7 +92,7 @@ class PhotometricConfig:
     target_sigma_px: float = 1.0
     max_reduction: float = 4.0
     query_sigma_px: float = 0.5
-    grid_step: int = 4  # one correspondence per grid_step x grid_step cell
+    grid_step: int = 4  # one correspondence per grid_step x grid_step cell (camera pixels)
     # At most this many textured grid points are tracked (evenly thinned): LK's cost is per point and PnP gains
     # little beyond a few thousand correspondences with ~0.05 px noise.
     max_points: int = 2500
@@ -395,7 +395,7 @@ def photometric_correspondences(
     textured = eig >= cfg.min_eig
 
     # --- grid of candidate render pixels (working grid) ------------------------------------------------------
-    s = int(cfg.grid_step)
+    s = max(1, round(cfg.grid_step / red))  # grid_step camera pixels apart, on whichever grid the flow runs
     vv, uu = np.mgrid[s // 2:Hw:s, s // 2:Ww:s]
     uu, vv = uu.ravel(), vv.ravel()
     stats["min_matches"], stats["min_inliers"] = min_counts(int(uu.size), cfg)

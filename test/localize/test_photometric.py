@@ -224,13 +224,13 @@ def test_working_grid_and_counts_follow_the_map_resolution():
     assert working_reduction(2.4, cfg) == pytest.approx(2.4) and working_reduction(9.0, cfg) == cfg.max_reduction
     assert min_counts(4800, cfg) == (cfg.min_matches, cfg.min_inliers)  # a 320x240 grid: the configured counts
     assert min_counts(19200, cfg) == (cfg.min_matches, cfg.min_inliers)  # larger images never ask for more
-    assert min_counts(800, cfg) == (cfg.min_count_floor, cfg.min_count_floor)  # a 2.4x reduced grid: the floor
+    assert min_counts(800, cfg) == (cfg.min_count_floor, cfg.min_count_floor)  # a 160x120 image at step 4: the floor
 
 
 def test_coarse_map_is_aligned_at_its_own_resolution(scene, coarse_map):
     """Ray-cast query against the 4 GSD map, 3 GSD / 0.5° off. The flow runs on a grid reduced ~2.4x (the map's
-    Gaussians 1 px wide there), so the stage gives a pose and all its matches agree. Measured over 3 views: 1.5-1.8
-    GSD / 0.14-0.19° (at the camera's grid instead: 2.1-3.1 GSD / 0.09-0.55°, 10 % outliers); the floor is this
+    Gaussians 1 px wide there), so the stage gives a pose and all its matches agree. Measured over 3 views: 1.4-1.6
+    GSD / 0.06-0.16° (at the camera's grid instead: 2.1-3.1 GSD / 0.09-0.55°, 10 % outliers); the floor is this
     map's own displacement against the truth (module doc: it grows with the discs' size)."""
     world = scene[0]
     T_gt = _pose(world, -2.0, 1.0, 0.0, 0.0)
