@@ -110,7 +110,7 @@ def run_one(prep: dict, prefetch: bool, budget_bytes: int, horizon_s: float) -> 
     images = np.load(prep["frames_path"], mmap_mode="r")
     rss_start = _rss_mb()
     t0 = time.perf_counter()
-    store = MapStore(prep["map_dir"], budget_bytes=budget_bytes)
+    store = MapStore(prep["map_dir"], budget_bytes=budget_bytes, crop_views=True)
     open_s = time.perf_counter() - t0
     loc = Localizer(store, LocalizerConfig())
     tracker = Tracker(loc, PrefetchConfig(enabled=prefetch, horizon_s=horizon_s))

@@ -401,8 +401,11 @@ class MapStore:
     ``with`` block) stops it.
     """
 
-    def __init__(self, map_dir: str | os.PathLike, budget_bytes: int | None = None) -> None:
+    def __init__(self, map_dir: str | os.PathLike, budget_bytes: int | None = None, crop_views: bool = False) -> None:
+        """crop_views: the default of ``gaussians_for_view(crop=...)`` (the localizer's stages call it without):
+        True serves a view only the Gaussians that can touch it, what a map of large cells needs (see there)."""
         self.map_dir = Path(map_dir)
+        self.crop_views = crop_views
         if budget_bytes is not None and budget_bytes <= 0:
             raise MapError(f"budget_bytes must be positive or None, got {budget_bytes}")
         self.budget_bytes = budget_bytes
@@ -893,19 +896,22 @@ class MapStore:
         T_cam_world: np.ndarray,
         max_distance: float | None = None,
         margin_px: float = 32.0,
-        crop: bool = True,
+        crop: bool | None = None,
     ) -> GaussianCloud:
         """The Gaussians that can touch the view (T_cam_world [4, 4]), in cell order then row order (float16
         features; copies, not the cached arrays).
 
-        crop: keep only the Gaussians whose 3.5 σ sphere (beyond the rasterizer's α ≥ 1/255 box) reaches into the
-        frustum grown by margin_px — a render of them is the render of the whole cells, at a fraction of the
-        copying and projection on a large map (cells hundreds of metres wide, a view a few hundred pixels);
-        crop=False: every Gaussian of the cells in view.
+        crop (None: the store's ``crop_views``, off by default): keep only the Gaussians whose 3.5 σ sphere (beyond
+        the rasterizer's α ≥ 1/255 box) reaches into the frustum grown by margin_px — a render of them is the render
+        of the whole cells, at a fraction of the copying and projection on a large map (cells hundreds of metres
+        wide, a view a few hundred pixels); crop=False: every Gaussian of the cells in view. (Not the default yet:
+        the photometric stage estimates the Gaussians' footprint from an evenly thinned sample of the cloud it gets,
+        so a cropped cloud changes its estimate a little, and the poses with it.)
 
         A cell whose load fails is left out (logged, in ``failed_cells``; not retried here, so a corrupt cell does
         not cost a hash of its files on every frame): the view is served from the cells that load. When none of the
         cells in view loads, the MapError of the first is raised."""
+        crop = self.crop_views if crop is None else crop
         ids = self.cells_in_view(camera, T_cam_world, max_distance=max_distance, margin_px=margin_px)
         with self._lock:
             self._in_view = set(ids)

@@ -215,7 +215,7 @@ def render_frames(map_dir: str | os.PathLike, camera: PinholeCamera, poses: list
                   budget_bytes: int | None = None) -> np.ndarray:
     """[F, H, W, 3] uint8 RGB renders of the map's Gaussians at the poses (the flight's images)."""
     out = np.empty((len(poses), camera.height, camera.width, 3), dtype=np.uint8)
-    with MapStore(map_dir, budget_bytes=budget_bytes) as store:
+    with MapStore(map_dir, budget_bytes=budget_bytes, crop_views=True) as store:
         for i, T in enumerate(poses):
             cloud = store.gaussians_for_view(camera, T)
             r = render_cloud(cloud, camera, T, with_rgb=True, with_features=False, backend="numba")

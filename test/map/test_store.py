@@ -242,8 +242,10 @@ def test_gaussians_for_view(map_dir):
     whole = store.gaussians_for_view(CAM, T, crop=False)
     assert len(whole) == 80 and whole.features.dtype == np.float16
     np.testing.assert_array_equal(whole.means, np.concatenate([clouds[0].means, clouds[1].means]))
-    g = store.gaussians_for_view(CAM, T)  # cropped to what can touch the view: a subset, in the same order
+    assert len(store.gaussians_for_view(CAM, T)) == 80  # whole cells by default
+    g = store.gaussians_for_view(CAM, T, crop=True)  # cropped to what can touch the view: a subset, in order
     assert 0 < len(g) < 80
+    assert len(MapStore(path, crop_views=True).gaussians_for_view(CAM, T)) == len(g)
     rows = [int(np.flatnonzero((whole.means == m).all(axis=1))[0]) for m in g.means]
     assert rows == sorted(rows)
     np.testing.assert_array_equal(g.features, whole.features[rows])
@@ -262,7 +264,7 @@ def test_cropped_view_renders_like_the_whole_cells(map_dir):
         target = np.append(eye[:2] + rng.uniform(-4, 4, 2), 0.0)
         T = look_at(eye, target, up=[0, 1, 0])
         whole = store.gaussians_for_view(CAM, T, crop=False)
-        crop = store.gaussians_for_view(CAM, T)
+        crop = store.gaussians_for_view(CAM, T, crop=True)
         if len(whole) == 0:
             continue
         cropped_any += len(crop) < len(whole)
