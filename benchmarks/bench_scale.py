@@ -95,7 +95,7 @@ def prepare(work: Path, quick: bool, speed: float, rate: float) -> dict:
             "disk_bytes": _dir_bytes(map_dir), "num_gaussians": cfg.num_gaussians, "num_cells": cfg.grid ** 2}
 
 
-def run_one(prep: dict, prefetch: bool, budget_bytes: int, horizon_s: float) -> dict:
+def run_one(prep: dict, prefetch: bool, budget_bytes: int, horizon_s: float, stride: int) -> dict:
     """One flight in this process -> per-frame records and summary."""
     import torch
 
@@ -114,14 +114,23 @@ def run_one(prep: dict, prefetch: bool, budget_bytes: int, horizon_s: float) -> 
     open_s = time.perf_counter() - t0
     loc = Localizer(store, LocalizerConfig())
     tracker = Tracker(loc, PrefetchConfig(enabled=prefetch, horizon_s=horizon_s))
-    tracker.start_from_pose(frames[0][0], frames[0][1], cam, why="take-off pose")
+    frames = frames[::stride]
+
+    def start(k: int, why: str) -> None:
+        # the known pose and velocity at take-off: the true poses of frames k - 1 and k seed the motion model
+        tracker.start_from_pose(frames[k - 1][0], frames[k - 1][1], cam, why=why)
+        tracker.motion.update(frames[k][0], frames[k][1])
+
+    start(1, "take-off pose")
     recs, restarts = [], 0
     wall0 = time.perf_counter()
     for i, (stamp, T_gt) in enumerate(frames):
+        if i < 2:
+            continue
         if tracker.state != TRACKING:  # the cold path cannot work on synthetic features: restart, and count it
             restarts += 1
-            tracker.start_from_pose(stamp, T_gt, cam, why="benchmark restart from the true pose")
-        image = np.array(images[i])
+            start(i - 1, "benchmark restart from the true pose")
+        image = np.array(images[i * stride])
         ts = time.perf_counter()
         f = tracker.process(image, cam, stamp)
         te = time.perf_counter()
@@ -197,9 +206,11 @@ def render_md(doc: dict) -> str:
         f"hi2gsloc_ros/synthetic/large_area.py); disk {p['disk_bytes'] / 2**30:.2f} GiB; generation "
         f"{p['generation_s']} s; flight frames rendered in {p['frames_render_s']} s.  ",
         f"Flight: {p['flight_m'] / 1000:.2f} km at {ALTITUDE_M:g} m, {p['speed_mps']:g} m/s, frames at "
-        f"{p['rate_hz']:g} Hz of flight time ({p['num_frames']} frames, 320 x 240), processed back to back by the "
-        "tracker (a 10 Hz flight would be 10x the frames: too slow for this shared CPU in ~20 minutes; the "
-        "tracker's work per frame is the same, the ground moves 10 m between frames instead of 2).  ",
+        f"{p['rate_hz'] / p['stride']:g} Hz of flight time ({runs[0]['frames']} tracked frames, 320 x 240), "
+        "processed back to back by the tracker (a 10 Hz flight would be "
+        f"{10 * p['stride'] / p['rate_hz']:g}x the frames: too slow for this shared CPU in ~20 minutes; the "
+        "tracker's work per frame is the same, the ground moves farther between frames). The motion model is "
+        "seeded with the true poses of the first two frames (take-off pose and velocity).  ",
         f"Budget: {budget_mb:.0f} MiB; prefetch horizon {on['horizon_s']:g} s of flight time.", "",
         "| run | frames | valid | restarts | latency p50 / p99 / max ms | frames with a cell load (p50 / p99 / max ms)"
         " | frames with a demand load | cell loads (demand / prefetch / skipped) | cell load s p50 / max | "
@@ -216,7 +227,8 @@ def render_md(doc: dict) -> str:
             f"{r['open_s']} | {r['median_te_m']} / {r['median_ae_deg']} | {r['wall_s']} |")
     delay = on["paging_delay_ms_p99"]
     lines += [
-        "", "Latency = one `Tracker.process` call (frame 0 excluded: its cells load on demand in both runs). "
+        "", "Latency = one `Tracker.process` call (the first tracked frame excluded: its cells load on demand in both "
+        "runs). "
         "'With a cell load' = frames during which a cell's read (either path) was in progress; a frame's paging "
         "delay = its latency minus the median latency of the frames within ±5 of it that had no load (the shared "
         "machine's noise included). Cell load = read "
@@ -254,13 +266,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed", type=float, default=20.0, help="flight speed m/s")
     ap.add_argument("--rate", type=float, default=2.0, help="frames per second of flight time")
     ap.add_argument("--horizon-s", type=float, default=4.0, help="prefetch horizon (PrefetchConfig default)")
+    ap.add_argument("--stride", type=int, default=1, help="track every stride-th rendered frame (rate / stride Hz)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--run-one", choices=("on", "off"), help=argparse.SUPPRESS)  # one run in a child process
     ap.add_argument("--prep", type=Path, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.run_one:
         prep = json.loads(a.prep.read_text())
-        res = run_one(prep, a.run_one == "on", int(prep["budget_bytes"]), a.horizon_s)
+        res = run_one(prep, a.run_one == "on", int(prep["budget_bytes"]), a.horizon_s, a.stride)
         a.prep.with_name(f"run_{a.run_one}.json").write_text(json.dumps(res))
         return 0
     started = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
@@ -269,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     c = prep["config"]
     map_bytes = prep["num_gaussians"] * (4 * (3 + 4 + 3 + 1 + 3 * (c["sh_degree"] + 1) ** 2) + 2 * c["feature_dim"])
     budget = int(a.budget_mb * 2**20) if a.budget_mb else (int(0.6 * map_bytes) if a.quick else 2 << 30)
-    prep["budget_bytes"], prep["map_bytes"] = budget, map_bytes
+    prep["budget_bytes"], prep["map_bytes"], prep["stride"] = budget, map_bytes, a.stride
     prep_path = a.work / "prep.json"
     prep_path.write_text(json.dumps(prep))
     runs = []
@@ -277,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         log(f"run: prefetch {mode} ({prep['num_frames']} frames, budget {budget / 2**20:.0f} MiB, map "
             f"{map_bytes / 2**20:.0f} MiB)")
         subprocess.run([sys.executable, __file__, "--run-one", mode, "--prep", str(prep_path),
-                        "--horizon-s", str(a.horizon_s)], check=True)
+                        "--horizon-s", str(a.horizon_s), "--stride", str(a.stride)], check=True)
         r = json.loads((a.work / f"run_{mode}.json").read_text())
         log(f"  latency p50/p99 {r['latency_ms_p50']}/{r['latency_ms_p99']} ms, demand-load frames "
             f"{r['frames_with_demand_load']}, resident max {r['resident_mb_max']} MiB, "

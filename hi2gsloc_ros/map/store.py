@@ -832,7 +832,13 @@ class MapStore:
             raise MapError(f"{feat_path}: features are {feats.dtype} {feats.shape}, expected float16 "
                            f"({n}, {self.feature_dim})")
         cloud.features = feats
-        for arr in (cloud.means, cloud.quats, cloud.log_scales, cloud.opacity_logits, cloud.sh):
+        # A column the PLY reader returns as a view keeps the whole vertex record buffer alive (all properties of
+        # every Gaussian, uncounted by nbytes): own copies let it go, so the budget counts what is held.
+        for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
+            arr = getattr(cloud, name)
+            if arr.base is not None:
+                arr = np.array(arr)
+                setattr(cloud, name, arr)
             arr.setflags(write=False)  # the cache shares these arrays between callers
         return cloud
 
