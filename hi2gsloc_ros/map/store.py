@@ -59,7 +59,6 @@ REQUIRED_KEYS = ("format_version", "frame", "extractor", "cameras", "partition",
 REQUIRED_EXTRACTOR_KEYS = ("name", "dim", "input_width", "input_height")
 DEFAULT_FRAME = {"name": "map", "convention": "ENU", "units": "m", "geo_origin": None}
 LOAD_LOG_LENGTH = 10_000  # cell loads remembered in MapStore.load_log
-PREFETCH_NICE = 10  # the prefetch thread's niceness above the process's
 
 log = logging.getLogger(__name__)
 
@@ -784,13 +783,8 @@ class MapStore:
         return None
 
     def _prefetch_loop(self) -> None:
-        # Why: on a small companion computer the tracker and the prefetch share the cores; a background read must
-        # not take CPU from the frame being tracked. Linux applies setpriority to one thread given its native id.
-        try:
-            tid = threading.get_native_id()
-            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + PREFETCH_NICE))
-        except (OSError, AttributeError):  # not Linux, or not permitted: the thread runs at the process priority
-            pass
+        # Not niced: the render path waits for this thread when it needs a cell being read here, and a niced
+        # thread on a busy CPU delayed one frame by 66 s during a background read of a 134 MB cell (bench_scale)
         while True:
             with self._cond:
                 job = None
