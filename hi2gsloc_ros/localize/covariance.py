@@ -3,8 +3,9 @@
 ``gate.pose_covariance`` is σ² (JᵀJ)⁻¹ of the final PnP's inliers: with ~1000 inliers at 0.5 px it says a few
 centimetres, while the poses are off by a fraction of a ground pixel in a way the residuals do not show (the map's
 own bias: its Gaussians, their fitted features and rendered depth, not the matching noise). Measured on the
-benchmarks (benchmarks/bench_covariance.py, results in benchmarks/results/covariance.md) the raw covariance's
-error/σ is ~3-10 and its NEES tens to hundreds: an EKF fusing it would trust the pose far too much.
+benchmarks (benchmarks/bench_covariance.py, results in benchmarks/results/covariance.md) the published raw
+covariance has a median NEES of 10-35 (6 expected) and a vertical error/σ of 2.5-6: an EKF fusing it would trust
+the pose far too much.
 
 The model, per kind of pose ("cold": a cold relocalization, sparse + dense + photometric; "tracking": a tracked
 frame, photometric from the prediction):
@@ -68,16 +69,18 @@ class CovarianceConfig:
     only)."""
 
     enabled: bool = True
+    # fitted on procedural_80m_nadir, aukerman_80m_tilt30, seneca_150m_nadir (40 cold poses)
     cold_inflation: float = 1.0
-    cold_horizontal_gsd: float = 1.0
-    cold_vertical_gsd: float = 1.0
-    cold_roll_pitch_deg: float = 0.1
-    cold_yaw_deg: float = 0.1
+    cold_horizontal_gsd: float = 0.268
+    cold_vertical_gsd: float = 0.37
+    cold_roll_pitch_deg: float = 0.071
+    cold_yaw_deg: float = 0.001  # the Hessian's yaw σ (~0.02°) already covers the yaw errors
+    # fitted on the procedural_150m_nadir and aukerman_150m_tilt30 flights (106 tracked poses)
     tracking_inflation: float = 1.0
-    tracking_horizontal_gsd: float = 1.0
-    tracking_vertical_gsd: float = 1.0
-    tracking_roll_pitch_deg: float = 0.1
-    tracking_yaw_deg: float = 0.1
+    tracking_horizontal_gsd: float = 0.325
+    tracking_vertical_gsd: float = 0.567
+    tracking_roll_pitch_deg: float = 0.085
+    tracking_yaw_deg: float = 0.006
 
     def __post_init__(self) -> None:
         for kind in KINDS:
