@@ -127,7 +127,9 @@ def run_one(prep: dict, prefetch: bool, budget_bytes: int, horizon_s: float, str
     for i, (stamp, T_gt) in enumerate(frames):
         if i < 2:
             continue
-        if tracker.state != TRACKING:  # the cold path cannot work on synthetic features: restart, and count it
+        # the cold path cannot work on synthetic features (and costs minutes and GBs on this map): restart from the
+        # true pose instead, and count it, when the tracker is LOST or its last pose is too old to predict from
+        if tracker.state != TRACKING or tracker.motion.predict(stamp) is None:
             restarts += 1
             start(i - 1, "benchmark restart from the true pose")
         image = np.array(images[i * stride])

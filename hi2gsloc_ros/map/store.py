@@ -783,8 +783,8 @@ class MapStore:
         return None
 
     def _prefetch_loop(self) -> None:
-        # Not niced: the render path waits for this thread when it needs a cell being read here, and a niced
-        # thread on a busy CPU delayed one frame by 66 s during a background read of a 134 MB cell (bench_scale)
+        # Not niced: the render path waits for this thread when it needs a cell being read here; a niced thread
+        # on a busy CPU would make that wait longer (priority inversion)
         while True:
             with self._cond:
                 job = None
