@@ -8,12 +8,12 @@ Reported per run: the stage wall times, and the per-cell time = (cell training +
 Part "fit" (``--fit-map MAP_DIR or PLY``): the feature-fitting step alone on a built map's Gaussians and its
 training images, or on a PLY of trained Gaussians and all images of the COLMAP model (e.g. the Caliterra
 Gaussians trained with the CLI defaults): the views' features are extracted and their blend
-weights rendered once, then the normal equations are summed view by view (before: AᵀA rewritten for every view)
-and in batches (after), and the conjugate gradient runs with scipy's single-threaded sparse product (before) and
-torch's on all threads (after), for the same number of iterations; the solutions are compared.
+weights rendered once and added to the normal equations, then the conjugate gradient runs with scipy's
+single-threaded sparse product (before) and torch's on all threads (after), for the same number of iterations;
+the solutions are compared.
 
 Usage:
-  .venv/bin/python benchmarks/bench_build.py [--work /tmp/bench_build] [--train-iterations 60]
+  .venv/bin/python benchmarks/bench_build.py [--work /tmp/bench_build] [--train-iterations 20]
   .venv/bin/python benchmarks/bench_build.py --part fit --fit-map MAP|PLY --colmap SPARSE --images IMAGES [--views 60]
 Results: benchmarks/results/build.md / build.json (part cells), build_fit.md / build_fit.json (part fit).
 """
@@ -98,7 +98,13 @@ def run_cells(a) -> dict:
                "per_cell_s": round(per_cell, 2), "gaussians": rep.num_gaussians}
         print(run, flush=True)
         doc["runs"].append(run)
+        write_cells(doc)  # after every run: a cut-short benchmark keeps what it measured
     return doc
+
+
+def write_cells(doc: dict) -> None:
+    (RESULTS / "build.json").write_text(json.dumps(doc, indent=1))
+    (RESULTS / "build.md").write_text(cells_markdown(doc))
 
 
 def cells_markdown(doc: dict) -> str:
@@ -144,21 +150,7 @@ def run_fit(a) -> dict:
     extractor = cached_extractor("xfeat", "cpu", a.fine_long_edge)
     cfg = FeatureFitConfig()
     ne = NormalEquations(len(cloud), extractor.dim, cfg)
-    # Every view's AᵢᵀAᵢ goes into both sums: the after path (NormalEquations' batched queue) and the before
-    # path (added one at a time into the growing matrix, as before), each timed on its own.
-    times = {"before": 0.0, "after": 0.0, "products": 0.0}
-    before = {"AtA": sp.csr_matrix((len(cloud), len(cloud)))}
-    queue = ne._add_normal
-
-    def both(AtA_i):
-        t0 = time.perf_counter()
-        before["AtA"] = before["AtA"] + AtA_i
-        t1 = time.perf_counter()
-        queue(AtA_i)
-        times["before"] += t1 - t0
-        times["after"] += time.perf_counter() - t1
-
-    ne._add_normal = both
+    t_products = 0.0
     for name in names:
         im = by_name[name]
         v = _View(name, Path(a.images) / name, im.camera_id, model.cameras[im.camera_id], im.T_cam_world)
@@ -167,14 +159,9 @@ def run_fit(a) -> dict:
         out = render_weights(cloud, feats.camera_fine, v.T_cam_world)
         t0 = time.perf_counter()
         ne.add_view(out.weights, feats.fine.to(torch.float16), out.alpha)
-        times["products"] += time.perf_counter() - t0
-        print(f"view {name}: normal matrix {ne._AtA.nnz} + {ne._pending_nnz} queued", flush=True)
-    t0 = time.perf_counter()
+        t_products += time.perf_counter() - t0
+        print(f"view {name}: normal matrix {ne.AtA.nnz} entries", flush=True)
     AtA = ne.AtA
-    times["after"] += time.perf_counter() - t0
-    times["products"] -= times["before"] + times["after"]
-    sum_diff = float(abs(AtA - before["AtA"]).max() / abs(before["AtA"]).max())
-    before.clear()  # one AᵀA less in memory for the solves
     diag = AtA.diagonal()
     idx = np.flatnonzero(diag > 0)
     lam = cfg.regularization * float(diag[idx].mean())
@@ -190,9 +177,7 @@ def run_fit(a) -> dict:
     diff = float(np.abs(rb["X"] - ra["X"]).max() / max(np.abs(rb["X"]).max(), 1e-30))
     return {"date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "machine": machine_info(),
             "command": " ".join(sys.argv), "map": str(a.fit_map), "views": len(names), "gaussians": len(cloud),
-            "fitted": int(idx.size), "normal_nnz": int(AtA.nnz), "sum_before_s": round(times["before"], 2),
-            "sum_after_s": round(times["after"], 2), "products_s": round(times["products"], 2),
-            "sum_max_relative_difference": sum_diff,
+            "fitted": int(idx.size), "normal_nnz": int(AtA.nnz), "accumulate_s": round(t_products, 2),
             "cg": {k: {kk: (round(vv, 3) if isinstance(vv, float) else vv) for kk, vv in v.items() if kk != "X"}
                    for k, v in res.items()},
             "cg_iterations": a.cg_iterations, "max_relative_difference": diff,
@@ -211,12 +196,11 @@ def fit_markdown(doc: dict) -> str:
              f"training views at the CLI's fine grid; normal matrix {doc['normal_nnz']} entries", "",
              "| step | before | after |", "|---|---|---|",
              f"| conjugate gradient, {doc['cg_iterations']} iterations (s) | {cg[b]['seconds']} | "
-             f"{cg[af]['seconds']} |",
-             f"| summing the views' AᵢᵀAᵢ into AᵀA (s) | {doc['sum_before_s']} | {doc['sum_after_s']} |", "",
+             f"{cg[af]['seconds']} |", "",
              f"CG: before = {b}, after = {af}; speed-up {doc['speedup_cg']}x; largest difference of the solutions "
-             f"relative to their largest entry: {doc['max_relative_difference']:.2e}; of the two AᵀA: "
-             f"{doc['sum_max_relative_difference']:.2e}. The per-view products AᵢᵀAᵢ and AᵢᵀY (the same in both) "
-             f"took {doc['products_s']} s; extracting features and rendering the views is not in these times."]
+             f"relative to their largest entry: {doc['max_relative_difference']:.2e}. Adding the views to the normal "
+             f"equations (AᵢᵀAᵢ, AᵢᵀY, unchanged) took {doc['accumulate_s']} s; extracting features and rendering "
+             f"the views is not in these times."]
     return "\n".join(lines) + "\n"
 
 
@@ -224,7 +208,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--part", choices=("cells", "fit"), default="cells")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_build"))
-    ap.add_argument("--train-iterations", type=int, default=60)
+    ap.add_argument("--train-iterations", type=int, default=20)
     ap.add_argument("--fit-map", type=Path)
     ap.add_argument("--colmap", type=Path)
     ap.add_argument("--images", type=Path)
@@ -236,8 +220,6 @@ def main(argv=None) -> int:
     if a.part == "cells":
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # the local Ray instances on loopback only
         doc = run_cells(a)
-        (RESULTS / "build.json").write_text(json.dumps(doc, indent=1))
-        (RESULTS / "build.md").write_text(cells_markdown(doc))
         print(cells_markdown(doc))
     else:
         if not (a.fit_map and a.colmap and a.images):

@@ -87,7 +87,7 @@ class FitResult:
 
 
 class NormalEquations:
-    """Accumulates AᵀA [N, N] (scipy csr, float64; ``AtA``) and AᵀY [N, D] (float64) view by view."""
+    """Accumulates AᵀA [N, N] (scipy csr, float64) and AᵀY [N, D] (float64) view by view."""
 
     def __init__(self, num_gaussians: int, dim: int, config: FeatureFitConfig | None = None) -> None:
         self.n = int(num_gaussians)
@@ -99,9 +99,7 @@ class NormalEquations:
             raise FeatureFittingError(f"prior must be 'zero' or 'splat', got {self.cfg.prior!r}")
         if self.cfg.pixel_stride < 1:
             raise FeatureFittingError(f"pixel_stride must be >= 1, got {self.cfg.pixel_stride}")
-        self._AtA = sp.csr_matrix((self.n, self.n), dtype=np.float64)
-        self._pending: list[sp.coo_matrix] = []  # views' AᵢᵀAᵢ not yet summed into _AtA
-        self._pending_nnz = 0
+        self.AtA = sp.csr_matrix((self.n, self.n), dtype=np.float64)
         self.AtY = np.zeros((self.n, self.dim), np.float64)
         self.col_sum = np.zeros(self.n, np.float64)  # Σ_p w_pj: the splat prior's normaliser
         self.YtY = 0.0  # Σ ||y||², for the relative objective
@@ -153,45 +151,19 @@ class NormalEquations:
         if self.cfg.target == TARGET_ALPHA:
             Y = Y * a[kept, None]
         At = A.T.tocsr()
-        self._add_normal(At @ A)
+        self.AtA = self.AtA + (At @ A)
         self.AtY += At @ Y
         self.col_sum += np.bincount(gid, weights=w, minlength=self.n)
         self.YtY += float((Y * Y).sum())
         self.num_pixels += int(kept.size)
         self.num_pairs += int(rows.size)
-        if self._AtA.nnz + self._pending_nnz > self.cfg.max_normal_nnz and self.AtA.nnz > self.cfg.max_normal_nnz:
+        if self.AtA.nnz > self.cfg.max_normal_nnz:
             raise FeatureFittingError(
                 f"the normal matrix has {self.AtA.nnz} entries after {self.num_views} views, above max_normal_nnz="
                 f"{self.cfg.max_normal_nnz} (~{self.AtA.nnz * 12 / 1e9:.1f} GB); partition the map into more cells "
                 f"or raise the budget"
             )
         return int(kept.size)
-
-    def _add_normal(self, AtA_i: sp.csr_matrix) -> None:
-        """Queue one view's AᵢᵀAᵢ; the queue is summed into AᵀA once it holds as many entries as AᵀA itself.
-        Adding view by view rewrote the whole (growing) AᵀA for every view, which took longer than all the
-        products; summing a batch at once (one COO -> CSR pass) makes that cost grow like log(views), and the
-        queue never holds more than AᵀA's own size."""
-        self._pending.append(AtA_i.tocoo())
-        self._pending_nnz += AtA_i.nnz
-        if self._pending_nnz >= max(self._AtA.nnz, 1 << 20):
-            self._flush()
-
-    def _flush(self) -> None:
-        if not self._pending:
-            return
-        parts = [self._AtA.tocoo(), *self._pending]
-        self._AtA = sp.coo_matrix(
-            (np.concatenate([p.data for p in parts]),
-             (np.concatenate([p.row for p in parts]), np.concatenate([p.col for p in parts]))),
-            shape=(self.n, self.n)).tocsr()  # duplicates are summed
-        self._pending, self._pending_nnz = [], 0
-
-    @property
-    def AtA(self) -> sp.csr_matrix:
-        """Σ_i AᵢᵀAᵢ [N, N] csr float64 over the views added so far."""
-        self._flush()
-        return self._AtA
 
     def solve(self, means: np.ndarray | None = None, x0: np.ndarray | None = None) -> FitResult:
         """Solve for f [N, D]. ``means`` [N, 3] (world) enables the neighbour fill of unconstrained Gaussians."""

@@ -152,20 +152,3 @@ def test_multithreaded_solve_gives_the_single_threaded_result():
     assert it == it_ref and it > 5 and rel <= 1e-8
     np.testing.assert_allclose(X, X_ref, rtol=1e-9, atol=1e-12)
 
-
-def test_batched_normal_matrix_equals_the_view_by_view_sum():
-    # AᵀA is summed in batches (NormalEquations._add_normal); the plain sum of the views' AᵢᵀAᵢ is the reference.
-    rng = np.random.default_rng(6)
-    cloud = random_cloud(rng, 800)
-    ne = NormalEquations(len(cloud), 4, FeatureFitConfig(min_alpha=0.0))
-    ref = sp.csr_matrix((len(cloud), len(cloud)))
-    for i in range(7):
-        out = render_weights(cloud, CAM, pose(i))
-        ne.add_view(out.weights, torch.nn.functional.normalize(torch.randn(4, CAM.height, CAM.width), dim=0),
-                    out.alpha)
-        w = out.weights
-        A = sp.csr_matrix((w.weight.numpy().astype(np.float64), (w.pixel.numpy(), w.gaussian.numpy())),
-                          shape=(CAM.height * CAM.width, len(cloud)))
-        ref = ref + A.T @ A
-    diff = abs(ne.AtA - ref)
-    assert ne.AtA.nnz == ref.nnz and diff.max() <= 1e-12 * abs(ref).max()
