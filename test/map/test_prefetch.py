@@ -35,7 +35,8 @@ def test_prefetch_loads_the_requested_cells_before_they_are_needed(map_dir):
         store.prefetch([2, 3])
         assert store.wait_prefetch(WAIT_S)
         assert store.loaded_cell_ids == [2, 3]
-        assert [(ld.cell_id, ld.source, ld.error) for ld in store.load_log] == [(2, "prefetch", ""), (3, "prefetch", "")]
+        loads = [(ld.cell_id, ld.source, ld.error) for ld in store.load_log]
+        assert loads == [(2, "prefetch", ""), (3, "prefetch", "")]
         # the render path then finds them resident: no read of its own
         g = store.gaussians_for_view(CAM, nadir(15, 10, 4), crop=False)  # cells 2 and 3
         np.testing.assert_array_equal(g.means, np.concatenate([clouds[2].means, clouds[3].means]))
