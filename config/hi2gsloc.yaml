@@ -45,6 +45,7 @@ map_server:
     memory_budget_mb: 0.0         # 0 = unlimited
     paging_radius_m: 150.0
     preload_all: false
+    crop_views: false
 
 tracker:
   ros__parameters:
@@ -62,6 +63,8 @@ tracker:
     default_rotation_sigma_deg: 1.0
     verify: true                  # cold re-localization of a tracked frame every localizer.tracking.verify_period_s
     use_odometry: false           # predict from nav_msgs/Odometry on topics.odometry (camera_to_base_* extrinsics)
+    prefetch_enabled: true        # page the cells predicted in view over prefetch_horizon_s ahead of the motion
+    prefetch_horizon_s: 4.0
     publish_tf: true              # map -> camera and map -> base_link (map -> odom with use_odometry) on /tf
     base_frame: "base_link"
     odom_frame: "odom"

@@ -6,6 +6,7 @@ map_server:
     memory_budget_mb: 0.0       # resident cell memory budget, MiB; 0 = unlimited (LRU eviction beyond it)
     paging_radius_m: 150.0      # cells within this horizontal distance of the current camera are paged in
     preload_all: false          # load every cell at activate (small maps)
+    crop_views: false           # serve a view only the Gaussians that can touch it
     map_frame: "map"
     diagnostics_period_s: 1.0
     autostart: true             # standalone: configure + activate at start-up

@@ -20,6 +20,8 @@ tracker:
     default_rotation_sigma_deg: 1.0
     verify: true                  # cold re-localization of a tracked frame every localizer.tracking.verify_period_s
     use_odometry: false           # predict from nav_msgs/Odometry on topics.odometry (camera_to_base_* extrinsics)
+    prefetch_enabled: true        # page the cells predicted in view over prefetch_horizon_s ahead of the motion
+    prefetch_horizon_s: 4.0
     odometry_slop_s: 0.05         # max |odometry stamp - image stamp| (prediction and map -> odom)
     # TF on /tf (docs/NODES.md "TF"; needs tf2_msgs, built by make venv): per valid pose map -> camera optical
     # frame (tf_camera) and map -> base_frame, or map -> odom_frame with use_odometry

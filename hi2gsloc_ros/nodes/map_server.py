@@ -52,6 +52,8 @@ def map_server_params() -> list[Param]:
                                         "paged in",
               (0.0, 1.0e5)),
         Param("preload_all", False, "load every cell at activate (small maps) instead of paging on demand"),
+        Param("crop_views", False, "serve a view only the Gaussians that can touch it (renders identical; off by "
+                                   "default: the photometric stage's footprint estimate samples the cloud it gets)"),
         Param("map_frame", "map", "frame id of the map (local ENU, metres)"),
         Param("diagnostics_period_s", 1.0, "period of /diagnostics reports", (0.1, 60.0)),
         Param("autostart", True, "standalone main(): configure and activate at start-up"),
@@ -87,7 +89,7 @@ class MapServer(ReleasingLifecycleNode):
                 raise ValueError("parameter map_dir is empty: set it to a map directory built by hi2gsloc-build-map")
             from hi2gsloc_ros.map.store import MapStore
 
-            self.store = MapStore(map_dir, budget_bytes=budget)
+            self.store = MapStore(map_dir, budget_bytes=budget, crop_views=self.p["crop_views"])
         except Exception as e:  # MapError names the bad file; anything else is reported the same way
             self.error = f"cannot load map {map_dir!r}: {e}"
             self.state = "failed"
@@ -126,6 +128,8 @@ class MapServer(ReleasingLifecycleNode):
             self._map_info_pub = None
         if self.shared is not None and self.shared.map_store is self.store:
             self.shared.map_store = None
+        if self.store is not None:
+            self.store.close()  # joins the prefetch thread (a tracker's paging ahead of the motion)
         self.store = None
         self.paged_cells = []
 

@@ -36,7 +36,7 @@ from nav_msgs.msg import Odometry
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 
 from hi2gsloc_ros.localize.result import VALID
-from hi2gsloc_ros.localize.tracking import TrackedFrame, Tracker
+from hi2gsloc_ros.localize.tracking import PrefetchConfig, TrackedFrame, Tracker
 from hi2gsloc_ros.nodes.common import (
     POSE_QOS,
     SENSOR_QOS,
@@ -82,6 +82,10 @@ def tracker_params() -> list[Param]:
                                        "prediction and map -> odom on /tf)", (0.0, 1.0)),
         Param("topics.odometry", "/hi2gsloc/odometry", "topic name for odometry (nav_msgs/Odometry: base_link "
                                                        "pose in an odometry frame)"),
+        Param("prefetch_enabled", True, "page the map cells the motion model predicts in view over "
+                                        "prefetch_horizon_s in a background thread, ahead of the motion"),
+        Param("prefetch_horizon_s", 4.0, "how far ahead the prefetch looks (s); cover a cell's load time at the "
+                                         "vehicle's speed", (0.0, 60.0)),
     ]
 
 
@@ -121,7 +125,8 @@ class TrackerNode(SparseLocalizerNode):
         if self.p["use_odometry"]:
             self._subs.append(self.create_subscription(Odometry, self.p["topics.odometry"], self._on_odometry,
                                                        SENSOR_QOS))
-        self.tracker = Tracker(self.localizer)
+        self.tracker = Tracker(self.localizer, PrefetchConfig(enabled=self.p["prefetch_enabled"],
+                                                              horizon_s=self.p["prefetch_horizon_s"]))
         self._cold = LatestOnlyWorker(f"{NODE_NAME}_cold", self._process_cold, self._cold_error)
         return TransitionCallbackReturn.SUCCESS
 
@@ -142,6 +147,8 @@ class TrackerNode(SparseLocalizerNode):
 
     def release(self) -> None:
         super().release()
+        if self.tracker is not None:
+            self.tracker.close()  # withdraws its prefetch request; the store may be shared with other nodes
         self.tracker = None
         with self._backlog_lock:
             self._backlog.clear()
