@@ -14,6 +14,7 @@ import logging
 import math
 from dataclasses import dataclass, field
 
+from hi2gsloc_ros.localize.covariance import CovarianceConfig
 from hi2gsloc_ros.localize.matching import MATCHERS, SUBPIXEL_METHODS
 from hi2gsloc_ros.localize.photometric import PhotometricConfig
 from hi2gsloc_ros.localize.pnp import BACKENDS as PNP_BACKENDS
@@ -211,6 +212,8 @@ class LocalizerConfig:
     photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
     gate: GateConfig = field(default_factory=GateConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    # the published covariance: the PnP Hessian's calibrated against measured errors (bench_covariance.py)
+    covariance: CovarianceConfig = field(default_factory=CovarianceConfig)
 
     def __post_init__(self) -> None:
         _check(self.pnp_backend in PNP_BACKENDS, f"pnp_backend must be one of {PNP_BACKENDS}, got {self.pnp_backend!r}")

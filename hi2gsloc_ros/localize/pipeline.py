@@ -25,6 +25,7 @@ import torch
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.geometry.poses import camera_center
 from hi2gsloc_ros.localize.config import LocalizerConfig, LocalizerError
+from hi2gsloc_ros.localize.covariance import calibrated_covariance
 from hi2gsloc_ros.localize.dense import DenseStage
 from hi2gsloc_ros.localize.detector import LandmarkDetector
 from hi2gsloc_ros.localize.features import (
@@ -231,6 +232,7 @@ class Localizer:
                 position_sigma_floor_m=gate.position_sigma_floor_m,
                 rotation_sigma_floor_deg=gate.rotation_sigma_floor_deg,
             )
+            cov = calibrated_covariance(cov, self.gsd_at(T, sparse.camera), "cold", cfg.covariance)
         conf = 0.0
         if decision.status == VALID:
             min_inl = cfg.dense.min_inliers if final is not est else cfg.sparse.min_inliers

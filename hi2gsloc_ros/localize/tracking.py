@@ -45,6 +45,7 @@ import numpy as np
 
 from hi2gsloc_ros.geometry.poses import camera_center, invert_pose, pose_errors
 from hi2gsloc_ros.localize.config import TrackingConfig
+from hi2gsloc_ros.localize.covariance import calibrated_covariance
 from hi2gsloc_ros.localize.features import fine_camera, to_rgb_fine
 from hi2gsloc_ros.localize.gate import pose_confidence, pose_covariance
 from hi2gsloc_ros.localize.pnp import reprojection_errors
@@ -270,6 +271,7 @@ def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt
         cov = pose_covariance(T, p2, p3, cam, pixel_sigma_floor=g.pixel_sigma_floor,
                               position_sigma_floor_m=g.position_sigma_floor_m,
                               rotation_sigma_floor_deg=g.rotation_sigma_floor_deg)
+        cov = calibrated_covariance(cov, localizer.gsd_at(T, cam), "tracking", cfg.covariance)
     conf = pose_confidence(final.num_inliers, final.num_matches, min_inl, g.confidence_count_scale)
     conf *= math.exp(-0.5 * (dt_m / max(limit_m, 1e-6)) ** 2) * math.exp(-0.5 * (dr_deg / max(limit_deg, 1e-6)) ** 2)
     if p2 is not None and len(p2):

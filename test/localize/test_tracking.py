@@ -155,7 +155,8 @@ def test_verifier_resets_a_tracker_on_the_wrong_place(tiny):
     cold = loc.localize(image, TRAIN_CAM)  # the independent cold relocalization of that frame
     assert cold.status == VALID
     why = tracker.verify(NS // 10, cold)
-    assert re.match(r"verifier: the cold relocalization is 4\.\d\d m / ", why) and tracker.state == LOST, why
+    m = re.match(r"verifier: the cold relocalization is (\d+\.\d+) m / ", why)  # the 4 m offset, +- the pose error
+    assert m and abs(float(m.group(1)) - 4.0) < 0.1 and tracker.state == LOST, why
     # agreeing poses keep tracking
     tracker2 = Tracker(loc)
     tracker2.process(image, TRAIN_CAM, 0)
