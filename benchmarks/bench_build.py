@@ -168,8 +168,8 @@ def run_fit(a) -> dict:
     M = (AtA[idx][:, idx] + sp.diags(np.full(idx.size, lam))).tocsr()
     B = ne.AtY[idx]
     res = {}
-    for label, matmul in (("before (scipy, 1 thread)", M.__matmul__), (f"after (torch, {torch.get_num_threads()} "
-                                                                       "threads)", None)):
+    for label, matmul in (("before (scipy, 1 thread)", M.__matmul__), (f"after (scipy in row blocks on "
+                                                                       f"{torch.get_num_threads()} threads)", None)):
         t0 = time.perf_counter()
         X, it, rel = _block_pcg(M, B, a.cg_iterations, 0.0, None, matmul=matmul)
         res[label] = {"seconds": time.perf_counter() - t0, "iterations": it, "relative_residual": rel, "X": X}

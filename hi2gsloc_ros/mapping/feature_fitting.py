@@ -32,8 +32,9 @@ from __future__ import annotations
 
 import logging
 import time
-import warnings
+import weakref
 from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -210,31 +211,40 @@ class NormalEquations:
         return FitResult(features=Xf.astype(np.float16), features_f32=Xf, fitted=fitted, info=info)
 
 
-def sparse_matmul(M: sp.csr_matrix) -> Callable[[np.ndarray], np.ndarray]:
-    """P [N, D] float64 -> M @ P [N, D] float64 on all of torch's threads (``torch.get_num_threads()``).
+def sparse_matmul(M: sp.csr_matrix, threads: int | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    """P [N, D] float64 -> M @ P [N, D] float64 on ``threads`` threads (default ``torch.get_num_threads()``).
 
-    scipy's sparse x dense product runs on one core, and it is most of the conjugate gradient's time; torch's CSR
-    product splits the rows over its threads and gives the same sums (each row is one dot product over the same
-    entries in the same order). The returned function shares M's arrays (no copy when M is float64 csr)."""
+    scipy's sparse x dense product runs on one core, and it is most of the conjugate gradient's time. M is cut
+    into row blocks of equal entry counts, one per thread, and each block's product is scipy's own (which releases
+    the GIL), written into its rows of the result: the same sums in the same order as the one-thread product."""
     M = M.tocsr()
-    index = np.int32 if M.indices.dtype == np.int32 and M.indptr.dtype == np.int32 else np.int64
-    with warnings.catch_warnings():  # "sparse CSR support is in beta": the product used here is long-standing
-        warnings.simplefilter("ignore", UserWarning)
-        T = torch.sparse_csr_tensor(torch.from_numpy(M.indptr.astype(index, copy=False)),
-                                    torch.from_numpy(M.indices.astype(index, copy=False)),
-                                    torch.from_numpy(np.ascontiguousarray(M.data, np.float64)), size=M.shape)
+    k = max(1, int(threads if threads is not None else torch.get_num_threads()))
+    if k == 1 or M.shape[0] < 2 * k:
+        return M.__matmul__
+    cuts = np.searchsorted(M.indptr, np.linspace(0, M.nnz, k + 1)).clip(0, M.shape[0])
+    cuts[0], cuts[-1] = 0, M.shape[0]
+    blocks = [(int(r0), int(r1), M[int(r0):int(r1)]) for r0, r1 in zip(cuts[:-1], cuts[1:]) if r1 > r0]
+    pool = ThreadPoolExecutor(max_workers=len(blocks))
 
     def matmul(P: np.ndarray) -> np.ndarray:
-        return (T @ torch.from_numpy(np.ascontiguousarray(P))).numpy()
+        out = np.empty((M.shape[0], P.shape[1]), np.float64)
 
+        def run(block):
+            r0, r1, Mb = block
+            out[r0:r1] = Mb @ P
+
+        list(pool.map(run, blocks))
+        return out
+
+    weakref.finalize(matmul, pool.shutdown, wait=False)  # the threads end with the function (one solve)
     return matmul
 
 
 def _block_pcg(M: sp.csr_matrix, B: np.ndarray, max_iter: int, tol: float, x0: np.ndarray | None,
                matmul: Callable[[np.ndarray], np.ndarray] | None = None):
     """Jacobi-preconditioned CG on M X = B for every column of B [N, D] at once (M SPD).
-    Returns (X, iterations, max relative residual). ``matmul``: P -> M @ P (default ``sparse_matmul(M)``, on all
-    of torch's threads; ``M.__matmul__`` is scipy's single-threaded product, the reference in the tests).
+    Returns (X, iterations, max relative residual). ``matmul``: P -> M @ P (default ``sparse_matmul(M)``, on
+    torch's thread count; ``M.__matmul__`` is scipy's single-threaded product, the reference in the tests).
 
     Every dense update is in place into preallocated [N, D] buffers and column dot products use einsum: with
     N ~ 1e5..1e6 and D = 64 the temporaries of the naive expressions cost more than the sparse products.

@@ -127,8 +127,8 @@ def test_pixel_stride_and_errors():
 
 
 def test_multithreaded_solve_gives_the_single_threaded_result():
-    # The CG's sparse product runs on torch's threads (feature_fitting.sparse_matmul); scipy's single-threaded
-    # product is the reference. Each row is the same dot product either way, so the solutions agree to rounding.
+    # The CG's sparse product runs in row blocks on several threads (feature_fitting.sparse_matmul); scipy's
+    # single-threaded product is the reference. Each row is the same dot product either way: identical results.
     from hi2gsloc_ros.mapping.feature_fitting import _block_pcg, sparse_matmul
 
     rng = np.random.default_rng(5)
@@ -143,12 +143,13 @@ def test_multithreaded_solve_gives_the_single_threaded_result():
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        np.testing.assert_allclose(sparse_matmul(M)(P), M @ P, rtol=1e-13, atol=1e-13)
+        np.testing.assert_array_equal(sparse_matmul(M)(P), M @ P)
+        np.testing.assert_array_equal(sparse_matmul(M, threads=3)(P), M @ P)
         B = ne.AtY
         X_ref, it_ref, rel_ref = _block_pcg(M, B, 200, 1e-8, None, matmul=M.__matmul__)
         X, it, rel = _block_pcg(M, B, 200, 1e-8, None)
     finally:
         torch.set_num_threads(threads)
     assert it == it_ref and it > 5 and rel <= 1e-8
-    np.testing.assert_allclose(X, X_ref, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(X, X_ref)
 
