@@ -220,6 +220,8 @@ class LocalizingNode(ReleasingLifecycleNode):
         return True
 
     def drop_localizer(self) -> None:
+        if self.shared is None and self.map_store is not None:
+            self.map_store.close()  # this node's own store: join its prefetch thread (the stack's is map_server's)
         self.map_store = None
         self.localizer = None  # the shared one stays alive in SharedResources for the other node
 

@@ -112,6 +112,8 @@ def test_tracker_prefetches_the_cells_ahead_and_tracks_as_without(paged):
 
 def test_predicted_cells_follow_the_motion(paged):
     map_dir = paged[0]
+    # prefetch threads of stores other tests left open idle until those stores close: only new ones count
+    before = {t for t in threading.enumerate() if t.name == "map-prefetch"}
     store = MapStore(map_dir)
     tracker = Tracker(Localizer(store, LocalizerConfig.from_dict({"sparse": {"detector": "xfeat"}})),
                       PrefetchConfig(enabled=False, horizon_s=2.0, steps=4))
@@ -124,7 +126,7 @@ def test_predicted_cells_follow_the_motion(paged):
     far_east = store.cells_in_view(TRAIN_CAM, nadir_pose(-18.0 + 0.8 + 16.0, 0.0, ALTITUDE, math.pi / 2))
     assert ahead[:len(here)] == here  # nearest in time first
     assert set(far_east) <= set(ahead) and set(far_east) - set(here), (here, ahead, far_east)
-    assert not [t for t in threading.enumerate() if t.name == "map-prefetch"]  # off: no thread
+    assert not {t for t in threading.enumerate() if t.name == "map-prefetch"} - before  # off: no thread
     with pytest.raises(ValueError, match="prefetch.steps must be >= 1"):
         PrefetchConfig(steps=0)
     np.testing.assert_allclose(tracker.motion.predict(NS // 10), FLIGHT[1][1], atol=1e-9)

@@ -25,12 +25,15 @@ def map_dir(tmp_path):
     return path, clouds
 
 
-def _prefetch_threads() -> list[threading.Thread]:
-    return [t for t in threading.enumerate() if t.name == "map-prefetch"]
+def _prefetch_threads() -> set[threading.Thread]:
+    """Running prefetch threads. Tests compare against the set from before their store existed: a store another
+    test left open (its daemon thread idles until the store is closed) is not this test's."""
+    return {t for t in threading.enumerate() if t.name == "map-prefetch"}
 
 
 def test_prefetch_loads_the_requested_cells_before_they_are_needed(map_dir):
     path, clouds = map_dir
+    before = _prefetch_threads()
     with MapStore(path) as store:
         store.prefetch([2, 3])
         assert store.wait_prefetch(WAIT_S)
@@ -43,7 +46,7 @@ def test_prefetch_loads_the_requested_cells_before_they_are_needed(map_dir):
         assert len(store.load_log) == 2
         with pytest.raises(MapError, match=r"no cell 9"):
             store.prefetch([9])
-    assert not _prefetch_threads()
+    assert not _prefetch_threads() - before
 
 
 def test_prefetch_stays_within_the_budget_and_keeps_the_needed_cells(map_dir):
@@ -141,11 +144,12 @@ def test_a_load_in_flight_is_neither_visible_nor_read_twice(map_dir):
 
 def test_close_joins_the_thread(map_dir):
     path, _ = map_dir
+    before = _prefetch_threads()
     store = MapStore(path)
     store.prefetch([0, 1, 2, 3])
-    assert len(_prefetch_threads()) == 1
+    assert len(_prefetch_threads() - before) == 1
     store.close()
-    assert not _prefetch_threads()
+    assert not _prefetch_threads() - before
     with pytest.raises(MapError, match=r"prefetch on a closed MapStore"):
         store.prefetch([0])
     assert len(store.load_cell(3)) == 40  # still readable
