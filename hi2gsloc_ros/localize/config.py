@@ -173,6 +173,9 @@ class TrackingConfig:
     # apart (and 1.5x a tracking step's measured time), at most catch_up_max_steps of them, to reach the present
     # before tracking declares itself (see Tracker)
     catch_up_step_s: float = 0.25
+    # A catch-up step predicts with constant velocity over its length: on a curving flight 2 s steps were off by
+    # 17 m / 16 deg (the demo flight after a 9 s cold relocalization), 1 s steps stay within the tracking gate.
+    catch_up_max_step_s: float = 1.0
     catch_up_max_steps: int = 100
     catch_up_max_gap_s: float = 4.0  # a catch-up step may bridge a gap this long (frames never received)
     # The photometric stage while tracking: fewer points and an earlier stop than a cold query's (the prediction
@@ -192,7 +195,8 @@ class TrackingConfig:
         for name in ("min_coverage", "min_inlier_ratio"):
             _check(0.0 <= getattr(self, name) <= 1.0, f"tracking.{name} must be in [0, 1], got {getattr(self, name)}")
         for name in ("correction_gsd", "speed_error_mps", "correction_deg", "rate_error_dps", "max_prediction_s",
-                     "catch_up_step_s", "max_speed_mps", "max_yaw_rate_dps", "converge_px", "catch_up_max_gap_s",
+                     "catch_up_step_s", "catch_up_max_step_s", "max_speed_mps", "max_yaw_rate_dps", "converge_px",
+                     "catch_up_max_gap_s",
                      "verify_period_s", "verify_max_gsd", "verify_max_deg"):
             v = float(getattr(self, name))
             _check(math.isfinite(v) and v >= 0, f"tracking.{name} must be finite and >= 0, got {v}")

@@ -453,7 +453,8 @@ class Tracker:
     def _catch_up(self, stamp_ns: int, frames_after: Callable[[int], list]) -> str:
         """Track from the cold pose at ``stamp_ns`` through the frames that came since (see relocalize), each
         step at least ``catch_up_step_s``, 1.5× the measured time of a tracking step and a third of the lag to the
-        newest frame ahead, so the lag shrinks on every step. -> "" when caught up, else why not."""
+        newest frame ahead (at most ``catch_up_max_step_s``), so the lag shrinks on every step. The first step,
+        with no velocity yet, is the shortest. -> "" when caught up, else why not."""
         last, cost_s = int(stamp_ns), 0.0
         for _step in range(self.config.catch_up_max_steps):
             frames = [f for f in frames_after(last) if f[0] > last]
@@ -462,7 +463,12 @@ class Tracker:
             # a third of the remaining lag (capped at max_prediction_s) shrinks it geometrically; 1.5x the cost of a
             # step keeps the catch-up faster than real time when the lag is small
             lag_s = (frames[-1][0] - last) * 1e-9
-            step_s = max(self.config.catch_up_step_s, 1.5 * cost_s, min(lag_s / 3.0, self.config.max_prediction_s))
+            step_s = max(self.config.catch_up_step_s, 1.5 * cost_s, min(lag_s / 3.0, self.config.catch_up_max_step_s))
+            if self.motion.num_poses < 2:
+                # No velocity yet: the prediction is the cold pose itself, right only over a short step (at 8 m/s
+                # a third of a 9 s lag is 24 m off, beyond what the alignment pulls in); the first step is the
+                # shortest, and the velocity it gives carries the longer steps after it.
+                step_s = self.config.catch_up_step_s
             target = last + int(step_s * 1e9)
             s, image, camera = next((f for f in frames if f[0] >= target), frames[-1])
             # a step may have to bridge a gap (frames a busy process never received): up to catch_up_max_gap_s,
