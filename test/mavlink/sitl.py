@@ -2,7 +2,7 @@
 sends.
 
 The binary is ``$ARDUPILOT_SITL`` or ``<repo>/../shared/sitl/arducopter`` (its parameter file ``copter.parm`` beside
-it; the README there has the build recipe and the commit). :func:`sitl_binary_or_skip_reason` says why the tests
+it; docs/MAVLINK.md has the build recipe and the commit). :func:`sitl_binary_or_skip_reason` says why the tests
 skip when it is absent.
 
 One :class:`ArduPilotSitl` runs one ``arducopter`` process in its own temporary working directory (it writes
@@ -19,6 +19,7 @@ ground-station HEARTBEAT at 1 Hz and, after each boot, asks for the telemetry th
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import re
@@ -29,6 +30,7 @@ import subprocess
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -97,8 +99,8 @@ def sitl_binary_or_skip_reason() -> tuple[Path, str]:
     binary = sitl_binary()
     if not binary.is_file():
         return binary, (f"ArduPilot SITL binary not found at {binary}: build it with the recipe in "
-                        f"../shared/sitl/README.md (ArduCopter, ./waf configure --board sitl && ./waf copter) and "
-                        f"point ARDUPILOT_SITL=/path/to/arducopter at it")
+                        f"docs/MAVLINK.md (ArduCopter, ./waf configure --board sitl && ./waf copter, copter.parm "
+                        f"beside it) and point ARDUPILOT_SITL=/path/to/arducopter at it")
     if not os.access(binary, os.X_OK):
         return binary, f"ArduPilot SITL binary {binary} is not executable"
     if not (binary.parent / "copter.parm").is_file():
@@ -360,6 +362,21 @@ class ArduPilotSitl:
         self.wait_for(lambda: self.messages("EKF_STATUS_REPORT", time.monotonic() - 0.5), timeout,
                       "EKF_STATUS_REPORT telemetry after the reboot")
         return since
+
+
+@contextlib.contextmanager
+def configured_sitl(binary: Path, params: dict) -> Iterator[ArduPilotSitl]:
+    """A started SITL with ``params`` set and rebooted into, EKF3 active; stopped by PID afterwards (also when the
+    set-up or the test fails)."""
+    s = ArduPilotSitl(binary)
+    s.start()
+    try:
+        s.set_params(params)
+        since = s.reboot()
+        s.wait_statustext("EKF3 active", since, 30.0)
+        yield s
+    finally:
+        s.close()
 
 
 # ---------------------------------------------------------------------------------------------- feeding poses

@@ -32,7 +32,7 @@ from .sitl import (
     EKF_CONST_POS_MODE,
     EKF_POSITION_FUSED,
     EXTNAV_PARAMS,
-    ArduPilotSitl,
+    configured_sitl,
     feed_poses,
     ned_of_enu,
     sitl_binary_or_skip_reason,
@@ -58,15 +58,8 @@ FAILURE_TEXT = re.compile(r"(?i)(ext.?nav|visual|viso).*(fail|lost|timeout|unhea
 
 @pytest.fixture(scope="module")
 def sitl():
-    s = ArduPilotSitl(BINARY)
-    s.start()
-    try:
-        s.set_params(EXTNAV_PARAMS)
-        since = s.reboot()
-        s.wait_statustext("EKF3 active", since, 30.0)
+    with configured_sitl(BINARY, EXTNAV_PARAMS) as s:
         yield s
-    finally:
-        s.close()
 
 
 @pytest.fixture

@@ -23,7 +23,7 @@ from .sitl import (
     EKF_CONST_POS_MODE,
     EKF_POSITION_FUSED,
     GPS_INPUT_PARAMS,
-    ArduPilotSitl,
+    configured_sitl,
     feed_poses,
     ned_of_enu,
     sitl_binary_or_skip_reason,
@@ -40,15 +40,8 @@ POSE_ENU = np.array([10.0, 20.0, 5.0])  # 10 m east, 20 m north, 5 m above the m
 
 @pytest.fixture(scope="module")
 def sitl():
-    s = ArduPilotSitl(BINARY)
-    s.start()
-    try:
-        s.set_params(GPS_INPUT_PARAMS)
-        since = s.reboot()
-        s.wait_statustext("EKF3 active", since, 30.0)
+    with configured_sitl(BINARY, GPS_INPUT_PARAMS) as s:
         yield s
-    finally:
-        s.close()
 
 
 def test_gps_input_from_a_geo_referenced_map_is_a_3d_fix_at_our_position(sitl):
