@@ -44,10 +44,16 @@ class FeaturesConfig:
     fine_long_edge: int = 0  # fine-grid long edge in px (matching/render resolution); 0 = the map's (else 640)
     # refuse queries whose fine-pixel angular size differs more than this (either way) from the map's
     max_scale_ratio: float = 4.0
+    # refuse queries with more than this share of clipped pixels (all channels >= 250 or <= 5: over-exposed,
+    # lens covered) before any stage runs: nothing in them can be matched, and a cold relocalization of one
+    # costs seconds the next usable frame then waits for. 1 = off.
+    max_clipped_fraction: float = 0.6
 
     def __post_init__(self) -> None:
         _check(self.fine_long_edge >= 0, f"features.fine_long_edge must be >= 0, got {self.fine_long_edge}")
         _check(self.max_scale_ratio >= 1, f"features.max_scale_ratio must be >= 1, got {self.max_scale_ratio}")
+        _check(0 < self.max_clipped_fraction <= 1,
+               f"features.max_clipped_fraction must be in (0, 1], got {self.max_clipped_fraction}")
 
 
 @dataclass
@@ -100,7 +106,13 @@ class SparseConfig:
 class DenseConfig:
     """Render-and-match iterations (``localize.dense``)."""
 
-    num_iterations: int = 3
+    num_iterations: int = 3  # at most; fewer once an iteration's step is within converged_gsd / converged_deg
+    # Stop iterating once the last iteration moved the camera by <= converged_gsd ground pixels and rotated it by
+    # <= converged_deg: the pose is then inside the photometric stage's capture range, and further iterations stay
+    # at the dense stage's own noise floor (ablation of 2026-12-12, benchmarks/results/localizer.md: with the
+    # photometric stage, 1 iteration was as accurate as 3, at half the time). 0 = always num_iterations.
+    converged_gsd: float = 3.0
+    converged_deg: float = 1.0
     matcher: str = "pmm"  # "pmm" (probabilistic mutual matching) or "mnn" (plain mutual NN, ablation)
     temperature: float = 0.1  # PMM softmax temperature τ
     coarse_threshold: float = 0.0  # min PMM probability (or min cosine for "mnn") of a coarse match
@@ -126,7 +138,8 @@ class DenseConfig:
                f"dense.coarse_source must be one of {COARSE_SOURCES}, got {self.coarse_source!r}")
         for name in ("temperature", "ransac_threshold_px", "ransac_max_iterations", "max_matches"):
             _check(getattr(self, name) > 0, f"dense.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("num_iterations", "min_inliers", "min_matches", "fine_margin_px"):
+        for name in ("num_iterations", "min_inliers", "min_matches", "fine_margin_px", "converged_gsd",
+                     "converged_deg"):
             _check(getattr(self, name) >= 0, f"dense.{name} must be >= 0, got {getattr(self, name)!r}")
         _check(0 < self.ransac_confidence < 1,
                f"dense.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")

@@ -124,7 +124,7 @@ def pmm_log_probabilities(sim: torch.Tensor, temperature: float = 0.1) -> torch.
     s = sim.float() / temperature
     lse_r = torch.logsumexp(s, dim=-1, keepdim=True)
     lse_c = torch.logsumexp(s, dim=-2, keepdim=True)
-    return 2.0 * s - lse_r - lse_c
+    return s.mul_(2.0).sub_(lse_r).sub_(lse_c)  # in place: s is this function's own temporary
 
 
 def pmm_matches(sim: torch.Tensor, temperature: float = 0.1, min_prob: float = 0.0) -> Matches:
@@ -184,14 +184,20 @@ class DenseMatches:
         return int(self.query_uv.shape[0])
 
 
-def _bilinear(fine: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """fine [D, H, W] sampled at continuous pixel coordinates x, y [P] (centres at +0.5) -> [P, D].
-    grid_sample with align_corners=False uses exactly this convention (-1 = left edge of the first pixel)."""
-    _, h, w = fine.shape
-    grid = torch.stack([2.0 * x / w - 1.0, 2.0 * y / h - 1.0], dim=-1)[None, None]  # [1, 1, P, 2]
-    out = torch.nn.functional.grid_sample(fine[None].float(), grid, mode="bilinear", padding_mode="border",
-                                          align_corners=False)
-    return out[0, :, 0].T
+def _bilinear(fine_rows: torch.Tensor, h: int, w: int, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """A fine map as rows fine_rows [H·W, D] (pixel (x, y) is row y·W + x) sampled at continuous pixel
+    coordinates x, y [P] (centres at +0.5) -> [P, D]. The convention of grid_sample(align_corners=False,
+    padding_mode="border"): the sample position x − 0.5 is clamped to [0, W − 1], then bilinear. Four row gathers
+    instead of grid_sample, whose CPU kernel walks the D channels of every point separately (5× slower here)."""
+    ix = (x.float() - 0.5).clamp(0.0, w - 1.0)
+    iy = (y.float() - 0.5).clamp(0.0, h - 1.0)
+    x0, y0 = ix.floor(), iy.floor()
+    wx, wy = (ix - x0)[:, None], (iy - y0)[:, None]
+    x0, y0 = x0.long(), y0.long()
+    x1, y1 = (x0 + 1).clamp(max=w - 1), (y0 + 1).clamp(max=h - 1)
+    top = fine_rows[y0 * w + x0] * (1.0 - wx) + fine_rows[y0 * w + x1] * wx
+    bottom = fine_rows[y1 * w + x0] * (1.0 - wx) + fine_rows[y1 * w + x1] * wx
+    return top * (1.0 - wy) + bottom * wy
 
 
 def _refine_subpixel(
@@ -220,13 +226,16 @@ def _refine_subpixel(
         x0 = xq.float() + 0.5
         y0 = yq.float() + 0.5
         target = _normalize(ref_feat)
+        rows = query_fine.reshape(d, -1).T.float().contiguous()  # [H·W, D]
         delta = torch.zeros(p, 2, device=query_fine.device)
         eye = 1e-6 * torch.eye(2, device=query_fine.device)
         for _ in range(3):
             x, y = x0 + delta[:, 0], y0 + delta[:, 1]
-            f0 = _bilinear(query_fine, x, y)
-            jx = _bilinear(query_fine, x + 0.5, y) - _bilinear(query_fine, x - 0.5, y)
-            jy = _bilinear(query_fine, x, y + 0.5) - _bilinear(query_fine, x, y - 0.5)
+            # the point and its four ±0.5 px neighbours in one sampling call: [5, P, D]
+            xs = torch.stack([x, x + 0.5, x - 0.5, x, x])
+            ys = torch.stack([y, y, y, y + 0.5, y - 0.5])
+            f = _bilinear(rows, h, w, xs.reshape(-1), ys.reshape(-1)).reshape(5, p, d)
+            f0, jx, jy = f[0], f[1] - f[2], f[3] - f[4]
             J = torch.stack([jx, jy], dim=-1)  # [P, D, 2]
             A = J.transpose(1, 2) @ J + eye
             b = (J.transpose(1, 2) @ (target - f0)[..., None])[..., 0]
@@ -334,8 +343,9 @@ def coarse_to_fine_matches(
     # few px, which is what refinement must correct) the in-window argmax sticks to the window border and the
     # fine stage merely reproduces the coarse cell offset. With the margin the true match is inside the search
     # window; mutual NN discards border pixels that are nobody's true match.
-    qn = _normalize(query_fine, dim=0).reshape(d, -1)  # [D, Hq·Wq]
-    rn = _normalize(ref_fine, dim=0).reshape(d, -1)
+    # as rows [H·W, D]: a window gather then reads whole feature vectors (contiguous) instead of D strided planes
+    qn = _normalize(query_fine, dim=0).reshape(d, -1).T.contiguous()  # [Hq·Wq, D]
+    rn = _normalize(ref_fine, dim=0).reshape(d, -1).T.contiguous()
     Wq_f, Hr_f, Wr_f = query_fine.shape[2], ref_fine.shape[1], ref_fine.shape[2]
     side = s + 2 * margin
     ar_s = torch.arange(s, device=dev)
@@ -354,9 +364,9 @@ def coarse_to_fine_matches(
         r_idx = ry.clamp(0, Hr_f - 1) * Wr_f + rx.clamp(0, Wr_f - 1)
         if rvalid_flat is not None:
             r_in &= rvalid_flat[r_idx]
-        fq = qn[:, qy * Wq_f + qx].permute(1, 2, 0)  # [B, s², D]
-        fr = rn[:, r_idx].permute(1, 0, 2)  # [B, D, side²]
-        sim = (fq @ fr).masked_fill(~r_in[:, None, :], _MASKED_SIM)  # [B, s², side²]
+        fq = qn[qy * Wq_f + qx]  # [B, s², D]
+        fr = rn[r_idx].transpose(1, 2)  # [B, D, side²]
+        sim = (fq @ fr).masked_fill_(~r_in[:, None, :], _MASKED_SIM)  # [B, s², side²]
         fm = mutual_matches(sim, method, temperature, fine_threshold)
         if len(fm):
             assert fm.batch is not None  # sim is batched [B, s², side²], so the matches carry their batch index

@@ -3,8 +3,9 @@
 For one query image (all poses ``T_cam_world``, world = map frame):
 1. ``query``: input checks, undistortion, scale check against the map, features on the fine grid.
 2. ``sparse``: L-G.D keypoints, landmark matching, PnP + RANSAC (heading search on canonical-heading maps).
-3. ``dense``, ``dense.num_iterations`` times: render features + depth at the current pose, coarse-to-fine
-   matching, PnP. An iteration that fails keeps the previous pose and records why.
+3. ``dense``, up to ``dense.num_iterations`` times: render features + depth at the current pose, coarse-to-fine
+   matching, PnP. An iteration that fails keeps the previous pose and records why; once an iteration's step is
+   within ``dense.converged_gsd`` / ``dense.converged_deg`` the loop stops (the photometric stage takes over).
 4. ``photometric``: optical flow between the query and the map's RGB render at the refined pose, PnP; a jump
    beyond a few map pixels is refused.
 5. ``gate``: rotation change between consecutive iterates (sparse, dense_1..n, photometric) > 20° → unreliable;
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 
 from hi2gsloc_ros.geometry.camera import PinholeCamera
-from hi2gsloc_ros.geometry.poses import camera_center
+from hi2gsloc_ros.geometry.poses import camera_center, rotation_angle_deg
 from hi2gsloc_ros.localize.config import LocalizerConfig, LocalizerError
 from hi2gsloc_ros.localize.covariance import calibrated_covariance
 from hi2gsloc_ros.localize.dense import DenseStage
@@ -115,7 +116,8 @@ class Localizer:
 
         cfg = self.config
         self.query_input = QueryInput(self.extractor, self.training_camera, self.canonical_heading,
-                                      cfg.features.max_scale_ratio, cfg.sparse.nms_radius, self.device)
+                                      cfg.features.max_scale_ratio, cfg.sparse.nms_radius, self.device,
+                                      cfg.features.max_clipped_fraction)
         self.sparse = SparseStage(self.query_input, self.landmark_positions, self.landmark_features, self.detector,
                                   cfg.sparse, cfg.pnp_backend, cfg.seed)
         self.dense = DenseStage(map_store, cfg.dense, cfg.render_backend, cfg.pnp_backend, cfg.seed, self.device)
@@ -197,10 +199,14 @@ class Localizer:
                 log.warning("%s failed: %s: %s", name, type(e).__name__, e)
                 st, q2, q3 = StageEstimate(name, None, 0, 0, f"{type(e).__name__}: {e}"), None, None
             dense.append(st)
+            converged = False
             if st.T_cam_world is not None:
+                converged = self._dense_converged(T, st.T_cam_world, sparse.features.camera_fine)
                 T, p2, p3 = st.T_cam_world, q2, q3
             timings[name] = _ms(ti)
             dense_total += timings[name]
+            if converged:
+                break
         timings["dense"] = dense_total
 
         photo = None
@@ -240,6 +246,16 @@ class Localizer:
         timings["gate"] = _ms(tg)
         timings["total"] = timings.get("features", 0.0) + timings.get("sparse", 0.0) + _ms(t0)
         return LocalizationResult(decision.status, decision.reason, T, est, dense, timings, conf, cov, photo)
+
+    def _dense_converged(self, T_before: np.ndarray, T_after: np.ndarray, camera: PinholeCamera) -> bool:
+        """True when a dense iteration's step (camera centre and rotation) is within dense.converged_gsd ground
+        pixels and dense.converged_deg; never with converged_gsd 0 (all num_iterations run)."""
+        cfg = self.config.dense
+        if cfg.converged_gsd <= 0:
+            return False
+        step_m = float(np.linalg.norm(camera_center(T_after) - camera_center(T_before)))
+        return (step_m <= cfg.converged_gsd * self.gsd_at(T_after, camera)
+                and rotation_angle_deg(T_before[:3, :3], T_after[:3, :3]) <= cfg.converged_deg)
 
     def gsd_at(self, T_cam_world: np.ndarray, camera: PinholeCamera) -> float:
         """Metres per fine pixel at the map's median ground height below the camera (for pixel-scaled limits).

@@ -1,7 +1,8 @@
 """The query image on its way into the stages: input checks, undistortion, scale check, features.
 
 1. The image must be RGB (or grey) uint8 of the camera's size; a distorted ``CameraModel`` is undistorted first
-   and the pinhole camera keeps the real K (an off-centre principal point is fine).
+   and the pinhole camera keeps the real K (an off-centre principal point is fine). An image that is mostly
+   clipped (over-exposed white or black; ``max_clipped_fraction``) is refused before any stage runs.
 2. Scale check (METHOD.md §8: a silent resolution mismatch once gave a 3000 m error): the angular size of one
    fine pixel of the query, 1 / f_fine, is compared with that of the map's training views; because the fine grid
    is built from each image's own K any resolution works as long as the field of view per fine pixel is
@@ -37,11 +38,14 @@ class QueryInput:
     """Checks and prepares query images for one map (see the module docstring).
 
     extractor: the localizer's FeatureExtractor; training_camera: the map's training camera (None = no scale
-    check); erode_px: the validity mask is eroded by this (features next to the black fill are contaminated).
+    check); erode_px: the validity mask is eroded by this (features next to the black fill are contaminated);
+    max_clipped_fraction: share of clipped pixels beyond which an image is refused (1 = no check).
     """
 
     def __init__(self, extractor, training_camera: PinholeCamera | None, canonical_heading: bool,
-                 max_scale_ratio: float, erode_px: int, device: torch.device) -> None:
+                 max_scale_ratio: float, erode_px: int, device: torch.device,
+                 max_clipped_fraction: float = 1.0) -> None:
+        self.max_clipped_fraction = max_clipped_fraction
         self.extractor = extractor
         self.training_camera = training_camera
         self.canonical_heading = canonical_heading
@@ -62,6 +66,7 @@ class QueryInput:
         if (camera.width, camera.height) != (w, h):
             return None, (f"image is {w}x{h} but its camera is {camera.width}x{camera.height}; "
                           "pass the image's own intrinsics")
+        original = image_rgb  # the exposure check counts the camera's pixels, not undistortion's black fill
         valid = None
         if isinstance(camera, CameraModel):
             if camera.is_distorted:
@@ -73,7 +78,7 @@ class QueryInput:
                 pinhole = camera.pinhole()
         else:
             pinhole = camera
-        reason = self.scale_check(pinhole)
+        reason = self.scale_check(pinhole) or self.exposure_check(original)
         if reason:
             return None, reason
         if valid is None:
@@ -96,6 +101,21 @@ class QueryInput:
         k = 2 * max(1, self.erode_px) + 1
         m = cv2.erode(m, np.ones((k, k), np.uint8))
         return torch.from_numpy(m > 0).to(self.device), ""
+
+    def exposure_check(self, image: np.ndarray) -> str:
+        """'' unless more than max_clipped_fraction of the pixels [H, W(, 3)] are clipped white (every channel
+        >= 250) or black (every channel <= 5); then the reason. Subsampled 4× per axis: the share is what counts."""
+        if self.max_clipped_fraction >= 1.0:
+            return ""
+        sub = image[::4, ::4]
+        lo = sub.max(axis=-1) if sub.ndim == 3 else sub
+        hi = sub.min(axis=-1) if sub.ndim == 3 else sub
+        white, black = float(np.mean(hi >= 250)), float(np.mean(lo <= 5))
+        if white + black > self.max_clipped_fraction:
+            what = "over-exposed" if white >= black else "black"
+            return (f"image is {what}: {100 * white:.0f} % of pixels clipped white, {100 * black:.0f} % black "
+                    f"(limit {100 * self.max_clipped_fraction:.0f} % in all; features.max_clipped_fraction)")
+        return ""
 
     def scale_check(self, camera: PinholeCamera) -> str:
         """'' when the query's fine-pixel angular size is within max_scale_ratio of the map's, else the reason."""

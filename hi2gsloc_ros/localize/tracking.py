@@ -451,40 +451,54 @@ class Tracker:
             self._prefetch_ahead(stamp_ns, camera)
 
     def _catch_up(self, stamp_ns: int, frames_after: Callable[[int], list]) -> str:
-        """Track from the cold pose at ``stamp_ns`` through the frames that came since (see relocalize), each
-        step at least ``catch_up_step_s``, 1.5× the measured time of a tracking step and a third of the lag to the
-        newest frame ahead (at most ``catch_up_max_step_s``), so the lag shrinks on every step. The first step,
-        with no velocity yet, is the shortest. -> "" when caught up, else why not."""
-        last, cost_s = int(stamp_ns), 0.0
-        for _step in range(self.config.catch_up_max_steps):
-            frames = [f for f in frames_after(last) if f[0] > last]
+        """Track from the cold pose at ``stamp_ns`` through the frames that came since (see relocalize). A step is
+        at least ``catch_up_step_s``, 1.5× the measured time of a tracking step and a third of the lag to the
+        newest frame ahead, at most ``catch_up_max_step_s`` and twice the last step that succeeded, so the lag
+        shrinks on every step and the steps grow back gradually after a short one. The first step, with no
+        velocity yet, is the shortest. A step that fails the tracking gate is retried from the same pose at half
+        the length (a turn or an acceleration the constant-velocity prediction missed), down to
+        ``catch_up_step_s``; every try passes the gate on its own. -> "" when caught up, else why not."""
+        cfg = self.config
+        last, cost_s, last_ok_s = int(stamp_ns), 0.0, cfg.catch_up_max_step_s
+        step_s: float | None = None  # set to the retry length after a failed step
+        failed_at: int | None = None  # the frame a failed step reached: its retry takes an earlier one
+        failed_reason = ""
+        for _step in range(cfg.catch_up_max_steps):
+            frames = [f for f in frames_after(last) if f[0] > last and (failed_at is None or f[0] < failed_at)]
             if not frames:
-                return ""
-            # a third of the remaining lag (capped at max_prediction_s) shrinks it geometrically; 1.5x the cost of a
-            # step keeps the catch-up faster than real time when the lag is small
-            lag_s = (frames[-1][0] - last) * 1e-9
-            step_s = max(self.config.catch_up_step_s, 1.5 * cost_s, min(lag_s / 3.0, self.config.catch_up_max_step_s))
-            if self.motion.num_poses < 2:
-                # No velocity yet: the prediction is the cold pose itself, right only over a short step (at 8 m/s
-                # a third of a 9 s lag is 24 m off, beyond what the alignment pulls in); the first step is the
-                # shortest, and the velocity it gives carries the longer steps after it.
-                step_s = self.config.catch_up_step_s
+                return "" if failed_at is None else f"catch-up after the cold pose failed: {failed_reason}"
+            if step_s is None:
+                # a third of the remaining lag shrinks it geometrically; 1.5x the cost of a step keeps the catch-up
+                # faster than real time when the lag is small
+                lag_s = (frames[-1][0] - last) * 1e-9
+                step_s = min(max(1.5 * cost_s, lag_s / 3.0), cfg.catch_up_max_step_s, 2.0 * last_ok_s)
+                step_s = max(step_s, cfg.catch_up_step_s)
+                if self.motion.num_poses < 2:
+                    # No velocity yet: the prediction is the cold pose itself, right only over a short step (at
+                    # 8 m/s a third of a 9 s lag is 24 m off, beyond what the alignment pulls in); the velocity it
+                    # gives carries the longer steps after it.
+                    step_s = cfg.catch_up_step_s
             target = last + int(step_s * 1e9)
             s, image, camera = next((f for f in frames if f[0] >= target), frames[-1])
             # a step may have to bridge a gap (frames a busy process never received): up to catch_up_max_gap_s,
             # gated by what the motion allows over it
-            T_pred = self.motion.predict(s, max_age_s=self.config.catch_up_max_gap_s)
+            T_pred = self.motion.predict(s, max_age_s=cfg.catch_up_max_gap_s)
             if T_pred is None:
                 return f"catch-up: no prediction {(s - last) * 1e-9:.2f} s after the last pose"
             t0 = time.perf_counter()
             r, _, _ = track_frame(self.localizer, image, camera, T_pred, (s - last) * 1e-9, self.motion.num_poses >= 2)
             dt = time.perf_counter() - t0
             cost_s = dt if cost_s == 0.0 else 0.5 * (cost_s + dt)
+            taken_s = (s - last) * 1e-9
             if r.status != VALID or r.T_cam_world is None:
-                return f"catch-up after the cold pose failed: {r.reason}"
+                if taken_s <= cfg.catch_up_step_s * 1.001 or s == frames[0][0]:
+                    return f"catch-up after the cold pose failed: {r.reason}"
+                # retry from the same pose on an earlier frame, half as far
+                step_s, failed_at, failed_reason = max(0.5 * taken_s, cfg.catch_up_step_s), s, r.reason
+                continue
             self.motion.update(s, r.T_cam_world)
-            last = s
-        return f"catch-up did not reach the newest frame in {self.config.catch_up_max_steps} steps"
+            last, last_ok_s, step_s, failed_at = s, taken_s, None, None
+        return f"catch-up did not reach the newest frame in {cfg.catch_up_max_steps} steps"
 
     def process(self, image_rgb: np.ndarray, camera, stamp_ns: int, prior=None, odometry=None) -> TrackedFrame:
         """One frame, synchronously: tracked while TRACKING, cold otherwise (a frame whose tracking fails is not

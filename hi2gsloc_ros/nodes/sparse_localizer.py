@@ -163,7 +163,12 @@ class SparseLocalizerNode(LocalizingNode):
             self.create_subscription(NavSatFix, t("prior_fix"), self._on_prior_fix, SENSOR_QOS),
         ]
         self._worker = LatestOnlyWorker(f"{NODE_NAME}_worker", self._process, self._process_error)
+        # Runs only while images wait for their camera info (reset when one starts waiting, cancelled when none
+        # is left): an idle 20 Hz timer costs the executor thread a wake-up each time, and that thread's Python
+        # work competes with the localizer for the GIL. The node's callbacks share one mutually exclusive group,
+        # so the image callback and this timer never run at the same time.
         self._wait_timer = self.create_timer(0.05, self._expire_waiting)
+        self._wait_timer.cancel()
         self.state = "configured"
         return TransitionCallbackReturn.SUCCESS
 
@@ -208,6 +213,8 @@ class SparseLocalizerNode(LocalizingNode):
             # No camera info for this stamp yet: wait for it (bounded in count and in time).
             for s, (f, _, _) in self._waiting.put(stamp_ns, (frame_id, img, t_recv)):
                 self._pair_and_submit(s, f, None, 0.0, final=True)
+            if self._wait_timer is not None and self._wait_timer.is_canceled():
+                self._wait_timer.reset()
 
     def on_camera_info(self, msg) -> None:
         super().on_camera_info(msg)
@@ -217,6 +224,8 @@ class SparseLocalizerNode(LocalizingNode):
     def _expire_waiting(self) -> None:
         if len(self._waiting):
             self._retry_waiting(expire_before=time.perf_counter() - float(self.p["camera_info_wait_s"]))
+        if not len(self._waiting) and self._wait_timer is not None:
+            self._wait_timer.cancel()
 
     def _retry_waiting(self, expire_before: float | None) -> None:
         """Pair the waiting images again; those that waited longer than camera_info_wait_s fail."""

@@ -102,19 +102,25 @@ def test_accuracy_and_dense_improves_on_sparse(tiny):
         r = loc.localize(render_rgb(tm.cloud, TRAIN_CAM, T), TRAIN_CAM)
         assert r.status == "valid", r.reason
         assert r.sparse is not None and r.sparse.T_cam_world is not None
-        assert len(r.dense) == 3 and all(d.T_cam_world is not None for d in r.dense)
+        # up to dense.num_iterations (3); the loop stops at the first step within converged_gsd / converged_deg
+        assert 1 <= len(r.dense) <= 3 and all(d.T_cam_world is not None for d in r.dense)
+        steps = [pose_errors(a.T_cam_world, b.T_cam_world) for a, b in zip([r.sparse, *r.dense], r.dense)]
+        gsd = loc.gsd_at(r.dense[-1].T_cam_world, TRAIN_CAM)
+        small = [te <= 3.0 * gsd and ae <= 1.0 for te, ae in steps]
+        assert small[-1] or len(r.dense) == 3, steps  # stopped because converged, or ran all
+        assert not any(small[:-1]), steps  # and not later than the first converged step
         te_s, ae_s = pose_errors(r.sparse.T_cam_world, T)
         te, ae = pose_errors(r.T_cam_world, T)
         sparse_te.append(te_s), sparse_ae.append(ae_s), final_te.append(te), final_ae.append(ae)
         # Result plumbing: timings per stage, confidence, covariance with floors.
-        for k in ("features", "sparse", "dense_1", "dense_2", "dense_3", "dense", "gate", "total"):
+        for k in ("features", "sparse", *(f"dense_{i + 1}" for i in range(len(r.dense))), "dense", "gate", "total"):
             assert k in r.timings_ms and r.timings_ms[k] >= 0
         assert r.timings_ms["total"] >= r.timings_ms["dense"]
         assert 0.5 < r.confidence <= 1.0
         assert r.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(r.covariance) > 0)
         assert np.all(np.diag(r.covariance)[:3] >= 0.05**2)
         d = r.to_json_dict("q.png")
-        assert d["status"] == "valid" and len(d["stages"]["dense"]) == 3 and len(d["qvec"]) == 4
+        assert d["status"] == "valid" and len(d["stages"]["dense"]) == len(r.dense) and len(d["qvec"]) == 4
     med_te, med_ae = float(np.median(final_te)), float(np.median(final_ae))
     assert med_te < 3.0 * GSD, (final_te, GSD)  # 0.46 m; measured ~1.8 GSD
     assert med_ae < 0.8, final_ae
@@ -186,6 +192,22 @@ def test_scale_mismatch_and_bad_input_are_refused_with_reasons(tiny):
     assert r.status == "failed" and "uint8" in r.reason
     r = loc.localize(img, "not a camera")
     assert r.status == "failed" and "PinholeCamera or CameraModel" in r.reason
+
+
+def test_clipped_images_are_refused_before_any_stage(tiny):
+    """An over-exposed (or black) frame cannot be matched: refused at once with the share of clipped pixels, so
+    a cold relocalization does not spend seconds on it; a well-exposed image with some clipping still runs."""
+    tm, _, loc = tiny
+    img = render_rgb(tm.cloud, TRAIN_CAM, view_pose(0.0, 0.0, 40.0))
+    white = np.clip(img.astype(np.float32) * 6.0, 0, 255).astype(np.uint8)  # the stream benchmark's blind frames
+    r = loc.localize(white, TRAIN_CAM)
+    assert r.status == "failed" and r.reason.startswith("image is over-exposed: ") and "clipped white" in r.reason
+    assert r.timings_ms.get("sparse", 0.0) == 0.0  # no stage ran
+    r = loc.localize(np.zeros_like(img), TRAIN_CAM)
+    assert r.status == "failed" and r.reason.startswith("image is black: ")
+    partly = img.copy()
+    partly[: img.shape[0] // 3] = 255  # a third blown out (sun glint): still localized
+    assert loc.query_input.exposure_check(partly) == ""
 
 
 def test_prior_radius_restricts_landmarks(tiny):
