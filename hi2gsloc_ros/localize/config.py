@@ -196,6 +196,10 @@ class TrackingConfig:
     max_points: int = 1000
     converge_px: float = 0.25
     warmup_frames: int = 2  # frames after a (re)start whose confidence is halved
+    # A cold relocalization within this time of the last valid pose tries that pose's heading first on a
+    # canonical-heading map (one heading instead of the search over all candidates: ~0.5 s less on the CPU); when
+    # that heading explains too few matches the full search runs as without it. 0 = off.
+    heading_hint_s: float = 30.0
     # Independent verification: a cold relocalization of a tracked frame every verify_period_s; a valid cold
     # pose farther than verify_max_gsd ground pixels / verify_max_deg from the tracked one resets the tracker.
     verify_period_s: float = 10.0
@@ -209,7 +213,7 @@ class TrackingConfig:
             _check(0.0 <= getattr(self, name) <= 1.0, f"tracking.{name} must be in [0, 1], got {getattr(self, name)}")
         for name in ("correction_gsd", "speed_error_mps", "correction_deg", "rate_error_dps", "max_prediction_s",
                      "catch_up_step_s", "catch_up_max_step_s", "max_speed_mps", "max_yaw_rate_dps", "converge_px",
-                     "catch_up_max_gap_s",
+                     "catch_up_max_gap_s", "heading_hint_s",
                      "verify_period_s", "verify_max_gsd", "verify_max_deg"):
             v = float(getattr(self, name))
             _check(math.isfinite(v) and v >= 0, f"tracking.{name} must be finite and >= 0, got {v}")

@@ -50,6 +50,7 @@ from hi2gsloc_ros.localize.features import fine_camera, to_rgb_fine
 from hi2gsloc_ros.localize.gate import pose_confidence, pose_covariance
 from hi2gsloc_ros.localize.pnp import reprojection_errors
 from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID, LocalizationResult, StageEstimate
+from hi2gsloc_ros.localize.sparse import PosePrior
 
 INITIALIZING = "initializing"
 TRACKING = "tracking"
@@ -309,6 +310,7 @@ class Tracker:
         self._lock = threading.RLock()
         self._last_verify_request_ns: int | None = None
         self._tracked: dict[int, np.ndarray] = {}  # stamp -> tracked pose, for verification (bounded)
+        self._last_valid: tuple[int, np.ndarray] | None = None  # (stamp, T_cam_world): the cold path's heading hint
 
     # ------------------------------------------------------------------------------------------------ state
     def _set_state(self, stamp_ns: int, state: str, why: str) -> None:
@@ -323,6 +325,7 @@ class Tracker:
             self.motion.reset()
             self.failures = 0
             self._tracked.clear()
+            self._last_valid = None  # a pose the verifier contradicted is no hint
             self._set_state(stamp_ns, LOST, why)
 
     def predict(self, stamp_ns: int, odometry=None) -> np.ndarray | None:
@@ -381,6 +384,7 @@ class Tracker:
                     result.confidence *= 0.5
                 self.motion.update(stamp_ns, result.T_cam_world)
                 self._tracked[int(stamp_ns)] = result.T_cam_world.copy()
+                self._last_valid = (int(stamp_ns), result.T_cam_world.copy())
                 while len(self._tracked) > 64:
                     self._tracked.pop(next(iter(self._tracked)))
             else:
@@ -405,8 +409,12 @@ class Tracker:
         with self._lock:
             if self.state == LOST:
                 self._set_state(stamp_ns, INITIALIZING, "cold relocalization")
+            if prior is None:
+                prior = self._heading_hint(stamp_ns)
         result = self.localizer.localize(image_rgb, camera, prior)
         with self._lock:
+            if result.status == VALID and result.T_cam_world is not None:
+                self._last_valid = (int(stamp_ns), result.T_cam_world.copy())
             newer = self.motion.last_stamp_ns
             start = (result.status == VALID and result.T_cam_world is not None and self.state != TRACKING
                      and (newer is None or stamp_ns > newer))
@@ -431,6 +439,14 @@ class Tracker:
         if frame.state == TRACKING and last is not None:
             self._prefetch_ahead(last, camera)
         return frame
+
+    def _heading_hint(self, stamp_ns: int) -> PosePrior | None:
+        """The last valid pose as a heading-only prior (no landmark radius) when it is at most heading_hint_s
+        old; the sparse stage tries its heading first and searches all candidates when it explains too little."""
+        last, max_age_s = self._last_valid, self.config.heading_hint_s
+        if last is None or max_age_s <= 0 or abs(stamp_ns - last[0]) > max_age_s * 1e9:
+            return None
+        return PosePrior(T_cam_world=last[1], radius_m=0.0)
 
     def start_from_pose(self, stamp_ns: int, T_cam_world: np.ndarray, camera=None, why: str = "known pose") -> None:
         """(Re)start tracking from a pose known by other means than a cold relocalization (a surveyed take-off

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import collections
 import math
-import os
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -206,11 +205,7 @@ class LatestOnlyWorker(Generic[T]):
     (accepted, replaced) instead of raising once the worker is stopped (a callback racing with cleanup).
     """
 
-    def __init__(self, name: str, handler: Callable[[T], None], on_error: Callable[[T, BaseException], None],
-                 nice: int = 0):
-        """nice: scheduling niceness of the worker thread (Linux: per thread, inherited by the thread pools it
-        starts, e.g. torch's OpenMP team), so a background worker yields the cores to the others."""
-        self._nice = int(nice)
+    def __init__(self, name: str, handler: Callable[[T], None], on_error: Callable[[T, BaseException], None]):
         self._handler = handler
         self._on_error = on_error
         self._pending: T | None = None
@@ -248,11 +243,6 @@ class LatestOnlyWorker(Generic[T]):
             return not self._has_pending and not self.busy
 
     def _run(self) -> None:
-        if self._nice:
-            try:
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self._nice)
-            except (AttributeError, OSError):  # not Linux, or not permitted: the thread runs at normal priority
-                pass
         while True:
             with self._cv:
                 while not self._has_pending and not self._stop:

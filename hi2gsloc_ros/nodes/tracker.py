@@ -63,10 +63,6 @@ NODE_NAME = "tracker"
 ODOMETRY_BUFFER = 512  # odometry messages kept (a few seconds at an autopilot's 50-100 Hz)
 BACKLOG_FRAMES = 64
 BACKLOG_SPACING_S = 0.2  # under the catch-up step: 64 frames hold ~13 s, longer than a cold relocalization
-# The cold path's thread (and the torch thread pool it starts) runs at this niceness: while tracking, the
-# background verification must not take the cores from the frame being tracked (on the 2-core CPU an unniced
-# verification doubled the tracking time, and the poses arrived older than the autopilot's age limit).
-COLD_NICE = 10
 
 
 def tracker_params() -> list[Param]:
@@ -131,7 +127,7 @@ class TrackerNode(SparseLocalizerNode):
                                                        SENSOR_QOS))
         self.tracker = Tracker(self.localizer, PrefetchConfig(enabled=self.p["prefetch_enabled"],
                                                               horizon_s=self.p["prefetch_horizon_s"]))
-        self._cold = LatestOnlyWorker(f"{NODE_NAME}_cold", self._process_cold, self._cold_error, nice=COLD_NICE)
+        self._cold = LatestOnlyWorker(f"{NODE_NAME}_cold", self._process_cold, self._cold_error)
         return TransitionCallbackReturn.SUCCESS
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:

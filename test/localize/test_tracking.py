@@ -188,3 +188,42 @@ def test_cold_relocalization_catches_up_to_the_present(tiny):
     f = lost.relocalize(frames[0][1], TRAIN_CAM, 0, catch_up=lambda s: [(NS // 2, blank, TRAIN_CAM)])
     assert f.result.status == VALID and f.state == LOST and lost.reset_counter == 0
     assert "catch-up after the cold pose failed" in lost.transitions[-1][2]
+
+
+def test_cold_relocalization_after_lost_tries_the_last_heading_first(tiny):
+    """Re-acquisition after LOST (a blind segment, failed frames) hands the last valid pose to the sparse stage as
+    a heading-only prior (no landmark radius: after a kidnap the position is unknown), within heading_hint_s; a
+    caller's prior wins, and a pose the verifier contradicted is no hint."""
+    tm, loc = tiny
+    tracker = Tracker(loc)
+    seen = []
+    real_localize = loc.localize
+
+    def recording_localize(image, camera, prior=None):
+        seen.append(prior)
+        return real_localize(image, camera, prior)
+
+    loc.localize = recording_localize
+    try:
+        T0 = _T(0.0, 0.0, 10.0)
+        f = tracker.relocalize(_frame(tm, T0), TRAIN_CAM, 0)
+        assert f.result.status == VALID and seen == [None]  # nothing known yet: no hint
+        T_first = f.result.T_cam_world
+        tracker.motion.reset()
+        tracker._set_state(NS, LOST, "test: frames failed")
+        f = tracker.relocalize(_frame(tm, _T(2.0, 0.0, 10.0)), TRAIN_CAM, 5 * NS)
+        hint = seen[-1]
+        assert hint is not None and hint.radius_m == 0.0 and hint.position is None
+        assert np.allclose(hint.T_cam_world, T_first)  # the last valid pose: the first cold relocalization's
+        assert f.result.status == VALID
+        # too old: no hint
+        tracker._set_state(6 * NS, LOST, "test")
+        tracker.relocalize(_frame(tm, T0), TRAIN_CAM, int(5 * NS + (tracker.config.heading_hint_s + 1) * NS))
+        assert seen[-1] is None
+        # the verifier's reset forgets it
+        tracker.relocalize(_frame(tm, T0), TRAIN_CAM, 200 * NS)
+        tracker.reset(201 * NS, "verifier: test")
+        tracker.relocalize(_frame(tm, T0), TRAIN_CAM, 202 * NS)
+        assert seen[-1] is None
+    finally:
+        del loc.localize  # the instance attribute: the class method again

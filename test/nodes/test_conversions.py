@@ -1,8 +1,6 @@
 """Message <-> core conversions (no DDS needed) and the node-side plumbing classes."""
 
 import math
-import os
-import sys
 import threading
 import time
 
@@ -188,19 +186,3 @@ def test_latest_only_worker_keeps_newest_and_survives_errors():
     with pytest.raises(RuntimeError, match="stopped"):
         w.submit(5)
 
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is a Linux feature")
-def test_latest_only_worker_nice_lowers_only_its_own_thread():
-    """The tracker's cold path runs niced so that it yields the cores to the tracking path: the niceness is the
-    worker thread's (and what it starts), not the process's."""
-    seen = []
-    own = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
-    w = LatestOnlyWorker("niced", lambda x: seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id())),
-                         lambda item, e: None, nice=5)
-    try:
-        w.submit(1)
-        assert w.wait_idle(5)
-    finally:
-        w.stop()
-    assert seen == [min(own + 5, 19)]
-    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == own
