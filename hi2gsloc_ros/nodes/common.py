@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -439,6 +440,22 @@ class SharedResources:
 
 
 # ---------------------------------------------------------------------------------------------- lifecycle
+# The interpreter's GIL switch interval in a process that runs a localizing node (default 5 ms). The cold path
+# and the tracking path release the GIL at every torch/numba/OpenCV call, and the executor thread (image and
+# camera-info callbacks, validity records, timers) takes it each time and keeps it until it blocks or the
+# interval runs out: with the default, a cold relocalization took 22 s instead of 3 s in a 30 Hz stream, and the
+# tracking path lost every other frame at 10 Hz. Measured with benchmarks/bench_tracking.py on the 2-core CPU,
+# procedural_150m_nadir: 10 Hz 163 -> 225 valid poses of 400, latency p90 242 -> 229 ms; 30 Hz 1 -> 62 valid.
+GIL_SWITCH_INTERVAL_S = 0.0005
+
+
+def shorten_gil_switch_interval() -> None:
+    """Set the process's GIL switch interval to GIL_SWITCH_INTERVAL_S unless it is already shorter (process-wide:
+    called by every localizing node, standalone or in the stack)."""
+    if sys.getswitchinterval() > GIL_SWITCH_INTERVAL_S:
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+
+
 def run_node_main(node_factory: Callable[[], Any], args: list[str] | None = None) -> int:
     """Standalone runner: init, create the node, configure + activate it when it is a lifecycle node with
     ``autostart`` true, spin a MultiThreadedExecutor, shut down cleanly on Ctrl-C. Returns the exit code."""

@@ -19,6 +19,7 @@ from hi2gsloc_ros.nodes.common import (
     SharedResources,
     StageStats,
     declare_params,
+    shorten_gil_switch_interval,
     stats_check,
 )
 from hi2gsloc_ros.nodes.conversions import (
@@ -156,6 +157,7 @@ class LocalizingNode(ReleasingLifecycleNode):
 
     def __init__(self, extra_params: list[Param], shared: SharedResources | None = None, **kwargs: Any):
         super().__init__(self.node_name, **kwargs)
+        shorten_gil_switch_interval()  # the executor thread must not starve the localizer's threads (common.py)
         lp, self._skipped_localizer_params = localizer_params()
         # rclpy keeps the --params-file / -p / stack overrides in _parameter_overrides (no public accessor)
         lp += legacy_localizer_params(self._parameter_overrides)

@@ -186,3 +186,22 @@ def test_latest_only_worker_keeps_newest_and_survives_errors():
     with pytest.raises(RuntimeError, match="stopped"):
         w.submit(5)
 
+
+
+def test_localizing_nodes_shorten_the_gil_switch_interval():
+    """A localizing node sets the process's GIL switch interval to 0.5 ms (the executor thread otherwise holds
+    the GIL up to 5 ms each time the localizer's threads release it), and never lengthens a shorter one."""
+    import sys
+
+    from hi2gsloc_ros.nodes.common import GIL_SWITCH_INTERVAL_S, shorten_gil_switch_interval
+
+    before = sys.getswitchinterval()
+    try:
+        sys.setswitchinterval(0.005)
+        shorten_gil_switch_interval()
+        assert sys.getswitchinterval() == pytest.approx(GIL_SWITCH_INTERVAL_S)
+        sys.setswitchinterval(0.0001)
+        shorten_gil_switch_interval()
+        assert sys.getswitchinterval() == pytest.approx(0.0001)
+    finally:
+        sys.setswitchinterval(before)
