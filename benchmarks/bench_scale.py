@@ -102,8 +102,11 @@ def run_one(prep: dict, prefetch: bool, budget_bytes: int, horizon_s: float, str
     from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig
     from hi2gsloc_ros.localize.tracking import TRACKING, PrefetchConfig, Tracker
     from hi2gsloc_ros.map.store import MapStore
+    from hi2gsloc_ros.nodes.common import shorten_gil_switch_interval
 
     torch.set_num_threads(2)
+    # as in the tracker node's process: the prefetch thread's Python work must not hold the GIL for 5 ms slices
+    shorten_gil_switch_interval()
     cfg = LargeAreaConfig(**{**prep["config"], "camera": config_for(False).camera})
     cam = cfg.camera
     frames, _ = survey_flight(cfg, ALTITUDE_M, prep["speed_mps"], prep["rate_hz"])
