@@ -382,6 +382,7 @@ class _GraphReplayer:
         self.stack = None
         self.executor = None
         self._thread = None
+        self._stopping = threading.Event()
         try:
             self.node = rclpy.create_node("hi2gsloc_replay", context=self.context)
             self.Image, self.CameraInfo, self.Clock = Image, CameraInfo, Clock
@@ -420,7 +421,7 @@ class _GraphReplayer:
     def _spin(self) -> None:
         # spin_once in a loop rather than spin(): an exception raised by some node's callback must not stop the
         # replay's own subscriptions (the frame then just times out and is reported as failed).
-        while self.context.ok():
+        while self.context.ok() and not self._stopping.is_set():
             try:
                 self.executor.spin_once(timeout_sec=0.1)
             except Exception as e:  # noqa: BLE001 - reported, the loop goes on
@@ -510,11 +511,13 @@ class _GraphReplayer:
                 self.stack.shutdown()
             except Exception:
                 pass
+        # The spin thread ends before the executor shuts down (see nodes.common.spin_until for why)
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
         if self.executor is not None:
             self.executor.shutdown(timeout_sec=2.0)
         self.rclpy.try_shutdown(context=self.context)
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
 
 
 def _bag_to_rclpy(ts, msg, msgtype: str, rclpy_type):

@@ -188,7 +188,7 @@ def stream_flight(map_dir: Path, camera, images: np.ndarray, rate_hz: float, *, 
     from sensor_msgs.msg import CameraInfo, Image
 
     from hi2gsloc_ros.formats.image_codec import encode_image_rgb8
-    from hi2gsloc_ros.nodes.common import SENSOR_QOS, VALIDITY_QOS
+    from hi2gsloc_ros.nodes.common import SENSOR_QOS, VALIDITY_QOS, spin_until
     from hi2gsloc_ros.nodes.conversions import ns_to_stamp, stamp_to_ns, validity_record_from_msg
     from hi2gsloc_ros.nodes.stack import Stack
 
@@ -216,7 +216,8 @@ def stream_flight(map_dir: Path, camera, images: np.ndarray, rate_hz: float, *, 
     info_pub = probe.create_publisher(CameraInfo, "/camera/camera_info", SENSOR_QOS)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(probe)
-    spin = threading.Thread(target=ex.spin, daemon=True)
+    stop_spin = threading.Event()
+    spin = threading.Thread(target=spin_until, args=(ex, stop_spin), daemon=True)
     stamps: list[int] = []
     rss_trace: list[tuple[float, float]] = []
     try:
@@ -274,6 +275,9 @@ def stream_flight(map_dir: Path, camera, images: np.ndarray, rate_hz: float, *, 
                       "reset_counter": s.reset_counter, "resets": s.resets}
     finally:
         stack.stop()
+        stop_spin.set()
+        if spin.is_alive():
+            spin.join(5.0)
         ex.shutdown(timeout_sec=2.0)
         probe.destroy_node()
         rclpy.try_shutdown(context=ctx)

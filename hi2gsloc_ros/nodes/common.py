@@ -456,6 +456,15 @@ def shorten_gil_switch_interval() -> None:
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
 
 
+def spin_until(executor, stop: threading.Event, period_s: float = 0.1) -> None:
+    """Spin ``executor`` in this thread until ``stop`` is set or its context shuts down. For an executor that
+    another thread will shut down: rclpy's ``Executor.shutdown`` destroys the executor's guard conditions while a
+    thread inside ``spin()`` may be building its next wait set (AttributeError "'NoneType' object has no attribute
+    'handle'", seen in a test teardown); set ``stop``, join this thread, then shut the executor down."""
+    while not stop.is_set() and executor.context.ok():
+        executor.spin_once(timeout_sec=period_s)
+
+
 def run_node_main(node_factory: Callable[[], Any], args: list[str] | None = None) -> int:
     """Standalone runner: init, create the node, configure + activate it when it is a lifecycle node with
     ``autostart`` true, spin a MultiThreadedExecutor, shut down cleanly on Ctrl-C. Returns the exit code."""

@@ -28,7 +28,7 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 
-from hi2gsloc_ros.nodes.common import SharedResources
+from hi2gsloc_ros.nodes.common import SharedResources, spin_until
 from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
 from hi2gsloc_ros.nodes.map_server import MapServer
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode
@@ -156,6 +156,7 @@ class Stack:
         for node in self.nodes.values():
             self.executor.add_node(node)
         self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
 
     def configure_and_activate(self) -> None:
         """Configure then activate every lifecycle node in order (map first: the others share its MapStore)."""
@@ -177,20 +178,22 @@ class Stack:
 
     def _spin(self) -> None:
         try:
-            self.executor.spin()
+            spin_until(self.executor, self._stopping)
         except ExternalShutdownException:
             pass
 
     def stop(self) -> None:
-        """Stop the executor, then shut the lifecycle nodes down (their workers stop after the current item,
-        resources are released) and destroy them. Safe to call twice. The executor goes first: releasing a node
-        destroys its subscriptions, and rclpy's executor raises InvalidHandle ("destruction was requested") when
-        it meets one while building its wait set in another thread (seen once in the flood test's teardown)."""
-        if self.executor is not None:
-            self.executor.shutdown(timeout_sec=5.0)
+        """Stop the spin thread, shut the executor down, then shut the lifecycle nodes down (their workers stop
+        after the current item, resources are released) and destroy them. Safe to call twice. The executor goes
+        first: releasing a node destroys its subscriptions, and rclpy's executor raises InvalidHandle
+        ("destruction was requested") when it meets one while building its wait set in another thread (seen once
+        in the flood test's teardown). The spin thread ends before the executor shuts down (``spin_until``)."""
+        self._stopping.set()
         if self._thread is not None:
             self._thread.join(10.0)
             self._thread = None
+        if self.executor is not None:
+            self.executor.shutdown(timeout_sec=5.0)
         for node in reversed(list(self.nodes.values())):
             if isinstance(node, LifecycleNode):
                 try:

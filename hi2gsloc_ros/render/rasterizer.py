@@ -17,13 +17,16 @@ One entry point, ``render``; three backends with the same conventions (gsplat 1.
 
 Conventions: ``viewmat`` is world-to-camera (``T_cam_world``) in OpenCV axes (x right, y down, z forward);
 the camera is a ``PinholeCamera`` with its real principal point; the centre of pixel (u, v) is
-(u + 0.5, v + 0.5). Depth is the expected camera z of the Gaussian means, ``Σ w·z / Σ w``, and 0 where the
-accumulated alpha is 0. With frozen geometry, a rendered channel is linear in the per-Gaussian values:
-``out[p] = Σ_j w_pj f_j`` with the weights of ``BlendWeights`` (what feature fitting by least squares needs).
+(u + 0.5, v + 0.5). Depth is ``Σ w·z / Σ w`` (0 where the accumulated alpha is 0) with, per Gaussian, z = the
+camera z where the pixel's ray meets the Gaussian's density maximum (``depth_mode="surface"``, the default: see
+``surface_depth_channels``), or the camera z of its mean (``"centre"``: gsplat's "ED"). With frozen geometry, a
+rendered channel is linear in the per-Gaussian values: ``out[p] = Σ_j w_pj f_j`` with the weights of
+``BlendWeights`` (what feature fitting by least squares needs).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -44,6 +47,11 @@ log = logging.getLogger(__name__)
 
 _BACKENDS = ("auto", "cpu", "torch", "gsplat", "numba")
 _MODES = ("classic", "antialiased")
+_DEPTH_MODES = ("surface", "centre")
+# The surface depth's slope (depth change per unit of normalised image coordinate, in units of the Gaussian's own
+# depth) is clamped here: 3 = a surface seen 72° off its normal. A disc seen edge-on has an unbounded slope and
+# covers next to no pixel; unclamped, its few pixels would get depths far off the surface.
+SURFACE_SLOPE_MAX = 3.0
 
 
 @dataclass(frozen=True)
@@ -202,6 +210,48 @@ def _check_finite(name: str, x: torch.Tensor) -> None:
             raise RasterizerError(f"{name} contains {bad} NaN/inf values")
 
 
+def surface_depth_channels(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
+                           viewmat: torch.Tensor) -> torch.Tensor:
+    """Each Gaussian's depth along the pixel rays, linear in the normalised image coordinates
+    (x, y) = ((u + 0.5 - cx) / fx, (v + 0.5 - cy) / fy): z(x, y) = c + gx·x + gy·y. means [N, 3], quats [N, 4],
+    scales [N, 3] (activated), viewmat [4, 4] -> [N, 3] (c, gx, gy); differentiable.
+
+    The ray r = (x, y, 1) meets the density maximum of a Gaussian (mean μ, A = Σ⁻¹, camera frame) at camera z
+    t(r) = rᵀAμ / rᵀAr; at the ray through the mean, r₀ = μ / μz, t = μz and ∂t/∂(x, y) = -μz² (Aμ)_xy / μᵀAμ.
+    For a flat Gaussian that is the plane of its disc. Why: blending the depths of the means puts a surface of
+    overlapping discs seen at an angle nearer the camera than it is (the nearer discs are in front and blend
+    first): by 0.33 disc spacings at 29° off the normal and 0.76 at 46° (flat discs σ 0.6 spacing, opacity 0.95,
+    measured with this rasterizer), a bias every pose lifted from the depth inherits. With the surface depth the
+    same renders are within 0.01 spacings of the true plane."""
+    from hi2gsloc_ros.render.backend_torch import quat_to_rotmat
+
+    R, t = viewmat[:3, :3], viewmat[:3, 3]
+    m = means @ R.T + t  # [N, 3] camera frame
+    M = R @ quat_to_rotmat(quats)  # [N, 3, 3]: Σ_cam = M diag(s²) Mᵀ, so A = M diag(1/s²) Mᵀ
+    b = torch.einsum("nji,nj->ni", M, m) / scales  # diag(1/s) Mᵀ μ
+    q = (b * b).sum(-1).clamp(min=1e-30)  # μᵀAμ
+    a_mu = torch.einsum("nij,nj->ni", M, b / scales)  # Aμ
+    mz = m[:, 2].clamp(min=1e-6)  # Gaussians behind the camera are culled by every backend; keep them finite
+    g = -(mz * mz)[:, None] * a_mu[:, :2] / q[:, None]
+    lim = (SURFACE_SLOPE_MAX * mz)[:, None]
+    g = torch.maximum(torch.minimum(g, lim), -lim)
+    c = m[:, 2] - (g[:, 0] * m[:, 0] + g[:, 1] * m[:, 1]) / mz
+    return torch.stack([c, g[:, 0], g[:, 1]], dim=1)
+
+
+def _with_surface_depth(out: RenderOutput, camera: PinholeCamera, num_features: int | None) -> RenderOutput:
+    """The render of ``surface_depth_channels`` appended to the features -> depth; the features without them."""
+    assert out.features is not None
+    lin = out.features[..., -3:]
+    dev, dtype = lin.device, lin.dtype
+    x = (torch.arange(int(camera.width), device=dev, dtype=dtype) + 0.5 - float(camera.cx)) / float(camera.fx)
+    y = (torch.arange(int(camera.height), device=dev, dtype=dtype) + 0.5 - float(camera.cy)) / float(camera.fy)
+    z_sum = lin[..., 0] + x[None, :] * lin[..., 1] + y[:, None] * lin[..., 2]
+    depth = z_sum / torch.clamp(out.alpha, min=1e-10)  # as gsplat's "ED": 0 where nothing was blended
+    feats = None if num_features is None else out.features[..., :num_features]
+    return dataclasses.replace(out, features=feats, depth=depth)
+
+
 def render(
     means,
     quats,
@@ -213,6 +263,7 @@ def render(
     colors=None,
     features=None,
     depth: bool = True,
+    depth_mode: str = "surface",
     visibility: bool = False,
     blend_weights: bool = False,
     near_plane: float = 0.01,
@@ -230,7 +281,8 @@ def render(
     ``means`` (float32 or float64).
 
     Returns ``RenderOutput`` with rgb [H, W, 3] (+ (1 - alpha)·background when given), features [H, W, D],
-    depth [H, W] (expected camera z, 0 where alpha is 0), alpha [H, W], visible [N] bool and
+    depth [H, W] (expected camera z, 0 where alpha is 0; ``depth_mode`` "surface" or "centre", see the module
+    docstring), alpha [H, W], visible [N] bool and
     ``BlendWeights`` as requested. Empty sets and sets entirely behind the camera give zero images.
     Raises ``RasterizerError`` naming the bad input.
     """
@@ -238,6 +290,8 @@ def render(
         raise RasterizerError(f"camera must be a PinholeCamera, got {type(camera).__name__}")
     if rasterize_mode not in _MODES:
         raise RasterizerError(f"rasterize_mode must be one of {_MODES}, got {rasterize_mode!r}")
+    if depth_mode not in _DEPTH_MODES:
+        raise RasterizerError(f"depth_mode must be one of {_DEPTH_MODES}, got {depth_mode!r}")
     if not (math.isfinite(near_plane) and near_plane > 0):
         raise RasterizerError(f"near_plane must be finite and > 0, got {near_plane}")
     if not (far_plane > near_plane):
@@ -298,21 +352,29 @@ def render(
                                   "or 'auto', or render under torch.no_grad())")
         if not numba_available():
             raise RasterizerError("backend 'numba' needs the numba package, which does not import here")
+    # The surface depth is rendered as three more feature channels (any backend blends them like features)
+    surface = depth and depth_mode == "surface"
+    num_features = None if features is None else int(features.shape[1])
+    if surface:
+        channels = surface_depth_channels(means, quats, scales, viewmat)
+        features = channels if features is None else torch.cat([features, channels], dim=1)
     kwargs = dict(
-        camera=camera, viewmat=viewmat, colors=colors, features=features, depth=depth, visibility=visibility,
-        blend_weights=blend_weights, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
+        camera=camera, viewmat=viewmat, colors=colors, features=features, depth=depth and not surface,
+        visibility=visibility, blend_weights=blend_weights, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
         antialiased=rasterize_mode == "antialiased", background=background,
     )
     if backend == "gsplat" and not blend_weights:
         from hi2gsloc_ros.render.backend_gsplat import render_gsplat
 
         kwargs.pop("blend_weights")
-        return render_gsplat(means, quats, scales, opacities, **kwargs)
-    if backend == "numba":
+        out = render_gsplat(means, quats, scales, opacities, **kwargs)
+    elif backend == "numba":
         from hi2gsloc_ros.render.backend_numba import render_numba
 
-        return render_numba(means, quats, scales, opacities, **kwargs)
-    return _render_cpu(means, quats, scales, opacities, **kwargs)
+        out = render_numba(means, quats, scales, opacities, **kwargs)
+    else:
+        out = _render_cpu(means, quats, scales, opacities, **kwargs)
+    return _with_surface_depth(out, camera, num_features) if surface else out
 
 
 def _render_cpu(means, quats, scales, opacities, *, camera, viewmat, colors, features, depth, visibility,
@@ -376,7 +438,7 @@ def render_cloud(
 
     Colours come from the SH coefficients up to ``sh_degree`` (default: all the cloud has), view-dependent for
     degree > 0; degree 0 is ``0.5 + C0·dc`` clamped at 0. ``kw`` goes to ``render`` (depth, visibility,
-    blend_weights, near_plane, far_plane, eps2d, rasterize_mode, background, backend).
+    depth_mode, blend_weights, near_plane, far_plane, eps2d, rasterize_mode, background, backend).
     """
     for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
         if not hasattr(cloud, name):

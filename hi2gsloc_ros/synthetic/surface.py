@@ -8,6 +8,7 @@ a tiny scale along the normal, the texture's colour averaged over its cell (SH d
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -106,7 +107,10 @@ def sample_surface_gaussians(
     nearest the camera; on a slope that is always the uphill one, which shifts the rendered texture towards the
     slope by a good part of a disc (0.64 px median at 80 m over the procedural scene, measured against the
     ray-cast images) — a map bias that every pose estimate inherits. Random depths make the front disc random:
-    at 0.75 × spacing the shift drops to 0.15 px; the parallax the jitter adds is random, not a bias."""
+    at 0.75 × spacing the shift drops to 0.15 px; the parallax the jitter adds is random, not a bias. The front
+    disc of a jittered stack is the highest one, though, so the rendered surface would lie above the true one
+    (0.35 × spacing at 0.75, nadir): every disc is lowered by that amount (``jitter_front_offset``) and the
+    rendered surface lies on the true one."""
     if not 0 < opacity < 1:
         raise ValueError(f"opacity must be in (0, 1), got {opacity}")
     if depth_jitter < 0:
@@ -118,7 +122,9 @@ def sample_surface_gaussians(
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     offset = np.zeros((len(x), 3))
     if depth_jitter > 0:
-        offset = n * np.random.default_rng(seed).uniform(-depth_jitter * spacing, depth_jitter * spacing, (len(x), 1))
+        u = np.random.default_rng(seed).uniform(-depth_jitter, depth_jitter, (len(x), 1))
+        front = jitter_front_offset(depth_jitter, scale_factor, opacity, normal_scale_ratio)
+        offset = n * ((u - front) * spacing)
     # Tangent 1: +x projected into the tangent plane (never degenerate: the normal is never horizontal on a
     # height field); tangent 2 completes a right-handed frame with the normal as the local z axis.
     ex = np.array([1.0, 0.0, 0.0])
@@ -147,6 +153,36 @@ def sample_surface_gaussians(
     wm = walls.means
     inside = (wm[:, 0] >= x0) & (wm[:, 0] <= x1) & (wm[:, 1] >= y0) & (wm[:, 1] <= y1)
     return GaussianCloud.concat([ground, walls.subset(np.flatnonzero(inside))])
+
+
+@functools.lru_cache(maxsize=16)
+def jitter_front_offset(depth_jitter: float, scale_factor: float = 0.6, opacity: float = 0.95,
+                        normal_scale_ratio: float = 0.01) -> float:
+    """Where the rendered surface of discs jittered by U(-depth_jitter, depth_jitter) × spacing along their normal
+    lies, in spacings above the plane of their unjittered centres (> 0: nearer the camera). Measured, not derived
+    (alpha compositing of the overlapping discs decides it): the median rendered depth of a 48 × 48 patch of such
+    discs on a plane, seen from straight above with this package's rasterizer. 0 without jitter."""
+    if depth_jitter <= 0:
+        return 0.0
+    import torch
+
+    from hi2gsloc_ros.geometry.camera import PinholeCamera
+    from hi2gsloc_ros.render.rasterizer import render
+
+    n, height_m, f = 48, 100.0, 140.0  # unit spacing; 1.4 px per spacing, about a synthetic map's 1.4 GSD
+    g = np.arange(n) - n / 2 + 0.5
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    z = np.random.default_rng(0).uniform(-depth_jitter, depth_jitter, x.size)
+    k = x.size
+    out = render(torch.tensor(np.stack([x, y, z], axis=1), dtype=torch.float64),
+                 torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64).expand(k, 4),
+                 torch.tensor([[scale_factor, scale_factor, normal_scale_ratio]], dtype=torch.float64).expand(k, 3),
+                 torch.full((k,), float(opacity), dtype=torch.float64),
+                 camera=PinholeCamera(f, f, 32.0, 32.0, 64, 64),
+                 viewmat=torch.tensor([[1.0, 0, 0, 0], [0, -1.0, 0, 0], [0, 0, -1.0, height_m], [0, 0, 0, 1.0]],
+                                      dtype=torch.float64), backend="cpu")
+    solid = out.alpha > 0.85
+    return float(height_m - torch.median(out.depth[solid]))
 
 
 def wall_gaussians(terrain: HeightField, texture: Texture, buildings: list[Building], spacing: float, *,

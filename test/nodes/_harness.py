@@ -21,6 +21,7 @@ from hi2gsloc_ros.formats.image_codec import encode_image_rgb8
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.geometry.poses import look_at
 from hi2gsloc_ros.localize.result import UNRELIABLE, VALID, LocalizationResult, StageEstimate
+from hi2gsloc_ros.nodes.common import spin_until
 from hi2gsloc_ros.nodes.conversions import ns_to_stamp
 
 
@@ -37,12 +38,13 @@ class Graph:
         self._received: dict[str, list] = {}
         self._lock = threading.Lock()
         self.spin_error: BaseException | None = None
+        self._stopping = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
     def _spin(self) -> None:
         try:
-            self.executor.spin()
+            spin_until(self.executor, self._stopping)
         except Exception as e:  # noqa: BLE001 - a callback raised: surface it in the test, not silently
             if self.ctx.ok():
                 self.spin_error = e
@@ -89,9 +91,11 @@ class Graph:
 
     def close(self) -> None:
         # The executor stops first: a node's release() destroys its subscriptions, and a still-spinning rclpy
-        # executor raises InvalidHandle when it meets one being destroyed (the order NodeStack.stop uses too).
-        self.executor.shutdown(timeout_sec=5.0)
+        # executor raises InvalidHandle when it meets one being destroyed; the spin thread ends before the
+        # executor shuts down (spin_until; the order NodeStack.stop uses too).
+        self._stopping.set()
         self._thread.join(10.0)
+        self.executor.shutdown(timeout_sec=5.0)
         for node in self.nodes:
             rel = getattr(node, "release", None)
             if rel is not None:

@@ -170,7 +170,7 @@ def test_gsplat_backend_renders_everything_in_one_call(monkeypatch):
     bg = torch.tensor([0.1, 0.2, 0.3])
     kw = dict(camera=CAM, viewmat=torch.eye(4), colors=colors, features=feats, visibility=True, background=bg,
               near_plane=0.01, far_plane=1e10, eps2d=0.3)
-    a = render(means, quats, scales, opac, backend="cpu", **kw)
+    a = render(means, quats, scales, opac, backend="cpu", depth_mode="centre", **kw)  # gsplat's own "ED" depth
     with torch.no_grad():
         b = rg.render_gsplat(means, quats, scales, opac, depth=True, antialiased=False, **kw)
     assert calls == [(3 + 70 + 1, "RGB+ED")]
@@ -196,7 +196,7 @@ def test_gsplat_backend_gradients_and_the_probe(monkeypatch):
     b_params = [x.clone().requires_grad_(True) for x in (means, quats, scales, opac, colors)]
     common = dict(camera=CAM, viewmat=torch.eye(4), features=None, visibility=True, near_plane=0.01, far_plane=1e10,
                   eps2d=0.3, background=None)
-    a = render(*a_params[:4], colors=a_params[4], backend="cpu", **common)
+    a = render(*a_params[:4], colors=a_params[4], backend="cpu", depth_mode="centre", **common)
     b = rg.render_gsplat(*b_params[:4], colors=b_params[4], depth=True, antialiased=False, **common)
     (a.rgb.sum() + a.depth.sum()).backward()
     (b.rgb.sum() + b.depth.sum()).backward()

@@ -49,9 +49,11 @@ def random_scene(n, seed, dtype=F64, spread=2.0, depth=(3.0, 8.0), scale=(0.05, 
 
 
 def reference_render(means, quats, scales, opac, values, camera, viewmat, eps2d=0.3, antialiased=False,
-                     near=0.01, far=1e10):
+                     near=0.01, far=1e10, depth_mode="centre"):
     """Sequential gsplat 1.5 semantics in numpy float64, independent of the implementation under test:
-    every Gaussian is evaluated at every pixel, front to back, with the exclusive early stop.
+    every Gaussian is evaluated at every pixel, front to back, with the exclusive early stop. depth_mode
+    "surface": each Gaussian's depth at a pixel is its density maximum along the ray, linearised at its mean
+    (from Σ⁻¹ by inversion; see render.rasterizer.surface_depth_channels), the slope clamped at 3 × its depth.
     Returns (values [H, W, D], alpha [H, W], depth [H, W], total weight per Gaussian [N])."""
     means, quats, scales, opac, values = (np.asarray(x, dtype=np.float64) for x in (means, quats, scales, opac,
                                                                                     values))
@@ -79,14 +81,19 @@ def reference_render(means, quats, scales, opac, values, camera, viewmat, eps2d=
         if o < 1 / 255:
             continue
         conic = np.linalg.inv(cov2)
-        items.append((z, i, fx * x / z + cx, fy * y / z + cy, conic, o))
+        zpix = np.full(H * W, z)
+        if depth_mode == "surface":
+            A = np.linalg.inv(cov_c)
+            grad = np.clip(-z * z * (A @ mc)[:2] / (mc @ A @ mc), -3 * z, 3 * z)  # dz / d(normalised x, y)
+            zpix = z + grad[0] * ((px - cx) / fx - x / z) + grad[1] * ((py - cy) / fy - y / z)
+        items.append((z, i, fx * x / z + cx, fy * y / z + cy, conic, o, zpix))
     items.sort(key=lambda it: it[0])
     T = np.ones(H * W)
     done = np.zeros(H * W, bool)
     acc = np.zeros((H * W, values.shape[1]))
     dep = np.zeros(H * W)
     wsum = np.zeros(len(means))
-    for z, i, mx, my, conic, o in items:
+    for _z, i, mx, my, conic, o, zpix in items:
         dx, dy = mx - px, my - py
         sigma = 0.5 * (conic[0, 0] * dx * dx + conic[1, 1] * dy * dy) + conic[0, 1] * dx * dy
         alpha = np.minimum(0.999, o * np.exp(-sigma))
@@ -97,7 +104,7 @@ def reference_render(means, quats, scales, opac, values, camera, viewmat, eps2d=
         blend = take & ~stop
         w = np.where(blend, alpha * T, 0.0)
         acc += w[:, None] * values[i]
-        dep += w * z
+        dep += w * zpix
         wsum[i] += w.sum()
         T = np.where(blend, next_T, T)
     alpha_img = 1 - T
@@ -205,8 +212,9 @@ def test_early_stop_is_exclusive_and_final():
 
 
 # ------------------------------------------------------------------------------- against the reference
-@pytest.mark.parametrize("mode", ["classic", "antialiased"])
-def test_random_scene_matches_sequential_reference(mode):
+@pytest.mark.parametrize("mode, depth_mode", [("classic", "surface"), ("antialiased", "surface"),
+                                              ("classic", "centre")])
+def test_random_scene_matches_sequential_reference(mode, depth_mode):
     means, quats, scales, opac, colors, feats = random_scene(40, seed=7)
     # A few Gaussians far outside the frustum but big enough to reach into the image exercise the clamped
     # Jacobian; one behind the camera and one beyond the far plane must vanish.
@@ -220,9 +228,11 @@ def test_random_scene_matches_sequential_reference(mode):
     viewmat = torch.from_numpy(look_at([0.3, -0.2, -0.5], [0.0, 0.1, 5.0], up=[0.0, -1.0, 0.0]))
     vals = torch.cat([colors, feats], 1)
     out = render(means, quats, scales, opac, camera=CAM, viewmat=viewmat, colors=colors, features=feats,
-                 visibility=True, blend_weights=True, rasterize_mode=mode, far_plane=50.0, backend="cpu")
+                 visibility=True, blend_weights=True, rasterize_mode=mode, far_plane=50.0, backend="cpu",
+                 depth_mode=depth_mode)
     ref_vals, ref_alpha, ref_depth, ref_w = reference_render(means, quats, scales, opac, vals, CAM, viewmat,
-                                                             antialiased=mode == "antialiased", far=50.0)
+                                                             antialiased=mode == "antialiased", far=50.0,
+                                                             depth_mode=depth_mode)
     assert 0.3 < float(out.alpha.mean()) < 0.999
     torch.testing.assert_close(out.rgb, torch.from_numpy(ref_vals[..., :3]), rtol=0, atol=1e-10)
     torch.testing.assert_close(out.features, torch.from_numpy(ref_vals[..., 3:]), rtol=0, atol=1e-10)
@@ -241,6 +251,54 @@ def test_float32_agrees_with_float64():
     assert b.rgb.dtype == torch.float32
     torch.testing.assert_close(b.rgb.double(), a.rgb, rtol=0, atol=2e-5)
     torch.testing.assert_close(b.depth.double(), a.depth, rtol=0, atol=1e-4)
+
+
+def _disc_plane(tilt_rad, jitter=0.0, n=72, seed=0):
+    """n x n flat discs one unit apart on the plane z = 0 (σ 0.6, opacity 0.95: a synthetic map's ground),
+    centres moved along the normal by U(-jitter, jitter), seen from 100 units at tilt_rad off the normal.
+    -> (cloud tensors, camera, viewmat, true depth of the plane per pixel [H, W])."""
+    g = np.arange(n) - n / 2 + 0.5
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    z = np.random.default_rng(seed).uniform(-jitter, jitter, x.size) if jitter else np.zeros(x.size)
+    k = x.size
+    cloud = (torch.tensor(np.stack([x, y, z], axis=1), dtype=F64), torch.tensor([[1.0, 0, 0, 0]] * k, dtype=F64),
+             torch.tensor([[0.6, 0.6, 0.01]] * k, dtype=F64), torch.full((k,), 0.95, dtype=F64))
+    cam = PinholeCamera(140.0, 140.0, 27.0, 21.0, 56, 44)
+    c, s = math.cos(tilt_rad), math.sin(tilt_rad)
+    R = np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]]) @ np.diag([1.0, -1.0, -1.0])
+    axis = R.T @ np.array([0.0, 0.0, 1.0])
+    centre = -axis * (100.0 / -axis[2])
+    V = np.eye(4)
+    V[:3, :3], V[:3, 3] = R, -R @ centre
+    u, v = np.meshgrid(np.arange(56) + 0.5, np.arange(44) + 0.5)
+    rays = np.stack([(u - 27.0) / 140.0, (v - 21.0) / 140.0, np.ones_like(u)], axis=-1) @ R  # world, camera z = 1
+    return cloud, cam, torch.from_numpy(V), -centre[2] / rays[..., 2]
+
+
+@pytest.mark.parametrize("backend", ["cpu", "numba"])
+def test_surface_depth_puts_a_surface_seen_at_an_angle_on_its_plane(backend):
+    """Why the surface depth is the default: blending the depths of the disc centres puts a plane seen 46° off
+    its normal 0.76 disc spacings nearer the camera than it is; the surface depth puts it on the plane."""
+    cloud, cam, V, truth = _disc_plane(0.8)
+    err = {}
+    for mode in ("centre", "surface"):
+        out = render(*cloud, camera=cam, viewmat=V, depth_mode=mode, backend=backend)
+        solid = out.alpha.numpy() > 0.85
+        assert solid.mean() > 0.95
+        err[mode] = out.depth.numpy()[solid] - truth[solid]
+    assert np.median(err["centre"]) < -0.6
+    assert abs(np.median(err["surface"])) < 0.01 and np.percentile(np.abs(err["surface"]), 90) < 0.02
+    # features and colours are unchanged by the three extra channels the surface depth is rendered with
+    feats = torch.randn(len(cloud[0]), 5, dtype=F64)
+    a = render(*cloud, camera=cam, viewmat=V, features=feats, depth_mode="centre", backend=backend)
+    b = render(*cloud, camera=cam, viewmat=V, features=feats, backend=backend)
+    torch.testing.assert_close(b.features, a.features, rtol=0, atol=1e-12)
+    torch.testing.assert_close(b.alpha, a.alpha, rtol=0, atol=0)
+
+
+def test_bad_depth_mode_raises():
+    with pytest.raises(RasterizerError, match="depth_mode must be one of"):
+        render(*one_gaussian((0.0, 0.0, 4.0), 0.1, 0.5), camera=CAM, viewmat=EYE4, depth_mode="median")
 
 
 # ------------------------------------------------------------------------------ weights and visibility

@@ -32,8 +32,18 @@ GEO_ATOL = 1e-10  # alpha / depth: float64 on both sides, different summation or
 
 
 def both(*args, **kw):
-    """(torch backend, numba backend) renders of the same call."""
+    """(torch backend, numba backend) renders of the same call. Depth is the backend's own (the means' depths,
+    float64 in both); the surface depth travels as three float32 feature channels in numba
+    (test_surface_depth_agrees_to_float32_rounding)."""
+    kw.setdefault("depth_mode", "centre")
     return render(*args, backend="cpu", **kw), render(*args, backend="numba", **kw)
+
+
+def test_surface_depth_agrees_to_float32_rounding():
+    means, quats, scales, opac, colors, feats = random_scene(60, seed=21)
+    a, b = both(means, quats, scales, opac, camera=CAM, viewmat=EYE4, colors=colors, features=feats,
+                depth_mode="surface")
+    assert_same_render(a, b, depth_atol=1e-5)  # depths 3-8: float32 channel values, ~1e-7 relative
 
 
 def pair_keys(bw, n):
@@ -162,7 +172,7 @@ def test_float32_matches_torch_backend_float32():
 def test_single_gaussian_footprint_is_the_alpha_cut_region():
     cam = PinholeCamera(100.0, 90.0, 15.3, 12.7, 32, 24)
     z, s, o = 5.0, 0.1, 0.8
-    out = render(*one_gaussian((0.0, 0.0, z), s, o), camera=cam, viewmat=EYE4, backend="numba")
+    out = render(*one_gaussian((0.0, 0.0, z), s, o), camera=cam, viewmat=EYE4, backend="numba", depth_mode="centre")
     var_x = (cam.fx * s / z) ** 2 + 0.3
     var_y = (cam.fy * s / z) ** 2 + 0.3
     uu, vv = np.meshgrid(np.arange(32) + 0.5 - cam.cx, np.arange(24) + 0.5 - cam.cy)
@@ -255,8 +265,7 @@ def test_all_behind_camera_renders_zeros():
 
 def test_alpha_and_depth_only_and_no_depth():
     means, quats, scales, opac, colors, _ = random_scene(30, seed=4)
-    a = render(means, quats, scales, opac, camera=CAM, viewmat=EYE4, backend="cpu")
-    b = render(means, quats, scales, opac, camera=CAM, viewmat=EYE4, backend="numba")
+    a, b = both(means, quats, scales, opac, camera=CAM, viewmat=EYE4)
     assert b.rgb is None and b.features is None and b.visible is None and b.weights is None
     assert_same_render(a, b)
     c = render(means, quats, scales, opac, camera=CAM, viewmat=EYE4, colors=colors, depth=False, backend="numba")

@@ -358,10 +358,11 @@ def test_scene_gaussians_render_like_the_true_surface(tiny) -> None:
     assert np.median(np.abs(out.depth.detach().numpy() - ref.depth)) < 0.2
 
 
-def test_depth_jitter_is_bounded_unbiased_and_seeded() -> None:
-    """Ground Gaussians move along their normal by U(-j, j) x spacing (surface.py: it removes the front-disc
-    bias of overlapping opaque discs); walls are not moved; the same seed gives the same cloud."""
-    from hi2gsloc_ros.synthetic.surface import sample_surface_gaussians
+def test_depth_jitter_is_bounded_seeded_and_renders_on_the_surface() -> None:
+    """Ground Gaussians move along their normal by U(-j, j) x spacing, lowered by jitter_front_offset (surface.py:
+    the jitter removes the texture shift of overlapping opaque discs on slopes, the offset the height its front
+    discs would add); walls are not moved; the same seed gives the same cloud."""
+    from hi2gsloc_ros.synthetic.surface import jitter_front_offset, sample_surface_gaussians
 
     world = build_world(SceneConfig(**{**TINY, "buildings": False}))
     ext = (-20.0, -20.0, 20.0, 20.0)
@@ -373,8 +374,32 @@ def test_depth_jitter_is_bounded_unbiased_and_seeded() -> None:
     d = a.means - flat.means
     along = np.sum(d * normals, axis=1)
     np.testing.assert_allclose(d, along[:, None] * normals, atol=1e-5)  # only along the normal (float32 means)
-    assert np.abs(along).max() <= 0.375 + 1e-5 and abs(along.mean()) < 0.01
-    assert abs(along.std() - 0.375 / np.sqrt(3)) < 0.01  # uniform on [-0.375, 0.375]
+    front = jitter_front_offset(0.75) * 0.5
+    assert 0.1 < front < 0.25  # about 0.35 spacings (measured when it was introduced)
+    assert np.abs(along + front).max() <= 0.375 + 1e-5 and abs(along.mean() + front) < 0.01
+    assert abs(along.std() - 0.375 / np.sqrt(3)) < 0.01  # uniform on [-0.375, 0.375] - front
     np.testing.assert_array_equal(a.sh, flat.sh)  # colours stay those of the cell
     with pytest.raises(ValueError, match="depth_jitter"):
         sample_surface_gaussians(world.terrain, world.texture, ext, 0.5, depth_jitter=-1.0)
+    assert jitter_front_offset(0.0) == 0.0
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 29.0])
+def test_jittered_discs_render_on_their_plane(tilt_deg) -> None:
+    """A plane of discs jittered and lowered as sample_surface_gaussians does (another seed than the one
+    jitter_front_offset measured with) renders on the plane: within 0.03 spacings nadir, 0.06 at 29° off it (seen
+    at an angle the front discs of a jittered stack are a little lower than from above: +0.04, three seeds);
+    unlowered it renders 0.35 spacings above it."""
+    from hi2gsloc_ros.render.rasterizer import render
+    from hi2gsloc_ros.synthetic.surface import jitter_front_offset
+
+    from ..render.test_rasterizer import _disc_plane
+
+    tol = 0.03 if tilt_deg == 0.0 else 0.06
+    for lowered, (lo, hi) in ((False, (-0.45, -0.25)), (True, (-tol, tol))):
+        cloud, cam, V, truth = _disc_plane(math.radians(tilt_deg), jitter=0.75, seed=5)
+        if lowered:
+            cloud[0][:, 2] -= jitter_front_offset(0.75)
+        out = render(*cloud, camera=cam, viewmat=V, backend="cpu")
+        solid = out.alpha.numpy() > 0.85
+        assert lo < float(np.median(out.depth.numpy()[solid] - truth[solid])) < hi
