@@ -145,14 +145,18 @@ def scene_config(spec: dict, num_query: int):
 
 def get_scene(work: Path, spec: dict, num_query: int):
     from hi2gsloc_ros.synthetic.scene import SceneError, generate_scene, load_scene
+    from hi2gsloc_ros.synthetic.surface import jitter_front_offset
 
     d = work / "scenes" / f"{spec.get('scene', spec['name'])}_q{num_query}"
     cfg = scene_config(spec, num_query)
     if (d / "scene.yaml").is_file():
-        cached = yaml.safe_load((d / "scene.yaml").read_text())["gaussians"].get("depth_jitter", 0.0)
-        if cached == cfg.depth_jitter:
+        # scenes from before the jittered discs were lowered (no jitter_front_offset record) are made again
+        g = yaml.safe_load((d / "scene.yaml").read_text())["gaussians"]
+        cached = (g.get("depth_jitter", 0.0), g.get("jitter_front_offset", 0.0 if not g.get("depth_jitter") else None))
+        wanted = (cfg.depth_jitter, round(jitter_front_offset(cfg.depth_jitter), 4))
+        if cached == wanted:
             return load_scene(d), 0.0
-        log(f"{d.name}: made with depth_jitter {cached}, now {cfg.depth_jitter}: regenerating")
+        log(f"{d.name}: made with (depth_jitter, jitter_front_offset) {cached}, now {wanted}: regenerating")
     t = time.perf_counter()
     try:
         info = generate_scene(cfg, d, force=True)

@@ -45,7 +45,7 @@ from hi2gsloc_ros.map.gaussians import write_ply
 from hi2gsloc_ros.synthetic.flight import FlightError, View, lawnmower_overlap, lawnmower_views, query_views
 from hi2gsloc_ros.synthetic.layout import generate_layout
 from hi2gsloc_ros.synthetic.render import Photometric, render_view
-from hi2gsloc_ros.synthetic.surface import default_spacing, sample_surface_gaussians
+from hi2gsloc_ros.synthetic.surface import default_spacing, jitter_front_offset, sample_surface_gaussians
 from hi2gsloc_ros.synthetic.terrain import HeightField, TerrainConfig, make_terrain
 from hi2gsloc_ros.synthetic.texture import Texture, image_extent, procedural_texture, texture_from_image
 
@@ -459,7 +459,9 @@ def _write_yaml(path: Path, info: SceneInfo, world: SceneWorld, config: SceneCon
                    "gsd_m": float(info.gsd_m)},
         "camera": {**info.camera.to_dict(), "pinhole": info.pinhole.to_dict()},
         "gaussians": {"count": int(info.num_gaussians), "spacing_m": float(info.spacing), "sh_degree": 0,
-                      "opacity": config.opacity, "depth_jitter": config.depth_jitter},
+                      "opacity": config.opacity, "depth_jitter": config.depth_jitter,
+                      # what the jittered ground discs were lowered by, in spacings (surface.jitter_front_offset)
+                      "jitter_front_offset": round(jitter_front_offset(config.depth_jitter), 4)},
         "counts": {"train": len(info.train), "query": len(info.queries), "points3D": int(info.num_points3d),
                    "gaussians": int(info.num_gaussians)},
         "render": {"supersample": config.supersample, "photometric_queries": bool(config.photometric)},
