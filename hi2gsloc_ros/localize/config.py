@@ -195,6 +195,11 @@ class TrackingConfig:
     # is within a pixel or two: one round usually converges, and ~1000 flow vectors pin the pose)
     max_points: int = 1000
     converge_px: float = 0.25
+    # A second round starts only if one more round as long as the first ends within this budget from the step's
+    # start (one camera period at 10 Hz; 0 = no budget). A step that overruns the frame period makes the next
+    # frame's gap, and so its correction and its rounds, larger: in the node 130 ms steps settled into 350-450 ms
+    # steps at 0.4 s gaps, every pose older than the bridge's age limit.
+    step_budget_ms: float = 100.0
     warmup_frames: int = 2  # frames after a (re)start whose confidence is halved
     # A cold relocalization within this time of the last valid pose tries that pose's heading first on a
     # canonical-heading map (one heading instead of the search over all candidates: ~0.5 s less on the CPU); when
@@ -213,6 +218,7 @@ class TrackingConfig:
             _check(0.0 <= getattr(self, name) <= 1.0, f"tracking.{name} must be in [0, 1], got {getattr(self, name)}")
         for name in ("correction_gsd", "speed_error_mps", "correction_deg", "rate_error_dps", "max_prediction_s",
                      "catch_up_step_s", "catch_up_max_step_s", "max_speed_mps", "max_yaw_rate_dps", "converge_px",
+                     "step_budget_ms",
                      "catch_up_max_gap_s", "heading_hint_s",
                      "verify_period_s", "verify_max_gsd", "verify_max_deg"):
             v = float(getattr(self, name))

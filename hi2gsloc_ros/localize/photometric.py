@@ -285,8 +285,8 @@ def gaussian_footprint_px(cloud, camera: PinholeCamera, T_cam_world: np.ndarray,
     front = z > 1e-3
     u = camera.fx * Xc[:, 0] / np.where(front, z, 1.0) + camera.cx
     v = camera.fy * Xc[:, 1] / np.where(front, z, 1.0) + camera.cy
-    sc = np.sort(cloud.scales()[pick], axis=1)
-    keep = front & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height) & (cloud.opacities()[pick] >= 0.5)
+    sc = np.sort(np.exp(cloud.log_scales[pick]), axis=1)  # the sample's only: a whole map's exp is ~5 ms a call
+    keep = front & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height) & (cloud.opacity_logits[pick] >= 0)
     if not keep.any():
         return 0.0
     size = np.sqrt(sc[keep, 1] * sc[keep, 2])
@@ -498,6 +498,7 @@ def refine_pose_photometric(
     config: PhotometricConfig | None = None,
     query_valid: np.ndarray | None = None,
     name: str = "photometric",
+    deadline_s: float | None = None,
 ) -> tuple[StageEstimate, dict]:
     """Refine T_init [4, 4] (world-to-camera) by flow against the map's RGB render, PnP + RANSAC on the result.
 
@@ -506,7 +507,9 @@ def refine_pose_photometric(
     (up to config.max_iterations rounds; without render_fn only one round is possible). map_sigma_px: the map's
     Gaussians' size in the view (``gaussian_footprint_px``; absent = align at the camera's resolution).
     query_valid [H, W] bool | None. With several rounds the stage converges or refuses: a last round that still
-    moves the points by more than ``max_final_move_px`` gives no pose.
+    moves the points by more than ``max_final_move_px`` gives no pose. deadline_s: a ``time.perf_counter()`` time;
+    a round after the first starts only when another round as long as the first ends before it (the first round
+    always runs; info["stopped_by_deadline"] says whether rounds were left out).
 
     -> (StageEstimate(name, T or None, num_matches, num_inliers, reason), info). T is None (with the reason)
     when the first round finds no pose; a failure in a later round keeps the previous round's pose and says so
@@ -528,6 +531,9 @@ def refine_pose_photometric(
     for k in range(rounds):
         rinfo: dict = {}
         tr = time.perf_counter()
+        if k > 0 and deadline_s is not None and tr + (tr - t_start) / k > deadline_s:
+            info["stopped_by_deadline"] = True
+            break
         try:
             if k == 0 and rendered is not None:
                 img = rendered
@@ -631,13 +637,14 @@ class PhotometricStage:
     def run(self, image_fine: np.ndarray, camera: PinholeCamera, T_cam_world: np.ndarray,
             query_valid: np.ndarray | None = None, *, overrides: dict | None = None,
             max_shift_m: float | None = None, max_deg: float | None = None, coverage_out: list | None = None,
-            ) -> tuple[StageEstimate, np.ndarray | None, np.ndarray | None]:
+            deadline_s: float | None = None) -> tuple[StageEstimate, np.ndarray | None, np.ndarray | None]:
         """image_fine [Hf, Wf, 3] uint8 on the fine grid of ``camera``. -> (StageEstimate "photometric",
         inlier 2D [M, 2], 3D [M, 3]); the estimate has no pose (and a reason) when it fails or jumps too far.
 
         The tracker overrides some settings (``overrides``: PhotometricConfig fields, e.g. rounds and points) and
         the jump limits (``max_shift_m``, ``max_deg``: what the motion since the last pose allows);
-        ``coverage_out``: gets the share of pixels the first render covers (alpha > 0.5) appended."""
+        ``coverage_out``: gets the share of pixels the first render covers (alpha > 0.5) appended; ``deadline_s``:
+        see ``refine_pose_photometric``."""
         cfg = self.config
         if overrides:
             cfg = dataclasses.replace(cfg, **overrides)
@@ -661,7 +668,7 @@ class PhotometricStage:
 
         try:
             st, info = refine_pose_photometric(image_fine, camera, T_cam_world, render_fn=render_rgb, config=cfg,
-                                               query_valid=query_valid)
+                                               query_valid=query_valid, deadline_s=deadline_s)
         except (ValueError, RuntimeError, PhotometricError) as e:  # never let this stage end the query
             return StageEstimate("photometric", None, 0, 0, f"{type(e).__name__}: {e}"), None, None
         if st.T_cam_world is None:

@@ -218,12 +218,14 @@ def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt
     limit_m = tc.correction_gsd * gsd + speed * max(dt_s, 0.0)
     limit_deg = tc.correction_deg + rate * max(dt_s, 0.0)
     coverage: list[float] = []
+    deadline = t0 + tc.step_budget_ms * 1e-3 if tc.step_budget_ms > 0 else None
 
     def run_photometric(T_from):
         tp = time.perf_counter()
         st, p2, p3 = localizer.photometric.run(
             image_fine, cam, T_from, qvalid, max_shift_m=limit_m, max_deg=limit_deg, coverage_out=coverage,
-            overrides={"max_iterations": tc.rounds, "max_points": tc.max_points, "converge_px": tc.converge_px})
+            overrides={"max_iterations": tc.rounds, "max_points": tc.max_points, "converge_px": tc.converge_px},
+            deadline_s=deadline)
         timings["photometric"] = timings.get("photometric", 0.0) + _ms(tp)
         return st, p2, p3
 

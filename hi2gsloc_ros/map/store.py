@@ -899,7 +899,8 @@ class MapStore:
         crop: bool | None = None,
     ) -> GaussianCloud:
         """The Gaussians that can touch the view (T_cam_world [4, 4]), in cell order then row order (float16
-        features; copies, not the cached arrays).
+        features). Several cells: a copy; one cell, uncropped: the cached cell itself (callers read it, never
+        write it).
 
         crop (None: the store's ``crop_views``, off by default): keep only the Gaussians whose 3.5 σ sphere (beyond
         the rasterizer's α ≥ 1/255 box) reaches into the frustum grown by margin_px — a render of them is the render
@@ -934,7 +935,8 @@ class MapStore:
                 raise MapError(f"{self.map_dir}: every cell in view failed to load: {failed}")
             degree = int(self._cells[self._cell_order[0]]["sh_degree"])
             return GaussianCloud.empty(degree, self.feature_dim, np.float16)
-        return GaussianCloud.concat(clouds)
+        # one cell: its own arrays, not a copy (read them, do not write them; ~4 ms per view for 200k Gaussians)
+        return clouds[0] if len(clouds) == 1 else GaussianCloud.concat(clouds)
 
     @staticmethod
     def _crop_to_view(cloud: GaussianCloud, cam: PinholeCamera, T_cam_world: np.ndarray,

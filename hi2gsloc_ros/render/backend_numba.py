@@ -494,6 +494,58 @@ def render_numba(means, quats, scales, opacities, *, camera, viewmat, colors, fe
     return RenderOutput(rgb=rgb, features=feats, depth=depth_img, alpha=alpha, visible=visible, weights=weights)
 
 
+@njit(cache=True, parallel=True, nogil=True)
+def _surface_channels(means, quats, scales, R, t, slope_max, out):  # pragma: no cover - compiled
+    """``rasterizer.surface_depth_channels`` per Gaussian, fused (float64 maths): out [N, 3] = (c, gx, gy)."""
+    cx = -(R[0, 0] * t[0] + R[1, 0] * t[1] + R[2, 0] * t[2])  # camera centre C = -Rᵀ t
+    cy = -(R[0, 1] * t[0] + R[1, 1] * t[1] + R[2, 1] * t[2])
+    cz = -(R[0, 2] * t[0] + R[1, 2] * t[1] + R[2, 2] * t[2])
+    for i in prange(means.shape[0]):
+        dx, dy, dz = means[i, 0] - cx, means[i, 1] - cy, means[i, 2] - cz  # μ - C = Rᵀ m (world)
+        mx = R[0, 0] * dx + R[0, 1] * dy + R[0, 2] * dz  # m: the mean in the camera frame
+        my = R[1, 0] * dx + R[1, 1] * dy + R[1, 2] * dz
+        mz_raw = R[2, 0] * dx + R[2, 1] * dy + R[2, 2] * dz
+        qw, qx, qy, qz = float(quats[i, 0]), float(quats[i, 1]), float(quats[i, 2]), float(quats[i, 3])
+        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
+        r00, r01, r02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)
+        r10, r11, r12 = 2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
+        r20, r21, r22 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
+        s0, s1, s2 = float(scales[i, 0]), float(scales[i, 1]), float(scales[i, 2])
+        b0 = (r00 * dx + r10 * dy + r20 * dz) / s0  # diag(1/s) Rqᵀ (μ - C)
+        b1 = (r01 * dx + r11 * dy + r21 * dz) / s1
+        b2 = (r02 * dx + r12 * dy + r22 * dz) / s2
+        q = max(b0 * b0 + b1 * b1 + b2 * b2, 1e-30)
+        e0, e1, e2 = b0 / s0, b1 / s1, b2 / s2
+        wx = r00 * e0 + r01 * e1 + r02 * e2  # Rq diag(1/s²) Rqᵀ (μ - C), world; A m = R w
+        wy = r10 * e0 + r11 * e1 + r12 * e2
+        wz = r20 * e0 + r21 * e1 + r22 * e2
+        ax = R[0, 0] * wx + R[0, 1] * wy + R[0, 2] * wz
+        ay = R[1, 0] * wx + R[1, 1] * wy + R[1, 2] * wz
+        mz = max(mz_raw, 1e-6)
+        lim = slope_max * mz
+        gx = min(max(-mz * mz * ax / q, -lim), lim)
+        gy = min(max(-mz * mz * ay / q, -lim), lim)
+        out[i, 0] = mz_raw - (gx * mx + gy * my) / mz
+        out[i, 1] = gx
+        out[i, 2] = gy
+
+
+def surface_channels_numba(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, viewmat: torch.Tensor,
+                           slope_max: float) -> torch.Tensor:
+    """``rasterizer.surface_depth_channels`` on the CPU in one compiled pass (the torch formula costs ~40 ms per
+    200k Gaussians there, this ~2 ms). CPU tensors, no gradient -> [N, 3] in the dtype of ``means``."""
+    def arr(x):
+        x = x.detach()
+        return np.ascontiguousarray(x.numpy() if x.dtype in (torch.float32, torch.float64) else x.double().numpy())
+
+    V = viewmat.detach().double().numpy()
+    out = np.empty((means.shape[0], 3), dtype=np.float64)
+    _surface_channels(arr(means), arr(quats), arr(scales), np.ascontiguousarray(V[:3, :3]),
+                      np.ascontiguousarray(V[:3, 3]), float(slope_max), out)
+    return torch.from_numpy(out).to(means.dtype)
+
+
 def warm_up(float64: bool = False) -> None:
     """Compile (first use after installation; timings in benchmarks/results/rasterizer.md) or load from numba's
     cache every kernel, by rendering a tiny scene with all outputs; ``float64`` also the float64 projection. For node
@@ -509,3 +561,5 @@ def warm_up(float64: bool = False) -> None:
             fx=20.0, fy=20.0, cx=8.0, cy=8.0, width=16, height=16, depth=True, visibility=True, blend_weights=True,
             near_plane=0.01, far_plane=1e10, eps2d=0.3, antialiased=False,
         )
+        surface_channels_numba(means.to(dtype), torch.randn(n, 4, generator=g).to(dtype),
+                               torch.full((n, 3), 0.2, dtype=dtype), torch.eye(4, dtype=dtype), 3.0)

@@ -225,14 +225,18 @@ def surface_depth_channels(means: torch.Tensor, quats: torch.Tensor, scales: tor
     same renders are within 0.01 spacings of the true plane."""
     from hi2gsloc_ros.render.backend_torch import quat_to_rotmat
 
+    # Elementwise products only: batched 3x3 matmuls (einsum, bmm) over ~10^5 Gaussians cost 10x more on the CPU,
+    # and far more on a node's worker thread (measured: +300 ms per tracking step).
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     m = means @ R.T + t  # [N, 3] camera frame
-    M = R @ quat_to_rotmat(quats)  # [N, 3, 3]: Σ_cam = M diag(s²) Mᵀ, so A = M diag(1/s²) Mᵀ
-    b = torch.einsum("nji,nj->ni", M, m) / scales  # diag(1/s) Mᵀ μ
-    q = (b * b).sum(-1).clamp(min=1e-30)  # μᵀAμ
-    a_mu = torch.einsum("nij,nj->ni", M, b / scales)  # Aμ
+    Rq = quat_to_rotmat(quats)  # [N, 3, 3] world <- Gaussian; Σ_cam = M diag(s²) Mᵀ with M = R Rq
+    d = means - (-(R.T @ t))  # μ - camera centre = Rᵀ m (world frame)
+    b = (Rq * d[:, :, None]).sum(1) / scales  # diag(1/s) Mᵀ m = diag(1/s) Rqᵀ Rᵀ m
+    q = (b * b).sum(-1).clamp(min=1e-30)  # mᵀAm, A = M diag(1/s²) Mᵀ
+    w = (Rq * (b / scales)[:, None, :]).sum(2)  # Rq diag(1/s²) Mᵀ m (world frame); A m = R w
+    a_xy = w @ R[:2].T  # [N, 2]: (A m)_x, (A m)_y
     mz = m[:, 2].clamp(min=1e-6)  # Gaussians behind the camera are culled by every backend; keep them finite
-    g = -(mz * mz)[:, None] * a_mu[:, :2] / q[:, None]
+    g = -(mz * mz)[:, None] * a_xy / q[:, None]
     lim = (SURFACE_SLOPE_MAX * mz)[:, None]
     g = torch.maximum(torch.minimum(g, lim), -lim)
     c = m[:, 2] - (g[:, 0] * m[:, 0] + g[:, 1] * m[:, 1]) / mz
@@ -356,7 +360,12 @@ def render(
     surface = depth and depth_mode == "surface"
     num_features = None if features is None else int(features.shape[1])
     if surface:
-        channels = surface_depth_channels(means, quats, scales, viewmat)
+        if backend == "numba":  # CPU, no gradient: one compiled pass instead of ~20 torch ops over N
+            from hi2gsloc_ros.render.backend_numba import surface_channels_numba
+
+            channels = surface_channels_numba(means, quats, scales, viewmat, SURFACE_SLOPE_MAX)
+        else:
+            channels = surface_depth_channels(means, quats, scales, viewmat)
         features = channels if features is None else torch.cat([features, channels], dim=1)
     kwargs = dict(
         camera=camera, viewmat=viewmat, colors=colors, features=features, depth=depth and not surface,

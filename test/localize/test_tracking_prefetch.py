@@ -72,7 +72,10 @@ def paged(tmp_path_factory):
 
 def _fly(map_dir, budget, images, prefetch: PrefetchConfig):
     store = MapStore(map_dir, budget_bytes=budget)
-    loc = Localizer(store, LocalizerConfig.from_dict({"sparse": {"detector": "xfeat"}}))
+    # step_budget_ms 0: both flights must run the same photometric rounds (with a budget, whether a second round
+    # fits depends on this machine's speed at that moment)
+    loc = Localizer(store, LocalizerConfig.from_dict({"sparse": {"detector": "xfeat"},
+                                                      "tracking": {"step_budget_ms": 0.0}}))
     tracker = Tracker(loc, prefetch)
     tracker.start_from_pose(FLIGHT[0][0], FLIGHT[0][1], TRAIN_CAM)
     poses, starts, in_view = [], [], []
