@@ -48,8 +48,8 @@ class DenseStage:
             raise LocalizerError("the map's Gaussians carry no features (not a feature map)")
         dev = self.device
         out = render(
-            torch.from_numpy(cloud.means).to(dev),
-            torch.from_numpy(cloud.quats).to(dev),
+            torch.from_numpy(np.array(cloud.means)).to(dev),  # copies: a cell's cached arrays are read-only
+            torch.from_numpy(np.array(cloud.quats)).to(dev),
             torch.from_numpy(np.ascontiguousarray(cloud.scales(), dtype=np.float32)).to(dev),
             torch.from_numpy(np.ascontiguousarray(cloud.opacities(), dtype=np.float32)).to(dev),
             camera=camera,

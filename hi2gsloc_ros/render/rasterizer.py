@@ -179,7 +179,8 @@ def resolve_backend(backend: str, *, needs_grad: bool = True, device: torch.devi
 
 def _as_tensor(name: str, x: Any, device, dtype) -> torch.Tensor:
     if isinstance(x, np.ndarray):
-        x = torch.from_numpy(np.ascontiguousarray(x))
+        # a read-only array (a map cell's cached arrays are) is copied: torch has no read-only tensors
+        x = torch.from_numpy(np.ascontiguousarray(x) if x.flags.writeable else np.array(x))
     elif not isinstance(x, torch.Tensor):
         try:
             x = torch.as_tensor(x)
