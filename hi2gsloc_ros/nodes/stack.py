@@ -194,6 +194,10 @@ class Stack:
             self._thread = None
         if self.executor is not None:
             self.executor.shutdown(timeout_sec=5.0)
+            # rclpy 7.1's MultiThreadedExecutor.shutdown leaves its thread pool's threads waiting for work
+            pool = getattr(self.executor, "_executor", None)
+            if pool is not None:
+                pool.shutdown(wait=True)
         for node in reversed(list(self.nodes.values())):
             if isinstance(node, LifecycleNode):
                 try:

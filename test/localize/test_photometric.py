@@ -17,6 +17,8 @@ Two kinds of query:
 
 from __future__ import annotations
 
+import time
+
 import cv2
 import numpy as np
 import pytest
@@ -144,6 +146,22 @@ def test_improves_on_ray_cast_query_to_map_fidelity_floor(scene):
     assert dt <= 1.6 * GSD and dr <= 0.2, (dt / GSD, dr, dt0 / GSD, dr0)
     assert dr < 0.5 * dr0
     assert st.num_inliers >= 0.8 * st.num_matches  # the floor is a smooth bias, not outliers
+
+
+def test_a_deadline_leaves_out_later_rounds_never_the_first(scene):
+    """deadline_s (the tracker's step budget): a round after the first starts only if a round as long as the first
+    still ends before it; the first round always runs. From 1.5 GSD / 0.5° off, the stage takes 2 rounds without a
+    deadline and 1 with one that has passed."""
+    world, _, render_fn = scene
+    rng = np.random.default_rng(3)
+    T_gt = _pose(world, -2.0, 1.0, 0.0, 0.0)
+    query = world.render(CAM, T_gt).rgb
+    T0 = _perturb(T_gt, rng, 1.5 * GSD, 0.5)
+    _, free = refine_pose_photometric(query, CAM, T0, render_fn=render_fn)
+    st, late = refine_pose_photometric(query, CAM, T0, render_fn=render_fn, deadline_s=time.perf_counter())
+    assert len(free["rounds"]) == 2 and not free.get("stopped_by_deadline")
+    assert len(late["rounds"]) == 1 and late["stopped_by_deadline"]
+    assert st.T_cam_world is not None, st.reason  # the first round's pose, not a refusal
 
 
 def test_textureless_and_empty_renders_give_a_reason_not_an_exception():

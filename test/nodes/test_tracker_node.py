@@ -34,7 +34,10 @@ from ._harness import Graph, camera_info_msg, image_msg
 DOMAIN = 67
 NS = 1_000_000_000
 T0 = 1_700_000_000 * NS
-LOCALIZER = {"sparse": {"detector": "xfeat"}, "tracking": {"verify_period_s": 1000.0}}
+# step_budget_ms 0: every tracked frame gets its photometric rounds whatever this machine's speed, so the
+# accuracy bound below is the one test/localize/test_tracking.py measures (with the budget, a loaded machine
+# leaves out second rounds: 1.13 GSD at worst once, against the 1 GSD bound)
+LOCALIZER = {"sparse": {"detector": "xfeat"}, "tracking": {"verify_period_s": 1000.0, "step_budget_ms": 0.0}}
 
 
 @pytest.fixture(scope="module")
