@@ -34,10 +34,10 @@ torch backend to float64 rounding, images to ~1e-7 relative; on float32 inputs e
 accuracy (a pair whose α lies within float32 rounding of 1/255 may be kept by one backend and cut by the other).
 
 Compilation: ``cache=True`` everywhere (compiled once per installation, loaded from ``__pycache__`` next to this
-file afterwards). ``_project`` has one specialisation per input dtype (float32 / float64); every other kernel
-has exactly one. Threads: numba's (``numba.get_num_threads()``); with numba's "omp" layer the
-``OMP_WAIT_POLICY=PASSIVE`` advice of benchmarks/results/rasterizer.md applies here too. The kernels release the
-GIL (``nogil``), so renders from several Python threads can run concurrently.
+file afterwards). ``_project`` and ``_surface_channels`` have one specialisation per input dtype (float32 /
+float64); every other kernel has exactly one. Threads: numba's (``numba.get_num_threads()``); with numba's "omp"
+layer the ``OMP_WAIT_POLICY=PASSIVE`` advice of benchmarks/results/rasterizer.md applies here too. The kernels
+release the GIL (``nogil``), so renders from several Python threads can run concurrently.
 """
 
 from __future__ import annotations
@@ -534,7 +534,7 @@ def _surface_channels(means, quats, scales, R, t, slope_max, out):  # pragma: no
 def surface_channels_numba(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, viewmat: torch.Tensor,
                            slope_max: float) -> torch.Tensor:
     """``rasterizer.surface_depth_channels`` on the CPU in one compiled pass (the torch formula costs ~40 ms per
-    200k Gaussians there, this ~2 ms). CPU tensors, no gradient -> [N, 3] in the dtype of ``means``."""
+    200k Gaussians there, this ~5 ms). CPU tensors, no gradient -> [N, 3] in the dtype of ``means``."""
     def arr(x):
         x = x.detach()
         return np.ascontiguousarray(x.numpy() if x.dtype in (torch.float32, torch.float64) else x.double().numpy())
