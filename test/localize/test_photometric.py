@@ -128,17 +128,21 @@ def test_refines_self_consistent_query_under_photometric_change(scene, method):
     assert len(info["rounds"]) == 2 and info["rounds"][0]["moved_px"] > 1.0
 
 
+def _ray_cast_query_off(scene):
+    """The ray-cast query of one nadir view and a start 1.5 GSD / 0.5° off its true pose.
+    -> (query RGB, T_gt, T0, render_fn)."""
+    world, _, render_fn = scene
+    T_gt = _pose(world, -2.0, 1.0, 0.0, 0.0)
+    return world.render(CAM, T_gt).rgb, T_gt, _perturb(T_gt, np.random.default_rng(3), 1.5 * GSD, 0.5), render_fn
+
+
 def test_improves_on_ray_cast_query_to_map_fidelity_floor(scene):
     """Ray-cast truth as the query (the map is the Gaussian surface, nadir): start 1.5 GSD / 0.5° off.
     The map's own render displacement (module doc) floors the result at ~1 GSD; measured for this view:
     LK 1.19 GSD / 0.106°, DIS 1.13 GSD / 0.100° (starting from the *true* pose: 1.17 GSD / 0.091°, i.e. the
     floor is the map, not convergence). Rotation improves 5x; translation sits at the map's floor, so the bound
     is 1.6 GSD (no worse than the start beyond noise) and 0.2°."""
-    world, _, render_fn = scene
-    rng = np.random.default_rng(3)
-    T_gt = _pose(world, -2.0, 1.0, 0.0, 0.0)
-    query = world.render(CAM, T_gt).rgb
-    T0 = _perturb(T_gt, rng, 1.5 * GSD, 0.5)
+    query, T_gt, T0, render_fn = _ray_cast_query_off(scene)
     st, info = refine_pose_photometric(query, CAM, T0, render_fn=render_fn)
     assert st.T_cam_world is not None, st.reason
     dt, dr = pose_errors(st.T_cam_world, T_gt)
@@ -152,11 +156,7 @@ def test_a_deadline_leaves_out_later_rounds_never_the_first(scene):
     """deadline_s (the tracker's step budget): a round after the first starts only if a round as long as the first
     still ends before it; the first round always runs. From 1.5 GSD / 0.5° off, the stage takes 2 rounds without a
     deadline and 1 with one that has passed."""
-    world, _, render_fn = scene
-    rng = np.random.default_rng(3)
-    T_gt = _pose(world, -2.0, 1.0, 0.0, 0.0)
-    query = world.render(CAM, T_gt).rgb
-    T0 = _perturb(T_gt, rng, 1.5 * GSD, 0.5)
+    query, _, T0, render_fn = _ray_cast_query_off(scene)
     _, free = refine_pose_photometric(query, CAM, T0, render_fn=render_fn)
     st, late = refine_pose_photometric(query, CAM, T0, render_fn=render_fn, deadline_s=time.perf_counter())
     assert len(free["rounds"]) == 2 and not free.get("stopped_by_deadline")
