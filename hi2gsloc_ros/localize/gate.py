@@ -13,7 +13,11 @@ Every decision carries a reason string.
 
 ``pose_confidence`` maps the final inlier count and inlier ratio to [0, 1]; ``pose_covariance`` gives a 6×6
 covariance of the camera pose in the map frame from the Gauss-Newton Hessian of the final PnP's reprojection
-error. Both are used by the nodes and the MAVLink bridge.
+error; ``covariance_confidence`` is the probability, under the calibrated covariance, that the pose is within
+``CONFIDENCE_RADIUS_GSD`` ground pixels and ``CONFIDENCE_RADIUS_DEG`` of the truth. A published confidence is
+the product of the two (inlier support × geometry): the count and ratio say whether the solution is supported at
+all, the covariance says how well the supporting points constrain it (their spread in the image, the view's
+ground resolution), which is what ranks the errors of supported poses (benchmarks/results/tracking.md, ρ).
 """
 
 from __future__ import annotations
@@ -133,6 +137,35 @@ def pose_confidence(
     count = 1.0 - math.exp(-(num_inliers - min_inliers) / count_scale)
     ratio = min(1.0, (num_inliers / num_matches) / good_ratio)
     return float(np.clip(count * ratio, 0.0, 1.0))
+
+
+# A pose counts as right, for its confidence, when it is within this many ground pixels and degrees of the truth.
+CONFIDENCE_RADIUS_GSD = 1.0
+CONFIDENCE_RADIUS_DEG = 0.25
+
+
+def _chi2_3_cdf(x: float) -> float:
+    """P(χ² with 3 degrees of freedom ≤ x), closed form: erf(√(x/2)) − √(2x/π) e^(−x/2)."""
+    if x <= 0:
+        return 0.0
+    return float(math.erf(math.sqrt(x / 2.0)) - math.sqrt(2.0 * x / math.pi) * math.exp(-x / 2.0))
+
+
+def covariance_confidence(covariance: np.ndarray | None, gsd_m: float) -> float:
+    """P(position error ≤ CONFIDENCE_RADIUS_GSD · gsd_m) × P(rotation error ≤ CONFIDENCE_RADIUS_DEG) in [0, 1],
+    each for an isotropic Gaussian with the mean variance of the 6×6 ``covariance``'s position (m²) / rotation
+    (rad²) block: a χ² with 3 degrees of freedom at radius² / (trace / 3). No covariance, or a non-finite one:
+    0.5 (the geometry is unknown, neither trusted nor refused)."""
+    if covariance is None:
+        return 0.5
+    C = np.asarray(covariance, dtype=np.float64)
+    if C.shape != (6, 6) or not np.all(np.isfinite(C)) or gsd_m <= 0:
+        return 0.5
+    var_pos = max(float(np.trace(C[:3, :3])) / 3.0, 1e-18)
+    var_rot = max(float(np.trace(C[3:, 3:])) / 3.0, 1e-18)
+    p_pos = _chi2_3_cdf((CONFIDENCE_RADIUS_GSD * gsd_m) ** 2 / var_pos)
+    p_rot = _chi2_3_cdf(math.radians(CONFIDENCE_RADIUS_DEG) ** 2 / var_rot)
+    return float(np.clip(p_pos * p_rot, 0.0, 1.0))
 
 
 def reprojection_jacobian(

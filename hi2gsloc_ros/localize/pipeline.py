@@ -36,7 +36,7 @@ from hi2gsloc_ros.localize.features import (
     fine_grid_for,
     heading_rotation_deg,
 )
-from hi2gsloc_ros.localize.gate import consistency_gate, pose_confidence, pose_covariance
+from hi2gsloc_ros.localize.gate import consistency_gate, covariance_confidence, pose_confidence, pose_covariance
 from hi2gsloc_ros.localize.photometric import PhotometricStage
 from hi2gsloc_ros.localize.query import QueryInput
 from hi2gsloc_ros.localize.result import FAILED, VALID, LocalizationResult, StageEstimate
@@ -230,6 +230,7 @@ class Localizer:
         )
         final = ([est] + [d for d in chain if d.T_cam_world is not None])[-1]
         cov = None
+        gsd = 0.0
         if p2 is not None and len(p2) >= 4:
             # 2D and 3D inliers come as a pair from every stage; a SparseOutput with features has its camera
             assert p3 is not None and sparse.camera is not None
@@ -238,11 +239,13 @@ class Localizer:
                 position_sigma_floor_m=gate.position_sigma_floor_m,
                 rotation_sigma_floor_deg=gate.rotation_sigma_floor_deg,
             )
-            cov = calibrated_covariance(cov, self.gsd_at(T, sparse.camera), "cold", cfg.covariance)
+            gsd = self.gsd_at(T, sparse.camera)
+            cov = calibrated_covariance(cov, gsd, "cold", cfg.covariance)
         conf = 0.0
         if decision.status == VALID:
             min_inl = cfg.dense.min_inliers if final is not est else cfg.sparse.min_inliers
             conf = pose_confidence(final.num_inliers, final.num_matches, min_inl, gate.confidence_count_scale)
+            conf *= covariance_confidence(cov, gsd)
         timings["gate"] = _ms(tg)
         timings["total"] = timings.get("features", 0.0) + timings.get("sparse", 0.0) + _ms(t0)
         return LocalizationResult(decision.status, decision.reason, T, est, dense, timings, conf, cov, photo)

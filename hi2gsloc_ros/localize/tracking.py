@@ -28,9 +28,12 @@ model predicts over the next ``horizon_s`` seconds are handed to ``MapStore.pref
 loads them before the render path needs them (a partitioned map larger than its memory budget is then paged
 without a frame waiting for a cell's disk read).
 
-Confidence of a tracked pose = inlier support (``gate.pose_confidence``) × agreement with the prediction
-(exp(−½ (correction / limit)²) for position and rotation) × residual (1 / (1 + (median inlier reprojection
-error / 0.5 px)²)) × a state factor (the first frames after a (re)start count half).
+Confidence of a tracked pose = inlier support (``gate.pose_confidence``) × geometry (``gate.covariance_confidence``:
+the probability under the calibrated covariance of being within 1 ground pixel and 0.25°) × a state factor (the
+first frames after a (re)start count half). Agreement with the prediction is a gate, not a factor: within the
+motion limits the size of the correction did not rank the errors (demo flight, 264 tracked poses: Spearman ρ of
+the correction vs the error +0.08, of the median reprojection residual −0.11, of the covariance's position σ
++0.28), so multiplying by it only blurred the ranking the covariance gives.
 """
 
 from __future__ import annotations
@@ -47,8 +50,7 @@ from hi2gsloc_ros.geometry.poses import camera_center, invert_pose, pose_errors
 from hi2gsloc_ros.localize.config import TrackingConfig
 from hi2gsloc_ros.localize.covariance import calibrated_covariance
 from hi2gsloc_ros.localize.features import fine_camera, to_rgb_fine
-from hi2gsloc_ros.localize.gate import pose_confidence, pose_covariance
-from hi2gsloc_ros.localize.pnp import reprojection_errors
+from hi2gsloc_ros.localize.gate import covariance_confidence, pose_confidence, pose_covariance
 from hi2gsloc_ros.localize.result import FAILED, UNRELIABLE, VALID, LocalizationResult, StageEstimate
 from hi2gsloc_ros.localize.sparse import PosePrior
 
@@ -56,8 +58,6 @@ INITIALIZING = "initializing"
 TRACKING = "tracking"
 LOST = "lost"
 STATES = (INITIALIZING, TRACKING, LOST)
-# median inlier reprojection error at which a tracked pose's confidence is halved
-RESIDUAL_SCALE_PX = 0.5
 
 
 def _so3_log(R: np.ndarray) -> np.ndarray:
@@ -270,19 +270,14 @@ def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt
         return out(UNRELIABLE, why, dense=dense, photo=photo), dt_m, dr_deg
     g = cfg.gate
     cov = None
+    gsd = localizer.gsd_at(T, cam)
     if p2 is not None and len(p2) >= 4:
         cov = pose_covariance(T, p2, p3, cam, pixel_sigma_floor=g.pixel_sigma_floor,
                               position_sigma_floor_m=g.position_sigma_floor_m,
                               rotation_sigma_floor_deg=g.rotation_sigma_floor_deg)
-        cov = calibrated_covariance(cov, localizer.gsd_at(T, cam), "tracking", cfg.covariance)
+        cov = calibrated_covariance(cov, gsd, "tracking", cfg.covariance)
     conf = pose_confidence(final.num_inliers, final.num_matches, min_inl, g.confidence_count_scale)
-    conf *= math.exp(-0.5 * (dt_m / max(limit_m, 1e-6)) ** 2) * math.exp(-0.5 * (dr_deg / max(limit_deg, 1e-6)) ** 2)
-    if p2 is not None and len(p2):
-        # residual term: the photometric stage's inliers reproject to ~0.1 px when the alignment holds; a pose
-        # that explains its matches only to a pixel or more (a dense-only pose, a blurred or changed scene) is
-        # less certain than its inlier count says
-        res_px = float(np.median(reprojection_errors(T, p2, p3, cam)))
-        conf *= 1.0 / (1.0 + (res_px / RESIDUAL_SCALE_PX) ** 2)
+    conf *= covariance_confidence(cov, gsd)
     reason = (f"tracked: {final.name} {final.num_inliers}/{final.num_matches} inliers, corrected the prediction by "
               f"{dt_m:.2f} m / {dr_deg:.2f} deg")
     return out(VALID, reason, T, dense, photo, float(conf), cov), dt_m, dr_deg

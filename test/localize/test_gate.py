@@ -5,7 +5,15 @@ import pytest
 
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, camera_center, invert_pose, look_at, make_pose
-from hi2gsloc_ros.localize.gate import consistency_gate, pose_confidence, pose_covariance, reprojection_jacobian
+from hi2gsloc_ros.localize.gate import (
+    CONFIDENCE_RADIUS_DEG,
+    CONFIDENCE_RADIUS_GSD,
+    consistency_gate,
+    covariance_confidence,
+    pose_confidence,
+    pose_covariance,
+    reprojection_jacobian,
+)
 from hi2gsloc_ros.localize.pnp import solve_pnp_ransac
 from hi2gsloc_ros.localize.result import StageEstimate
 
@@ -79,6 +87,27 @@ def test_confidence():
     assert pose_confidence(1000, 1000) == pytest.approx(1.0, abs=1e-6)
     # Same inlier count, worse ratio -> lower confidence.
     assert pose_confidence(200, 2000) < pose_confidence(200, 300)
+
+
+def _diag_cov(sigma_pos_m, sigma_rot_deg):
+    return np.diag([sigma_pos_m**2] * 3 + [np.radians(sigma_rot_deg) ** 2] * 3)
+
+
+def test_covariance_confidence_is_the_chi2_probability_of_the_radius():
+    from scipy.stats import chi2
+
+    gsd = 0.4
+    for s_pos, s_rot in [(0.1, 0.05), (0.4, 0.1), (1.0, 0.3)]:
+        expected = (chi2.cdf((CONFIDENCE_RADIUS_GSD * gsd / s_pos) ** 2, 3)
+                    * chi2.cdf((CONFIDENCE_RADIUS_DEG / s_rot) ** 2, 3))
+        assert covariance_confidence(_diag_cov(s_pos, s_rot), gsd) == pytest.approx(expected, abs=1e-9)
+    # a wider covariance (fewer or less spread points) ranks lower; a coarser ground pixel makes the same metres
+    # count less
+    assert covariance_confidence(_diag_cov(0.2, 0.05), gsd) > covariance_confidence(_diag_cov(0.3, 0.05), gsd)
+    assert covariance_confidence(_diag_cov(0.2, 0.05), 0.8) > covariance_confidence(_diag_cov(0.2, 0.05), 0.4)
+    # unknown geometry: neither trusted nor refused
+    assert covariance_confidence(None, gsd) == 0.5
+    assert covariance_confidence(np.full((6, 6), np.nan), gsd) == 0.5
 
 
 def _points(n, seed):

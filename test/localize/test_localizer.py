@@ -18,6 +18,7 @@ from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
 from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, camera_center, make_pose, pose_errors
 from hi2gsloc_ros.localize.config import LEGACY_FLAT_KEYS, DenseConfig, SparseConfig
 from hi2gsloc_ros.localize.detector import LandmarkDetector
+from hi2gsloc_ros.localize.gate import covariance_confidence, pose_confidence
 from hi2gsloc_ros.localize.photometric import PhotometricError
 from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig, LocalizerError, PosePrior
 from hi2gsloc_ros.map.store import MapStore
@@ -116,7 +117,14 @@ def test_accuracy_and_dense_improves_on_sparse(tiny):
         for k in ("features", "sparse", *(f"dense_{i + 1}" for i in range(len(r.dense))), "dense", "gate", "total"):
             assert k in r.timings_ms and r.timings_ms[k] >= 0
         assert r.timings_ms["total"] >= r.timings_ms["dense"]
-        assert 0.5 < r.confidence <= 1.0
+        # inlier support × P(within 1 GSD, 0.25°) under the published covariance; this tiny map is good to ~1.8 GSD,
+        # so its covariance (floors in GSD) gives the second term well under 1 (measured 0.38-0.45)
+        final = r.photometric if r.photometric is not None and r.photometric.T_cam_world is not None else r.dense[-1]
+        support = pose_confidence(final.num_inliers, final.num_matches, loc.config.dense.min_inliers,
+                                  loc.config.gate.confidence_count_scale)
+        gsd_final = loc.gsd_at(r.T_cam_world, TRAIN_CAM)
+        assert r.confidence == pytest.approx(support * covariance_confidence(r.covariance, gsd_final), rel=1e-6)
+        assert 0.2 < r.confidence <= 1.0
         assert r.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(r.covariance) > 0)
         assert np.all(np.diag(r.covariance)[:3] >= 0.05**2)
         d = r.to_json_dict("q.png")
