@@ -334,6 +334,7 @@ def fit_model(recs: list[dict], floors: tuple[float, float]) -> tuple[Covariance
     pos_floor, rot_floor = floors
     node_var = np.array([pos_floor**2] * 3 + [rot_floor**2] * 3)
     best = None
+    # not below 1: the calibrated covariance only adds uncertainty to the Hessian's (localize/covariance.py)
     for k in (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0):
         total, vals = 0.0, {}
         for name, axes in GROUPS.items():
@@ -383,8 +384,8 @@ def table(doc: dict, surface: str, variants=("before", "after", "after_proposed_
 def render_md(doc: dict) -> str:
     lines = ["# Covariance benchmark", "",
              f"Command: `{doc['command']}`  ", f"Machine: {doc['machine']}  ",
-             f"Run: {doc['started_utc']} – {doc['finished_utc']} UTC. The 2 cores were shared with other engineers' "
-             "jobs (load average in the machine line).", "",
+             f"Run: {doc['started_utc']} – {doc['finished_utc']} UTC (load average at the start and end in the "
+             "machine line).", "",
              "Poses: " + doc["poses_note"], ""] + ([doc["note"], ""] if doc.get("note") else []) + [
              f"Node floors (tracker node defaults): position {doc['node_floor_m']} m, rotation "
              f"{doc['node_floor_deg']}°. 'before' = raw Gauss-Newton covariance floored by the node (today); 'after' "

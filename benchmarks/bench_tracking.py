@@ -105,8 +105,8 @@ def render_md(doc: dict) -> str:
         "| run | camera | Hz | frames | valid / unrel. / failed | to autopilot Hz (all / sustained) | "
         "interval p50 / p90 ms | "
         "< 200 ms | < 250 ms | latency p50 / p90 ms | median TE GSD / AE ° | valid-but-wrong | re-acquired "
-        "(cold relocs, s) | ρ(conf, err) | RSS MB start → end |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "(cold relocs, s) | ρ(conf, err) | mean conf / share ≤ 1 GSD, 0.25° | RSS MB start → end |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         st = r["statuses"]
@@ -118,7 +118,8 @@ def render_md(doc: dict) -> str:
             f"{r['interval_ms_p90']} | "
             f"{r['share_intervals_lt_200ms']} | {r['share_intervals_lt_250ms']} | {r['latency_ms_p50']} / "
             f"{r['latency_ms_p90']} | {r['median_te_gsd']} / {r['median_ae_deg']} | {r['valid_but_wrong']} | "
-            f"{reacq} | {r['confidence_error_spearman']} | {r['rss_mb_start']} → {r['rss_mb_end']} |")
+            f"{reacq} | {r['confidence_error_spearman']} | {r.get('confidence_mean')} / "
+            f"{r.get('share_within_confidence_radius')} | {r['rss_mb_start']} → {r['rss_mb_end']} |")
     lines += ["", "## Targets (320×240, this 2-core CPU)", ""]
     main = [r for r in runs if r["camera"] == "320x240" and r["camera_hz"] == 10 and not r["label"].endswith("soak")]
     for key, (op, limit) in TARGETS.items():

@@ -241,7 +241,8 @@ def _table(s: dict) -> str:
         ("re-acquisition", reacq or "-"),
         ("tracker states", ", ".join(f"{t:g} s {state}" for t, state, _why in s["tracker_transitions"][:12])),
         ("confidence vs error", f"Spearman rho {s['confidence_error_spearman']} (negative: higher confidence, lower "
-                                f"error)"),
+                                f"error); mean confidence {s['confidence_mean']}, share within 1 GSD / 0.25 deg "
+                                f"{s['share_within_confidence_radius']}"),
     ]
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from hi2gsloc_ros.geometry.poses import pose_errors
+from hi2gsloc_ros.localize.gate import CONFIDENCE_RADIUS_DEG, CONFIDENCE_RADIUS_GSD
 
 NS = 1_000_000_000
 WRONG_GSD, WRONG_DEG = 20.0, 5.0  # a valid pose farther off than this is "valid but wrong" (bench_localizer's)
@@ -373,8 +374,10 @@ def summarize_stream(res: StreamResult, flight: Flight, gsd_m: float, loops: int
                         for c, a_, m in zip(cap, arr, od)],
            "records": [[round((s - t0) / 1e9, 3), recs[s][1].status, recs[s][1].stage, recs[s][1].tracking_state]
                        for s in stamps if s in recs]}
-    # confidence vs error: ρ < 0 means higher confidence goes with lower error
+    # confidence vs error: ρ < 0 means higher confidence goes with lower error; and calibration: the confidence is
+    # P(within CONFIDENCE_RADIUS_GSD and _DEG) under the covariance, so its mean should match the share observed
     rho = _spearman(np.array(confs), e[:, 0]) if len(e) else None
+    within = (e[:, 0] <= CONFIDENCE_RADIUS_GSD) & (e[:, 1] <= CONFIDENCE_RADIUS_DEG) if len(e) else np.zeros(0, bool)
     return {
         "frames": len(stamps), "duration_s": round(res.duration_s, 1), "camera_hz": flight.rate_hz,
         "statuses": statuses, "modes": modes,
@@ -391,6 +394,8 @@ def summarize_stream(res: StreamResult, flight: Flight, gsd_m: float, loops: int
         "valid_but_wrong": len(wrong), "wrong": wrong[:10],
         "reacquisition": reacq, "transitions": transitions[:40], "cold_latency_s": cold_latency_s[:20],
         "confidence_error_spearman": None if rho is None else round(rho, 3),
+        "confidence_mean": round(float(np.mean(confs)), 3) if confs else None,
+        "share_within_confidence_radius": round(float(np.mean(within)), 3) if len(within) else None,
         "rss_mb_start": round(res.rss_mb[0], 1), "rss_mb_end": round(res.rss_mb[1], 1),
         "bridge": {k: v for k, v in res.bridge.items() if k not in ("rss_trace_mb", "tracker_transitions")},
         "tracker_transitions": [(round((s - stamps[0]) / 1e9, 2), state, why)

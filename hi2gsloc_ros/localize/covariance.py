@@ -4,8 +4,12 @@
 centimetres, while the poses are off by a fraction of a ground pixel in a way the residuals do not show (the map's
 own bias: its Gaussians, their fitted features and rendered depth, not the matching noise). Measured on the
 benchmarks (benchmarks/bench_covariance.py, results in benchmarks/results/covariance.md) the published raw
-covariance has a median NEES of 10-35 (6 expected) and a vertical error/σ of 2.5-6: an EKF fusing it would trust
-the pose far too much.
+covariance had a median NEES of 10-35 (6 expected) and a vertical error/σ of 2.5-6 (2026-12-17): an EKF fusing it
+would have trusted the pose far too much. Most of that was the map's vertical bias, which the surface depth
+removed (``render.rasterizer``): on 2026-12-22 the raw covariance floored by the node had a median NEES of 1.3-2.1
+and the constants below (fitted before) are conservative (2σ coverage 95-100 %). A refit then drives every floor
+to its minimum at inflation 1 and would need an inflation below 1 to tighten further; the model does not go below
+the Hessian's covariance (it only adds uncertainty), so the constants stay.
 
 The model, per kind of pose ("cold": a cold relocalization, sparse + dense + photometric; "tracking": a tracked
 frame, photometric from the prediction):

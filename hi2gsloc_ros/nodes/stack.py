@@ -198,6 +198,7 @@ class Stack:
             pool = getattr(self.executor, "_executor", None)
             if pool is not None:
                 pool.shutdown(wait=True)
+            self._report_unretrieved_callback_errors()
         for node in reversed(list(self.nodes.values())):
             if isinstance(node, LifecycleNode):
                 try:
@@ -208,6 +209,23 @@ class Stack:
             if rel is not None:
                 rel()
         self._destroy_nodes()
+
+    def _report_unretrieved_callback_errors(self) -> None:
+        """rclpy's MultiThreadedExecutor raises a callback's exception at its next spin_once; for a callback that
+        ended after the last one, that never happens and rclpy prints an anonymous "The following exception was
+        never retrieved" when the task is collected. Retrieve them here and log each with where it was raised."""
+        import traceback
+
+        for task in list(getattr(self.executor, "_futures", [])):
+            err = task.exception() if task.done() else None
+            if err is None:
+                continue
+            frames = traceback.extract_tb(err.__traceback__)
+            ours = [f for f in frames if "hi2gsloc_ros" in f.filename]  # our callback, not rclpy's internals
+            picked = ours[-1:] + [f for f in frames[-1:] if not ours or f is not ours[-1]]
+            at = "".join(f" at {Path(f.filename).name}:{f.lineno} in {f.name}" for f in picked)
+            rclpy.logging.get_logger("hi2gsloc_stack").warning(
+                f"a callback ended while the stack was stopping: {type(err).__name__}: {err}{at}")
 
     def _destroy_nodes(self) -> None:
         for node in self.nodes.values():
