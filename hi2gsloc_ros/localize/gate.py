@@ -16,8 +16,9 @@ covariance of the camera pose in the map frame from the Gauss-Newton Hessian of 
 error; ``covariance_confidence`` is the probability, under the calibrated covariance, that the pose is within
 ``CONFIDENCE_RADIUS_GSD`` ground pixels and ``CONFIDENCE_RADIUS_DEG`` of the truth. A published confidence is
 the product of the two (inlier support × geometry): the count and ratio say whether the solution is supported at
-all, the covariance says how well the supporting points constrain it (their spread in the image, the view's
-ground resolution), which is what ranks the errors of supported poses (benchmarks/results/tracking.md, ρ).
+all, the covariance says how well the supporting points constrain it (few or clustered points, a coarse ground
+resolution widen it). Among well-supported poses neither ranks sub-GSD errors, which come from the map
+(benchmarks/results/tracking.md, ρ); what the product separates is a weak pose from a strong one.
 """
 
 from __future__ import annotations

@@ -19,6 +19,7 @@ import argparse
 import importlib
 import sys
 import threading
+import traceback
 from pathlib import Path
 from typing import Any
 
@@ -214,8 +215,6 @@ class Stack:
         """rclpy's MultiThreadedExecutor raises a callback's exception at its next spin_once; for a callback that
         ended after the last one, that never happens and rclpy prints an anonymous "The following exception was
         never retrieved" when the task is collected. Retrieve them here and log each with where it was raised."""
-        import traceback
-
         for task in list(getattr(self.executor, "_futures", [])):
             err = task.exception() if task.done() else None
             if err is None:
