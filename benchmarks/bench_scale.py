@@ -202,8 +202,8 @@ def render_md(doc: dict) -> str:
     lines = [
         "# Large-map benchmark (paging under the budget while tracking)", "",
         f"Command: `{doc['command']}`  ", f"Machine: {doc['machine']}  ",
-        f"Run: {doc['started_utc']} – {doc['finished_utc']} UTC. The 2-core machine was shared with other jobs "
-        "(other engineers' tests and benchmarks): latencies include their load.", "",
+        f"Run: {doc['started_utc']} – {doc['finished_utc']} UTC (load average at the start in the machine line: "
+        "above 2 the cores were shared with other jobs, whose load the latencies include).", "",
         f"Map: {p['num_gaussians'] / 1e6:.2f}M Gaussians, {p['num_cells']} cells, "
         f"{p['config']['size_m'] / 1000:g} km x {p['config']['size_m'] / 1000:g} km, "
         f"spacing {p['config']['spacing_m']} m, "
@@ -213,8 +213,8 @@ def render_md(doc: dict) -> str:
         f"Flight: {p['flight_m'] / 1000:.2f} km at {ALTITUDE_M:g} m, {p['speed_mps']:g} m/s, frames at "
         f"{p['rate_hz'] / p['stride']:g} Hz of flight time ({runs[0]['frames']} tracked frames, 320 x 240), "
         "processed back to back by the tracker (a 10 Hz flight would be "
-        f"{10 * p['stride'] / p['rate_hz']:g}x the frames: too slow for this shared CPU in ~20 minutes; the "
-        "tracker's work per frame is the same, the ground moves farther between frames). The motion model is "
+        f"{10 * p['stride'] / p['rate_hz']:g}x the frames, `--rate 10 --stride 1`; the tracker's work per frame "
+        "is the same, the ground moves farther between frames). The motion model is "
         "seeded with the true poses of the first two frames (take-off pose and velocity).  ",
         f"Budget: {budget_mb:.0f} MiB; prefetch horizon {on['horizon_s']:g} s of flight time.", "",
         "| run | frames | valid | restarts | latency p50 / p99 / max ms | frames with a cell load (p50 / p99 / max ms)"

@@ -32,6 +32,8 @@ in an LRU cache under a byte budget so a large map can be paged by the current p
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import hashlib
 import logging
 import math
@@ -61,6 +63,32 @@ DEFAULT_FRAME = {"name": "map", "convention": "ENU", "units": "m", "geo_origin":
 LOAD_LOG_LENGTH = 10_000  # cell loads remembered in MapStore.load_log
 
 log = logging.getLogger(__name__)
+
+
+def _load_malloc_trim():
+    """glibc's malloc_trim, or None (another C library, or none found)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        fn = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
+    return fn
+
+
+_MALLOC_TRIM = _load_malloc_trim()
+
+
+def release_freed_heap() -> None:
+    """Give the heap pages freed since the last call back to the OS (glibc's malloc_trim(0); a no-op elsewhere).
+
+    Why: a cell's arrays (8-31 MB each on a 640k-Gaussian cell) are below glibc's mmap threshold once it has grown
+    past them (it rises to 32 MiB after the first large block is freed), so they live in the heap, and an evicted
+    cell's pages stay in the process until trimmed. Measured on bench_scale's 10M-Gaussian map with a 2048 MiB
+    budget: peak RSS 2692 MiB without, see benchmarks/results/scale.md for with. Called after evictions, before the
+    next cell is read; costs a few ms, a cell read ~0.3-0.7 s."""
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
 
 
 class MapError(ValueError):
@@ -423,6 +451,7 @@ class MapStore:
         self.peak_resident_bytes = 0
         self.load_log: deque[CellLoad] = deque(maxlen=LOAD_LOG_LENGTH)
         self._verified: set[str] = set()
+        self._evicted_since_trim = False  # a cell left the cache: release_freed_heap before the next read
         self._landmarks: Landmarks | None = None
         self.manifest = self._read_manifest()
         self._cells = {int(c["id"]): c for c in self.manifest["partition"]["cells"]}
@@ -677,9 +706,11 @@ class MapStore:
             warnings.warn(f"{self.map_dir}: cell {cell_id} needs {need} bytes, more than the budget of "
                           f"{self.budget_bytes}; loading it alone", MapBudgetWarning, stacklevel=4)
             self._cache.clear()
+            self._evicted_since_trim = True
             return True
         while self._cache and self._resident() + need > self.budget_bytes:
             self._cache.popitem(last=False)
+            self._evicted_since_trim = True
         if self._resident() + need <= self.budget_bytes:
             return True
         self._cond.wait()  # in-flight loads hold the rest of the budget: once cached they can be evicted
@@ -688,6 +719,10 @@ class MapStore:
     def _read_and_insert(self, cell_id: int, entry: dict, source: str) -> GaussianCloud:
         """Read a cell whose bytes the caller reserved; cache it (or record the failure) and wake the waiters."""
         t0 = time.perf_counter()
+        with self._lock:
+            trim, self._evicted_since_trim = self._evicted_since_trim, False
+        if trim:
+            release_freed_heap()
         try:
             cloud = self._read_cell(entry)
         except BaseException as e:
@@ -777,6 +812,7 @@ class MapStore:
                     if free >= need:
                         break
                     free += self._cache.pop(c).nbytes
+                    self._evicted_since_trim = True
             self._reserved[cid] = need
             self._note_peak()
             return cid, entry

@@ -135,6 +135,32 @@ def test_lru_eviction_under_budget(map_dir):
         assert store.resident_bytes <= store.budget_bytes
 
 
+def test_freed_heap_is_released_after_an_eviction_before_the_next_read(map_dir, monkeypatch):
+    """An evicted cell's arrays live in glibc's heap; the store hands the freed pages back (malloc_trim) once
+    after evictions, before it reads the next cell, and not on reads that evicted nothing."""
+    import hi2gsloc_ros.map.store as store_module
+
+    path, _, _ = map_dir
+    one = MapStore(path).load_cell(0).nbytes
+    calls = []
+    monkeypatch.setattr(store_module, "release_freed_heap", lambda: calls.append(1))
+    store = MapStore(path, budget_bytes=int(2.5 * one))
+    store.load_cell(0), store.load_cell(1)
+    assert calls == []  # two cells fit: nothing evicted
+    store.load_cell(2)  # evicts 0 before reading 2
+    assert len(calls) == 1 and store.loaded_cell_ids == [1, 2]
+    store.load_cell(2)  # a hit reads nothing
+    assert len(calls) == 1
+    store.load_cell(0)
+    assert len(calls) == 2
+
+
+def test_release_freed_heap_runs_here():
+    from hi2gsloc_ros.map.store import release_freed_heap
+
+    release_freed_heap()  # glibc's malloc_trim on this machine, a no-op where there is none; must never raise
+
+
 def test_cell_larger_than_budget_loads_alone(map_dir):
     path, _, _ = map_dir
     store = MapStore(path, budget_bytes=100)
