@@ -188,17 +188,21 @@ class Stack:
         after the current item, resources are released) and destroy them. Safe to call twice. The executor goes
         first: releasing a node destroys its subscriptions, and rclpy's executor raises InvalidHandle
         ("destruction was requested") when it meets one while building its wait set in another thread (seen once
-        in the flood test's teardown). The spin thread ends before the executor shuts down (``spin_until``)."""
+        in the flood test's teardown). The spin thread ends before the executor shuts down (``spin_until``), and
+        the executor's thread pool finishes the callbacks it still runs before the executor shuts down: each one
+        ends by triggering the executor's guard condition, which shutdown destroys (InvalidHandle in
+        guard_condition.trigger otherwise, logged by _report_unretrieved_callback_errors at the end of streamed
+        runs)."""
         self._stopping.set()
         if self._thread is not None:
             self._thread.join(10.0)
             self._thread = None
         if self.executor is not None:
-            self.executor.shutdown(timeout_sec=5.0)
-            # rclpy 7.1's MultiThreadedExecutor.shutdown leaves its thread pool's threads waiting for work
+            # rclpy 7.1's MultiThreadedExecutor.shutdown neither waits for its thread pool nor stops it
             pool = getattr(self.executor, "_executor", None)
             if pool is not None:
                 pool.shutdown(wait=True)
+            self.executor.shutdown(timeout_sec=5.0)
             self._report_unretrieved_callback_errors()
         for node in reversed(list(self.nodes.values())):
             if isinstance(node, LifecycleNode):
