@@ -19,6 +19,9 @@ def _raise_in_a_callback():
 
 
 def test_unretrieved_callback_errors_are_logged_with_where_they_were_raised(capfd):
+    # earlier tests' executors may leave unretrieved futures of their own: collect and discard their output first
+    gc.collect()
+    capfd.readouterr()
     failed, fine, pending = Future(), Future(), Future()
     try:
         _raise_in_a_callback()
