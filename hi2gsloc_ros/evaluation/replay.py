@@ -516,7 +516,9 @@ class _GraphReplayer:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
         if self.executor is not None:
-            self.executor.shutdown(timeout_sec=2.0)
+            from hi2gsloc_ros.nodes.common import shutdown_executor
+
+            shutdown_executor(self.executor, 2.0)
         self.rclpy.try_shutdown(context=self.context)
 
 

@@ -465,6 +465,17 @@ def spin_until(executor, stop: threading.Event, period_s: float = 0.1) -> None:
         executor.spin_once(timeout_sec=period_s)
 
 
+def shutdown_executor(executor, timeout_s: float = 5.0) -> None:
+    """Shut down an executor whose spin thread has ended (``spin_until``). A MultiThreadedExecutor's thread pool
+    finishes the callbacks it still runs first: each ends by triggering the executor's guard condition, which
+    ``Executor.shutdown`` destroys (rclpy 7.1 neither waits for the pool nor stops it; otherwise InvalidHandle in
+    guard_condition.trigger, printed by rclpy as "The following exception was never retrieved")."""
+    pool = getattr(executor, "_executor", None)
+    if pool is not None:
+        pool.shutdown(wait=True)
+    executor.shutdown(timeout_sec=timeout_s)
+
+
 def run_node_main(node_factory: Callable[[], Any], args: list[str] | None = None) -> int:
     """Standalone runner: init, create the node, configure + activate it when it is a lifecycle node with
     ``autostart`` true, spin a MultiThreadedExecutor, shut down cleanly on Ctrl-C. Returns the exit code."""

@@ -29,7 +29,7 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 
-from hi2gsloc_ros.nodes.common import SharedResources, spin_until
+from hi2gsloc_ros.nodes.common import SharedResources, shutdown_executor, spin_until
 from hi2gsloc_ros.nodes.dense_refiner import DenseRefinerNode
 from hi2gsloc_ros.nodes.map_server import MapServer
 from hi2gsloc_ros.nodes.sparse_localizer import SparseLocalizerNode
@@ -189,20 +189,13 @@ class Stack:
         first: releasing a node destroys its subscriptions, and rclpy's executor raises InvalidHandle
         ("destruction was requested") when it meets one while building its wait set in another thread (seen once
         in the flood test's teardown). The spin thread ends before the executor shuts down (``spin_until``), and
-        the executor's thread pool finishes the callbacks it still runs before the executor shuts down: each one
-        ends by triggering the executor's guard condition, which shutdown destroys (InvalidHandle in
-        guard_condition.trigger otherwise, logged by _report_unretrieved_callback_errors at the end of streamed
-        runs)."""
+        its thread pool finishes the callbacks it runs (``shutdown_executor``)."""
         self._stopping.set()
         if self._thread is not None:
             self._thread.join(10.0)
             self._thread = None
         if self.executor is not None:
-            # rclpy 7.1's MultiThreadedExecutor.shutdown neither waits for its thread pool nor stops it
-            pool = getattr(self.executor, "_executor", None)
-            if pool is not None:
-                pool.shutdown(wait=True)
-            self.executor.shutdown(timeout_sec=5.0)
+            shutdown_executor(self.executor, 5.0)
             self._report_unretrieved_callback_errors()
         for node in reversed(list(self.nodes.values())):
             if isinstance(node, LifecycleNode):

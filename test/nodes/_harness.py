@@ -21,7 +21,7 @@ from hi2gsloc_ros.formats.image_codec import encode_image_rgb8
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.geometry.poses import look_at
 from hi2gsloc_ros.localize.result import UNRELIABLE, VALID, LocalizationResult, StageEstimate
-from hi2gsloc_ros.nodes.common import spin_until
+from hi2gsloc_ros.nodes.common import shutdown_executor, spin_until
 from hi2gsloc_ros.nodes.conversions import ns_to_stamp
 
 
@@ -92,10 +92,10 @@ class Graph:
     def close(self) -> None:
         # The executor stops first: a node's release() destroys its subscriptions, and a still-spinning rclpy
         # executor raises InvalidHandle when it meets one being destroyed; the spin thread ends before the
-        # executor shuts down (spin_until; the order NodeStack.stop uses too).
+        # executor shuts down (spin_until; the order Stack.stop uses too), its pool finishing first (shutdown_executor).
         self._stopping.set()
         self._thread.join(10.0)
-        self.executor.shutdown(timeout_sec=5.0)
+        shutdown_executor(self.executor, 5.0)
         for node in self.nodes:
             rel = getattr(node, "release", None)
             if rel is not None:
