@@ -39,6 +39,7 @@ import logging
 import math
 import os
 import shutil
+import sys
 import tempfile
 import threading
 import time
@@ -61,6 +62,11 @@ REQUIRED_KEYS = ("format_version", "frame", "extractor", "cameras", "partition",
 REQUIRED_EXTRACTOR_KEYS = ("name", "dim", "input_width", "input_height")
 DEFAULT_FRAME = {"name": "map", "convention": "ENU", "units": "m", "geo_origin": None}
 LOAD_LOG_LENGTH = 10_000  # cell loads remembered in MapStore.load_log
+# The prefetch thread's nice value. A cell read (hash, PLY parse: ~0.3 s of CPU) at the tracker's priority takes
+# a core from it for that long, on 2 cores a frame's worth; niced, it runs on the time the tracker leaves. Linux
+# gives every thread its own nice value. A caller that needs the very cell being prefetched waits for the niced
+# read, but while it waits its cores are free for it.
+PREFETCH_NICE = 19
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +83,17 @@ def _load_malloc_trim():
 
 
 _MALLOC_TRIM = _load_malloc_trim()
+
+
+def _lower_this_threads_priority(nice: int) -> None:
+    """Set the calling thread's nice value (Linux: per thread; elsewhere the call may act on the whole process,
+    so it is made only on Linux). A failure is logged, not raised: paging still works, only at full priority."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except OSError as e:
+        log.warning("map prefetch thread: could not set its nice value to %d (%s); it reads at full priority", nice, e)
 
 
 def release_freed_heap() -> None:
@@ -102,8 +119,8 @@ class MapBudgetWarning(UserWarning):
 @dataclass(frozen=True)
 class CellLoad:
     """One read of a cell from disk. source: "demand" (a caller needed it now) or "prefetch" (the background
-    thread); started / finished: time.perf_counter() seconds; nbytes: the cloud's bytes (0 when it failed);
-    error: "" when the cell loaded, else why not."""
+    thread); started / finished: time.perf_counter() seconds; nbytes: the cell's bytes, cloud and ViewIndex (0
+    when it failed); error: "" when the cell loaded, else why not."""
 
     cell_id: int
     source: str
@@ -219,10 +236,124 @@ def _validate_geo_origin(geo: Any, where: str) -> None:
         raise MapError(f"{where}: frame.geo_origin latitude/longitude out of range: {geo!r}")
 
 
-def _cloud_nbytes(num_gaussians: int, sh_degree: int, feature_dim: int) -> int:
-    """Bytes a loaded cell holds: float32 means/quats/log_scales/opacity/SH plus float16 features."""
+def _cell_nbytes(num_gaussians: int, sh_degree: int, feature_dim: int) -> int:
+    """Bytes a loaded cell holds at most: float32 means/quats/log_scales/opacity/SH, float16 features and its
+    ``ViewIndex``."""
     k = (sh_degree + 1) ** 2
-    return num_gaussians * (4 * (3 + 4 + 3 + 1 + 3 * k) + 2 * feature_dim)
+    return num_gaussians * (4 * (3 + 4 + 3 + 1 + 3 * k) + 2 * feature_dim) + ViewIndex.max_nbytes(num_gaussians)
+
+
+VIEW_TILE_GAUSSIANS = 2048  # Gaussians per tile of a ViewIndex, on average
+VIEW_TILES_MAX_SIDE = 64
+
+
+@dataclass(frozen=True)
+class ViewIndex:
+    """A cell's Gaussians grouped in tiles, so a view is cropped by testing the tiles first and then only the
+    Gaussians of the tiles that reach into it (a view sees a few percent of a cell hundreds of metres wide).
+
+    radius [N] float32: 3.5 σ_max of each Gaussian (the sphere the crop tests); order [N] int32: the Gaussians'
+    indices tile by tile; starts / ends [T] int64: each non-empty tile's range in ``order``; box_lo / box_hi
+    [T, 3] float32: the box that holds the tile's spheres. Tiles split the cell's two widest axes (the ground of
+    an aerial map, whatever its up axis) into up to 64 x 64 squares."""
+
+    radius: np.ndarray
+    order: np.ndarray
+    starts: np.ndarray
+    ends: np.ndarray
+    box_lo: np.ndarray
+    box_hi: np.ndarray
+
+    @staticmethod
+    def tiles_per_side(num_gaussians: int) -> int:
+        return int(min(VIEW_TILES_MAX_SIDE, max(1, math.ceil(math.sqrt(num_gaussians / VIEW_TILE_GAUSSIANS)))))
+
+    @staticmethod
+    def max_nbytes(num_gaussians: int) -> int:
+        return 8 * num_gaussians + 40 * ViewIndex.tiles_per_side(num_gaussians) ** 2
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(a.nbytes for a in (self.radius, self.order, self.starts, self.ends, self.box_lo, self.box_hi)))
+
+    @staticmethod
+    def build(means: np.ndarray, log_scales: np.ndarray) -> ViewIndex:
+        """means, log_scales [N, 3] float32 -> the index (~50 ms for 640k Gaussians, done when a cell is read)."""
+        n = len(means)
+        radius = (np.float32(3.5) * np.exp(log_scales.max(axis=1, initial=-np.inf))).astype(np.float32)
+        side = ViewIndex.tiles_per_side(n)
+        if n == 0:
+            empty3 = np.zeros((0, 3), np.float32)
+            return ViewIndex(radius, np.zeros(0, np.int32), np.zeros(0, np.int64), np.zeros(0, np.int64),
+                             empty3, empty3)
+        lo, hi = means.min(axis=0), means.max(axis=0)
+        axes = np.argsort(hi - lo)[-2:]  # the two widest axes
+        span = np.maximum(hi[axes] - lo[axes], np.float32(1e-6))
+        ij = np.minimum(((means[:, axes] - lo[axes]) / span * side).astype(np.int64), side - 1)  # [N, 2]
+        tile = ij[:, 0] * side + ij[:, 1]
+        order = np.argsort(tile, kind="stable").astype(np.int32)
+        counts = np.bincount(tile, minlength=side * side)
+        ends_all = np.cumsum(counts)
+        used = counts > 0
+        starts, ends = (ends_all - counts)[used], ends_all[used]
+        r = radius[order, None]
+        box_lo = np.minimum.reduceat(means[order] - r, starts, axis=0).astype(np.float32)
+        box_hi = np.maximum.reduceat(means[order] + r, starts, axis=0).astype(np.float32)
+        return ViewIndex(radius, order, starts.astype(np.int64), ends.astype(np.int64), box_lo, box_hi)
+
+
+@dataclass(frozen=True)
+class _CachedCell:
+    cloud: GaussianCloud
+    index: ViewIndex
+
+    @property
+    def nbytes(self) -> int:
+        return self.cloud.nbytes + self.index.nbytes
+
+
+def _frustum_planes(cam: PinholeCamera, margin_px: float) -> np.ndarray:
+    """[5, 3] unit normals, pointing inside, of the planes through the camera centre that bound the view (the image
+    grown by margin_px; the camera's z = 0 plane first): a point p (camera frame) is inside where all n · p >= 0."""
+    a_l = (-margin_px - cam.cx) / cam.fx
+    a_r = (cam.width + margin_px - cam.cx) / cam.fx
+    b_t = (-margin_px - cam.cy) / cam.fy
+    b_b = (cam.height + margin_px - cam.cy) / cam.fy
+    planes = [(0.0, 0.0, 1.0)]
+    for sx, sy, a in ((1.0, 0.0, -a_l), (-1.0, 0.0, a_r), (0.0, 1.0, -b_t), (0.0, -1.0, b_b)):
+        planes.append((sx / math.sqrt(1.0 + a * a), sy / math.sqrt(1.0 + a * a), a / math.sqrt(1.0 + a * a)))
+    return np.array(planes, dtype=np.float64)
+
+
+def _crop_to_view(cell: _CachedCell, cam: PinholeCamera, T_cam_world: np.ndarray, margin_px: float) -> GaussianCloud:
+    """The Gaussians of the cell whose sphere of 3.5 σ_max reaches into the frustum (the image grown by margin_px,
+    in front of the camera), in row order: a sphere wholly behind one plane of it cannot touch a pixel. The
+    tiles whose box lies wholly behind one plane are left out first (all 8 corners outside it)."""
+    cloud, index = cell.cloud, cell.index
+    T = np.asarray(T_cam_world, dtype=np.float64)
+    planes = _frustum_planes(cam, margin_px)  # [5, 3]
+    # tiles: plane distances of the 8 corners of each box [T, 8, 5]
+    sel = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)], dtype=bool)
+    corners = np.where(sel[None], index.box_hi[:, None, :], index.box_lo[:, None, :]).astype(np.float64)
+    dist = (corners @ T[:3, :3].T + T[:3, 3]) @ planes.T
+    tiles = np.flatnonzero(~np.any(np.all(dist < 0, axis=1), axis=1))
+    if len(tiles) == 0:
+        return cloud.subset(np.zeros(0, dtype=np.int64))
+    if len(tiles) == len(index.starts):
+        cand = None  # every tile: test every Gaussian
+        means, radius = cloud.means, index.radius
+    else:
+        cand = np.concatenate([index.order[index.starts[t]:index.ends[t]] for t in tiles])
+        means, radius = cloud.means[cand], index.radius[cand]
+    pc = means @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)  # [M, 3] camera frame
+    keep = np.ones(len(pc), dtype=bool)
+    for n in planes.astype(np.float32):
+        keep &= pc @ n > -radius
+    if cand is None:
+        if keep.all():
+            return cloud
+        return cloud.subset(np.flatnonzero(keep))
+    return cloud.subset(np.sort(cand[keep]))
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -423,9 +554,9 @@ class MapStore:
     """Read access to a map directory, shared safely between threads (ROS nodes in one process).
 
     Loaded clouds are cached and shared: their arrays are read-only (copy before modifying). ``budget_bytes``
-    (None = unlimited) bounds the bytes of the cached cells' arrays (``GaussianCloud.nbytes``) plus those being
-    read. ``prefetch(cell_ids)`` loads cells ahead of need in a background thread; ``close()`` (or leaving a
-    ``with`` block) stops it.
+    (None = unlimited) bounds the bytes of the cached cells' arrays (``GaussianCloud.nbytes`` and their
+    ``ViewIndex``) plus those being read. ``prefetch(cell_ids)`` loads cells ahead of need in a background
+    thread; ``close()`` (or leaving a ``with`` block) stops it.
     """
 
     def __init__(self, map_dir: str | os.PathLike, budget_bytes: int | None = None, crop_views: bool = False) -> None:
@@ -438,7 +569,7 @@ class MapStore:
         self.budget_bytes = budget_bytes
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)  # signalled whenever a load starts or ends
-        self._cache: OrderedDict[int, GaussianCloud] = OrderedDict()
+        self._cache: OrderedDict[int, _CachedCell] = OrderedDict()
         self._reserved: dict[int, int] = {}  # cell -> bytes, cells being read now
         self._failed: dict[int, str] = {}  # cell -> error of its last load
         self._in_view: set[int] = set()  # cells of the last gaussians_for_view (never evicted by the prefetcher)
@@ -676,9 +807,12 @@ class MapStore:
 
         Waits for a load of the same cell already in flight (the prefetch thread) instead of reading it twice.
         Raises MapError when the cell's files are corrupt or unreadable."""
+        return self._load(cell_id).cloud
+
+    def _load(self, cell_id: int) -> _CachedCell:
         cell_id = int(cell_id)
         entry = self._cell_entry(cell_id)
-        need = _cloud_nbytes(int(entry["num_gaussians"]), int(entry["sh_degree"]), self.feature_dim)
+        need = _cell_nbytes(int(entry["num_gaussians"]), int(entry["sh_degree"]), self.feature_dim)
         with self._cond:
             while True:
                 if cell_id in self._reserved:  # being read by another thread
@@ -716,7 +850,7 @@ class MapStore:
         self._cond.wait()  # in-flight loads hold the rest of the budget: once cached they can be evicted
         return False
 
-    def _read_and_insert(self, cell_id: int, entry: dict, source: str) -> GaussianCloud:
+    def _read_and_insert(self, cell_id: int, entry: dict, source: str) -> _CachedCell:
         """Read a cell whose bytes the caller reserved; cache it (or record the failure) and wake the waiters."""
         t0 = time.perf_counter()
         with self._lock:
@@ -724,7 +858,7 @@ class MapStore:
         if trim:
             release_freed_heap()
         try:
-            cloud = self._read_cell(entry)
+            cell = self._read_cell(entry)
         except BaseException as e:
             why = f"{type(e).__name__}: {e}" if not isinstance(e, MapError) else str(e)
             with self._cond:
@@ -737,11 +871,11 @@ class MapStore:
         with self._cond:
             del self._reserved[cell_id]
             self._failed.pop(cell_id, None)
-            self._cache[cell_id] = cloud
+            self._cache[cell_id] = cell
             self._cache.move_to_end(cell_id)
-            self.load_log.append(CellLoad(cell_id, source, t0, time.perf_counter(), cloud.nbytes))
+            self.load_log.append(CellLoad(cell_id, source, t0, time.perf_counter(), cell.nbytes))
             self._cond.notify_all()
-        return cloud
+        return cell
 
     def _note_peak(self) -> None:
         self.peak_resident_bytes = max(self.peak_resident_bytes, self._resident())
@@ -800,7 +934,7 @@ class MapStore:
             if cid in self._cache or cid in self._reserved or cid in self._failed:
                 continue
             entry = self._cells[cid]
-            need = _cloud_nbytes(int(entry["num_gaussians"]), int(entry["sh_degree"]), self.feature_dim)
+            need = _cell_nbytes(int(entry["num_gaussians"]), int(entry["sh_degree"]), self.feature_dim)
             if self.budget_bytes is not None:
                 keep = self._protected | self._in_view
                 free = self.budget_bytes - self._resident()
@@ -819,8 +953,7 @@ class MapStore:
         return None
 
     def _prefetch_loop(self) -> None:
-        # Not niced: the render path waits for this thread when it needs a cell being read here; a niced thread
-        # on a busy CPU would make that wait longer (priority inversion)
+        _lower_this_threads_priority(PREFETCH_NICE)
         while True:
             with self._cond:
                 job = None
@@ -841,7 +974,7 @@ class MapStore:
                     self._prefetching = None
                     self._cond.notify_all()
 
-    def _read_cell(self, entry: dict) -> GaussianCloud:
+    def _read_cell(self, entry: dict) -> _CachedCell:
         ply_path = self._verified_path(entry["ply"])
         feat_path = self._verified_path(entry["features"])
         try:
@@ -870,7 +1003,7 @@ class MapStore:
                 arr = np.array(arr)
                 setattr(cloud, name, arr)
             arr.setflags(write=False)  # the cache shares these arrays between callers
-        return cloud
+        return _CachedCell(cloud, ViewIndex.build(cloud.means, cloud.log_scales))
 
     # --- spatial queries ------------------------------------------------------------------------------------
     def cells_in_view(
@@ -959,11 +1092,11 @@ class MapStore:
             if i in failed:
                 continue
             try:
-                cloud = self.load_cell(i)
+                cell = self._load(i)
             except MapError as e:  # logged and recorded by the load
                 first_error = first_error or e
                 continue
-            clouds.append(self._crop_to_view(cloud, _pinhole(camera), T_cam_world, margin_px) if crop else cloud)
+            clouds.append(_crop_to_view(cell, _pinhole(camera), T_cam_world, margin_px) if crop else cell.cloud)
         if not clouds:
             if first_error is not None:
                 raise first_error
@@ -973,27 +1106,6 @@ class MapStore:
             return GaussianCloud.empty(degree, self.feature_dim, np.float16)
         # one cell: its own arrays, not a copy (read them, do not write them; ~4 ms per view for 200k Gaussians)
         return clouds[0] if len(clouds) == 1 else GaussianCloud.concat(clouds)
-
-    @staticmethod
-    def _crop_to_view(cloud: GaussianCloud, cam: PinholeCamera, T_cam_world: np.ndarray,
-                      margin_px: float) -> GaussianCloud:
-        """The Gaussians of ``cloud`` whose sphere of 3.5 σ_max reaches into the frustum (the image grown by
-        margin_px, in front of the camera): a sphere wholly behind one plane of it cannot touch a pixel."""
-        T = np.asarray(T_cam_world, dtype=np.float64)
-        pc = cloud.means @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)  # [N, 3] camera frame
-        radius = 3.5 * np.exp(cloud.log_scales.max(axis=1))  # [N]
-        x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
-        keep = z > -radius
-        a_l = (-margin_px - cam.cx) / cam.fx
-        a_r = (cam.width + margin_px - cam.cx) / cam.fx
-        b_t = (-margin_px - cam.cy) / cam.fy
-        b_b = (cam.height + margin_px - cam.cy) / cam.fy
-        # signed distances to the four side planes (unit normals pointing into the frustum)
-        for sx, sy, a in ((1.0, 0.0, -a_l), (-1.0, 0.0, a_r), (0.0, 1.0, -b_t), (0.0, -1.0, b_b)):
-            keep &= (sx * x + sy * y + a * z) / math.sqrt(1.0 + a * a) > -radius
-        if keep.all():
-            return cloud
-        return cloud.subset(np.flatnonzero(keep))
 
     # --- landmarks and detector -----------------------------------------------------------------------------
     def landmarks(self) -> Landmarks:

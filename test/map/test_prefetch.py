@@ -6,15 +6,17 @@ joins the thread. On test_store's 2 x 2 map of 10 m cells (40 Gaussians each).""
 from __future__ import annotations
 
 import logging
+import os
+import sys
 import threading
 import time
 
 import numpy as np
 import pytest
 
-from hi2gsloc_ros.map.store import MapError, MapStore
+from hi2gsloc_ros.map.store import PREFETCH_NICE, MapError, MapStore
 
-from .test_store import CAM, build_map, nadir
+from .test_store import CAM, build_map, cell_bytes, nadir
 
 WAIT_S = 30.0  # generous: the shared CI machine may be busy; the loads themselves take milliseconds
 
@@ -49,9 +51,24 @@ def test_prefetch_loads_the_requested_cells_before_they_are_needed(map_dir):
     assert not _prefetch_threads() - before
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are a Linux feature")
+def test_the_prefetch_thread_reads_at_a_low_priority_and_only_it(map_dir):
+    """The prefetch thread runs at PREFETCH_NICE (it reads on the CPU time the tracker leaves); the process's
+    other threads keep their priority."""
+    path, _ = map_dir
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    with MapStore(path) as store:
+        store.prefetch([1])
+        assert store.wait_prefetch(WAIT_S)
+        worker = store._worker
+        assert worker is not None and worker.native_id is not None
+        assert os.getpriority(os.PRIO_PROCESS, worker.native_id) == max(PREFETCH_NICE, mine)
+        assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine
+
+
 def test_prefetch_stays_within_the_budget_and_keeps_the_needed_cells(map_dir):
     path, _ = map_dir
-    one = MapStore(path).load_cell(0).nbytes
+    one = cell_bytes(path)
     with MapStore(path, budget_bytes=2 * one) as store:
         store.gaussians_for_view(CAM, nadir(5, 5, 4))  # the view needs cell 0 (a demand load)
         assert store.loaded_cell_ids == [0]
@@ -129,7 +146,7 @@ class SlowStore(MapStore):
 
 def test_a_load_in_flight_is_neither_visible_nor_read_twice(map_dir):
     path, _ = map_dir
-    one = MapStore(path).load_cell(0).nbytes
+    one = cell_bytes(path)
     with SlowStore(path, budget_bytes=3 * one) as store:
         store.prefetch([2])
         deadline = time.monotonic() + WAIT_S

@@ -60,6 +60,13 @@ def build_map(out, overwrite=False, geo=None):
     return path, clouds, lm
 
 
+def cell_bytes(path, cell_id=0):
+    """What one cell counts against the budget once loaded (its arrays and its ViewIndex)."""
+    store = MapStore(path)
+    store.load_cell(cell_id)
+    return store.resident_bytes
+
+
 @pytest.fixture
 def map_dir(tmp_path):
     path, clouds, lm = build_map(tmp_path / "map", geo={"latitude": 47.1, "longitude": 8.5, "altitude": 420.0})
@@ -120,7 +127,7 @@ def test_landmarks_and_detector(map_dir):
 
 def test_lru_eviction_under_budget(map_dir):
     path, _, _ = map_dir
-    one = MapStore(path).load_cell(0).nbytes
+    one = cell_bytes(path)
     store = MapStore(path, budget_bytes=int(2.5 * one))
     for cid in (0, 1, 2):
         store.load_cell(cid)
@@ -141,7 +148,7 @@ def test_freed_heap_is_released_after_an_eviction_before_the_next_read(map_dir, 
     import hi2gsloc_ros.map.store as store_module
 
     path, _, _ = map_dir
-    one = MapStore(path).load_cell(0).nbytes
+    one = cell_bytes(path)
     calls = []
     monkeypatch.setattr(store_module, "release_freed_heap", lambda: calls.append(1))
     store = MapStore(path, budget_bytes=int(2.5 * one))
@@ -173,7 +180,7 @@ def test_cell_larger_than_budget_loads_alone(map_dir):
 
 def test_concurrent_loads_respect_budget(map_dir):
     path, _, _ = map_dir
-    one = MapStore(path).load_cell(0).nbytes
+    one = cell_bytes(path)
     store = MapStore(path, budget_bytes=2 * one)
     errors, over = [], []
 
@@ -299,6 +306,52 @@ def test_cropped_view_renders_like_the_whole_cells(map_dir):
         for name in ("rgb", "features", "depth", "alpha"):
             np.testing.assert_allclose(getattr(b, name).numpy(), getattr(a, name).numpy(), atol=1e-5, err_msg=name)
     assert cropped_any >= 10  # the poses did leave Gaussians out
+
+
+def _sphere_margin(cloud, T):
+    """[N] by how much each Gaussian's 3.5 σ_max sphere reaches into the 32 px-grown frustum of CAM at T (> 0:
+    it reaches in), from the planes' definition, independent of the store's code."""
+    pc = cloud.means.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    r = 3.5 * np.exp(cloud.log_scales.astype(np.float64).max(axis=1))
+    m = 32.0
+    dist = [pc[:, 2]]
+    for a, sx in (((-m - CAM.cx) / CAM.fx, 1.0), ((CAM.width + m - CAM.cx) / CAM.fx, -1.0)):
+        dist.append(sx * (pc[:, 0] - a * pc[:, 2]) / np.hypot(1.0, a))
+    for b, sy in (((-m - CAM.cy) / CAM.fy, 1.0), ((CAM.height + m - CAM.cy) / CAM.fy, -1.0)):
+        dist.append(sy * (pc[:, 1] - b * pc[:, 2]) / np.hypot(1.0, b))
+    return np.min(dist, axis=0) + r
+
+
+def test_tiled_crop_keeps_exactly_the_gaussians_that_reach_the_view(tmp_path):
+    """A cell of 40k Gaussians (its ViewIndex: 5 x 5 tiles): the crop through the tiles keeps exactly the Gaussians
+    whose sphere reaches into the frustum (up to float rounding at the sphere's edge), in row order, from nadir,
+    oblique and far views, and the cell's bytes count the index."""
+    cloud = cell_cloud(0, 0, n=40_000, seed=5)
+    with MapWriter(tmp_path / "big") as w:
+        w.add_cell(cloud, [0, 0, 0], [CELL, CELL, 1.0])
+        path = w.finalize(EXTRACTOR, [CAM], built_by={"tool": "test"}, grid=[1, 1])
+    store = MapStore(path, crop_views=True)
+    whole = store.load_cell(0)
+    cell = store._cache[0]
+    assert len(cell.index.starts) == 25 and sorted(cell.index.order.tolist()) == list(range(40_000))
+    assert store.resident_bytes == whole.nbytes + cell.index.nbytes and cell.index.nbytes == 8 * 40_000 + 40 * 25
+    rng = np.random.default_rng(1)
+    partial = 0
+    for k in range(30):
+        eye = rng.uniform([0, 0, 1.5], [CELL, CELL, 12])
+        target = np.append(eye[:2] + rng.uniform(-6, 6, 2) * (k % 2), 0.0)  # nadir and oblique
+        T = look_at(eye, target, up=[0, 1, 0])
+        g = store.gaussians_for_view(CAM, T)
+        margin = _sphere_margin(whole, T)
+        rows = [int(i) for i in np.flatnonzero(np.isin(whole.means.view("V12"), g.means.view("V12")).ravel())]
+        assert len(rows) == len(g)
+        np.testing.assert_array_equal(g.means, whole.means[rows])  # row order, the features with them
+        np.testing.assert_array_equal(g.features, whole.features[rows])
+        kept = np.zeros(len(whole), dtype=bool)
+        kept[rows] = True
+        assert kept[margin > 1e-4].all() and not kept[margin < -1e-4].any(), k
+        partial += 0 < len(g) < len(whole)
+    assert partial >= 15
 
 
 def test_truncated_file(map_dir):
