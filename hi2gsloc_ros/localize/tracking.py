@@ -246,6 +246,13 @@ def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt
             dense.append(st)
             timings["dense"] = _ms(td) - t_feat
             if st.T_cam_world is not None:
+                fb_m, fb_deg = (float(x) for x in pose_errors(st.T_cam_world, T_pred))
+                if fb_m > limit_m or fb_deg > limit_deg:
+                    # refused whatever the photometric stage would make of it: no render there (a pose far off
+                    # would page the map around it in on demand, evicting the cells the flight needs)
+                    why = (f"tracking gate: the dense fallback moved {fb_m:.2f} m / {fb_deg:.2f} deg from the "
+                           f"prediction (motion allows {limit_m:.2f} m / {limit_deg:.2f} deg)")
+                    return out(UNRELIABLE, why, dense=dense, photo=photo), fb_m, fb_deg
                 photo, q2b, q3b = run_photometric(st.T_cam_world)
                 p2, p3 = (q2b, q3b) if photo.T_cam_world is not None else (q2, q3)
     final = photo if photo.T_cam_world is not None else None

@@ -12,7 +12,7 @@ import pytest
 from hi2gsloc_ros.geometry.poses import camera_center, invert_pose, pose_errors
 from hi2gsloc_ros.localize.config import LocalizerConfig, LocalizerError, TrackingConfig
 from hi2gsloc_ros.localize.pipeline import Localizer
-from hi2gsloc_ros.localize.result import VALID
+from hi2gsloc_ros.localize.result import VALID, StageEstimate
 from hi2gsloc_ros.localize.tracking import INITIALIZING, LOST, TRACKING, MotionModel, Tracker, track_frame
 from hi2gsloc_ros.map.store import MapStore
 
@@ -112,6 +112,39 @@ def test_tracking_gate_rejects_a_wrong_prediction(tiny):
     bad, _, _ = track_frame(loc, image, TRAIN_CAM, wrong, dt_s=0.1)
     assert bad.status != VALID and bad.confidence == 0.0
     assert ("tracking gate" in bad.reason or "tracking failed" in bad.reason or "not visible" in bad.reason), bad.reason
+
+
+def test_a_dense_fallback_beyond_the_gate_is_not_rendered(tiny, monkeypatch):
+    """When the photometric stage fails at the prediction and the dense fallback lands beyond what the motion
+    allows (a wrong match), the frame is refused at once: nothing is rendered at that pose (on a paged map a
+    render there loads the cells around it on demand)."""
+    tm, loc = tiny
+    T_gt = _T(2.0, -3.0, 30.0)
+    far = _T(2.0 + 40.0, -3.0, 30.0)
+    photometric_from = []
+    views = []
+    real_view = loc.map_store.gaussians_for_view
+
+    def failing_photometric(image, cam, T_from, *args, **kwargs):
+        photometric_from.append(np.asarray(T_from).copy())
+        return StageEstimate("photometric", None, 0, 0, "injected failure"), None, None
+
+    def wrong_dense(features, T, name, query_valid=None):
+        return StageEstimate(name, far.copy(), 200, 150), None, None
+
+    def recorded_view(camera, T, *args, **kwargs):
+        views.append(np.asarray(T).copy())
+        return real_view(camera, T, *args, **kwargs)
+
+    monkeypatch.setattr(loc.photometric, "run", failing_photometric)
+    monkeypatch.setattr(loc.dense, "iteration", wrong_dense)
+    monkeypatch.setattr(loc.map_store, "gaussians_for_view", recorded_view)
+    r, moved_m, _ = track_frame(loc, _frame(tm, T_gt), TRAIN_CAM, T_gt, dt_s=0.1)
+    assert r.status != VALID and r.T_cam_world is None
+    assert "tracking gate: the dense fallback moved 40.00 m" in r.reason, r.reason
+    assert abs(moved_m - 40.0) < 0.01  # view_pose follows the terrain: a few mm of height too
+    assert len(photometric_from) == 1 and np.allclose(photometric_from[0], T_gt)  # only at the prediction
+    assert all(pose_errors(T, far)[0] > 1.0 for T in views)
 
 
 def test_lost_then_reinitialized(tiny):
