@@ -57,4 +57,5 @@ tracker:
         min_inliers: 12
         heading_candidates: 4     # canonical-heading maps, no pose prior: north-up rotations tried (360/n apart)
         prior_heading_min_inlier_ratio: 0.3  # a pose prior's heading explaining fewer matches -> heading search
+        heading_accept_inlier_ratio: 0.3  # heading search: stop at the first candidate explaining this share
         ransac_threshold_px: 12.0

@@ -86,6 +86,10 @@ class SparseConfig:
     # (the right heading explains most, a heading 90° or more off very few); below it, the heading search runs as
     # without a prior. A wrong compass must not turn into a failed or wrong pose.
     prior_heading_min_inlier_ratio: float = 0.3
+    # The heading search stops at the first candidate whose screening PnP explains at least this share of the
+    # matches (measured on the demo flight: the right heading 0.6-0.75, the wrong ones 0.06-0.09), instead of
+    # screening all of them; 1.0 = always screen every candidate and keep the best.
+    heading_accept_inlier_ratio: float = 0.3
 
     def __post_init__(self) -> None:
         _check(self.detector in DETECTORS, f"sparse.detector must be one of {DETECTORS}, got {self.detector!r}")
@@ -95,8 +99,8 @@ class SparseConfig:
             _check(getattr(self, name) >= 0, f"sparse.{name} must be >= 0, got {getattr(self, name)!r}")
         _check(0 < self.ransac_confidence < 1,
                f"sparse.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
-        _check(0.0 <= self.prior_heading_min_inlier_ratio <= 1.0,
-               f"sparse.prior_heading_min_inlier_ratio must be in [0, 1], got {self.prior_heading_min_inlier_ratio}")
+        for name in ("prior_heading_min_inlier_ratio", "heading_accept_inlier_ratio"):
+            _check(0.0 <= getattr(self, name) <= 1.0, f"sparse.{name} must be in [0, 1], got {getattr(self, name)}")
         _check(self.heading_candidates >= 1 and self.heading_screen_ransac_iterations >= 1,
                f"sparse.heading_candidates and sparse.heading_screen_ransac_iterations must be >= 1, got "
                f"{self.heading_candidates}, {self.heading_screen_ransac_iterations}")

@@ -5,8 +5,9 @@ from the fine map; cosine top-k against the map's landmarks (optionally only tho
 PnP + RANSAC.
 
 Canonical-heading maps: without a full-pose prior the query's heading is unknown, so the stage tries
-``heading_candidates`` north-up rotations 90° apart, each screened with XFeat's keypoints and capped RANSAC; the
-configured detector then runs on the winner, and the features are extracted once more at the heading of the
+``heading_candidates`` north-up rotations 90° apart, each screened with XFeat's keypoints and capped RANSAC, up to
+the first whose PnP explains ``heading_accept_inlier_ratio`` of its matches; the configured detector then runs on
+the winner, and the features are extracted once more at the heading of the
 sparse pose for the dense stage. A full-pose prior gives the heading, unless its PnP explains fewer than
 ``prior_heading_min_inlier_ratio`` of the matches (a wrong compass then costs time, not the pose).
 """
@@ -259,6 +260,9 @@ class SparseStage:
             t_sparse += out.timings_ms["sparse"]
             if best is None or _sparse_rank(out) > _sparse_rank(best):
                 best, best_rotation = out, rotation
+            if (screen and out.estimate.num_inliers >= cfg.min_inliers
+                    and _inlier_ratio(out) >= cfg.heading_accept_inlier_ratio):
+                break  # a heading that explains this much is the right one (a wrong one explains very little)
         assert best is not None and best_rotation is not None  # rotations is never empty
         if screen:
             assert best.features is not None  # from_features' outputs carry the features they were given

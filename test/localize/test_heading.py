@@ -141,7 +141,7 @@ def test_heading_options_are_validated():
     from hi2gsloc_ros.localize.pipeline import LocalizerError
 
     for bad in ({"heading_candidates": 0}, {"heading_screen_ransac_iterations": 0},
-                {"prior_heading_min_inlier_ratio": 1.5}):
+                {"prior_heading_min_inlier_ratio": 1.5}, {"heading_accept_inlier_ratio": -0.1}):
         with pytest.raises(LocalizerError, match="sparse.*heading_"):
             SparseConfig(**bad)
 
