@@ -281,7 +281,7 @@ def coarse_to_fine_matches(
     subpixel: str = "gauss_newton",
     max_matches: int | None = None,
     margin: int = 4,
-    window_chunk: int = 512,
+    window_chunk: int = 128,
 ) -> DenseMatches:
     """Coarse-to-fine dense matching (METHOD.md §5).
 
@@ -296,7 +296,9 @@ def coarse_to_fine_matches(
     margin: the reference window is the matched cell grown by this many fine pixels per side (s + 2·margin
     square; 0 = STDLoc's plain s×s window). Must cover the residual misalignment after the coarse match (up
     to half a cell): default 4 = s / 2.
-    window_chunk: coarse matches processed per block in the fine stage (memory: chunk × s² × (s + 2m)² floats).
+    window_chunk: coarse matches processed per block in the fine stage (memory: chunk × s² × (s + 2m)² floats;
+    128 windows of 64 × 256 similarities stay in the CPU's cache through PMM: 260 ms instead of 340 ms for 512
+    on a 320 px demo query, the same matches).
     """
     if method not in MATCHERS:
         raise ValueError(f"unknown matcher {method!r}; expected one of {MATCHERS}")
