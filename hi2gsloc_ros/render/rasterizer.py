@@ -203,9 +203,10 @@ def _check_shape(name: str, x: torch.Tensor, shape: tuple) -> None:
 
 
 def _check_finite(name: str, x: torch.Tensor) -> None:
-    # One reduction instead of isfinite's three passes: any NaN/inf makes the float64 sum non-finite; only
-    # then (or on an overflowing sum of huge finite values) is the exact count taken.
-    if x.numel() and not math.isfinite(float(x.detach().sum(dtype=torch.float64))):
+    # One reduction instead of isfinite's three passes: any NaN/inf makes the sum non-finite; only then (or on an
+    # overflowing sum of huge finite values) is the exact count taken. In the input's own dtype: a float64 sum of
+    # float32 [150k, 64] features took 44 ms, the float32 sum 0.5 ms.
+    if x.numel() and not math.isfinite(float(x.detach().sum())):
         bad = int((~torch.isfinite(x.detach())).sum())
         if bad:
             raise RasterizerError(f"{name} contains {bad} NaN/inf values")

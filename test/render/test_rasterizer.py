@@ -403,6 +403,16 @@ def test_bad_inputs_raise_rasterizer_error_naming_the_tensor(name, bad, match):
         render(args["means"], args["quats"], args["scales"], args["opacities"], backend="cpu", **kw)
 
 
+def test_huge_finite_values_are_not_mistaken_for_nan():
+    """The finiteness check sums each input once; a sum that overflows (values near float32's maximum, all
+    finite) is recounted exactly and passes."""
+    args = one_gaussian((0.0, 0.0, 4.0), 0.1, 0.5, dtype=torch.float32)
+    features = torch.tensor([[3e38, 3e38, -1.0]])
+    assert not torch.isfinite(features.sum())
+    out = render(*args, camera=CAM, viewmat=torch.eye(4), features=features, backend="cpu")
+    assert out.features is not None and out.features.shape[-1] == 3
+
+
 def test_bad_options_raise():
     g = one_gaussian((0.0, 0.0, 4.0), 0.1, 0.5)
     with pytest.raises(RasterizerError, match="backend must be one of"):
