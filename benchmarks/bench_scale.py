@@ -175,13 +175,13 @@ def run_one(prep: dict, prefetch: bool, budget_bytes: int, horizon_s: float, str
         ts = time.perf_counter()
         f = tracker.process(image, cam, stamp)
         te = time.perf_counter()
-        i += 1
         err = pose_errors(f.result.T_cam_world, T_gt) if f.result.T_cam_world is not None else (None, None)
         recs.append({"i": i, "t0": ts, "t1": te, "ms": (te - ts) * 1000.0, "status": f.result.status,
                      "mode": f.mode, "te_m": None if err[0] is None else float(err[0]),
                      "ae_deg": None if err[1] is None else float(err[1]),
                      "resident": store.resident_bytes, "rss_mb": _rss_mb(), "reason": f.result.reason[:120],
                      "after_restart": restarted})
+        i += 1
     wall = time.perf_counter() - wall0
     tracker.close()
     store.close()

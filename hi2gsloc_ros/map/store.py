@@ -62,10 +62,10 @@ REQUIRED_KEYS = ("format_version", "frame", "extractor", "cameras", "partition",
 REQUIRED_EXTRACTOR_KEYS = ("name", "dim", "input_width", "input_height")
 DEFAULT_FRAME = {"name": "map", "convention": "ENU", "units": "m", "geo_origin": None}
 LOAD_LOG_LENGTH = 10_000  # cell loads remembered in MapStore.load_log
-# The prefetch thread's nice value. A cell read (hash, PLY parse: ~0.3 s of CPU) at the tracker's priority takes
-# a core from it for that long, on 2 cores a frame's worth; niced, it runs on the time the tracker leaves. Linux
-# gives every thread its own nice value. A caller that needs the very cell being prefetched waits for the niced
-# read, but while it waits its cores are free for it.
+# The prefetch thread's nice value. A cell read (hash, PLY parse, ViewIndex: ~0.3 s of CPU for 640k Gaussians) at
+# the tracker's priority takes one of its cores for that long; niced, it runs on the time the tracker leaves.
+# Linux gives every thread its own nice value. A caller that needs the very cell being prefetched waits for the
+# niced read, but while it waits its cores are free for it.
 PREFETCH_NICE = 19
 
 log = logging.getLogger(__name__)
@@ -247,7 +247,7 @@ VIEW_TILE_GAUSSIANS = 2048  # Gaussians per tile of a ViewIndex, on average
 VIEW_TILES_MAX_SIDE = 64
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ViewIndex:
     """A cell's Gaussians grouped in tiles, so a view is cropped by testing the tiles first and then only the
     Gaussians of the tiles that reach into it (a view sees a few percent of a cell hundreds of metres wide).
@@ -302,8 +302,10 @@ class ViewIndex:
         return ViewIndex(radius, order, starts.astype(np.int64), ends.astype(np.int64), box_lo, box_hi)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class _CachedCell:
+    """A cached cell: its Gaussians and the index that crops its views."""
+
     cloud: GaussianCloud
     index: ViewIndex
 
