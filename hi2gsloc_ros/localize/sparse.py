@@ -7,9 +7,9 @@ PnP + RANSAC.
 Canonical-heading maps: without a full-pose prior the query's heading is unknown, so the stage tries
 ``heading_candidates`` north-up rotations 90° apart, each screened with XFeat's keypoints and capped RANSAC, up to
 the first whose PnP explains ``heading_accept_inlier_ratio`` of its matches; the configured detector then runs on
-the winner, and the features are extracted once more at the heading of the
-sparse pose for the dense stage. A full-pose prior gives the heading, unless its PnP explains fewer than
-``prior_heading_min_inlier_ratio`` of the matches (a wrong compass then costs time, not the pose).
+the winner, and the features are extracted once more at the heading of the sparse pose for the dense stage. A
+full-pose prior gives the heading, unless its PnP explains fewer than ``prior_heading_min_inlier_ratio`` of the
+matches (a wrong compass then costs time, not the pose).
 """
 
 from __future__ import annotations
