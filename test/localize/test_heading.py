@@ -137,6 +137,31 @@ def test_heading_screening_runs_the_detector_once(survey_maps):
     assert te < 3 * GSD and ae < 0.5, (te, ae)
 
 
+def test_heading_search_stops_at_a_heading_that_explains_its_matches(survey_maps):
+    """A query flown near north-up: the first candidate (0°) explains most of its matches, so the search stops
+    there (one extraction for the screening instead of four) and finds the pose the full search finds."""
+    tm = survey_maps[True]
+    T_gt = view_pose(4.0, -2.0, ALTITUDE, 8.0, (2.0, -3.0))
+    image = render_rgb(make_cloud(0), TRAIN_CAM, T_gt)
+    poses, rotations = {}, {}
+    for ratio in (0.3, 1.0):
+        loc = Localizer(MapStore(tm.map_dir), LocalizerConfig(
+            sparse=SparseConfig(detector="xfeat", heading_accept_inlier_ratio=ratio),
+            photometric=PhotometricConfig(enabled=False)))
+        seen = rotations[ratio] = []
+        features = loc.query_input.features
+        loc.query_input.features = (lambda query, rotation, seen=seen, features=features:
+                                    seen.append(rotation) or features(query, rotation))
+        r = loc.localize(image, TRAIN_CAM)
+        assert r.status == "valid", r.reason
+        poses[ratio] = r.T_cam_world
+    assert rotations[1.0][:4] == [0.0, 90.0, 180.0, 270.0]  # the full search screens every candidate
+    assert rotations[0.3][0] == 0.0 and 90.0 not in rotations[0.3]  # stopped at the first
+    te, ae = pose_errors(poses[0.3], T_gt)
+    assert te < 3 * GSD and ae < 0.5, (te, ae)
+    assert pose_errors(poses[0.3], poses[1.0])[0] < GSD
+
+
 def test_heading_options_are_validated():
     from hi2gsloc_ros.localize.pipeline import LocalizerError
 
