@@ -91,9 +91,16 @@ class MotionModel:
     Poses are ``T_cam_world`` [4, 4]; stamps are integer nanoseconds.
     """
 
+    # The velocity is taken between the newest pose and the newest one at least this much older: two poses a
+    # millisecond apart (a camera driver that stamps at publication and publishes a late frame at once after the
+    # one before) give a velocity that is their noise over 1 ms, and a prediction 100 ms later 100x that noise
+    # off (in a streamed run: tens of metres, the map out of view, the tracker LOST).
+    MIN_VELOCITY_BASELINE_S = 0.05
+    HISTORY = 8  # poses kept (enough to reach the baseline at 30 Hz and beyond)
+
     def __init__(self, max_prediction_s: float = 2.0) -> None:
         self.max_prediction_s = max_prediction_s
-        self._poses: list[tuple[int, np.ndarray]] = []  # (stamp_ns, T_world_cam), the last two
+        self._poses: list[tuple[int, np.ndarray]] = []  # (stamp_ns, T_world_cam), oldest first
 
     def reset(self) -> None:
         self._poses.clear()
@@ -102,25 +109,29 @@ class MotionModel:
         T_wc = invert_pose(np.asarray(T_cam_world, dtype=np.float64))
         if self._poses and stamp_ns <= self._poses[-1][0]:
             return  # an older pose (a late cold result) does not move the model backwards
-        self._poses = (self._poses + [(int(stamp_ns), T_wc)])[-2:]
+        self._poses = (self._poses + [(int(stamp_ns), T_wc)])[-self.HISTORY:]
 
     @property
     def last_stamp_ns(self) -> int | None:
         return self._poses[-1][0] if self._poses else None
 
     @property
-    def num_poses(self) -> int:
-        return len(self._poses)
+    def has_velocity(self) -> bool:
+        return self.velocity() is not None
 
     def velocity(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(linear m/s [3], angular rad/s [3]) in the map frame, or None with fewer than two poses."""
+        """(linear m/s [3], angular rad/s [3]) in the map frame between the newest pose and the newest one at
+        least MIN_VELOCITY_BASELINE_S older (at most max_prediction_s), or None when there is no such pose."""
         if len(self._poses) < 2:
             return None
-        (t0, A), (t1, B) = self._poses
-        dt = (t1 - t0) * 1e-9
-        if dt <= 0 or dt > self.max_prediction_s:
-            return None
-        return (B[:3, 3] - A[:3, 3]) / dt, _so3_log(B[:3, :3] @ A[:3, :3].T) / dt
+        t1, B = self._poses[-1]
+        for t0, A in reversed(self._poses[:-1]):
+            dt = (t1 - t0) * 1e-9
+            if dt > self.max_prediction_s:
+                return None
+            if dt >= self.MIN_VELOCITY_BASELINE_S:
+                return (B[:3, 3] - A[:3, 3]) / dt, _so3_log(B[:3, :3] @ A[:3, :3].T) / dt
+        return None
 
     def predict(self, stamp_ns: int, odometry: tuple[np.ndarray, np.ndarray] | None = None,
                 max_age_s: float | None = None) -> np.ndarray | None:
@@ -374,7 +385,7 @@ class Tracker:
         """Track one frame from ``T_pred`` (from ``predict``) and update the state."""
         last = self.motion.last_stamp_ns
         dt = 0.0 if last is None else max(0.0, (stamp_ns - last) * 1e-9)
-        result, dm, dd = track_frame(self.localizer, image_rgb, camera, T_pred, dt, self.motion.num_poses >= 2)
+        result, dm, dd = track_frame(self.localizer, image_rgb, camera, T_pred, dt, self.motion.has_velocity)
         with self._lock:
             if self.state != TRACKING:  # reset by the verifier while this frame was being tracked
                 result = LocalizationResult(UNRELIABLE, f"tracker reset while tracking this frame: "
@@ -493,7 +504,7 @@ class Tracker:
                 lag_s = (frames[-1][0] - last) * 1e-9
                 step_s = min(max(1.5 * cost_s, lag_s / 3.0), cfg.catch_up_max_step_s, 2.0 * last_ok_s)
                 step_s = max(step_s, cfg.catch_up_step_s)
-                if self.motion.num_poses < 2:
+                if not self.motion.has_velocity:
                     # No velocity yet: the prediction is the cold pose itself, right only over a short step (at
                     # 8 m/s a third of a 9 s lag is 24 m off, beyond what the alignment pulls in); the velocity it
                     # gives carries the longer steps after it.
@@ -506,7 +517,7 @@ class Tracker:
             if T_pred is None:
                 return f"catch-up: no prediction {(s - last) * 1e-9:.2f} s after the last pose"
             t0 = time.perf_counter()
-            r, _, _ = track_frame(self.localizer, image, camera, T_pred, (s - last) * 1e-9, self.motion.num_poses >= 2)
+            r, _, _ = track_frame(self.localizer, image, camera, T_pred, (s - last) * 1e-9, self.motion.has_velocity)
             dt = time.perf_counter() - t0
             cost_s = dt if cost_s == 0.0 else 0.5 * (cost_s + dt)
             taken_s = (s - last) * 1e-9

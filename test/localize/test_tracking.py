@@ -60,6 +60,24 @@ def test_motion_model_constant_velocity_and_odometry():
     np.testing.assert_allclose(c_pred - c_last, [0.0, 0.0, -3.0], atol=1e-9)
 
 
+def test_motion_model_velocity_needs_a_baseline():
+    """Two poses 1 ms apart (a late frame published right after the one before, both stamped at publication)
+    must not give the velocity: their 5 cm of noise over 1 ms is 50 m/s. The model takes the newest pose at
+    least MIN_VELOCITY_BASELINE_S older instead, and has no velocity when there is none."""
+    ms = NS // 1000
+    mm = MotionModel(max_prediction_s=1.0)
+    mm.update(0, _nadir(0.0, 0.0, 0.0))
+    mm.update(1 * ms, _nadir(0.05, 0.0, 0.0))
+    assert mm.velocity() is None and not mm.has_velocity  # only 1 ms of baseline: stay at the last pose
+    np.testing.assert_allclose(mm.predict(100 * ms), _nadir(0.05, 0.0, 0.0), atol=1e-12)
+    mm.update(100 * ms, _nadir(0.5, 0.0, 0.0))  # 5 m/s east
+    mm.update(101 * ms, _nadir(0.55, 0.0, 0.0))  # 1 ms later, 5 cm of noise
+    v, _ = mm.velocity()
+    np.testing.assert_allclose(v, [(0.55 - 0.05) / 0.1, 0.0, 0.0], atol=1e-6)  # from the pose 100 ms back
+    c = camera_center(mm.predict(201 * ms))
+    assert abs(c[0] - (0.55 + 0.5)) < 1e-6  # 0.1 s on at 5 m/s, not 5 m off
+
+
 def test_tracking_config_errors():
     with pytest.raises(LocalizerError, match="tracking.min_coverage must be in"):
         TrackingConfig(min_coverage=1.5)
