@@ -51,13 +51,13 @@ class CheckedStore(MapStore):
         self.loads: list[int] = []
         self.max_resident = 0
 
-    def load_cell(self, cell_id):
-        cloud = super().load_cell(cell_id)
+    def _load(self, cell_id):  # every cell load goes through it (load_cell and gaussians_for_view)
+        cell = super()._load(cell_id)
         self.loads.append(int(cell_id))
         resident = self.resident_bytes
         self.max_resident = max(self.max_resident, resident)
         assert resident <= self.budget_bytes, f"resident {resident} > budget {self.budget_bytes} after cell {cell_id}"
-        return cloud
+        return cell
 
 
 def camera_model_of(poses) -> ColmapModel:
@@ -106,7 +106,11 @@ def test_partitioned_map_localizes_under_a_one_cell_budget(paged_map):
     tiny, map_dir = paged_map
     full = MapStore(map_dir)
     assert full.grid == (3, 2) and len(full.cell_ids) == 6
-    cell_bytes = [full.load_cell(c).nbytes for c in full.cell_ids]
+    cell_bytes = []
+    for c in full.cell_ids:  # what each cell adds to the resident bytes the budget counts (arrays and ViewIndex)
+        before = full.resident_bytes
+        full.load_cell(c)
+        cell_bytes.append(full.resident_bytes - before)
     assert sum(len(full.load_cell(c)) for c in full.cell_ids) == len(tiny.cloud)  # seamless: no dups, no gaps
     budget = int(1.05 * max(cell_bytes))  # about one cell (the largest); the whole map is ~6 cells
     assert budget < sum(cell_bytes) / 3

@@ -57,13 +57,20 @@ def write_strip_map(tiny, out_dir):
     return out_dir
 
 
+def _budget_bytes(store, cell_id):
+    """What loading the cell adds to the store's resident bytes (its arrays and ViewIndex)."""
+    before = store.resident_bytes
+    store.load_cell(cell_id)
+    return store.resident_bytes - before
+
+
 @pytest.fixture(scope="module")
 def paged(tmp_path_factory):
     root = tmp_path_factory.mktemp("tracking_prefetch")
     tiny = build_tiny_map(root / "single", fine_texture=True)
     map_dir = write_strip_map(tiny, root / "map")
     store = MapStore(map_dir)
-    cell_bytes = sorted(store.load_cell(c).nbytes for c in store.cell_ids)
+    cell_bytes = sorted(_budget_bytes(store, c) for c in store.cell_ids)
     max_view = max(len(store.cells_in_view(TRAIN_CAM, T)) for _, T in FLIGHT)
     images = [render_rgb(tiny.cloud, TRAIN_CAM, T) for _, T in FLIGHT]
     # room for a view and the strip ahead (the prefetch horizon's), not for the whole flight

@@ -81,7 +81,8 @@ def test_map_info_latched_paging_by_pose_and_budget(graph, map_dir):
     node = _node(graph, map_dir, shared=shared, paging_radius_m=2.0, diagnostics_period_s=0.2)
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
     assert shared.map_store is node.store  # the stack's nodes get this very object
-    cell_bytes = node.store.load_cell(0).nbytes
+    node.store.load_cell(0)
+    cell_bytes = node.store.resident_bytes  # what one cell counts against the budget (its arrays and ViewIndex)
     node.store.clear_cache()
     assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
 
@@ -126,7 +127,8 @@ def test_map_info_latched_paging_by_pose_and_budget(graph, map_dir):
 def test_budget_keeps_resident_memory_bounded(graph, map_dir):
     node = _node(graph, map_dir, paging_radius_m=2.0)
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
-    one = node.store.load_cell(0).nbytes
+    node.store.load_cell(0)
+    one = node.store.resident_bytes  # one cell, as the budget counts it
     node.release()
     # budget of 1.5 cells: paging through all four cells never keeps more than one resident
     node2 = graph.add(MapServer(context=graph.ctx, parameter_overrides=[
