@@ -47,7 +47,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--geo-origin", metavar="LAT,LON,ALT", help="geodetic position of the map origin (optional)")
     p.add_argument("--holdout-every", type=int, default=0, metavar="K",
                    help="keep every K-th image out, to evaluate the fit")
-    p.add_argument("--fit-pixel-stride", type=int, default=1, metavar="S", help="fit features on every S-th fine pixel")
+    p.add_argument("--fit-pixel-stride", type=int, default=None, metavar="S",
+                   help="fit features on every S-th fine pixel (default: 1 for --gaussians; for Gaussians trained "
+                   "here, --fine-long-edge // --train-long-edge: no finer than they were trained)")
     p.add_argument("--train-iterations", type=int, default=600,
                    help="Gaussian training iterations without --gaussians (default 600)")
     p.add_argument("--train-long-edge", type=int, default=256,
@@ -100,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             force=args.force,
             geo_origin=parse_geo_origin(args.geo_origin) if args.geo_origin else None,
             holdout_every=args.holdout_every,
-            feature_fit={"pixel_stride": args.fit_pixel_stride},
+            feature_fit={} if args.fit_pixel_stride is None else {"pixel_stride": args.fit_pixel_stride},
             progress=not args.no_progress,
             command=" ".join([PROG, *map(shlex.quote, argv_list)]),
         )

@@ -427,17 +427,23 @@ def _build(cfg: BuildConfig, on_stage, executor: Executor, work: Path, t_all: fl
         return time.perf_counter()
 
     t = t_all
+    fit_overrides = dict(cfg.feature_fit)
     if cloud is None:
         timings["validate"] = time.perf_counter() - t
         t = stage("train-gaussians")
         cloud = _train_gaussians(cfg, model, views, executor)
         timings["train_gaussians"] = time.perf_counter() - t
         t = time.perf_counter()
+        # Gaussians trained here vary at the training resolution: a fit on a fine grid k times finer samples
+        # every k-th fine pixel (still at least one sample per training pixel; the fine features are themselves
+        # bilinear upsamplings of a 1/8 grid). On Caliterra (640 px fine grid, 256 px training): stride 2, the
+        # normal equations 4x cheaper, the held-out feature cosine unchanged (0.9110 both).
+        fit_overrides.setdefault("pixel_stride", max(1, cfg.fine_long_edge // cfg.train_long_edge))
     try:
         extractor = cached_extractor(cfg.extractor, cfg.device, cfg.fine_long_edge)
     except FeatureExtractorError as e:
         raise BuildError(f"--extractor {cfg.extractor}: {e}") from e
-    fit_cfg = FeatureFitConfig.from_dict(cfg.feature_fit)
+    fit_cfg = FeatureFitConfig.from_dict(fit_overrides)
     lm_cfg = LandmarkSamplingConfig.from_dict(
         {"num_landmarks": cfg.num_landmarks, "method": cfg.landmark_sampling, "seed": cfg.seed, **cfg.landmarks}
     )

@@ -8,7 +8,8 @@ problem over all training views,
     min_f  Σ_i Σ_p || Σ_j w_ipj f_j − y_ip ||²  +  λ ||f||²,
 
 on its normal equations (Σ_i A_iᵀA_i + λI) f = Σ_i A_iᵀ Y_i with Jacobi-preconditioned conjugate gradients,
-one CG per feature channel, all D channels advanced together.
+one CG per feature channel, all D channels advanced together, started at the prior (below) with the unknowns in
+space order (``spatial_order``).
 
 Choices, and why:
 - Target y_ip = α_ip · F_ip (``TARGET_ALPHA``), the view's L2-normalised fine 2D feature times the render's
@@ -20,7 +21,9 @@ Choices, and why:
   view, so each view's blend weights live only while that view is added: memory is bounded by the number of
   overlapping Gaussian pairs of the map, not by views x pixels. ``max_normal_nnz`` caps it with a clear error;
   ``pixel_stride`` subsamples pixels (every s-th row and column; the fine maps are bilinear upsamplings of 1/8
-  maps, so s = 2 loses little) when building is too slow.
+  maps, so s = 2 loses little); the map build picks it for the Gaussians it trains (``mapping.build_map``).
+- The views' A_i are stacked in batches and multiplied once per batch (``gram_matrix``, row blocks on the torch
+  threads): adding every view's product to the growing AᵀA was O(nnz(AᵀA)) per view.
 - λ is relative: λ = ``regularization`` · mean(diag) so the same setting works for any image size or view count.
 - Gaussians with no weight in any kept pixel are not constrained; they get the mean feature of their
   ``fill_neighbours`` nearest fitted neighbours in 3D (or zero if nothing was fitted) and are flagged
@@ -62,11 +65,19 @@ class FeatureFitConfig:
     # iterations instead of 28. The held-out gap comes from XFeat's view dependence, not from the regulariser.
     regularization: float = 1e-2
     max_iterations: int = 300  # CG iterations (per channel, all channels together)
-    tolerance: float = 1e-5  # stop when every channel's ||r|| / ||b|| is below this
+    # Stop when every channel's ||r|| / ||b|| is below this. Caliterra map (185k Gaussians, 50 views, started at
+    # the splat prior): the mean held-out rendered-feature cosine is 0.9002 at the start, 0.9101 after 5
+    # iterations, 0.9110 at 1e-2 (~36 iterations) and 0.9112 after 300 (9e-5; 1e-5 was not reached); what is
+    # left moves the directions the views barely see, not the renders.
+    tolerance: float = 1e-2
     min_alpha: float = 0.05  # pixels with less accumulated alpha are not fitted
     target: str = TARGET_ALPHA  # "alpha" (y = α·F) or "plain" (y = F)
     pixel_stride: int = 1  # fit on every s-th pixel row and column
     max_normal_nnz: int = 150_000_000  # ~1.8 GB at 12 bytes per entry; exceeded -> FeatureFittingError
+    # Blend weights (pixel-Gaussian pairs) of several views gathered before one Gram product AᵀA: adding each
+    # view's product to the growing normal matrix costs O(nnz(AᵀA)) per view, most of the time on a large map.
+    # ~12 bytes per entry held until the product.
+    accumulate_batch_entries: int = 16_000_000
     fill_neighbours: int = 4
     # What λ pulls each feature towards: "zero" (plain ridge) or "splat", the blend-weighted mean of the target
     # features over the pixels the Gaussian touches (Σ_p w_pj y_p / Σ_p w_pj): a Gaussian the views barely
@@ -88,7 +99,10 @@ class FitResult:
 
 
 class NormalEquations:
-    """Accumulates AᵀA [N, N] (scipy csr, float64) and AᵀY [N, D] (float64) view by view."""
+    """Accumulates AᵀA [N, N] (scipy csr, float64) and AᵀY [N, D] (float64) view by view.
+
+    AᵀY is updated at once; the views' A_i wait in a batch of ``accumulate_batch_entries`` blend weights and enter
+    AᵀA as one Gram product of their stacked rows (``AtA`` adds what is waiting before it answers)."""
 
     def __init__(self, num_gaussians: int, dim: int, config: FeatureFitConfig | None = None) -> None:
         self.n = int(num_gaussians)
@@ -100,7 +114,9 @@ class NormalEquations:
             raise FeatureFittingError(f"prior must be 'zero' or 'splat', got {self.cfg.prior!r}")
         if self.cfg.pixel_stride < 1:
             raise FeatureFittingError(f"pixel_stride must be >= 1, got {self.cfg.pixel_stride}")
-        self.AtA = sp.csr_matrix((self.n, self.n), dtype=np.float64)
+        self._AtA = sp.csr_matrix((self.n, self.n), dtype=np.float64)
+        self._waiting: list[sp.csr_matrix] = []  # views' A_i [P_kept, N] not yet in _AtA
+        self._waiting_entries = 0
         self.AtY = np.zeros((self.n, self.dim), np.float64)
         self.col_sum = np.zeros(self.n, np.float64)  # Σ_p w_pj: the splat prior's normaliser
         self.YtY = 0.0  # Σ ||y||², for the relative objective
@@ -151,23 +167,41 @@ class NormalEquations:
         Y = Y[torch.from_numpy(kept)].numpy().astype(np.float64)
         if self.cfg.target == TARGET_ALPHA:
             Y = Y * a[kept, None]
-        At = A.T.tocsr()
-        self.AtA = self.AtA + (At @ A)
-        self.AtY += At @ Y
+        self.AtY += A.T @ Y
         self.col_sum += np.bincount(gid, weights=w, minlength=self.n)
         self.YtY += float((Y * Y).sum())
         self.num_pixels += int(kept.size)
         self.num_pairs += int(rows.size)
-        if self.AtA.nnz > self.cfg.max_normal_nnz:
-            raise FeatureFittingError(
-                f"the normal matrix has {self.AtA.nnz} entries after {self.num_views} views, above max_normal_nnz="
-                f"{self.cfg.max_normal_nnz} (~{self.AtA.nnz * 12 / 1e9:.1f} GB); partition the map into more cells "
-                f"or raise the budget"
-            )
+        self._waiting.append(A)
+        self._waiting_entries += int(A.nnz)
+        if self._waiting_entries >= self.cfg.accumulate_batch_entries:
+            self._add_waiting()
         return int(kept.size)
 
+    @property
+    def AtA(self) -> sp.csr_matrix:
+        """The normal matrix Σ_i A_iᵀA_i [N, N] of every view added so far."""
+        self._add_waiting()
+        return self._AtA
+
+    def _add_waiting(self) -> None:
+        if not self._waiting:
+            return
+        A = self._waiting[0] if len(self._waiting) == 1 else sp.vstack(self._waiting, format="csr")
+        self._waiting, self._waiting_entries = [], 0
+        gram = gram_matrix(A)
+        self._AtA = gram if self._AtA.nnz == 0 else self._AtA + gram
+        if self._AtA.nnz > self.cfg.max_normal_nnz:
+            raise FeatureFittingError(
+                f"the normal matrix has {self._AtA.nnz} entries after {self.num_views} views, above max_normal_nnz="
+                f"{self.cfg.max_normal_nnz} (~{self._AtA.nnz * 12 / 1e9:.1f} GB); partition the map into more cells "
+                f"or raise the budget"
+            )
+
     def solve(self, means: np.ndarray | None = None, x0: np.ndarray | None = None) -> FitResult:
-        """Solve for f [N, D]. ``means`` [N, 3] (world) enables the neighbour fill of unconstrained Gaussians."""
+        """Solve for f [N, D]. ``means`` [N, 3] (world) orders the unknowns in space for the CG (``spatial_order``)
+        and enables the neighbour fill of unconstrained Gaussians. ``x0`` [N, D]: the CG's start (default: the
+        prior, the splat mean or zero)."""
         t0 = time.perf_counter()
         M = self.AtA.tocsr()
         diag = M.diagonal()
@@ -178,13 +212,20 @@ class NormalEquations:
         # Unconstrained Gaussians decouple (their rows and columns of AᵀA are zero): solve on the fitted ones only,
         # which in a sparsely covered map is often a fraction of N.
         idx = np.flatnonzero(fitted)
+        if means is not None:  # the same system with its unknowns in space order: a permutation of idx
+            idx = idx[spatial_order(np.asarray(means)[idx])]
         Mff = M[idx][:, idx].tocsr()
         Msub = Mff + sp.diags(np.full(idx.size, lam), format="csr")
-        x0_sub = None if x0 is None else np.asarray(x0, np.float64)[idx]
+        Msub.sort_indices()
         rhs = self.AtY[idx]
+        prior = np.zeros_like(rhs)
         if self.cfg.prior == "splat":
-            rhs = rhs + lam * (self.AtY[idx] / self.col_sum[idx, None])
-        Xsub, iters, rel = _block_pcg(Msub.tocsr(), rhs, self.cfg.max_iterations, self.cfg.tolerance, x0_sub)
+            prior = self.AtY[idx] / self.col_sum[idx, None]
+            rhs = rhs + lam * prior
+        # Started at the prior: the directions the views barely constrain (two Gaussians always seen together)
+        # are where λ holds them, near the prior, so the CG need not walk them there from zero.
+        x0_sub = prior if x0 is None else np.asarray(x0, np.float64)[idx]
+        Xsub, iters, rel = _block_pcg(Msub, rhs, self.cfg.max_iterations, self.cfg.tolerance, x0_sub)
         # Data term ||A f − y||² relative to ||y||² (0 = perfect fit); the filled rows do not enter it.
         data = float(np.einsum("ij,ij->", Xsub, Mff @ Xsub) - 2 * np.einsum("ij,ij->", Xsub, self.AtY[idx]) + self.YtY)
         X = np.zeros((self.n, self.dim), np.float64)
@@ -209,6 +250,46 @@ class NormalEquations:
         }
         Xf = X.astype(np.float32)
         return FitResult(features=Xf.astype(np.float16), features_f32=Xf, fitted=fitted, info=info)
+
+
+def spatial_order(means: np.ndarray, bits: int = 16) -> np.ndarray:
+    """means [N, 3] -> order [N] int64: indices sorted along a Morton (Z-order) curve of (x, y) on a
+    2^bits x 2^bits grid over their bounding box (ties keep their input order).
+
+    Gaussians that share pixels get nearby positions, so the rows of the [N, D] vectors a sparse product of the
+    normal matrix reads lie near each other in memory: on the Caliterra map (185k Gaussians, 50M entries) one
+    product M @ P went from 4.9 s to 0.86 s (float64, 2 threads) in this order, the training order being random
+    in space."""
+    xy = np.asarray(means, np.float64).reshape(-1, 3)[:, :2]
+    if xy.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    lo = xy.min(axis=0)
+    span = np.maximum(xy.max(axis=0) - lo, 1e-12)
+    q = ((xy - lo) / span * ((1 << bits) - 1)).astype(np.uint64)
+    code = np.zeros(xy.shape[0], np.uint64)
+    for b in range(bits):  # bit b of x to bit 2b, of y to bit 2b + 1
+        one = np.uint64(1)
+        code |= ((q[:, 0] >> np.uint64(b)) & one) << np.uint64(2 * b)
+        code |= ((q[:, 1] >> np.uint64(b)) & one) << np.uint64(2 * b + 1)
+    return np.argsort(code, kind="stable")
+
+
+def gram_matrix(A: sp.csr_matrix, threads: int | None = None) -> sp.csr_matrix:
+    """A [P, N] -> AᵀA [N, N] (csr) on ``threads`` threads (default ``torch.get_num_threads()``).
+
+    Row block r of AᵀA is (Aᵀ)[r] @ A, and a row of Aᵀ with k entries costs about k times a pixel's Gaussian
+    count, so Aᵀ is cut into row blocks of equal entry counts, one per thread, each product scipy's own (which
+    releases the GIL), and the blocks stacked: the same sums in the same order as the one-thread product."""
+    At = A.T.tocsr()
+    k = max(1, int(threads if threads is not None else torch.get_num_threads()))
+    if k == 1 or At.shape[0] < 2 * k:
+        return (At @ A).tocsr()
+    cuts = np.searchsorted(At.indptr, np.linspace(0, At.nnz, k + 1)).clip(0, At.shape[0])
+    cuts[0], cuts[-1] = 0, At.shape[0]
+    spans = [(int(r0), int(r1)) for r0, r1 in zip(cuts[:-1], cuts[1:]) if r1 > r0]
+    with ThreadPoolExecutor(max_workers=len(spans)) as pool:
+        blocks = list(pool.map(lambda span: (At[span[0]:span[1]] @ A).tocsr(), spans))
+    return sp.vstack(blocks, format="csr")
 
 
 def sparse_matmul(M: sp.csr_matrix, threads: int | None = None) -> Callable[[np.ndarray], np.ndarray]:
@@ -385,6 +466,8 @@ __all__ = [
     "TARGET_ALPHA",
     "TARGET_PLAIN",
     "fit_features",
+    "gram_matrix",
     "render_weights",
     "rendered_feature_cosine",
+    "spatial_order",
 ]

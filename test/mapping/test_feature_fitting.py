@@ -15,6 +15,7 @@ from hi2gsloc_ros.mapping.feature_fitting import (
     FitView,
     NormalEquations,
     fit_features,
+    gram_matrix,
     render_weights,
     rendered_feature_cosine,
 )
@@ -114,8 +115,15 @@ def test_pixel_stride_and_errors():
         ne.add_view(out.weights, fmap[:, :10], out.alpha)
     with pytest.raises(FeatureFittingError, match="needs the render's alpha"):
         NormalEquations(len(cloud), 4).add_view(out.weights, fmap, None)
-    with pytest.raises(FeatureFittingError, match="above max_normal_nnz=10"):
-        NormalEquations(len(cloud), 4, FeatureFitConfig(max_normal_nnz=10)).add_view(out.weights, fmap, out.alpha)
+    # The views' products enter the normal matrix in batches: the budget is checked when a batch is added, at the
+    # latest when the matrix is asked for (solve).
+    small = NormalEquations(len(cloud), 4, FeatureFitConfig(max_normal_nnz=10))
+    small.add_view(out.weights, fmap, out.alpha)
+    with pytest.raises(FeatureFittingError, match="after 1 views, above max_normal_nnz=10"):
+        small.solve()
+    with pytest.raises(FeatureFittingError, match="after 1 views, above max_normal_nnz=10"):
+        NormalEquations(len(cloud), 4, FeatureFitConfig(max_normal_nnz=10, accumulate_batch_entries=1)).add_view(
+            out.weights, fmap, out.alpha)
     with pytest.raises(FeatureFittingError, match="only 5 are fitted"):
         NormalEquations(5, 4).add_view(out.weights, fmap, out.alpha)
     with pytest.raises(FeatureFittingError, match="nothing to fit"):
@@ -124,6 +132,54 @@ def test_pixel_stride_and_errors():
         FeatureFitConfig.from_dict({"lambda": 1})
     with pytest.raises(FeatureFittingError, match="no training view"):
         fit_features(cloud, [])
+
+
+def test_batched_accumulation_gives_the_per_view_normal_equations():
+    # Views wait in batches for one Gram product of their stacked rows; one product per view is the reference.
+    rng = np.random.default_rng(4)
+    cloud = random_cloud(rng, 800)
+    per_view = NormalEquations(len(cloud), 8, FeatureFitConfig(accumulate_batch_entries=1))
+    batched = NormalEquations(len(cloud), 8)
+    for i in range(5):
+        out = render_weights(cloud, CAM, pose(i))
+        fmap = torch.nn.functional.normalize(torch.randn(8, CAM.height, CAM.width), dim=0)
+        per_view.add_view(out.weights, fmap, out.alpha)
+        batched.add_view(out.weights, fmap, out.alpha)
+        assert len(batched._waiting) == i + 1 and not per_view._waiting
+    M_ref, M = per_view.AtA, batched.AtA
+    assert M.nnz == M_ref.nnz and not batched._waiting
+    np.testing.assert_allclose(M.toarray(), M_ref.toarray(), rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(batched.AtY, per_view.AtY)
+    # The Gram product runs in row blocks of Aᵀ on several threads: the same sums as scipy's one-thread product.
+    A = sp.random(500, len(cloud), density=0.02, format="csr", random_state=1)
+    reference = (A.T.tocsr() @ A).toarray()
+    for threads in (1, 2, 3):
+        np.testing.assert_array_equal(gram_matrix(A, threads=threads).toarray(), reference)
+
+
+def test_space_ordered_solve_is_the_same_solution():
+    # solve(means=...) runs the CG on the unknowns permuted along a Morton curve (memory locality): the same
+    # system, so the same solution up to rounding; spatial_order is a permutation that keeps near points near.
+    from hi2gsloc_ros.mapping.feature_fitting import spatial_order
+
+    rng = np.random.default_rng(6)
+    cloud = random_cloud(rng, 1200)
+    cfg = FeatureFitConfig(tolerance=1e-10, max_iterations=2000)
+    ne = NormalEquations(len(cloud), 8, cfg)
+    for i in range(3):
+        out = render_weights(cloud, CAM, pose(i))
+        ne.add_view(out.weights, torch.nn.functional.normalize(torch.randn(8, CAM.height, CAM.width), dim=0),
+                    out.alpha)
+    plain, ordered = ne.solve(), ne.solve(means=cloud.means)
+    assert ordered.info["cg_relative_residual"] <= 1e-10
+    np.testing.assert_allclose(ordered.features_f32[plain.fitted], plain.features_f32[plain.fitted], atol=1e-5)
+    order = spatial_order(cloud.means)
+    assert sorted(order.tolist()) == list(range(len(cloud)))
+    grid = np.stack(np.meshgrid(np.arange(4.0), np.arange(4.0), indexing="ij"), -1).reshape(-1, 2)
+    quads = spatial_order(np.c_[grid, np.zeros(16)]).reshape(4, 4)  # Z-order: 2x2 blocks come out whole
+    for q in quads:
+        xy = grid[q]
+        assert np.ptp(xy[:, 0]) == 1 and np.ptp(xy[:, 1]) == 1
 
 
 def test_multithreaded_solve_gives_the_single_threaded_result():
