@@ -136,7 +136,13 @@ def run_fit(a) -> dict:
     from hi2gsloc_ros.map.gaussians import GaussianCloud, read_ply
     from hi2gsloc_ros.map.store import MapStore
     from hi2gsloc_ros.mapping.build_tasks import _View, cached_extractor, extract_view, load_undistorted
-    from hi2gsloc_ros.mapping.feature_fitting import FeatureFitConfig, NormalEquations, _block_pcg, render_weights
+    from hi2gsloc_ros.mapping.feature_fitting import (
+        FeatureFitConfig,
+        NormalEquations,
+        _block_pcg,
+        render_weights,
+        spatial_order,
+    )
 
     model = read_model(a.colmap)
     if a.fit_map.is_dir():  # a built map: its Gaussians and its training images
@@ -167,40 +173,49 @@ def run_fit(a) -> dict:
     lam = cfg.regularization * float(diag[idx].mean())
     M = (AtA[idx][:, idx] + sp.diags(np.full(idx.size, lam))).tocsr()
     B = ne.AtY[idx]
+    # The same system with its unknowns in space order (what NormalEquations.solve does): M[o][:, o], B[o].
+    order = spatial_order(cloud.means[idx])
+    Mo = M[order][:, order].tocsr()
+    Mo.sort_indices()
     res = {}
-    for label, matmul in (("before (scipy, 1 thread)", M.__matmul__), (f"after (scipy in row blocks on "
-                                                                       f"{torch.get_num_threads()} threads)", None)):
+    threads = torch.get_num_threads()
+    for label, Mx, Bx, matmul in (("scipy, 1 thread, training order", M, B, M.__matmul__),
+                                  (f"scipy in row blocks on {threads} threads, training order", M, B, None),
+                                  (f"scipy in row blocks on {threads} threads, space order", Mo, B[order], None)):
         t0 = time.perf_counter()
-        X, it, rel = _block_pcg(M, B, a.cg_iterations, 0.0, None, matmul=matmul)
+        X, it, rel = _block_pcg(Mx, Bx, a.cg_iterations, 0.0, None, matmul=matmul)
+        if Mx is Mo:
+            X = X[np.argsort(order)]
         res[label] = {"seconds": time.perf_counter() - t0, "iterations": it, "relative_residual": rel, "X": X}
-    (b, rb), (af, ra) = res.items()
-    diff = float(np.abs(rb["X"] - ra["X"]).max() / max(np.abs(rb["X"]).max(), 1e-30))
+    ref = next(iter(res.values()))["X"]
+    diffs = {k: float(np.abs(v["X"] - ref).max() / max(np.abs(ref).max(), 1e-30)) for k, v in res.items()}
     return {"date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "machine": machine_info(),
             "command": " ".join(sys.argv), "map": str(a.fit_map), "views": len(names), "gaussians": len(cloud),
             "fitted": int(idx.size), "normal_nnz": int(AtA.nnz), "accumulate_s": round(t_products, 2),
             "cg": {k: {kk: (round(vv, 3) if isinstance(vv, float) else vv) for kk, vv in v.items() if kk != "X"}
                    for k, v in res.items()},
-            "cg_iterations": a.cg_iterations, "max_relative_difference": diff,
-            "speedup_cg": round(rb["seconds"] / ra["seconds"], 2), "labels": [b, af]}
+            "cg_iterations": a.cg_iterations, "max_relative_difference": diffs}
 
 
 def fit_markdown(doc: dict) -> str:
     m = doc["machine"]
-    b, af = doc["labels"]
     cg = doc["cg"]
-    lines = ["# Feature fitting step, before / after (one machine, one run)", "",
+    base = next(iter(cg.values()))["seconds"]
+    lines = ["# Feature fitting: the conjugate gradient's products (one machine, one run)", "",
              f"- Date: {doc['date']}; machine: {m['cpu_model']}, {m['nproc']} cores, torch {m['torch']}; "
              f"load average at start {m['load_start']} ({m['note']})",
              f"- Command: `{doc['command']}`",
              f"- Map: `{doc['map']}`, {doc['gaussians']} Gaussians ({doc['fitted']} constrained), {doc['views']} "
              f"training views at the CLI's fine grid; normal matrix {doc['normal_nnz']} entries", "",
-             "| step | before | after |", "|---|---|---|",
-             f"| conjugate gradient, {doc['cg_iterations']} iterations (s) | {cg[b]['seconds']} | "
-             f"{cg[af]['seconds']} |", "",
-             f"CG: before = {b}, after = {af}; speed-up {doc['speedup_cg']}x; largest difference of the solutions "
-             f"relative to their largest entry: {doc['max_relative_difference']:.2e}. Adding the views to the normal "
-             f"equations (AᵢᵀAᵢ, AᵢᵀY, unchanged) took {doc['accumulate_s']} s; extracting features and rendering "
-             f"the views is not in these times."]
+             f"| product in the CG | {doc['cg_iterations']} iterations (s) | speed-up | largest difference of the "
+             f"solution (relative to its largest entry) |", "|---|---|---|---|"]
+    for label, r in cg.items():
+        lines.append(f"| {label} | {r['seconds']} | {base / r['seconds']:.2f}x | "
+                     f"{doc['max_relative_difference'][label]:.1e} |")
+    lines += ["", f"Adding the views to the normal equations (AᵢᵀAᵢ, AᵢᵀY) took {doc['accumulate_s']} s; extracting "
+              f"features and rendering the views is not in these times. Space order: the unknowns sorted along a "
+              f"Morton curve of their ground position (`feature_fitting.spatial_order`), the training order being "
+              f"random in space."]
     return "\n".join(lines) + "\n"
 
 
