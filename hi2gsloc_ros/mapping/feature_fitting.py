@@ -62,7 +62,8 @@ class FeatureFittingError(ValueError):
 class FeatureFitConfig:
     # λ relative to the mean diagonal of AᵀA. Measured on a 17.7k-Gaussian synthetic scene (12 training, 4 held-out
     # views): held-out cosine 0.733-0.737 for any λ in 1e-4..1 with either prior, training 0.918; 1e-2 needs 20 CG
-    # iterations instead of 28. The held-out gap comes from XFeat's view dependence, not from the regulariser.
+    # iterations instead of 28 (to a residual of 1e-5 from zero, the settings of then). The held-out gap comes
+    # from XFeat's view dependence, not from the regulariser.
     regularization: float = 1e-2
     max_iterations: int = 300  # CG iterations (per channel, all channels together)
     # Stop when every channel's ||r|| / ||b|| is below this. Caliterra map (185k Gaussians, 50 views, started at
