@@ -184,7 +184,11 @@ def test_the_node_over_dds_feeds_ekf3(sitl):
         flags = ekf_flags_since(sitl, start)
         print(f"node: {stats.poses_sent} poses sent, dropped {stats.dropped}; LOCAL_POSITION_NED over the last 2 s "
               f"{min(errs):.3f}..{max(errs):.3f} m from the pose; flags {sorted({f'{f:#06x}' for f in flags})}")
-        assert stats.poses_sent >= 50 and stats.dropped == {}, stats
+        # Each pose leaves 40 ms after its capture stamp and crosses DDS and the node's executor: on this shared
+        # 2-core machine one of the ~60 was once stalled past ArduPilot's 250 ms age limit (CI 12-22, capture ->
+        # send p90 49 ms), and the bridge dropped and counted it, as it must. A systematic delay drops many.
+        assert stats.poses_sent >= 50 and set(stats.dropped) <= {"too_old"}, stats
+        assert stats.dropped.get("too_old", 0) <= 2, stats
         assert flags and all(fused(f) for f in flags)
         assert errs and max(errs) < POS_STD_M
     finally:
