@@ -80,8 +80,11 @@ class SparseConfig:
     # well within ±45°) and keeps the one with the most PnP inliers; the dense stage then uses that heading.
     heading_candidates: int = 4
     # RANSAC iterations per heading candidate while ranking them: the right heading's inlier ratio is high (RANSAC
-    # stops early), a wrong one's is near 0 and would otherwise run to ransac_max_iterations.
-    heading_screen_ransac_iterations: int = 5000
+    # stops early), a wrong one's is near 0 and runs to this cap (~14 µs per iteration with ~1600 matches, so a
+    # wrong heading costs 14 ms at 1000, 70 ms at 5000). 1000 P3P samples miss a heading that explains
+    # heading_accept_inlier_ratio (0.3) of its matches with probability (1 − 0.3³)¹⁰⁰⁰ ≈ 1e-12; the winner is
+    # then solved again with the full RANSAC. Demo frames: the same 20 poses as with 5000, sparse 455 → 323 ms.
+    heading_screen_ransac_iterations: int = 1000
     # A full-pose prior's heading is trusted only if its sparse PnP explains at least this share of the matches
     # (the right heading explains most, a heading 90° or more off very few); below it, the heading search runs as
     # without a prior. A wrong compass must not turn into a failed or wrong pose.
@@ -130,7 +133,10 @@ class DenseConfig:
     min_matches: int = 12  # fewer fine matches -> keep the previous pose (STDLoc: 3)
     ransac_threshold_px: float = 8.0
     ransac_confidence: float = 0.9999
-    ransac_min_iterations: int = 100
+    # Dense matches are ~99 % inliers, so RANSAC's own stopping rule ends after a few samples; the floor only
+    # guards against a lucky early stop. 20 instead of 100: the same 20 demo poses, 40 ms less per iteration
+    # (each sample scores all ~8000 matches).
+    ransac_min_iterations: int = 20
     ransac_max_iterations: int = 1000
     min_inliers: int = 20
 

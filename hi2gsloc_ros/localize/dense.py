@@ -20,7 +20,7 @@ from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.geometry.poses import invert_pose
 from hi2gsloc_ros.localize.config import DenseConfig, LocalizerError
 from hi2gsloc_ros.localize.features import COARSE_STRIDE, DenseFeatures
-from hi2gsloc_ros.localize.matching import coarse_to_fine_matches, pool_coarse
+from hi2gsloc_ros.localize.matching import coarse_to_fine_matches, l2_normalize, pool_coarse
 from hi2gsloc_ros.localize.pnp import solve_pnp_ransac
 from hi2gsloc_ros.localize.result import StageEstimate
 from hi2gsloc_ros.render.rasterizer import render
@@ -78,7 +78,7 @@ class DenseStage:
             if frac < cfg.min_render_valid_fraction:
                 reason = f"render is empty: {100 * frac:.1f} % of pixels covered"
                 return StageEstimate(name, None, 0, 0, reason), None, None
-            rf = rf / rf.norm(dim=0, keepdim=True).clamp_min(1e-12)
+            rf = l2_normalize(rf, dim=0)
             rc, rvc = pool_coarse(rf, COARSE_STRIDE, valid)
             if cfg.coarse_source == "pool":
                 qc, _ = pool_coarse(features.fine, COARSE_STRIDE)

@@ -27,9 +27,14 @@ SUBPIXEL_METHODS = ("gauss_newton", "quadratic", "softargmax", "none")
 _MASKED_SIM = -10.0
 
 
-def _normalize(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
+def l2_normalize(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """x / max(‖x‖, 1e-12) along ``dim`` (F.normalize's definition), as float32. Across the channels of a [D, H, W]
+    map (a strided reduction) the sum of squares and one rsqrt is 3× faster on the CPU than a norm and a division
+    (64×240×320: 4.8 ms instead of 13.7 ms; F.normalize 17.6 ms); along the contiguous last dim F.normalize is."""
     x = x.float()
-    return x / x.norm(dim=dim, keepdim=True).clamp_min(1e-12)
+    if dim in (-1, x.ndim - 1):
+        return torch.nn.functional.normalize(x, dim=dim, eps=1e-12)
+    return x * torch.rsqrt((x * x).sum(dim=dim, keepdim=True).clamp_min(1e-24))
 
 
 @dataclass
@@ -75,10 +80,10 @@ def cosine_topk(
         return Matches(e, e.clone(), torch.zeros(0, device=dev))
     k_eff = min(k, m)
     k_search = min(max(k_eff, 2 if ratio is not None else 1), m)
-    refn = _normalize(ref.to(dev))
+    refn = l2_normalize(ref.to(dev))
     qa, rb, sc = [], [], []
     for s in range(0, n, chunk_size):
-        q = _normalize(query[s : s + chunk_size])
+        q = l2_normalize(query[s : s + chunk_size])
         sim = q @ refn.T  # [chunk, M]
         vals, idx = sim.topk(k_search, dim=1)
         keep = torch.ones_like(vals[:, :k_eff], dtype=torch.bool)
@@ -97,8 +102,10 @@ def cosine_topk(
 
 def _mutual_argmax(score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """score [B, N, M] -> (b, i, j) [P] of entries that are the maximum of both their row and their column."""
-    j_of_i = score.argmax(dim=2)  # [B, N]
-    i_of_j = score.argmax(dim=1)  # [B, M]
+    # max(dim).indices, not argmax(dim): the same maxima, and CPU torch's argmax over a non-last dim walks the
+    # tensor strided (a [128, 64, 256] block: 7.3 ms for argmax(1), 1.9 ms for max(1)).
+    j_of_i = score.max(dim=2).indices  # [B, N]
+    i_of_j = score.max(dim=1).indices  # [B, M]
     i = torch.arange(score.shape[1], device=score.device)[None, :].expand_as(j_of_i)
     mutual = torch.gather(i_of_j, 1, j_of_i) == i
     b, ii = torch.nonzero(mutual, as_tuple=True)
@@ -184,20 +191,37 @@ class DenseMatches:
         return int(self.query_uv.shape[0])
 
 
-def _bilinear(fine_rows: torch.Tensor, h: int, w: int, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """A fine map as rows fine_rows [H·W, D] (pixel (x, y) is row y·W + x) sampled at continuous pixel
-    coordinates x, y [P] (centres at +0.5) -> [P, D]. The convention of grid_sample(align_corners=False,
-    padding_mode="border"): the sample position x − 0.5 is clamped to [0, W − 1], then bilinear. Four row gathers
-    instead of grid_sample, whose CPU kernel walks the D channels of every point separately (5× slower here)."""
-    ix = (x.float() - 0.5).clamp(0.0, w - 1.0)
-    iy = (y.float() - 0.5).clamp(0.0, h - 1.0)
-    x0, y0 = ix.floor(), iy.floor()
-    wx, wy = (ix - x0)[:, None], (iy - y0)[:, None]
-    x0, y0 = x0.long(), y0.long()
-    x1, y1 = (x0 + 1).clamp(max=w - 1), (y0 + 1).clamp(max=h - 1)
-    top = fine_rows[y0 * w + x0] * (1.0 - wx) + fine_rows[y0 * w + x1] * wx
-    bottom = fine_rows[y1 * w + x0] * (1.0 - wx) + fine_rows[y1 * w + x1] * wx
-    return top * (1.0 - wy) + bottom * wy
+# The 5 samples of one Gauss-Newton step of _refine_subpixel (offsets in px): the point and its ±0.5 px neighbours.
+_GN_STENCIL = ((0.0, 0.0), (0.5, 0.0), (-0.5, 0.0), (0.0, 0.5), (0.0, -0.5))
+
+
+def _hat_weights(u: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
+    """Linear-interpolation weights [P, 3] of the pixels base, base + 1, base + 2 for a sample at u [P]
+    (0 <= u - base < 2)."""
+    k = torch.arange(3, dtype=u.dtype, device=u.device)
+    return (1.0 - (u[:, None] - base[:, None] - k[None]).abs()).clamp_min(0.0)
+
+
+def _bilinear_stencil(fine_rows: torch.Tensor, h: int, w: int, x: torch.Tensor, y: torch.Tensor,
+                      offsets: tuple[tuple[float, float], ...] = ((0.0, 0.0),)) -> torch.Tensor:
+    """A fine map as rows fine_rows [H·W, D] (pixel (x, y) is row y·W + x) sampled at the continuous pixel
+    coordinates (x + dx, y + dy) for each (dx, dy) in ``offsets`` (|dx|, |dy| <= 0.5), x, y [P] with centres at
+    +0.5 -> [S, P, D], S = len(offsets). The convention of grid_sample(align_corners=False, padding_mode="border"):
+    each sample position − 0.5 is clamped to [0, W − 1], then bilinear. All samples of a point lie in one 3×3
+    pixel block, so the block is gathered once (9 row gathers instead of 4 per sample: 3× faster than separate
+    bilinear samples for the 5-point stencil) and each sample is a weighted sum of its 9 rows (one bmm)."""
+    ix, iy = x.float() - 0.5, y.float() - 0.5
+    bx = (ix - 0.5).clamp(0.0, w - 1.0).floor()  # the block's first column/row: floor of the lowest sample
+    by = (iy - 0.5).clamp(0.0, h - 1.0).floor()
+    k = torch.arange(3, device=x.device)
+    cols = (bx.long()[:, None] + k[None]).clamp(max=w - 1)  # [P, 3]; a clamped column only ever has weight 0
+    rws = (by.long()[:, None] + k[None]).clamp(max=h - 1)
+    block = fine_rows[(rws[:, :, None] * w + cols[:, None, :]).reshape(-1)].reshape(x.numel(), 9, -1)  # [P, 9, D]
+    weights = torch.stack([
+        (_hat_weights((iy + dy).clamp(0.0, h - 1.0), by)[:, :, None]
+         * _hat_weights((ix + dx).clamp(0.0, w - 1.0), bx)[:, None, :]).reshape(-1, 9)
+        for dx, dy in offsets], dim=1)  # [P, S, 9]
+    return torch.bmm(weights, block).transpose(0, 1)  # [S, P, D]
 
 
 def _refine_subpixel(
@@ -225,28 +249,27 @@ def _refine_subpixel(
     if method == "gauss_newton":
         x0 = xq.float() + 0.5
         y0 = yq.float() + 0.5
-        target = _normalize(ref_feat)
+        target = l2_normalize(ref_feat)
         rows = query_fine.reshape(d, -1).T.float().contiguous()  # [H·W, D]
-        delta = torch.zeros(p, 2, device=query_fine.device)
-        eye = 1e-6 * torch.eye(2, device=query_fine.device)
+        dx, dy = torch.zeros(p, device=query_fine.device), torch.zeros(p, device=query_fine.device)
         for _ in range(3):
-            x, y = x0 + delta[:, 0], y0 + delta[:, 1]
-            # the point and its four ±0.5 px neighbours in one sampling call: [5, P, D]
-            xs = torch.stack([x, x + 0.5, x - 0.5, x, x])
-            ys = torch.stack([y, y, y, y + 0.5, y - 0.5])
-            f = _bilinear(rows, h, w, xs.reshape(-1), ys.reshape(-1)).reshape(5, p, d)
-            f0, jx, jy = f[0], f[1] - f[2], f[3] - f[4]
-            J = torch.stack([jx, jy], dim=-1)  # [P, D, 2]
-            A = J.transpose(1, 2) @ J + eye
-            b = (J.transpose(1, 2) @ (target - f0)[..., None])[..., 0]
-            delta = (delta + torch.linalg.solve(A, b)).clamp(-1.0, 1.0)
-        return delta[:, 0], delta[:, 1]
+            f = _bilinear_stencil(rows, h, w, x0 + dx, y0 + dy, _GN_STENCIL)  # the point and its ±0.5 px neighbours
+            f0, jx, jy = f[0], f[1] - f[2], f[3] - f[4]  # [P, D] each
+            r = target - f0
+            # the 2×2 normal equations JᵀJ δ = Jᵀr per point, J = [jx, jy], solved in closed form (Cramer),
+            # with 1e-6 on the diagonal for a flat window
+            a11, a12, a22 = (jx * jx).sum(1) + 1e-6, (jx * jy).sum(1), (jy * jy).sum(1) + 1e-6
+            b1, b2 = (jx * r).sum(1), (jy * r).sum(1)
+            det = a11 * a22 - a12 * a12
+            dx = (dx + (a22 * b1 - a12 * b2) / det).clamp(-1.0, 1.0)
+            dy = (dy + (a11 * b2 - a12 * b1) / det).clamp(-1.0, 1.0)
+        return dx, dy
     offs = torch.tensor([-1, 0, 1], device=query_fine.device)
     xs = (xq[:, None, None] + offs[None, None, :]).clamp(0, w - 1)  # [P, 1, 3]
     ys = (yq[:, None, None] + offs[None, :, None]).clamp(0, h - 1)  # [P, 3, 1]
     patch = query_fine[:, ys, xs]  # [D, P, 3, 3]
-    patch = _normalize(patch, dim=0)
-    sim = torch.einsum("dpij,pd->pij", patch, _normalize(ref_feat))  # [P, 3 (y), 3 (x)]
+    patch = l2_normalize(patch, dim=0)
+    sim = torch.einsum("dpij,pd->pij", patch, l2_normalize(ref_feat))  # [P, 3 (y), 3 (x)]
     if method == "softargmax":
         wgt = torch.softmax(sim.reshape(p, 9) / temperature, dim=1).reshape(p, 3, 3)
         dx = (wgt.sum(dim=1) * offs.float()).sum(dim=1)
@@ -325,8 +348,8 @@ def coarse_to_fine_matches(
     )
 
     # Coarse: all query cells against the valid reference cells.
-    qc = _normalize(query_coarse.reshape(d, -1).T)  # [hq·wq, D]
-    rc_all = _normalize(ref_coarse.reshape(d, -1).T)  # [hr·wr, D]
+    qc = l2_normalize(query_coarse.reshape(d, -1).T)  # [hq·wq, D]
+    rc_all = l2_normalize(ref_coarse.reshape(d, -1).T)  # [hr·wr, D]
     if ref_valid_coarse is not None:
         rc_ids = torch.nonzero(ref_valid_coarse.reshape(-1), as_tuple=True)[0]
     else:
@@ -346,8 +369,8 @@ def coarse_to_fine_matches(
     # fine stage merely reproduces the coarse cell offset. With the margin the true match is inside the search
     # window; mutual NN discards border pixels that are nobody's true match.
     # as rows [H·W, D]: a window gather then reads whole feature vectors (contiguous) instead of D strided planes
-    qn = _normalize(query_fine, dim=0).reshape(d, -1).T.contiguous()  # [Hq·Wq, D]
-    rn = _normalize(ref_fine, dim=0).reshape(d, -1).T.contiguous()
+    qn = l2_normalize(query_fine, dim=0).reshape(d, -1).T.contiguous()  # [Hq·Wq, D]
+    rn = l2_normalize(ref_fine, dim=0).reshape(d, -1).T.contiguous()
     Wq_f, Hr_f, Wr_f = query_fine.shape[2], ref_fine.shape[1], ref_fine.shape[2]
     side = s + 2 * margin
     ar_s = torch.arange(s, device=dev)
@@ -408,8 +431,8 @@ def pool_coarse(
     f = fine[:, : hc * factor, : wc * factor].float()
     if valid is None:
         pooled = torch.nn.functional.avg_pool2d(f[None], factor)[0]
-        return _normalize(pooled, dim=0), None
+        return l2_normalize(pooled, dim=0), None
     v = valid[: hc * factor, : wc * factor].float()
     num = torch.nn.functional.avg_pool2d((f * v)[None], factor)[0]
     frac = torch.nn.functional.avg_pool2d(v[None, None], factor)[0, 0]
-    return _normalize(num, dim=0), frac >= min_valid_fraction
+    return l2_normalize(num, dim=0), frac >= min_valid_fraction

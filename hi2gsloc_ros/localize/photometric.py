@@ -115,7 +115,7 @@ class PhotometricConfig:
     min_count_floor: int = 12
     pnp_threshold_px: float = 2.0
     pnp_max_iterations: int = 10_000
-    pnp_min_iterations: int = 200
+    pnp_min_iterations: int = 20  # flow matches are ~100 % inliers (see DenseConfig.ransac_min_iterations)
     pnp_confidence: float = 0.9999
     pnp_backend: str = "auto"
     min_inliers: int = 30

@@ -26,7 +26,7 @@ from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.geometry.poses import camera_center
 from hi2gsloc_ros.localize.config import LocalizerError, SparseConfig
 from hi2gsloc_ros.localize.detector import detect_keypoints
-from hi2gsloc_ros.localize.features import DenseFeatures, heading_rotation_deg, sample_features
+from hi2gsloc_ros.localize.features import DenseFeatures, heading_rotation_deg
 from hi2gsloc_ros.localize.matching import cosine_topk
 from hi2gsloc_ros.localize.pnp import solve_pnp_ransac
 from hi2gsloc_ros.localize.query import PreparedQuery, QueryInput
@@ -184,7 +184,7 @@ class SparseStage:
         uv, _scores = self.keypoints(features, query_valid, extractor_keypoints)
         if len(uv) < 4:
             return done(StageEstimate("sparse", None, 0, 0, f"only {len(uv)} keypoints detected"))
-        desc = sample_features(features.fine, uv.to(features.fine.device))
+        desc = features.sample(uv)
         lm_feats = self.landmark_features
         if subset is not None:
             lm_feats = lm_feats[torch.as_tensor(subset, device=lm_feats.device)]

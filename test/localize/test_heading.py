@@ -14,11 +14,30 @@ import torch
 from hi2gsloc_ros.geometry.camera import PinholeCamera
 from hi2gsloc_ros.geometry.poses import pose_errors
 from hi2gsloc_ros.localize.config import PhotometricConfig, SparseConfig
-from hi2gsloc_ros.localize.features import create_extractor, heading_rotation_deg
+from hi2gsloc_ros.localize.features import create_extractor, heading_rotation_deg, sample_features
 from hi2gsloc_ros.localize.pipeline import Localizer, LocalizerConfig, PosePrior
 from hi2gsloc_ros.map.store import MapStore
 
 from .tiny_scene import ALTITUDE, GSD, TRAIN_CAM, build_tiny_map, make_cloud, render_rgb, view_pose
+
+
+def test_rotated_features_sample_points_without_the_fine_map(extractor):
+    """The heading search samples descriptors at keypoints before (and mostly instead of) making the rotated fine
+    map: those samples must be the fine map's bilinear values, at pixel centres, between them and at the border."""
+    img, cam = _textured_square(seed=2)
+    lazy = extractor.extract(img, cam, 37.0)
+    g = torch.Generator().manual_seed(5)
+    side = float(lazy.camera_fine.width)
+    uv = torch.cat([torch.randint(0, int(side), (300, 2), generator=g).float() + 0.5,  # pixel centres (keypoints)
+                    torch.rand(300, 2, generator=g) * (side + 2.0) - 1.0,  # anywhere, past the borders too
+                    torch.tensor([[0.0, 0.0], [side, side], [0.5, side - 0.5]])])
+    from_canvas = lazy.sample(uv)
+    assert "fine" not in lazy.__dict__  # the fine map was not made for it
+    eager = extractor.extract(img, cam, 37.0)
+    expected = sample_features(eager.fine, uv)
+    assert from_canvas.shape == expected.shape == (len(uv), extractor.dim)
+    torch.testing.assert_close(from_canvas, expected, atol=2e-5, rtol=1e-4)
+    torch.testing.assert_close(eager.sample(uv), expected)  # once made, the fine map is what is sampled
 
 
 @pytest.fixture(scope="module")

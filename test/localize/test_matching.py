@@ -210,19 +210,20 @@ def test_fine_margin_removes_the_window_border_bias():
 
 
 def test_bilinear_rows_equal_grid_sample_with_border_padding():
-    """The sub-pixel stage samples the fine map with row gathers; they must be grid_sample(align_corners=False,
-    padding_mode="border") exactly as the method defines it, also outside the image (border clamp) and on the
-    last row/column."""
-    from hi2gsloc_ros.localize.matching import _bilinear
+    """The sub-pixel stage samples the fine map with row gathers of 3×3 blocks; every sample of its stencil must
+    be grid_sample(align_corners=False, padding_mode="border") exactly as the method defines it, also outside the
+    image (border clamp) and on the last row/column."""
+    from hi2gsloc_ros.localize.matching import _GN_STENCIL, _bilinear_stencil
 
     g = torch.Generator().manual_seed(3)
     d, h, w = 16, 9, 13
     fine = torch.randn(d, h, w, generator=g)
     x = torch.cat([torch.rand(400, generator=g) * (w + 4) - 2, torch.tensor([0.0, 0.5, w - 0.5, w, w + 0.25])])
     y = torch.cat([torch.rand(400, generator=g) * (h + 4) - 2, torch.tensor([0.0, 0.5, h - 0.5, h, -0.25])])
-    grid = torch.stack([2.0 * x / w - 1.0, 2.0 * y / h - 1.0], dim=-1)[None, None]
-    expected = torch.nn.functional.grid_sample(fine[None], grid, mode="bilinear", padding_mode="border",
-                                               align_corners=False)[0, :, 0].T
-    got = _bilinear(fine.reshape(d, -1).T.contiguous(), h, w, x, y)
-    assert got.shape == (x.numel(), d)
-    torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+    got = _bilinear_stencil(fine.reshape(d, -1).T.contiguous(), h, w, x, y, _GN_STENCIL)
+    assert got.shape == (len(_GN_STENCIL), x.numel(), d)
+    for s, (dx, dy) in enumerate(_GN_STENCIL):
+        grid = torch.stack([2.0 * (x + dx) / w - 1.0, 2.0 * (y + dy) / h - 1.0], dim=-1)[None, None]
+        expected = torch.nn.functional.grid_sample(fine[None], grid, mode="bilinear", padding_mode="border",
+                                                   align_corners=False)[0, :, 0].T
+        torch.testing.assert_close(got[s], expected, atol=1e-5, rtol=1e-5)

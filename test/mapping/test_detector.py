@@ -64,6 +64,36 @@ def test_nms_on_hand_made_map():
     assert torch.equal(max_pool_nms(s, 0), s)
 
 
+def _simple_nms_reference(scores: torch.Tensor, r: int) -> torch.Tensor:
+    """SuperGlue's simple_nms, verbatim in its max_pool2d form ([H, W] in and out)."""
+    def pool(t):
+        return torch.nn.functional.max_pool2d(t, kernel_size=2 * r + 1, stride=1, padding=r)
+
+    x = scores[None, None]
+    zeros = torch.zeros_like(x)
+    max_mask = x == pool(x)
+    for _ in range(2):
+        supp_mask = pool(max_mask.float()) > 0
+        supp_scores = torch.where(supp_mask, zeros, x)
+        new_max_mask = supp_scores == pool(supp_scores)
+        max_mask = max_mask | (new_max_mask & ~supp_mask)
+    return torch.where(max_mask, x, zeros)[0, 0]
+
+
+def test_nms_equals_superglue_simple_nms():
+    """The NMS windows' max is cv2's dilation on the CPU (max-pool rows then columns elsewhere): either must give
+    exactly SuperGlue's simple_nms, on smooth maps, plateaus of exact ties and at the borders."""
+    g = torch.Generator().manual_seed(0)
+    smooth = torch.nn.functional.avg_pool2d(torch.rand(1, 1, 64, 80, generator=g), 5, 1, 2)[0, 0]
+    plateaus = (torch.rand(64, 80, generator=g) * 4).floor() / 4  # many exact ties
+    for s in (smooth, plateaus, torch.rand(64, 80, generator=g)):
+        for r in (1, 4):
+            expected = _simple_nms_reference(s, r)
+            assert torch.equal(max_pool_nms(s, r), expected)  # float32 on the CPU: cv2
+            assert torch.equal(max_pool_nms(s.double(), r), expected.double())  # float64: cv2 too
+            assert torch.equal(max_pool_nms(s.bfloat16(), r).float(), _simple_nms_reference(s.bfloat16().float(), r))
+
+
 def test_landmark_target_and_recall():
     t = landmark_target(np.array([[0.2, 0.9], [3.99, 2.0], [-0.1, 1.0], [4.0, 0.5]]), 4, 3)
     expected = torch.zeros(3, 4)
