@@ -21,10 +21,13 @@ import torch
 
 MATCHERS = ("pmm", "mnn")
 SUBPIXEL_METHODS = ("gauss_newton", "quadratic", "softargmax", "none")
-# Similarity written into masked-out (invalid) entries: far below any cosine (>= -1) so that, after /τ, its
-# softmax weight is ~exp(-100) and it can never be anyone's nearest neighbour, while staying finite (-inf would
-# turn a fully masked row's softmax into NaN).
-_MASKED_SIM = -10.0
+# Similarity written into masked-out (invalid) entries: below any cosine (>= -1), so it can never be anyone's
+# nearest neighbour, and after /τ (0.1) its softmax weight is exp(-20) of a cosine-0 entry's; finite (-inf would
+# turn a fully masked row's softmax into NaN) and close enough to the cosines that PMM's one-exp logsumexp applies.
+_MASKED_SIM = -2.0
+# pmm_log_probabilities takes both logsumexps from one exp(s − max) while the spread of s = sim/τ is within this:
+# exp(−80) ≈ 1.8e-35 is still a normal float32 (> 1.2e-38), so no entry underflows and both sums are exact.
+_ONE_EXP_RANGE = 80.0
 
 
 def l2_normalize(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
@@ -101,15 +104,17 @@ def cosine_topk(
 
 
 def _mutual_argmax(score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """score [B, N, M] -> (b, i, j) [P] of entries that are the maximum of both their row and their column."""
-    # max(dim).indices, not argmax(dim): the same maxima, and CPU torch's argmax over a non-last dim walks the
-    # tensor strided (a [128, 64, 256] block: 7.3 ms for argmax(1), 1.9 ms for max(1)).
-    j_of_i = score.max(dim=2).indices  # [B, N]
-    i_of_j = score.max(dim=1).indices  # [B, M]
-    i = torch.arange(score.shape[1], device=score.device)[None, :].expand_as(j_of_i)
-    mutual = torch.gather(i_of_j, 1, j_of_i) == i
+    """score [B, N, M] -> (b, i, j) [P] of entries that are the maximum of both their row and their column.
+
+    The row maxima by max(dim=2) and the column maxima's values by amax(dim=1): CPU torch's max/argmax with
+    indices over a non-last dim walks the tensor strided (a [4800, 4700] coarse matrix: 118 ms for max(dim=1),
+    11 ms for amax(dim=1)). An entry is mutual when it equals its column's maximum; of rows that tie exactly for
+    a column's maximum (measure zero for real similarities) each counts."""
+    best = score.max(dim=2)  # values, indices [B, N]
+    col_max = score.amax(dim=1)  # [B, M]
+    mutual = best.values == torch.gather(col_max, 1, best.indices)
     b, ii = torch.nonzero(mutual, as_tuple=True)
-    return b, ii, j_of_i[b, ii]
+    return b, ii, best.indices[b, ii]
 
 
 def _as_batched(sim: torch.Tensor) -> tuple[torch.Tensor, bool]:
@@ -123,14 +128,22 @@ def _as_batched(sim: torch.Tensor) -> tuple[torch.Tensor, bool]:
 def pmm_log_probabilities(sim: torch.Tensor, temperature: float = 0.1) -> torch.Tensor:
     """log P for P = softmax_rows(sim/τ) ⊙ softmax_cols(sim/τ); sim [..., N, M] -> [..., N, M].
 
-    Computed in the log domain (2·sim/τ − logsumexp_rows − logsumexp_cols): one [N, M] temporary instead of
-    three, no underflow for small τ, and argmax/mutual tests are the same on log P as on P.
+    Computed in the log domain (2·sim/τ − logsumexp_rows − logsumexp_cols): no underflow for small τ, and
+    argmax/mutual tests are the same on log P as on P.
     """
     if temperature <= 0:
         raise ValueError(f"temperature must be > 0, got {temperature}")
     s = sim.float() / temperature
-    lse_r = torch.logsumexp(s, dim=-1, keepdim=True)
-    lse_c = torch.logsumexp(s, dim=-2, keepdim=True)
+    hi = s.amax(dim=(-2, -1), keepdim=True)
+    if bool((hi - s.amin(dim=(-2, -1), keepdim=True) <= _ONE_EXP_RANGE).all()):
+        # one exp for both sums (see _ONE_EXP_RANGE): 20 instead of 91 ms on a [4800, 4700] coarse matrix
+        e = torch.exp(s - hi)
+        lse_r = e.sum(dim=-1, keepdim=True).log_().add_(hi)
+        lse_c = e.sum(dim=-2, keepdim=True).log_().add_(hi)
+        del e
+    else:
+        lse_r = torch.logsumexp(s, dim=-1, keepdim=True)
+        lse_c = torch.logsumexp(s, dim=-2, keepdim=True)
     return s.mul_(2.0).sub_(lse_r).sub_(lse_c)  # in place: s is this function's own temporary
 
 

@@ -89,6 +89,25 @@ def test_pmm_temperature_effect():
         pmm_matches(sim, temperature=0.0)
 
 
+def test_pmm_log_probabilities_and_mutual_pairs_equal_the_reference():
+    """Both logsumexp paths (one exp while sim/τ spans <= 80, torch.logsumexp beyond: masked entries at a small τ)
+    give 2·sim/τ − logsumexp_rows − logsumexp_cols, and the mutual pairs are those of a brute-force row/column
+    argmax, with masked columns and a batch."""
+    g = torch.Generator().manual_seed(4)
+    sims = torch.rand(3, 40, 50, generator=g) * 2 - 1
+    sims[:, :, :7] = -2.0  # masked reference pixels
+    for tau in (0.1, 0.02):  # spans 30 (one exp) and 150 (logsumexp)
+        s = sims / tau
+        expected = 2 * s - torch.logsumexp(s, -1, keepdim=True) - torch.logsumexp(s, -2, keepdim=True)
+        logp = pmm_log_probabilities(sims, tau)
+        torch.testing.assert_close(logp, expected, atol=1e-4, rtol=1e-5)
+        m = pmm_matches(sims, tau)
+        got = sorted(zip(m.batch.tolist(), m.idx_a.tolist(), m.idx_b.tolist()))
+        ref = [(b, i, j) for b in range(3) for i in range(40)
+               for j in [int(expected[b, i].argmax())] if int(expected[b, :, j].argmax()) == i]
+        assert got == sorted(ref)
+
+
 def test_pmm_batched_equals_unbatched():
     g = torch.Generator().manual_seed(1)
     sims = torch.rand(5, 6, 7, generator=g)
