@@ -31,11 +31,13 @@ _ONE_EXP_RANGE = 80.0
 
 
 def l2_normalize(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
-    """x / max(‖x‖, 1e-12) along ``dim`` (F.normalize's definition), as float32. Across the channels of a [D, H, W]
-    map (a strided reduction) the sum of squares and one rsqrt is 3× faster on the CPU than a norm and a division
-    (64×240×320: 4.8 ms instead of 13.7 ms; F.normalize 17.6 ms); along the contiguous last dim F.normalize is."""
+    """x / max(‖x‖, 1e-12) along ``dim`` (F.normalize's definition), as float32, in the layout x has. Along the
+    dim that is contiguous in memory (rows [N, D]; the rasterizer's channel-last maps seen as [D, H, W])
+    F.normalize is fastest; across it (a strided reduction, a channel-first [D, H, W] map) the sum of squares and
+    one rsqrt is 3× faster on the CPU than a norm and a division (64×240×320: 4.8 ms instead of 13.7 ms;
+    F.normalize 17.6 ms)."""
     x = x.float()
-    if dim in (-1, x.ndim - 1):
+    if x.stride(dim) == 1:
         return torch.nn.functional.normalize(x, dim=dim, eps=1e-12)
     return x * torch.rsqrt((x * x).sum(dim=dim, keepdim=True).clamp_min(1e-24))
 
@@ -442,10 +444,15 @@ def pool_coarse(
     d, h, w = fine.shape
     hc, wc = h // factor, w // factor
     f = fine[:, : hc * factor, : wc * factor].float()
-    if valid is None:
-        pooled = torch.nn.functional.avg_pool2d(f[None], factor)[0]
-        return l2_normalize(pooled, dim=0), None
-    v = valid[: hc * factor, : wc * factor].float()
-    num = torch.nn.functional.avg_pool2d((f * v)[None], factor)[0]
+    v = None if valid is None else valid[: hc * factor, : wc * factor].float()
+    fv = f if v is None else f * v  # keeps f's layout
+    if fv.stride(0) == 1:
+        # channel-last storage (a render's [H, W, D] seen as [D, H, W]): sums over the window's rows and columns
+        # of whole feature vectors (3 ms for 64×240×320; avg_pool2d takes 14-22 ms on this layout)
+        num = fv.permute(1, 2, 0).reshape(hc, factor, wc, factor, d).sum(3).sum(1).permute(2, 0, 1) / factor ** 2
+    else:
+        num = torch.nn.functional.avg_pool2d(fv[None], factor)[0]
+    if v is None:
+        return l2_normalize(num, dim=0), None
     frac = torch.nn.functional.avg_pool2d(v[None, None], factor)[0, 0]
     return l2_normalize(num, dim=0), frac >= min_valid_fraction

@@ -6,6 +6,7 @@ import torch
 from hi2gsloc_ros.localize.matching import (
     coarse_to_fine_matches,
     cosine_topk,
+    l2_normalize,
     mnn_matches,
     pmm_log_probabilities,
     pmm_matches,
@@ -106,6 +107,25 @@ def test_pmm_log_probabilities_and_mutual_pairs_equal_the_reference():
         ref = [(b, i, j) for b in range(3) for i in range(40)
                for j in [int(expected[b, i].argmax())] if int(expected[b, :, j].argmax()) == i]
         assert got == sorted(ref)
+
+
+def test_pool_coarse_and_normalize_do_not_depend_on_the_layout():
+    """Rendered maps arrive channel-last ([H, W, D] seen as [D, H, W]), query maps channel-first; pooling (with
+    and without a validity mask) and normalisation take a different kernel for each and must agree."""
+    g = torch.Generator().manual_seed(6)
+    hwd = torch.randn(34, 41, 16, generator=g)  # sizes not multiples of 8: the remainder rows/columns are dropped
+    channel_last, channel_first = hwd.permute(2, 0, 1), hwd.permute(2, 0, 1).contiguous()
+    assert channel_last.stride(0) == 1 and channel_first.stride(2) == 1
+    valid = torch.rand(34, 41, generator=g) > 0.3
+    for mask in (None, valid):
+        a, va = pool_coarse(channel_last, 8, mask)
+        b, vb = pool_coarse(channel_first, 8, mask)
+        assert a.shape == b.shape == (16, 4, 5)
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
+        assert (va is None and vb is None) or torch.equal(va, vb)
+    torch.testing.assert_close(l2_normalize(channel_last, dim=0), l2_normalize(channel_first, dim=0))
+    torch.testing.assert_close(l2_normalize(channel_first, dim=0),
+                               torch.nn.functional.normalize(channel_first, dim=0))
 
 
 def test_pmm_batched_equals_unbatched():
