@@ -85,6 +85,12 @@ class SparseConfig:
     # heading_accept_inlier_ratio (0.3) of its matches with probability (1 − 0.3³)¹⁰⁰⁰ ≈ 1e-12; the winner is
     # then solved again with the full RANSAC. Demo frames: the same 20 poses as with 5000, sparse 455 → 323 ms.
     heading_screen_ransac_iterations: int = 1000
+    # When no candidate reaches heading_accept_inlier_ratio (a hard view: the right heading may explain only ~10 %,
+    # which 1000 samples find with 63 % probability, 5000 with 99.3 %) every candidate is ranked again with this
+    # budget (the screening before 2026-12-22; <= heading_screen_ransac_iterations: no second ranking). Seneca's
+    # post-kidnap frames without a prior: a right pose lost and two wrong headings picked (the gate refused them)
+    # with the cap alone.
+    heading_rescreen_ransac_iterations: int = 5000
     # A full-pose prior's heading is trusted only if its sparse PnP explains at least this share of the matches
     # (the right heading explains most, a heading 90° or more off very few); below it, the heading search runs as
     # without a prior. A wrong compass must not turn into a failed or wrong pose.
@@ -104,9 +110,11 @@ class SparseConfig:
                f"sparse.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
         for name in ("prior_heading_min_inlier_ratio", "heading_accept_inlier_ratio"):
             _check(0.0 <= getattr(self, name) <= 1.0, f"sparse.{name} must be in [0, 1], got {getattr(self, name)}")
-        _check(self.heading_candidates >= 1 and self.heading_screen_ransac_iterations >= 1,
-               f"sparse.heading_candidates and sparse.heading_screen_ransac_iterations must be >= 1, got "
-               f"{self.heading_candidates}, {self.heading_screen_ransac_iterations}")
+        _check(self.heading_candidates >= 1 and self.heading_screen_ransac_iterations >= 1
+               and self.heading_rescreen_ransac_iterations >= 1,
+               f"sparse.heading_candidates, sparse.heading_screen_ransac_iterations and "
+               f"sparse.heading_rescreen_ransac_iterations must be >= 1, got {self.heading_candidates}, "
+               f"{self.heading_screen_ransac_iterations}, {self.heading_rescreen_ransac_iterations}")
 
 
 @dataclass

@@ -249,12 +249,15 @@ class SparseStage:
         screen = len(rotations) > 1
         kps = screen and qi.extractor.has_keypoint_scores
         t_feat, t_sparse, best, best_rotation = _ms(t0), 0.0, None, None
+        screened: list[tuple[float, DenseFeatures]] = []
+        accepted = False
         for rotation in rotations:
             tf = time.perf_counter()
             feats, reason = qi.features(query, rotation)
             t_feat += _ms(tf)
             if feats is None:  # features() gives a reason exactly when it gives no features
                 return refused_output(reason, {"features": t_feat})
+            screened.append((rotation, feats))
             out = self.from_features(feats, prior, query.valid_fine, extractor_keypoints=kps,
                                      max_ransac_iterations=cfg.heading_screen_ransac_iterations if screen else None)
             t_sparse += out.timings_ms["sparse"]
@@ -262,7 +265,18 @@ class SparseStage:
                 best, best_rotation = out, rotation
             if (screen and out.estimate.num_inliers >= cfg.min_inliers
                     and _inlier_ratio(out) >= cfg.heading_accept_inlier_ratio):
+                accepted = True
                 break  # a heading that explains this much is the right one (a wrong one explains very little)
+        if screen and not accepted and cfg.heading_rescreen_ransac_iterations > cfg.heading_screen_ransac_iterations:
+            # No candidate explained enough: a hard view, where the right heading's inlier ratio may be so low
+            # that the capped RANSAC missed its consensus. Rank them again with the larger budget.
+            best = None
+            for rotation, feats in screened:
+                out = self.from_features(feats, prior, query.valid_fine, extractor_keypoints=kps,
+                                         max_ransac_iterations=cfg.heading_rescreen_ransac_iterations)
+                t_sparse += out.timings_ms["sparse"]
+                if best is None or _sparse_rank(out) > _sparse_rank(best):
+                    best, best_rotation = out, rotation
         assert best is not None and best_rotation is not None  # rotations is never empty
         if screen:
             assert best.features is not None  # from_features' outputs carry the features they were given
