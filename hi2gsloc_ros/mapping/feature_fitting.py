@@ -275,6 +275,17 @@ def spatial_order(means: np.ndarray, bits: int = 16) -> np.ndarray:
     return np.argsort(code, kind="stable")
 
 
+def _row_blocks(M: sp.csr_matrix, threads: int | None) -> list[tuple[int, int]]:
+    """Row spans [r0, r1) of csr M with about equal entry counts, one per thread (default
+    ``torch.get_num_threads()``); [] when one thread (or too few rows) should do the whole product."""
+    k = max(1, int(threads if threads is not None else torch.get_num_threads()))
+    if k == 1 or M.shape[0] < 2 * k:
+        return []
+    cuts = np.searchsorted(M.indptr, np.linspace(0, M.nnz, k + 1)).clip(0, M.shape[0])
+    cuts[0], cuts[-1] = 0, M.shape[0]
+    return [(int(r0), int(r1)) for r0, r1 in zip(cuts[:-1], cuts[1:]) if r1 > r0]
+
+
 def gram_matrix(A: sp.csr_matrix, threads: int | None = None) -> sp.csr_matrix:
     """A [P, N] -> AᵀA [N, N] (csr) on ``threads`` threads (default ``torch.get_num_threads()``).
 
@@ -282,12 +293,9 @@ def gram_matrix(A: sp.csr_matrix, threads: int | None = None) -> sp.csr_matrix:
     count, so Aᵀ is cut into row blocks of equal entry counts, one per thread, each product scipy's own (which
     releases the GIL), and the blocks stacked: the same sums in the same order as the one-thread product."""
     At = A.T.tocsr()
-    k = max(1, int(threads if threads is not None else torch.get_num_threads()))
-    if k == 1 or At.shape[0] < 2 * k:
+    spans = _row_blocks(At, threads)
+    if not spans:
         return (At @ A).tocsr()
-    cuts = np.searchsorted(At.indptr, np.linspace(0, At.nnz, k + 1)).clip(0, At.shape[0])
-    cuts[0], cuts[-1] = 0, At.shape[0]
-    spans = [(int(r0), int(r1)) for r0, r1 in zip(cuts[:-1], cuts[1:]) if r1 > r0]
     with ThreadPoolExecutor(max_workers=len(spans)) as pool:
         blocks = list(pool.map(lambda span: (At[span[0]:span[1]] @ A).tocsr(), spans))
     return sp.vstack(blocks, format="csr")
@@ -300,12 +308,10 @@ def sparse_matmul(M: sp.csr_matrix, threads: int | None = None) -> Callable[[np.
     into row blocks of equal entry counts, one per thread, and each block's product is scipy's own (which releases
     the GIL), written into its rows of the result: the same sums in the same order as the one-thread product."""
     M = M.tocsr()
-    k = max(1, int(threads if threads is not None else torch.get_num_threads()))
-    if k == 1 or M.shape[0] < 2 * k:
+    spans = _row_blocks(M, threads)
+    if not spans:
         return M.__matmul__
-    cuts = np.searchsorted(M.indptr, np.linspace(0, M.nnz, k + 1)).clip(0, M.shape[0])
-    cuts[0], cuts[-1] = 0, M.shape[0]
-    blocks = [(int(r0), int(r1), M[int(r0):int(r1)]) for r0, r1 in zip(cuts[:-1], cuts[1:]) if r1 > r0]
+    blocks = [(r0, r1, M[r0:r1]) for r0, r1 in spans]
     pool = ThreadPoolExecutor(max_workers=len(blocks))
 
     def matmul(P: np.ndarray) -> np.ndarray:
