@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 from hi2gsloc_ros.localize.covariance import CovarianceConfig
 from hi2gsloc_ros.localize.matching import MATCHERS, SUBPIXEL_METHODS
-from hi2gsloc_ros.localize.photometric import PhotometricConfig
+from hi2gsloc_ros.localize.photometric import FLOW_METHODS, PhotometricConfig
 from hi2gsloc_ros.localize.pnp import BACKENDS as PNP_BACKENDS
 from hi2gsloc_ros.settings import settings_from_dict, settings_to_dict
 
@@ -213,6 +213,9 @@ class TrackingConfig:
     # is within a pixel or two: one round usually converges, and ~1000 flow vectors pin the pose)
     max_points: int = 1000
     converge_px: float = 0.25
+    # LK's cost is per tracked point, so max_points bounds the step's time; DIS (the cold stage's method) costs a
+    # dense flow of the whole working grid either way
+    flow_method: str = "lk"
     # A second round starts only if one more round as long as the first ends within this budget from the step's
     # start (one camera period at 10 Hz; 0 = no budget). A step that overruns the frame period makes the next
     # frame's gap, and so its correction and its rounds, larger: in the node 130 ms steps settled into 350-450 ms
@@ -241,6 +244,8 @@ class TrackingConfig:
                      "verify_period_s", "verify_max_gsd", "verify_max_deg"):
             v = float(getattr(self, name))
             _check(math.isfinite(v) and v >= 0, f"tracking.{name} must be finite and >= 0, got {v}")
+        _check(self.flow_method in FLOW_METHODS,
+               f"tracking.flow_method must be one of {FLOW_METHODS}, got {self.flow_method!r}")
 
 
 @dataclass

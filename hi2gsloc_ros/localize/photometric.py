@@ -14,7 +14,7 @@ Pipeline of ``photometric_correspondences``:
 1. Both images -> grey -> local mean/std normalisation (Gaussian window): removes exposure gain, offset, haze and
    (locally) gamma differences between the map and the query; a std floor keeps flat areas flat instead of
    amplifying noise into fake texture.
-2. Flow render -> query and back (pyramidal LK on the grid points, the default, or dense cv2.DISOpticalFlow);
+2. Flow render -> query and back (dense cv2.DISOpticalFlow, the default, or pyramidal LK on the grid points);
    the forward-backward consistency check rejects occlusions, mismatches and drift.
 3. Masks: render alpha, valid depth, depth discontinuities (lifting at an edge mixes two surfaces), image
    borders on both sides, texture-less areas (min eigenvalue of the structure tensor of the normalised render).
@@ -46,7 +46,7 @@ from hi2gsloc_ros.render.rasterizer import render_cloud
 RenderFn = Callable[[np.ndarray], tuple]
 
 _DIS_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
-_METHODS = ("dis", "lk")
+FLOW_METHODS = ("dis", "lk")
 _NORMALISATIONS = ("local", "clahe", "none")
 
 
@@ -66,16 +66,21 @@ class PhotometricConfig:
     max_shift_gsd: float = 8.0
     max_deg: float = 3.0
     # --- the flow and PnP ---
-    # "lk" (pyramidal Lucas-Kanade on the grid points) or "dis" (dense inverse search + variational refinement).
-    # Measured on the synthetic scene: same pose accuracy (0.02-0.07 GSD self-consistent, both robust from 15 GSD /
-    # 4° off with 3 rounds), LK has the tighter per-vector tail (pure shift p99 0.16-0.19 px vs 0.37-0.51 px for
-    # DIS, whose variational smoothing leaks across weak texture) and costs half the time: LK is the default.
-    method: str = "lk"
+    # "dis" (dense inverse search + variational refinement) or "lk" (pyramidal Lucas-Kanade on the grid points).
+    # On a pure image shift LK has the tighter per-vector tail (p99 0.16-0.19 px vs 0.37-0.51 px), but against
+    # maps we did not make DIS gives the better pose. From the dense pose on aukerman_80m_nadir (12 queries,
+    # 2026-12-22, flow on a grid reduced up to 4x as then), median TE / AE of LK -> DIS: the map trained by
+    # build_map at half resolution 0.61 -> 0.49 GSD, 0.113 -> 0.091°; a map 4x coarser 1.58 -> 1.19 GSD,
+    # 0.325 -> 0.239°; the map as fine as the query 0.37 -> 0.35 GSD, 0.076 -> 0.077°. DIS costs per image, LK
+    # per point (fine map 176 -> 217 ms). The tracker, on a 100 ms budget, runs LK (TrackingConfig.flow_method).
+    method: str = "dis"
     dis_preset: str = "medium"
     dis_finest_scale: int = 0  # 0 = flow at full resolution (the point of this stage is sub-pixel accuracy)
     dis_patch_size: int = 8
-    dis_patch_stride: int = 3
-    dis_grad_descent_iterations: int = 25
+    # stride 4 and 12 descent iterations instead of the medium preset's 3 and 25: as accurate (fine 0.35 -> 0.36
+    # GSD, trained 0.49 -> 0.42 GSD, Caliterra 0.120 -> 0.096 m from the dense pose) at ~15 % less time
+    dis_patch_stride: int = 4
+    dis_grad_descent_iterations: int = 12
     dis_variational_iterations: int = 5
     lk_window: int = 15
     lk_levels: int = 3
@@ -84,14 +89,15 @@ class PhotometricConfig:
     norm_std_floor: float = 4.0  # grey levels (0..255): below this local std a region counts as flat
     pre_blur_sigma_px: float = 0.7  # a light blur on both sides suppresses sensor noise and aliasing differences
     # Map resolution. A map's render is as blurred as its Gaussians are wide (their projected standard deviation,
-    # ``gaussian_footprint_px``): a map trained at a quarter of the query's resolution renders ~2.5 px wide
-    # Gaussians, and flow between that and a sharp query locks onto the query's fine detail the render lacks.
-    # The flow runs on a working grid reduced until the map's Gaussians are ``target_sigma_px`` wide (at most
-    # ``max_reduction`` x), the query blurred to the map's blur first (its own is ``query_sigma_px``); every pixel
-    # threshold below is in working-grid pixels, the PnP threshold and converge_px in camera pixels x reduction.
+    # ``gaussian_footprint_px``; a map trained at a quarter of the query's resolution renders ~2.5-4.5 px wide
+    # Gaussians). The flow may run on a working grid reduced until the map's Gaussians are ``target_sigma_px``
+    # wide, at most ``max_reduction`` x: cheaper (DIS costs per pixel) but less precise. Measured with DIS from
+    # the dense pose (2026-12-22): on the Caliterra map trained at 256 px, 640 px queries, up to 4x 0.320 m /
+    # 0.307° -> on the camera's grid 0.113 m / 0.113° (LK 0.317 m -> 0.160 m); on the 4x coarser synthetic map
+    # 1.28 -> 1.07 GSD (the stage 78 -> 147 ms). The default is the camera's grid. Every pixel threshold
+    # below is in working-grid pixels, the PnP threshold and converge_px in camera pixels x reduction.
     target_sigma_px: float = 1.0
-    max_reduction: float = 4.0
-    query_sigma_px: float = 0.5
+    max_reduction: float = 1.0
     grid_step: int = 4  # one correspondence per grid_step x grid_step cell (camera pixels)
     # At most this many textured grid points are tracked (evenly thinned): LK's cost is per point and PnP gains
     # little beyond a few thousand correspondences with ~0.05 px noise.
@@ -105,7 +111,9 @@ class PhotometricConfig:
     # of a valid surface noisy by about their size; a fixed relative step drops most of a coarse map's surface).
     max_depth_step: float = 0.02
     depth_noise_sigmas: float = 3.0
-    min_eig: float = 0.02  # min eigenvalue of the structure tensor of the normalised render (3x3 window)
+    # min eigenvalue of the structure tensor of the normalised render (3x3 window), for a render as sharp as the
+    # working grid (lowered by 1/blur² for a blurrier map, see photometric_correspondences)
+    min_eig: float = 0.02
     fb_max_px: float = 0.3  # forward-backward consistency threshold
     max_flow_px: float = 40.0  # flows beyond this are not trusted (the stage assumes a near-correct pose)
     # Enough evidence: at least min_matches flow vectors / min_inliers PnP inliers, lowered in proportion to the
@@ -129,8 +137,8 @@ class PhotometricConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.method not in _METHODS:
-            raise PhotometricError(f"PhotometricConfig.method must be one of {_METHODS}, got {self.method!r}")
+        if self.method not in FLOW_METHODS:
+            raise PhotometricError(f"PhotometricConfig.method must be one of {FLOW_METHODS}, got {self.method!r}")
         if self.dis_preset not in _DIS_PRESETS:
             raise PhotometricError(f"PhotometricConfig.dis_preset must be one of {tuple(_DIS_PRESETS)}, "
                                    f"got {self.dis_preset!r}")
@@ -373,10 +381,9 @@ def photometric_correspondences(
                               0.0).astype(np.float32)
     qvalid = None if query_valid is None else np.asarray(query_valid, bool)
     if red > 1.0:
-        # The query to the map's blur, then both to the working grid (area averaging: no aliasing).
-        eq = math.sqrt(max(sigma * sigma - cfg.query_sigma_px ** 2, 0.0))
-        if eq > 0.3:
-            gq = cv2.GaussianBlur(gq, (0, 0), eq)
+        # Both to the working grid (area averaging: no aliasing). The query is not blurred to the map's blur
+        # first: a sharp query against the blurred render gave the better pose (Caliterra from the SfM pose at
+        # a 2x grid: 0.144 m vs 0.183 m blurred; on the camera's grid 0.136 m vs 0.247 m).
         gq = cv2.resize(gq, (Ww, Hw), interpolation=cv2.INTER_AREA)
         gr = cv2.resize(gr, (Ww, Hw), interpolation=cv2.INTER_AREA)
         # a working pixel is valid when every camera pixel it covers is (min over its footprint)
@@ -392,7 +399,12 @@ def photometric_correspondences(
     # Texture: the min eigenvalue of the structure tensor of the normalised render, so "textured" means the
     # same thing in a dark and in a bright region; flat areas stay at ~0 thanks to the std floor.
     eig = cv2.cornerMinEigenVal(nr, 3, ksize=3)
-    textured = eig >= cfg.min_eig
+    # Judged at the map's resolution: the structure tensor of a render blurred by the map's Gaussians (sigma / red
+    # working pixels) is ~1/blur² weaker, and a 4x coarser map on the camera's grid kept 200 of ~1000 points (the
+    # 40 m test scene) with the fixed threshold.
+    blur = max(1.0, sigma / red / cfg.target_sigma_px)
+    min_eig = cfg.min_eig / blur ** 2
+    textured = eig >= min_eig
 
     # --- grid of candidate render pixels (working grid) ------------------------------------------------------
     s = max(1, round(cfg.grid_step / red))  # grid_step camera pixels apart, on whichever grid the flow runs
@@ -468,7 +480,7 @@ def photometric_correspondences(
     query_uv = np.stack([ur + f[:, 0] * sx, vr + f[:, 1] * sy], axis=1)
     render_uv = np.stack([ur, vr], axis=1)
     # Weight: forward-backward agreement times texture strength (saturating), both in (0, 1].
-    w = (1.0 / (1.0 + (fb / (0.5 * cfg.fb_max_px)) ** 2)) * (eig_c / (eig_c + cfg.min_eig))
+    w = (1.0 / (1.0 + (fb / (0.5 * cfg.fb_max_px)) ** 2)) * (eig_c / (eig_c + min_eig))
     ok = np.isfinite(z) & (z > 0)
     return PhotometricMatches(query_uv[ok], render_uv[ok], p3[ok], w[ok], stats)
 

@@ -235,7 +235,8 @@ def track_frame(localizer, image_rgb: np.ndarray, camera, T_pred: np.ndarray, dt
         tp = time.perf_counter()
         st, p2, p3 = localizer.photometric.run(
             image_fine, cam, T_from, qvalid, max_shift_m=limit_m, max_deg=limit_deg, coverage_out=coverage,
-            overrides={"max_iterations": tc.rounds, "max_points": tc.max_points, "converge_px": tc.converge_px},
+            overrides={"max_iterations": tc.rounds, "max_points": tc.max_points, "converge_px": tc.converge_px,
+                       "method": tc.flow_method},
             deadline_s=deadline)
         timings["photometric"] = timings.get("photometric", 0.0) + _ms(tp)
         return st, p2, p3

@@ -118,13 +118,15 @@ def test_accuracy_and_dense_improves_on_sparse(tiny):
             assert k in r.timings_ms and r.timings_ms[k] >= 0
         assert r.timings_ms["total"] >= r.timings_ms["dense"]
         # inlier support × P(within 1 GSD, 0.25°) under the published covariance; this tiny map is good to ~1.8 GSD,
-        # so its covariance (floors in GSD) gives the second term well under 1 (measured 0.38-0.45)
+        # so its covariance (floors in GSD) gives the second term well under 1 (measured 0.38-0.45), and its
+        # photometric stage (flow on the camera's grid) keeps 71-99 inliers, so the support term is ~0.25-0.75:
+        # confidences measured 0.11-0.31 (2026-12-22)
         final = r.photometric if r.photometric is not None and r.photometric.T_cam_world is not None else r.dense[-1]
         support = pose_confidence(final.num_inliers, final.num_matches, loc.config.dense.min_inliers,
                                   loc.config.gate.confidence_count_scale)
         gsd_final = loc.gsd_at(r.T_cam_world, TRAIN_CAM)
         assert r.confidence == pytest.approx(support * covariance_confidence(r.covariance, gsd_final), rel=1e-6)
-        assert 0.2 < r.confidence <= 1.0
+        assert 0.05 < r.confidence <= 1.0
         assert r.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(r.covariance) > 0)
         assert np.all(np.diag(r.covariance)[:3] >= 0.05**2)
         d = r.to_json_dict("q.png")

@@ -237,7 +237,8 @@ def test_gaussian_footprint_is_the_projected_size_of_the_maps_gaussians(scene, c
 
 
 def test_working_grid_and_counts_follow_the_map_resolution():
-    cfg = PhotometricConfig()
+    assert working_reduction(2.4, PhotometricConfig()) == 1.0  # the default: the camera's grid for every map
+    cfg = PhotometricConfig(max_reduction=4.0)
     assert working_reduction(0.0, cfg) == 1.0 and working_reduction(1.1, cfg) == 1.0  # fine maps: camera grid
     assert working_reduction(2.4, cfg) == pytest.approx(2.4) and working_reduction(9.0, cfg) == cfg.max_reduction
     assert min_counts(4800, cfg) == (cfg.min_matches, cfg.min_inliers)  # a 320x240 grid: the configured counts
@@ -246,20 +247,29 @@ def test_working_grid_and_counts_follow_the_map_resolution():
 
 
 def test_coarse_map_is_aligned_at_its_own_resolution(scene, coarse_map):
-    """Ray-cast query against the 4 GSD map, 3 GSD / 0.5° off. The flow runs on a grid reduced ~2.4x (the map's
-    Gaussians 1 px wide there), so the stage gives a pose and all its matches agree. Measured over 3 views: 1.4-1.6
-    GSD / 0.06-0.16° (at the camera's grid instead: 2.1-3.1 GSD / 0.09-0.55°, 10 % outliers); the floor is this
-    map's own displacement against the truth (module doc: it grows with the discs' size)."""
+    """Ray-cast query against the 4 GSD map, 3 GSD / 0.5° off. The flow runs on the camera's grid (the default)
+    with the texture threshold lowered to the map's blur (its Gaussians are ~2.4 px wide), so the stage keeps
+    ~650 of ~700 points and gives a pose. Measured over 3 views (2026-12-22): 0.53-2.47 GSD / 0.08-0.47°, 89-93 %
+    of the matches inliers at the 2 px threshold (on a grid reduced 2.4x, max_reduction 4: 0.70-2.02 GSD /
+    0.17-0.39°, 100 %; with the unscaled threshold the camera's grid kept ~190 matches and ended 1.5-3.4 GSD
+    off); the floor is this map's own displacement against the truth (module doc: it grows with the discs'
+    size)."""
     world = scene[0]
     T_gt = _pose(world, -2.0, 1.0, 0.0, 0.0)
     query = world.render(CAM, T_gt).rgb
     T0 = _perturb(T_gt, np.random.default_rng(0), 3 * GSD, 0.5)
     st, info = refine_pose_photometric(query, CAM, T0, render_fn=coarse_map[1])
     assert st.T_cam_world is not None, st.reason
-    assert all(r["reduction"] == pytest.approx(2.4, abs=0.2) for r in info["rounds"])
+    assert all(r["reduction"] == 1.0 and r["after_texture"] >= 500 for r in info["rounds"]), info["rounds"]
     dt, dr = pose_errors(st.T_cam_world, T_gt)
-    assert dt <= 2.0 * GSD and dr <= 0.25, (dt / GSD, dr)
-    assert st.num_inliers >= 0.95 * st.num_matches
+    assert dt <= 1.5 * GSD and dr <= 0.25, (dt / GSD, dr)
+    assert st.num_inliers >= 0.85 * st.num_matches
+    reduced, info = refine_pose_photometric(query, CAM, T0, render_fn=coarse_map[1],
+                                            config=PhotometricConfig(max_reduction=4.0))
+    assert reduced.T_cam_world is not None, reduced.reason
+    assert all(r["reduction"] == pytest.approx(2.4, abs=0.2) for r in info["rounds"])
+    dt, dr = pose_errors(reduced.T_cam_world, T_gt)
+    assert dt <= 1.5 * GSD and dr <= 0.25, (dt / GSD, dr)
 
 
 def test_a_render_that_does_not_follow_the_pose_is_refused_not_accepted(scene):
