@@ -11,12 +11,15 @@ subset_model``); points seen only by them disappear. From the remaining 50 image
 2. (the map's build time, size and stage timings come from its manifest);
 3. localize every query from its image alone (no prior) with the real ``Localizer``; compare the sparse stage,
    each dense iteration and the final pose with the SfM pose of the full model;
-4. the SIFT baseline (``sift_baseline.py``) on the same split with the same metrics.
+4. the SIFT baseline (``sift_baseline.py``) on the same split with the same metrics;
+5. with ``--second-seed S``: the map built again with ``--seed S`` and the queries localized on it; the distance
+   between the two builds' poses of each query is a reference that does not depend on the SfM poses.
 
 The SfM poses agree with a full-resolution reconstruction to a median 0.18 m / 0.19°: errors below that are
 within the noise of the ground truth.
 
 Usage: .venv/bin/python benchmarks/bench_caliterra.py [--iterations 600] [--long-edge 256] [--work /tmp/cal] [--rebuild]
+       [--second-seed 1]
 (defaults = the recorded run in benchmarks/results/caliterra.md; about 30 min on 2 busy cores)
 """
 
@@ -136,6 +139,9 @@ def main(argv=None):
     ap.add_argument("--partition-grid", default="1x1", help="build a partitioned map (VastGaussian cells), e.g. 2x1")
     ap.add_argument("--train-workers", type=int, default=1, help="processes training the cells in parallel")
     ap.add_argument("--rebuild", action="store_true", help="rebuild the map (training resumes from its checkpoint)")
+    ap.add_argument("--second-seed", type=int, default=None,
+                    help="also build the map with this --seed and localize the queries on it: the spread of the "
+                         "estimate across builds, a reference independent of the SfM poses' own error")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "caliterra.md"))
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -165,16 +171,27 @@ def main(argv=None):
     grid = "" if args.partition_grid == "1x1" else f"_grid{args.partition_grid}"
     map_dir = work / (f"map_cli_{args.iterations}_{args.long_edge}_{args.max_gaussians}_{args.fine_long_edge}_"
                       f"{args.num_landmarks}_{args.detector_iterations}{grid}")
-    cmd = [sys.executable, "-m", "hi2gsloc_ros.cli.build_map", "--colmap", str(sparse_train), "--images",
-           str(image_dir), "--out", str(map_dir), "--train-iterations", str(args.iterations), "--train-long-edge",
-           str(args.long_edge), "--train-max-gaussians", str(args.max_gaussians), "--fine-long-edge",
-           str(args.fine_long_edge), "--num-landmarks", str(args.num_landmarks), "--detector-iterations",
-           str(args.detector_iterations), "--partition-grid", args.partition_grid, "--train-workers",
-           str(args.train_workers), "--force"]
+    def build_command(out: Path, seed: int | None) -> list[str]:
+        return [sys.executable, "-m", "hi2gsloc_ros.cli.build_map", "--colmap", str(sparse_train), "--images",
+                str(image_dir), "--out", str(out), "--train-iterations", str(args.iterations), "--train-long-edge",
+                str(args.long_edge), "--train-max-gaussians", str(args.max_gaussians), "--fine-long-edge",
+                str(args.fine_long_edge), "--num-landmarks", str(args.num_landmarks), "--detector-iterations",
+                str(args.detector_iterations), "--partition-grid", args.partition_grid, "--train-workers",
+                str(args.train_workers), "--force"] + ([] if seed is None else ["--seed", str(seed)])
+
+    cmd = build_command(map_dir, None)
     report["build_command"] = "hi2gsloc-build-map " + " ".join(cmd[3:])
     if args.rebuild or not (map_dir / "map.yaml").is_file():
         print("$", report["build_command"], flush=True)
         subprocess.run(cmd, check=True, cwd=REPO)
+    second_dir = None
+    if args.second_seed is not None:
+        second_dir = map_dir.with_name(f"{map_dir.name}_seed{args.second_seed}")
+        cmd2 = build_command(second_dir, args.second_seed)
+        report["second_build_command"] = "hi2gsloc-build-map " + " ".join(cmd2[3:])
+        if args.rebuild or not (second_dir / "map.yaml").is_file():
+            print("$", report["second_build_command"], flush=True)
+            subprocess.run(cmd2, check=True, cwd=REPO)
     manifest = yaml.safe_load((map_dir / "map.yaml").read_text())
     timings = manifest["built_by"]["timings_s"]
     first_train = work / f"{map_dir.name}.train_seconds.json"  # a --rebuild resumes training: keep the real time
@@ -213,6 +230,13 @@ def main(argv=None):
     # 3. feature map + Localizer -------------------------------------------------------------------------------
     if not args.skip_localizer:
         localizer_run(report, map_dir, manifest, args.dense_iterations, queries)
+        if second_dir is not None:
+            second = {}
+            manifest2 = yaml.safe_load((second_dir / "map.yaml").read_text())
+            localizer_run(second, second_dir, manifest2, args.dense_iterations, queries)
+            report["second_build"] = {"seed": args.second_seed, "hi2gsloc": second["hi2gsloc"], "map": second["map"],
+                                      "agreement": build_agreement(report["hi2gsloc"]["per_query"],
+                                                                   second["hi2gsloc"]["per_query"])}
 
     write_markdown(Path(args.out), report, args)
     (Path(args.out).with_suffix(".json")).write_text(json.dumps(report, indent=1, default=float))
@@ -267,6 +291,7 @@ def localizer_run(report, map_dir, manifest, dense_iterations, queries):
         stage_err.setdefault("final (any status)", []).append(e)
         stage_err.setdefault("final (valid only)", []).append(e if r.status == "valid" else None)
         row["final"] = None if e is None else {"te_m": e[0], "ae_deg": e[1]}
+        row["T_cam_world"] = None if r.T_cam_world is None else np.asarray(r.T_cam_world).tolist()
         rows.append(row)
         print(f"  {name}: {r.status} {'' if e is None else f'TE {e[0]:.3f} m AE {e[1]:.3f} deg'} "
               f"({times[-1]:.1f} s) {r.reason}", flush=True)
@@ -277,6 +302,19 @@ def localizer_run(report, map_dir, manifest, dense_iterations, queries):
     report["hi2gsloc"] = {"stages": {k: stats(v, n) for k, v in stage_err.items()}, "status": status_counts,
                           "per_query": rows, "median_time_s": float(np.median(times)),
                           "dense_iterations": dense_iterations}
+
+
+def build_agreement(rows_a: list[dict], rows_b: list[dict]) -> dict:
+    """Per query, how far the valid final poses of two map builds lie apart (TE m / AE deg between the two
+    estimates), and the medians: the spread of the estimate across builds, which needs no ground truth."""
+    per = []
+    for a, b in zip(rows_a, rows_b):
+        if a["status"] == "valid" and b["status"] == "valid" and a["T_cam_world"] and b["T_cam_world"]:
+            te, ae = pose_errors(np.asarray(a["T_cam_world"]), np.asarray(b["T_cam_world"]))
+            per.append({"name": a["name"], "te_m": te, "ae_deg": ae})
+    return {"per_query": per, "both_valid": len(per),
+            "median_te_m": float(np.median([p["te_m"] for p in per])) if per else None,
+            "median_ae_deg": float(np.median([p["ae_deg"] for p in per])) if per else None}
 
 
 def _num(d, key):
@@ -297,7 +335,8 @@ def write_markdown(path: Path, rep: dict, args) -> None:
         f"--dense-iterations {args.dense_iterations}{' --skip-localizer' if args.skip_localizer else ''}"
         f"{' --skip-sift' if args.skip_sift else ''}"
         f"{'' if args.partition_grid == '1x1' else f' --partition-grid {args.partition_grid}'}"
-        f"{'' if args.partition_grid == '1x1' else f' --train-workers {args.train_workers}'}`"
+        f"{'' if args.partition_grid == '1x1' else f' --train-workers {args.train_workers}'}"
+        f"{'' if args.second_seed is None else f' --second-seed {args.second_seed}'}`"
         f"; the map: `{rep['build_command']}`",
         f"- Split: {rep['train_images']} training images, {len(rep['queries'])} queries (every 6th by name: "
         f"{', '.join(rep['queries'])}); held-out images and their observations removed from the COLMAP model "
@@ -346,6 +385,21 @@ def write_markdown(path: Path, rep: dict, args) -> None:
                          f"{_num(sp, 'te_m')} | {r['reason']} |")
     else:
         lines += ["", "Hi²-GSLoc rows not run (`--skip-localizer`)."]
+    if "second_build" in rep:
+        sb = rep["second_build"]
+        ag, h2 = sb["agreement"], sb["hi2gsloc"]
+        f2 = h2["stages"]["final (valid only)"]
+        lines += ["", f"## A second map build (seed {sb['seed']}): the spread across builds", "",
+                  f"The same map built again with `--seed {sb['seed']}` (`{rep['second_build_command']}`, "
+                  f"{sb['map']['build_seconds']:.0f} s), the same queries localized on it. The distance between "
+                  "the two builds' poses of a query needs no ground truth: it bounds how much of the error against "
+                  "the SfM poses is the localizer's and the map's.", "",
+                  f"- second build, final (valid only): median {f2['median_te_m']:.3f} m / {f2['median_ae_deg']:.3f}°, "
+                  f"{h2['status']['valid']} valid;",
+                  f"- between the builds ({ag['both_valid']} queries valid in both): median "
+                  + ("–" if ag["median_te_m"] is None else f"{ag['median_te_m']:.3f} m / {ag['median_ae_deg']:.3f}°")
+                  + ".", "", "| query | TE between builds (m) | AE between builds (°) |", "|---|---|---|"]
+        lines += [f"| {p['name']} | {p['te_m']:.3f} | {p['ae_deg']:.3f} |" for p in ag["per_query"]]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
 
