@@ -83,6 +83,12 @@ def test_tracking_config_errors():
         TrackingConfig(min_coverage=1.5)
     with pytest.raises(LocalizerError, match="tracking.rounds must be >= 1"):
         LocalizerConfig.from_dict({"tracking": {"rounds": 0}})
+    with pytest.raises(LocalizerError, match=r"tracking.flow_method must be one of \('dis', 'lk'\), got 'farneback'"):
+        LocalizerConfig.from_dict({"tracking": {"flow_method": "farneback"}})
+    # the cold stage's flow and the tracking step's are set apart: DIS for the cold query, LK (cost per point)
+    # within the tracking step's 100 ms
+    cfg = LocalizerConfig()
+    assert cfg.photometric.method == "dis" and cfg.tracking.flow_method == "lk"
 
 
 # --------------------------------------------------------------------------------------------- the tracker
@@ -117,6 +123,29 @@ def test_tracker_starts_cold_then_tracks(tiny):
     assert max(e[0] for e in errs[1:]) < 1.0 * GSD and max(e[1] for e in errs[1:]) < 0.15, errs
     # the tracked frames skipped the sparse stage and the heading search: their "sparse" is the prediction
     assert f.result.sparse.name == "prediction" and "sparse" not in f.result.timings_ms
+
+
+def test_tracking_step_runs_its_own_flow_method(tiny, monkeypatch):
+    """The cold query's photometric stage runs DIS, the tracking step LK (tracking.flow_method): seen by the flow
+    function itself, on one cold query and one tracked frame."""
+    import hi2gsloc_ros.localize.photometric as photometric
+
+    tm, loc = tiny
+    seen: list[str] = []
+    real = photometric.photometric_correspondences
+
+    def spy(*args, **kwargs):
+        seen.append(args[6].method)  # the PhotometricConfig the round runs with
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(photometric, "photometric_correspondences", spy)
+    T_gt = _T(1.0, 1.0, 10.0)
+    image = _frame(tm, T_gt)
+    assert loc.localize(image, TRAIN_CAM).status == VALID
+    cold, seen[:] = list(seen), []
+    tracked, _, _ = track_frame(loc, image, TRAIN_CAM, _T(1.3, 0.9, 11.0), dt_s=0.1)
+    assert tracked.status == VALID, tracked.reason
+    assert cold and set(cold) == {"dis"} and seen and set(seen) == {"lk"}, (cold, seen)
 
 
 def test_tracking_gate_rejects_a_wrong_prediction(tiny):
