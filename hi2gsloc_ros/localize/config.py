@@ -99,6 +99,13 @@ class SparseConfig:
     # matches (measured on the demo flight: the right heading 0.6-0.75, the wrong ones 0.06-0.09), instead of
     # screening all of them; 1.0 = always screen every candidate and keep the best.
     heading_accept_inlier_ratio: float = 0.3
+    # When no candidate reaches heading_accept_inlier_ratio but the best one's screening PnP has at least
+    # min_inliers and this many times the inliers of the runner-up, it is taken without the re-ranking: a wrong
+    # heading's inliers are chance agreements, so a candidate this far ahead has found the consensus, and 5000
+    # more samples per candidate would only confirm it. 640x480 queries on a 640 px grid (2026-12-22): the right
+    # heading 245-289 inliers of 2048 matches (12-14 %, below the accept ratio), the wrong ones 21-53; the
+    # re-ranking cost 450 ms. 0 = off (always re-rank).
+    heading_dominance_ratio: float = 4.0
 
     def __post_init__(self) -> None:
         _check(self.detector in DETECTORS, f"sparse.detector must be one of {DETECTORS}, got {self.detector!r}")
@@ -110,6 +117,8 @@ class SparseConfig:
                f"sparse.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
         for name in ("prior_heading_min_inlier_ratio", "heading_accept_inlier_ratio"):
             _check(0.0 <= getattr(self, name) <= 1.0, f"sparse.{name} must be in [0, 1], got {getattr(self, name)}")
+        _check(self.heading_dominance_ratio == 0.0 or self.heading_dominance_ratio >= 1.0,
+               f"sparse.heading_dominance_ratio must be 0 (off) or >= 1, got {self.heading_dominance_ratio}")
         _check(self.heading_candidates >= 1 and self.heading_screen_ransac_iterations >= 1
                and self.heading_rescreen_ransac_iterations >= 1,
                f"sparse.heading_candidates, sparse.heading_screen_ransac_iterations and "

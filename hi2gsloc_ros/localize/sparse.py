@@ -6,8 +6,11 @@ PnP + RANSAC.
 
 Canonical-heading maps: without a full-pose prior the query's heading is unknown, so the stage tries
 ``heading_candidates`` north-up rotations 90° apart, each screened with XFeat's keypoints and capped RANSAC, up to
-the first whose PnP explains ``heading_accept_inlier_ratio`` of its matches; the configured detector then runs on
-the winner, and the features are extracted once more at the heading of the sparse pose for the dense stage. A
+the first whose PnP explains ``heading_accept_inlier_ratio`` of its matches (or one far ahead of the others,
+``heading_dominance_ratio``); the winner is solved again with the full RANSAC budget, with the configured detector's
+keypoints only when the screening was not decisive (a hard view; L-G.D is a CNN pass over the fine map, 0.15 s at
+320x240 and 0.9 s at 640x480 on 2 CPU cores, and on decisive views its result was never the better one), and the
+features are extracted once more at the heading of the sparse pose for the dense stage. A
 full-pose prior gives the heading, unless its PnP explains fewer than ``prior_heading_min_inlier_ratio`` of the
 matches (a wrong compass then costs time, not the pose).
 """
@@ -106,6 +109,15 @@ def _sparse_rank(out: SparseOutput) -> tuple[int, int, int]:
     """Order of sparse results across heading candidates: a pose beats none, then more inliers, more matches."""
     e = out.estimate
     return (int(e.T_cam_world is not None), int(e.num_inliers), int(e.num_matches))
+
+
+def _dominant(outputs: list[SparseOutput], min_inliers: int, ratio: float) -> bool:
+    """True when one screened heading has >= min_inliers and >= ratio × the inliers of every other (ratio 0: never;
+    a single candidate: never, there is nothing to re-rank it against anyway)."""
+    if ratio <= 0.0 or len(outputs) < 2:
+        return False
+    counts = sorted((o.estimate.num_inliers for o in outputs), reverse=True)  # a pose has >= min_inliers
+    return counts[0] >= max(min_inliers, 1) and counts[0] >= ratio * max(counts[1], 1)
 
 
 def _ms(t0: float) -> float:
@@ -243,13 +255,14 @@ class SparseStage:
         """The sparse stage of a prepared query at the given north-up rotations (see localize)."""
         qi, cfg = self.query_input, self.config
         # Screening: the candidates are ranked with the extractor's own keypoints (free with the features; L-G.D
-        # is a CNN pass over the fine map) and capped RANSAC; then the configured detector and full RANSAC run on
-        # the winner only, and the better of the two results is kept. A wrong heading gets a small fraction of
-        # the right one's inliers.
+        # is a CNN pass over the fine map) and capped RANSAC; then full RANSAC runs on the winner only (with the
+        # configured detector's keypoints when the screening was not decisive), and the better of the two results
+        # is kept. A wrong heading gets a small fraction of the right one's inliers.
         screen = len(rotations) > 1
         kps = screen and qi.extractor.has_keypoint_scores
         t_feat, t_sparse, best, best_rotation = _ms(t0), 0.0, None, None
         screened: list[tuple[float, DenseFeatures]] = []
+        screened_outputs: list[SparseOutput] = []
         accepted = False
         for rotation in rotations:
             tf = time.perf_counter()
@@ -260,6 +273,7 @@ class SparseStage:
             screened.append((rotation, feats))
             out = self.from_features(feats, prior, query.valid_fine, extractor_keypoints=kps,
                                      max_ransac_iterations=cfg.heading_screen_ransac_iterations if screen else None)
+            screened_outputs.append(out)
             t_sparse += out.timings_ms["sparse"]
             if best is None or _sparse_rank(out) > _sparse_rank(best):
                 best, best_rotation = out, rotation
@@ -267,7 +281,8 @@ class SparseStage:
                     and _inlier_ratio(out) >= cfg.heading_accept_inlier_ratio):
                 accepted = True
                 break  # a heading that explains this much is the right one (a wrong one explains very little)
-        if screen and not accepted and cfg.heading_rescreen_ransac_iterations > cfg.heading_screen_ransac_iterations:
+        decisive = accepted or _dominant(screened_outputs, cfg.min_inliers, cfg.heading_dominance_ratio)
+        if screen and not decisive and cfg.heading_rescreen_ransac_iterations > cfg.heading_screen_ransac_iterations:
             # No candidate explained enough: a hard view, where the right heading's inlier ratio may be so low
             # that the capped RANSAC missed its consensus. Rank them again with the larger budget.
             best = None
@@ -280,7 +295,10 @@ class SparseStage:
         assert best is not None and best_rotation is not None  # rotations is never empty
         if screen:
             assert best.features is not None  # from_features' outputs carry the features they were given
-            out = self.from_features(best.features, prior, best.query_valid)
+            # On a decisive screening the configured detector would cost its CNN pass for nothing: measured on 19
+            # procedural queries at 320x240 and 7 at 640x480 (2026-12-22), the screening winner's pose was the one
+            # kept every time, and taking it without L-G.D gave the same final poses.
+            out = self.from_features(best.features, prior, best.query_valid, extractor_keypoints=kps and decisive)
             t_sparse += out.timings_ms["sparse"]
             if _sparse_rank(out) >= _sparse_rank(best) or best.estimate.T_cam_world is None:
                 best = out

@@ -128,9 +128,11 @@ def test_canonical_map_has_more_sparse_inliers_than_plain_features(survey_maps):
     assert inliers[True] > 2 * max(inliers[False], 1), inliers
 
 
-def test_heading_screening_runs_the_detector_once(survey_maps):
-    """With an L-G.D detector the heading candidates are ranked on the extractor's keypoints and the detector
-    (a CNN over the fine map) runs once, on the winner; the better of the two sparse results is kept."""
+def test_heading_screening_runs_the_detector_only_when_it_is_not_decisive(survey_maps):
+    """With an L-G.D detector the heading candidates are ranked on the extractor's keypoints. A decisive
+    screening (a candidate explaining heading_accept_inlier_ratio of its matches) takes the winner without the
+    detector (a CNN over the fine map); an undecided one (the accept ratio and the dominance test off) runs the
+    detector once, on the winner, and keeps the better of the two sparse results. Both give the pose."""
     from hi2gsloc_ros.localize.detector import LandmarkDetector
 
     store = MapStore(survey_maps[True].map_dir)
@@ -143,17 +145,40 @@ def test_heading_screening_runs_the_detector_once(survey_maps):
         def detector_state(self):
             return state
 
-    loc = Localizer(WithDetector(), LocalizerConfig(sparse=SparseConfig(detector="lgd", heading_candidates=4),
-                                                    photometric=PhotometricConfig(enabled=False)))
-    calls = []
-    score_map = loc.detector.score_map
-    loc.detector.score_map = lambda fine: calls.append(1) or score_map(fine)
     T_gt = view_pose(2.0, 5.0, ALTITUDE, 100.0, (1.0, 2.0))
-    r = loc.localize(render_rgb(make_cloud(0), TRAIN_CAM, T_gt), TRAIN_CAM)
-    assert len(calls) == 1
-    assert r.status == "valid", r.reason
-    te, ae = pose_errors(r.T_cam_world, T_gt)
-    assert te < 3 * GSD and ae < 0.5, (te, ae)
+    image = render_rgb(make_cloud(0), TRAIN_CAM, T_gt)
+    calls = {}
+    for label, accept, dominance in (("decisive", 0.3, 4.0), ("undecided", 1.0, 0.0)):
+        loc = Localizer(WithDetector(), LocalizerConfig(
+            sparse=SparseConfig(detector="lgd", heading_candidates=4, heading_accept_inlier_ratio=accept,
+                                heading_dominance_ratio=dominance),
+            photometric=PhotometricConfig(enabled=False)))
+        seen = calls[label] = []
+        score_map = loc.detector.score_map
+        loc.detector.score_map = lambda fine, seen=seen, score_map=score_map: seen.append(1) or score_map(fine)
+        r = loc.localize(image, TRAIN_CAM)
+        assert r.status == "valid", (label, r.reason)
+        te, ae = pose_errors(r.T_cam_world, T_gt)
+        assert te < 3 * GSD and ae < 0.5, (label, te, ae)
+    assert len(calls["decisive"]) == 0 and len(calls["undecided"]) == 1, calls
+
+
+def test_heading_dominance_skips_the_reranking():
+    """No candidate reaches the accept ratio: one far ahead of the others (>= heading_dominance_ratio × the
+    runner-up's inliers, and >= min_inliers) is taken as it is; close candidates, or too few inliers, are not."""
+    from hi2gsloc_ros.localize.result import StageEstimate
+    from hi2gsloc_ros.localize.sparse import SparseOutput, _dominant
+
+    def outputs(*inliers):
+        return [SparseOutput(StageEstimate("sparse", np.eye(4) if n >= 12 else None, 2048, n), None, None, {})
+                for n in inliers]
+
+    assert _dominant(outputs(34, 36, 36, 245), 12, 4.0)
+    assert not _dominant(outputs(34, 36, 100, 245), 12, 4.0)  # the runner-up is within 4x
+    assert not _dominant(outputs(0, 2, 1, 10), 12, 4.0)  # the best has too few inliers for a pose
+    assert _dominant(outputs(0, 0, 0, 12), 12, 4.0)  # nothing else found a consensus at all
+    assert not _dominant(outputs(34, 245), 12, 0.0)  # 0 = off
+    assert not _dominant(outputs(245), 12, 4.0)  # one candidate: nothing to rank it against
 
 
 def test_heading_search_stops_at_a_heading_that_explains_its_matches(survey_maps):
@@ -185,7 +210,8 @@ def test_heading_options_are_validated():
     from hi2gsloc_ros.localize.pipeline import LocalizerError
 
     for bad in ({"heading_candidates": 0}, {"heading_screen_ransac_iterations": 0},
-                {"prior_heading_min_inlier_ratio": 1.5}, {"heading_accept_inlier_ratio": -0.1}):
+                {"prior_heading_min_inlier_ratio": 1.5}, {"heading_accept_inlier_ratio": -0.1},
+                {"heading_dominance_ratio": 0.5}):
         with pytest.raises(LocalizerError, match="sparse.*heading_"):
             SparseConfig(**bad)
 
