@@ -72,8 +72,13 @@ class DenseFeatures:
 
     @functools.cached_property
     def fine(self) -> torch.Tensor:
+        """The fine map [D, Hf, Wf], stored channel-last (strides (1, Wf·D, D)) like the rasterizer's renders:
+        dense matching reads it as rows of whole feature vectors, the detector's convolutions take channels-last
+        input and coarse pooling sums whole vectors, so none of them transposes it (a channel-first 640x480 map
+        was transposed three times per dense iteration, ~60 ms each, and once more for the detector)."""
         src = self.fine_source
-        return src if isinstance(src, torch.Tensor) else src()
+        fine = src if isinstance(src, torch.Tensor) else src()
+        return fine.permute(1, 2, 0).contiguous().permute(2, 0, 1)  # no copy when it is channel-last already
 
     @property
     def dim(self) -> int:
