@@ -7,7 +7,8 @@ The gate decides the status of a localization from its stage estimates:
 - "unreliable": a pose exists but the rotation between two consecutive iterates (sparse -> dense_1 -> ... ->
   dense_n, iterations that produced no pose skipped) exceeds ``max_rotation_deg`` (Hi²-GSLoc: 20°), using the
   clamped-trace angle of ``geometry.rotation_angle_deg``. Optionally also a camera-centre jump beyond
-  ``max_translation_m``.
+  ``max_translation_m``. Or a stage converged beyond its jump limit from the pose before it
+  (``StageEstimate.disagrees``: the photometric stage a few GSD or degrees away from the dense pose).
 - "valid" otherwise.
 Every decision carries a reason string.
 
@@ -91,6 +92,16 @@ def consistency_gate(
         if ratio < min_dense_inlier_ratio:
             return GateDecision(UNRELIABLE, f"{last_dense.name} explains only {ratio:.0%} of its matches "
                                             f"(< {min_dense_inlier_ratio:.0%})", final_stage=final.name)
+
+    # A stage that converged far from the pose it started at and was refused for it (the photometric stage beyond
+    # its jump limit) is evidence against that pose: 640x480 queries on a 320 px map (2026-12-22), a dense pose
+    # 2.6 m / 1.7° off whose photometric stage converged 2.5 m / 1.65° away (towards the truth) would otherwise
+    # have been valid. The recorded benchmarks have no such refusal on a valid pose (the 12-scene matrix and the
+    # families of 2026-12-22: the photometric stage accepted on every query).
+    disagreeing = next((d for d in dense if d.disagrees), None)
+    if disagreeing is not None:
+        return GateDecision(UNRELIABLE, f"{disagreeing.name} disagrees with {final.name}: {disagreeing.reason}",
+                            final_stage=final.name)
 
     rot, trans = [], []
     worst_rot, worst_trans = None, None

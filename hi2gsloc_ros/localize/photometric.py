@@ -690,5 +690,6 @@ class PhotometricStage:
         if info["delta_t_m"] > limit_m or info["delta_deg"] > limit_deg:
             return StageEstimate("photometric", None, st.num_matches, st.num_inliers,
                                  f"photometric moved {info['delta_t_m']:.2f} m / {info['delta_deg']:.2f} deg "
-                                 f"(limits {limit_m:.2f} m / {limit_deg:.2f} deg): kept the previous pose"), None, None
+                                 f"(limits {limit_m:.2f} m / {limit_deg:.2f} deg): kept the previous pose",
+                                 disagrees=True), None, None
         return st, info["inlier_points2d"], info["inlier_points3d"]

@@ -32,6 +32,10 @@ class StageEstimate:
     num_matches: int = 0
     num_inliers: int = 0
     reason: str = ""  # why the stage kept the previous pose or produced nothing; empty when fine
+    # True when the stage converged, but to a pose beyond its jump limit from the pose it started at (the
+    # photometric stage): it kept the previous pose, and the two disagree by more than that pose's own error
+    # should be, so the gate does not call the result valid.
+    disagrees: bool = False
 
     def to_dict(self) -> dict:
         d: dict = {"num_matches": int(self.num_matches), "num_inliers": int(self.num_inliers)}

@@ -53,6 +53,20 @@ def test_skipped_iterations_are_ignored_and_chain_uses_neighbours():
     assert len(d.rotation_changes_deg) == 2 and d.final_stage == "dense_3"
 
 
+def test_a_stage_converging_beyond_its_jump_limit_makes_the_pose_unreliable():
+    """The photometric stage kept the dense pose because it converged too far from it: the two disagree, so the
+    dense pose is not valid (it is kept, unreliable, with the reason)."""
+    sp, d1 = _stage("sparse", T0), _stage("dense_1", T0)
+    refused = StageEstimate("photometric", None, 900, 850, "photometric moved 2.48 m / 1.65 deg (limits 2.44 m / "
+                            "3.00 deg): kept the previous pose", disagrees=True)
+    d = consistency_gate(sp, [d1, refused])
+    assert d.status == "unreliable" and d.final_stage == "dense_1"
+    assert "photometric disagrees with dense_1" in d.reason and "2.48 m" in d.reason
+    # refused for another reason (too few matches on a texture-poor view): no evidence against the dense pose
+    poor = StageEstimate("photometric", None, 20, 0, "only 20 photometric matches < 30")
+    assert consistency_gate(sp, [d1, poor]).status == "valid"
+
+
 def test_failures():
     assert consistency_gate(None, []).status == "failed"
     r = consistency_gate(StageEstimate("sparse", None, 10, 0, "PnP found no pose"), [])

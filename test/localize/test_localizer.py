@@ -16,7 +16,7 @@ import torch
 
 from hi2gsloc_ros.geometry.camera import CameraModel, PinholeCamera
 from hi2gsloc_ros.geometry.poses import axis_angle_to_rotmat, camera_center, make_pose, pose_errors
-from hi2gsloc_ros.localize.config import LEGACY_FLAT_KEYS, DenseConfig, SparseConfig
+from hi2gsloc_ros.localize.config import LEGACY_FLAT_KEYS, DenseConfig, PhotometricConfig, SparseConfig
 from hi2gsloc_ros.localize.detector import LandmarkDetector
 from hi2gsloc_ros.localize.gate import covariance_confidence, pose_confidence
 from hi2gsloc_ros.localize.photometric import PhotometricError
@@ -155,6 +155,19 @@ def test_perturbed_initial_pose_converges(tiny):
     assert te < 3.0 * GSD and ae < 0.8, (te, ae)
     errs = [pose_errors(d.T_cam_world, T)[0] for d in r.dense]
     assert errs[0] < te0 / 3  # the first iteration already removes most of the offset
+
+
+def test_a_photometric_stage_beyond_its_jump_limit_leaves_the_pose_unreliable(tiny):
+    """With a jump limit no real step fits in (1e-4 GSD / 1e-4°), the photometric stage converges, is refused
+    for moving too far, and the gate does not call the dense pose it kept valid."""
+    tm, store, _ = tiny
+    loc = Localizer(store, LocalizerConfig(sparse=SparseConfig(detector="xfeat"),
+                                           photometric=PhotometricConfig(max_shift_gsd=1e-4, max_deg=1e-4)))
+    T = view_pose(4.0, -6.0, 40.0, 3.0, (2.0, -3.0))
+    r = loc.localize(render_rgb(tm.cloud, TRAIN_CAM, T), TRAIN_CAM)
+    assert r.photometric is not None and r.photometric.T_cam_world is None and r.photometric.disagrees
+    assert r.status == "unreliable" and "photometric disagrees with dense_" in r.reason, r.reason
+    assert r.T_cam_world is not None and r.confidence == 0.0
 
 
 def test_out_of_map_view_is_never_valid(tiny):
