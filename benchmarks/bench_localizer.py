@@ -139,7 +139,8 @@ def scene_config(spec: dict, num_query: int):
     if spec.get("spacing_gsd"):  # a coarse map: Gaussians this many query GSDs apart
         spacing = spec["spacing_gsd"] * spec["altitude"] / (0.8 * WIDTH)
     return SceneConfig(seed=SEED, texture=spec["texture"], area=area, altitude=spec["altitude"],
-                       tilt_deg=spec["tilt"], width=WIDTH, height=HEIGHT, num_train=NUM_TRAIN, num_query=num_query,
+                       tilt_deg=spec["tilt"], width=spec.get("width", WIDTH), height=spec.get("height", HEIGHT),
+                       num_train=NUM_TRAIN, num_query=num_query,
                        spacing=spacing, prior_noise_m=None, progress=False)
 
 
@@ -196,7 +197,7 @@ def get_map(work: Path, spec: dict, info, sampling: str = "cras") -> tuple[Path,
     extra = {"train_long_edge": TRAINED_LONG_EDGE, "train_iterations": TRAINED_ITERATIONS} if trained else {}
     rep = build_map(BuildConfig(colmap=info.paths["sparse"], images=info.paths["images"], out=d,
                                 gaussians=None if trained else info.paths["ply"], landmark_sampling=sampling,
-                                seed=SEED, force=True, progress=False, **BUILD, **extra))
+                                seed=SEED, force=True, progress=False, **{**BUILD, **spec.get("build", {})}, **extra))
     np.save(poses_file, train)
     scene_file.write_text(scene_text)
     return d, time.perf_counter() - t, {k: round(float(v), 2) for k, v in rep.timings_s.items()}
@@ -671,9 +672,12 @@ def render_md(doc: dict) -> str:
               "diagnostic, not an ablation: the 3 dense iterations start at the ground-truth pose (its 'sparse' "
               "columns are then the ground truth, 0 error); a dense stage without bias stays within noise of it.", ""]
 
-    t6 = doc.get("timing_640")
-    if t6:
-        L += ["## 640x480 end-to-end timing", "", t6["note"], "",
+    for key, title in (("timing_640", "640x480 end-to-end timing (map fitted at 320 px, 640 px grid forced)"),
+                       ("timing_640_native", "640x480 end-to-end timing (map built at 640 px, defaults)")):
+        t6 = doc.get(key)
+        if not t6:
+            continue
+        L += [f"## {title}", "", t6["note"], "",
               "| queries | Gaussians in map | features | sparse | dense (3 it.) | total p50 / p90 | wall p50 | "
               "CPU p50 | "
               "final med TE GSD(640) | valid |", "|" + "---|" * 10]
@@ -765,14 +769,20 @@ def targets(doc: dict) -> list[dict]:
     ratio = lambda s: s["dense_over_sparse_te"]  # noqa: E731
     out.append({"target": "dense halves the sparse median TE (ratio ≤ 0.5)", "measured": per(lambda s: f(ratio(s))),
                 "met": allok(lambda s: ratio(s) is not None and ratio(s) <= 0.5)})
-    t6 = doc.get("timing_640")
-    if t6:
+    for key, what in (("timing_640", "map fitted at 320 px, 640 px grid"),
+                      ("timing_640_native", "map built at 640 px")):
+        t6 = doc.get(key)
+        if not t6:
+            continue
         tot = t6["summary"]["latency"]["total"]["median_ms"]
         cpu = t6["summary"]["latency"]["cpu"]["median_ms"]
-        out.append({"target": "end-to-end ≤ 1 s per 640×480 query (~200k Gaussians)",
-                    "measured": f"median {tot:.0f} ms wall (CPU {cpu:.0f} ms), {t6['num_gaussians']} Gaussians, "
-                                f"{t6['summary']['n']} queries",
+        measured = (f"median {tot:.0f} ms wall (CPU {cpu:.0f} ms), {t6['num_gaussians']} Gaussians, "
+                    f"{t6['summary']['n']} queries")
+        # METHOD.md's ≤ 1 s (a GPU figure) and the CPU target of the tracking issue (≤ 3 s on this 2-core CPU)
+        out.append({"target": f"end-to-end ≤ 1 s per 640×480 query (~200k Gaussians; {what})", "measured": measured,
                     "met": "met" if tot <= 1000 else "NOT met"})
+        out.append({"target": f"end-to-end ≤ 3 s per 640×480 query on this CPU ({what})", "measured": measured,
+                    "met": "met" if tot <= 3000 else "NOT met"})
     t3 = [r["summary"]["latency"]["total"]["median_ms"] for r in mains]
     out.append({"target": "(info) end-to-end at 320×240", "measured": f"median of scene medians {np.median(t3):.0f} ms",
                 "met": "–"})
@@ -1052,6 +1062,38 @@ def timing_640(a, spec, doc, save, nq_gen) -> None:
                  f"fitted at 320 px); GSD(640) = altitude / 512."),
         "num_gaussians": n_g, "summary": summarize(recs["main"]), "records": recs["main"]}
     log(f"640x480 timing: total median {doc['timing_640']['summary']['latency']['total']['median_ms']:.0f} ms")
+    save()
+
+    # The user's case: a map built with the CLI's default 640 px fine grid from 640x480 views, queried by a 640x480
+    # camera with LocalizerConfig() defaults (the map's grid). Same area and Gaussian count, so the Gaussians are
+    # ~2.9 query GSD apart (1.4 at 320 px).
+    spec640 = dict(spec, name=f"{spec['name']}_640", width=T640_WIDTH, height=T640_HEIGHT,
+                   build={"fine_long_edge": T640_WIDTH})
+    cache = a.work / "runs" / f"timing640native_q{a.timing_640}{a.tag}.json"
+    info, t_gen = get_scene(a.work, spec640, nq_gen)
+    map_dir, t_build, stages = get_map(a.work, spec640, info)
+    if t_gen or t_build:
+        doc.setdefault("build_times", {}).update({f"scene {spec640['name']}": round(t_gen, 1),
+                                                  f"map {spec640['name']}": round(t_build, 1)})
+    store = MapStore(map_dir)
+    n_g = int(sum(c["num_gaussians"] for c in store.manifest["partition"]["cells"]))
+    if cache.is_file():
+        recs = json.loads(cache.read_text())
+    else:
+        idx = np.round(np.linspace(0, len(info.queries) - 1, a.timing_640)).astype(int)
+        qs = [(name, cv2.imread(str(info.paths["query_images"] / f"{name}.png"))[:, :, ::-1].copy(), T, False)
+              for name, T, _ in [info.queries[i] for i in idx]]
+        loc = Localizer(store, LocalizerConfig())
+        recs = run_queries(loc, qs, info.pinhole, info.gsd_m)
+        cache.write_text(json.dumps(recs, default=_json_default))
+    doc["timing_640_native"] = {
+        "note": (f"{a.timing_640} queries of {spec640['name']}: the scene generated at 640x480 (fx 512), its map built "
+                 f"from its 640x480 views with a 640 px fine grid (the CLI's default), localized with "
+                 f"LocalizerConfig() defaults; GSD(640) = altitude / 512. The same area and Gaussian count as the "
+                 f"320 px scene, so the map's Gaussians are ~2.9 query GSD apart."),
+        "num_gaussians": n_g, "summary": summarize(recs["main"]), "records": recs["main"]}
+    log(f"640x480 native timing: total median "
+        f"{doc['timing_640_native']['summary']['latency']['total']['median_ms']:.0f} ms")
     save()
 
 

@@ -145,6 +145,11 @@ class DenseConfig:
     fine_margin_px: int = 4  # rendered-side fine window = the matched 8×8 cell grown by this (see matching)
     coarse_source: str = "pool"  # query coarse map: "pool" (8×8 pool of the fine map, like the render) or "extractor"
     max_matches: int = 8000  # best-scored fine matches kept for PnP (bounds RANSAC cost)
+    # Coarse matches sent to the fine stage, at most (the best per block of query cells beyond it, spread over the
+    # image; 0 = all). A 320x240 query has 40x30 cells and ~1000 mutual coarse matches, all kept; a 640x480 query
+    # on a 640 px map ~4000, whose fine windows (64 x 256 similarities each) took 1.2-1.5 s per dense iteration
+    # on 2 CPU cores for 8000 fine matches kept in the end.
+    max_coarse_matches: int = 1500
     min_render_alpha: float = 0.5  # rendered pixels with less accumulated opacity are not matched
     min_render_valid_fraction: float = 0.02  # fewer valid rendered pixels -> the render counts as empty
     min_matches: int = 12  # fewer fine matches -> keep the previous pose (STDLoc: 3)
@@ -166,7 +171,7 @@ class DenseConfig:
         for name in ("temperature", "ransac_threshold_px", "ransac_max_iterations", "max_matches"):
             _check(getattr(self, name) > 0, f"dense.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("num_iterations", "min_inliers", "min_matches", "fine_margin_px", "converged_gsd",
-                     "converged_deg"):
+                     "converged_deg", "max_coarse_matches"):
             _check(getattr(self, name) >= 0, f"dense.{name} must be >= 0, got {getattr(self, name)!r}")
         _check(0 < self.ransac_confidence < 1,
                f"dense.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")

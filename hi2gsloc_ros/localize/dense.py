@@ -88,7 +88,7 @@ class DenseStage:
                 features.fine, rf, qc, rc, method=cfg.matcher, temperature=cfg.temperature,
                 coarse_threshold=cfg.coarse_threshold, fine_threshold=cfg.fine_threshold, ref_valid_coarse=rvc,
                 ref_valid_fine=valid, subpixel=cfg.subpixel, max_matches=cfg.max_matches,
-                margin=cfg.fine_margin_px,
+                max_coarse=cfg.max_coarse_matches or None, margin=cfg.fine_margin_px,
             )
             if query_valid is not None and len(dm):
                 qi = dm.query_uv.floor().long()

@@ -318,6 +318,7 @@ def coarse_to_fine_matches(
     ref_valid_fine: torch.Tensor | None = None,
     subpixel: str = "gauss_newton",
     max_matches: int | None = None,
+    max_coarse: int | None = None,
     margin: int = 4,
     window_chunk: int = 128,
 ) -> DenseMatches:
@@ -331,6 +332,9 @@ def coarse_to_fine_matches(
     subpixel: refinement of the query position ("gauss_newton", "quadratic", "softargmax", "none"; see
     _refine_subpixel).
     max_matches: keep at most this many fine matches, best score first (bounds the PnP cost).
+    max_coarse: at most this many coarse matches go to the fine stage (its cost is linear in them): beyond it, the
+    best-scored one in each b×b block of query cells, b the smallest side that leaves at most max_coarse, so the
+    windows stay spread over the image. None = all.
     margin: the reference window is the matched cell grown by this many fine pixels per side (s + 2·margin
     square; 0 = STDLoc's plain s×s window). Must cover the residual misalignment after the coarse match (up
     to half a cell): default 4 = s / 2.
@@ -376,6 +380,9 @@ def coarse_to_fine_matches(
         return empty
     cq = coarse.idx_a
     cr = rc_ids[coarse.idx_b]
+    if max_coarse is not None and len(cq) > max_coarse:
+        keep = _best_per_block(cq, coarse.score, wq, hq, max_coarse)
+        cq, cr = cq[keep], cr[keep]
 
     # Fine: PMM between the s×s query window of each coarse pair and the reference window of the matched cell
     # grown by `margin` px on every side. Why grown: fine maps from a 1/8 network (XFeat) are smooth inside a
@@ -418,7 +425,7 @@ def coarse_to_fine_matches(
         out_r.append(torch.stack([rx[fm.batch, fm.idx_b], ry[fm.batch, fm.idx_b]], 1))
         out_s.append(fm.score.float())
     if not out_q:
-        return DenseMatches(empty.query_uv, empty.ref_uv, empty.ref_pix, empty.score, len(coarse))
+        return DenseMatches(empty.query_uv, empty.ref_uv, empty.ref_pix, empty.score, len(cq))
     pq = torch.cat(out_q)
     pr = torch.cat(out_r)
     sc = torch.cat(out_s)
@@ -429,7 +436,26 @@ def coarse_to_fine_matches(
     dx, dy = _refine_subpixel(query_fine, pq[:, 0], pq[:, 1], ref_feat, subpixel, temperature)
     query_uv = torch.stack([pq[:, 0].float() + 0.5 + dx, pq[:, 1].float() + 0.5 + dy], 1)
     ref_uv = pr.float() + 0.5
-    return DenseMatches(query_uv, ref_uv, pr, sc, len(coarse))
+    return DenseMatches(query_uv, ref_uv, pr, sc, len(cq))
+
+
+def _best_per_block(cells: torch.Tensor, score: torch.Tensor, w: int, h: int, budget: int) -> torch.Tensor:
+    """Indices into ``cells`` [N] (coarse query cells, row-major in a w×h grid; each at most once, the coarse matches
+    are mutual) of the best-``score``d one in each b×b block of cells, b >= 2 the smallest side that leaves at most
+    ``budget`` blocks (a budget below the number of cells in one block side still ends, at b = max(w, h))."""
+    order = torch.argsort(score, descending=True)
+    cx, cy = cells[order] % w, cells[order] // w
+    b = 2
+    while True:
+        block = (cy // b) * ((w + b - 1) // b) + cx // b
+        blocks, inverse = torch.unique(block, return_inverse=True)
+        if len(blocks) <= budget or b >= max(w, h):
+            break
+        b += 1
+    rank = torch.arange(len(order), device=cells.device)
+    first = torch.full((len(blocks),), len(order), dtype=torch.long, device=cells.device)
+    first.scatter_reduce_(0, inverse, rank, reduce="amin")  # the best (first in score order) of each block
+    return order[first]
 
 
 def pool_coarse(

@@ -198,6 +198,37 @@ def test_coarse_to_fine_respects_validity_masks_and_cap():
     assert len(none_valid) == 0 and none_valid.num_coarse == 0
 
 
+def test_coarse_budget_keeps_the_best_match_per_block_spread_over_the_image():
+    """A 12 x 10 grid of coarse cells: within a budget every match is kept; beyond it the best one of each 2x2
+    (then 3x3) block, so every block still has its window; the fine stage then runs on those only."""
+    from hi2gsloc_ros.localize.matching import _best_per_block
+
+    w, h = 12, 10
+    cells = torch.randperm(w * h, generator=torch.Generator().manual_seed(0))
+    score = torch.rand(w * h, generator=torch.Generator().manual_seed(1))
+    keep = _best_per_block(cells, score, w, h, budget=30)
+    assert len(keep) == 30  # 2x2 blocks: 6 x 5
+    kept = cells[keep]
+    blocks = (kept // w // 2) * 6 + (kept % w) // 2
+    assert sorted(blocks.tolist()) == list(range(30))  # one per block
+    block_of = [(int(c) // w // 2, int(c) % w // 2) for c in cells]
+    for k in keep.tolist():  # ... and the best of its block
+        assert float(score[k]) == max(float(score[i]) for i in range(w * h) if block_of[i] == block_of[k])
+    assert len(_best_per_block(cells, score, w, h, budget=29)) == 4 * 4  # 3x3 blocks: 4 x 4 (ceil)
+    # Through the matcher: with a budget the fine stage starts from at most that many coarse matches, and the
+    # matches are exact on identical maps as before.
+    d, H, W = 16, 80, 96
+    ref = _smooth_field(d, H, W, seed=4)
+    qc, _ = pool_coarse(ref, 8)
+    rc, _ = pool_coarse(ref, 8)
+    full = coarse_to_fine_matches(ref, ref, qc, rc, method="mnn")
+    capped = coarse_to_fine_matches(ref, ref, qc, rc, method="mnn", max_coarse=40)
+    assert full.num_coarse > 100 and capped.num_coarse <= 40 and len(capped) > 0
+    torch.testing.assert_close(capped.query_uv, capped.ref_uv, atol=0.05, rtol=0)
+    span = capped.query_uv.max(0).values - capped.query_uv.min(0).values
+    assert span[0] > 0.8 * W and span[1] > 0.8 * H  # spread over the image, not clustered
+
+
 def test_coarse_to_fine_input_errors():
     f = torch.randn(8, 16, 16)
     c = torch.randn(8, 2, 2)
