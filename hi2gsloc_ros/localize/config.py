@@ -146,10 +146,14 @@ class DenseConfig:
     coarse_source: str = "pool"  # query coarse map: "pool" (8×8 pool of the fine map, like the render) or "extractor"
     max_matches: int = 8000  # best-scored fine matches kept for PnP (bounds RANSAC cost)
     # Coarse matches sent to the fine stage, at most (the best per block of query cells beyond it, spread over the
-    # image; 0 = all). A 320x240 query has 40x30 cells and ~1000 mutual coarse matches, all kept; a 640x480 query
-    # on a 640 px map ~4000, whose fine windows (64 x 256 similarities each) took 1.2-1.5 s per dense iteration
-    # on 2 CPU cores for 8000 fine matches kept in the end.
-    max_coarse_matches: int = 1500
+    # image; 0 = all): a speed knob for large grids, off by default because it costs accuracy on a real map. A
+    # 320x240 query has 40x30 cells and ~1000 mutual coarse matches; a 640x480 query on a 640 px map ~4000, whose
+    # fine windows (64 x 256 similarities each) take 1.2-1.5 s per dense iteration on 2 CPU cores. With 1500
+    # (2026-12-22): the synthetic 640x480 scene 4.67 -> 3.14 s per query at the same accuracy, but Caliterra (two
+    # map builds, 10 queries each) 6.6 -> 4.5 s per query and 0.100 / 0.131 m -> 0.130 / 0.154 m median, the
+    # first dense iteration's median 0.26 / 0.23 -> 0.34 / 0.30 m (fewer windows, a worse start for the
+    # photometric stage).
+    max_coarse_matches: int = 0
     min_render_alpha: float = 0.5  # rendered pixels with less accumulated opacity are not matched
     min_render_valid_fraction: float = 0.02  # fewer valid rendered pixels -> the render counts as empty
     min_matches: int = 12  # fewer fine matches -> keep the previous pose (STDLoc: 3)
