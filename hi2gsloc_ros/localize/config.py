@@ -149,10 +149,10 @@ class DenseConfig:
     # image; 0 = all): a speed knob for large grids, off by default because it costs accuracy on a real map. A
     # 320x240 query has 40x30 cells and ~1000 mutual coarse matches; a 640x480 query on a 640 px map ~4000, whose
     # fine windows (64 x 256 similarities each) take 1.2-1.5 s per dense iteration on 2 CPU cores. With 1500
-    # (2026-12-22): the synthetic 640x480 scene 4.67 -> 3.14 s per query at the same accuracy, but Caliterra (two
-    # map builds, 10 queries each) 6.6 -> 4.5 s per query and 0.100 / 0.131 m -> 0.130 / 0.154 m median, the
-    # first dense iteration's median 0.26 / 0.23 -> 0.34 / 0.30 m (fewer windows, a worse start for the
-    # photometric stage).
+    # (2026-12-22): the synthetic 640x480 scene 4.3-4.7 -> 3.1 s per query at the same accuracy, but Caliterra
+    # (two map builds, 10 queries each) 4.7-6.6 -> 4.5-4.6 s per query and 0.100 / 0.131 m -> 0.130 / 0.154 m
+    # median, the first dense iteration's median 0.26 / 0.23 -> 0.34 / 0.30 m (fewer windows, a worse start for
+    # the photometric stage).
     max_coarse_matches: int = 0
     min_render_alpha: float = 0.5  # rendered pixels with less accumulated opacity are not matched
     min_render_valid_fraction: float = 0.02  # fewer valid rendered pixels -> the render counts as empty
