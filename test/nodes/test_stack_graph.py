@@ -299,8 +299,10 @@ def test_separate_nodes_without_sharing_recompute_and_agree(graph, scene_and_map
 
     info, map_dir, bag_dir = scene_and_map
     msgs = _bag_messages(bag_dir)
-    image = next(m for t, m in msgs if t == "/camera/image_raw")
-    cam_info = next(m for t, m in msgs if t == "/camera/camera_info")
+    # the flight's second frame: the first one's dense pose is 2.1 m / 2.9° off and its photometric stage converges
+    # beyond its jump limit from it, so the gate calls it unreliable (measured 2026-12-22); the second is valid
+    image = [m for t, m in msgs if t == "/camera/image_raw"][1]
+    cam_info = _restamped_info(next(m for t, m in msgs if t == "/camera/camera_info"), stamp_to_ns(image.header.stamp))
     grey = Image(height=120, width=160, encoding="rgb8", step=480, data=bytes([128]) * (160 * 120 * 3))
     grey.header.stamp = ns_to_stamp(stamp_to_ns(image.header.stamp) - 10**9)
     grey.header.frame_id = image.header.frame_id
