@@ -1027,41 +1027,46 @@ def main(argv=None) -> int:
     return 0
 
 
-def timing_640(a, spec, doc, save, nq_gen) -> None:
-    """A handful of 640x480 queries (fx 512, the same field of view) against the ablation scene's map, localized
-    on a 640 px fine grid (LocalizerConfig(features=FeaturesConfig(fine_long_edge=640))): the latency of the ≤ 1 s
-    target."""
-    from hi2gsloc_ros.synthetic.render import render_view
-    from hi2gsloc_ros.synthetic.scene import build_world
-
-    cache = a.work / "runs" / f"timing640_q{a.timing_640}{a.tag}.json"
-    info, _ = get_scene(a.work, spec, nq_gen)
-    map_dir, _, _ = get_map(a.work, spec, info)
-    store = MapStore(map_dir)
-    n_g = int(sum(c["num_gaussians"] for c in store.manifest["partition"]["cells"]))
+def _record_timing(doc, key: str, cache: Path, store, note: str, run) -> None:
+    """doc[key] = the timing records of ``run()`` (-> {variant: [records]}), read from ``cache`` when it is there."""
     if cache.is_file():
         recs = json.loads(cache.read_text())
     else:
+        recs = run()
+        cache.write_text(json.dumps(recs, default=_json_default))
+    n_g = int(sum(c["num_gaussians"] for c in store.manifest["partition"]["cells"]))
+    doc[key] = {"note": note, "num_gaussians": n_g, "summary": summarize(recs["main"]), "records": recs["main"]}
+    log(f"{key}: total median {doc[key]['summary']['latency']['total']['median_ms']:.0f} ms")
+
+
+def timing_640(a, spec, doc, save, nq_gen) -> None:
+    """A handful of 640x480 queries (fx 512, the same field of view) against the ablation scene's map, localized
+    on a 640 px fine grid (LocalizerConfig(features=FeaturesConfig(fine_long_edge=640))), and the user's case: the
+    scene generated at 640x480 and its map built with the CLI's default 640 px grid, localized with the defaults.
+    The latency of the <= 1 s (METHOD) and <= 3 s (this CPU) targets."""
+    from hi2gsloc_ros.synthetic.render import render_view
+    from hi2gsloc_ros.synthetic.scene import build_world
+
+    info, _ = get_scene(a.work, spec, nq_gen)
+    # the same query indices in both scenes (both are generated with nq_gen queries)
+    idx = np.round(np.linspace(0, len(info.queries) - 1, a.timing_640)).astype(int)
+    map_dir, _, _ = get_map(a.work, spec, info)
+    store = MapStore(map_dir)
+
+    def rerendered():
         world = build_world(info.config)
         cam = PinholeCamera(0.8 * T640_WIDTH, 0.8 * T640_WIDTH, T640_WIDTH / 2, T640_HEIGHT / 2, T640_WIDTH,
                             T640_HEIGHT)
-        qs = []
-        idx = np.round(np.linspace(0, len(info.queries) - 1, a.timing_640)).astype(int)
-        for name, T, _ in [info.queries[i] for i in idx]:
-            r = render_view(world.terrain, world.texture, cam, T, supersample=2)
-            qs.append((name, r.rgb, T, False))
+        qs = [(name, render_view(world.terrain, world.texture, cam, T, supersample=2).rgb, T, False)
+              for name, T, _ in [info.queries[i] for i in idx]]
         loc = Localizer(store, LocalizerConfig(features=FeaturesConfig(fine_long_edge=640)))
-        gsd640 = info.config.altitude / cam.fx
-        recs = run_queries(loc, qs, cam, gsd640)
-        cache.write_text(json.dumps(recs, default=_json_default))
-    doc["timing_640"] = {
-        "note": (f"{a.timing_640} queries of {spec['name']} re-rendered at 640x480 (fx 512), localized against its map "
-                 "(built from 320x240 views) with LocalizerConfig(features=FeaturesConfig(fine_long_edge=640)): "
-                 "features, matching and the "
-                 f"dense renders all run at 640x480 / 640x480 fine grid. Accuracy here is secondary (map features were "
-                 f"fitted at 320 px); GSD(640) = altitude / 512."),
-        "num_gaussians": n_g, "summary": summarize(recs["main"]), "records": recs["main"]}
-    log(f"640x480 timing: total median {doc['timing_640']['summary']['latency']['total']['median_ms']:.0f} ms")
+        return run_queries(loc, qs, cam, info.config.altitude / cam.fx)
+
+    _record_timing(doc, "timing_640", a.work / "runs" / f"timing640_q{a.timing_640}{a.tag}.json", store,
+                   f"{a.timing_640} queries of {spec['name']} re-rendered at 640x480 (fx 512), localized against its "
+                   "map (built from 320x240 views) with LocalizerConfig(features=FeaturesConfig(fine_long_edge=640)): "
+                   "features, matching and the dense renders all run at 640x480 / 640x480 fine grid. Accuracy here "
+                   "is secondary (map features were fitted at 320 px); GSD(640) = altitude / 512.", rerendered)
     save()
 
     # The user's case: a map built with the CLI's default 640 px fine grid from 640x480 views, queried by a 640x480
@@ -1069,31 +1074,24 @@ def timing_640(a, spec, doc, save, nq_gen) -> None:
     # ~2.9 query GSD apart (1.4 at 320 px).
     spec640 = dict(spec, name=f"{spec['name']}_640", width=T640_WIDTH, height=T640_HEIGHT,
                    build={"fine_long_edge": T640_WIDTH})
-    cache = a.work / "runs" / f"timing640native_q{a.timing_640}{a.tag}.json"
-    info, t_gen = get_scene(a.work, spec640, nq_gen)
-    map_dir, t_build, stages = get_map(a.work, spec640, info)
+    info640, t_gen = get_scene(a.work, spec640, nq_gen)
+    map640, t_build, _ = get_map(a.work, spec640, info640)
     if t_gen or t_build:
         doc.setdefault("build_times", {}).update({f"scene {spec640['name']}": round(t_gen, 1),
                                                   f"map {spec640['name']}": round(t_build, 1)})
-    store = MapStore(map_dir)
-    n_g = int(sum(c["num_gaussians"] for c in store.manifest["partition"]["cells"]))
-    if cache.is_file():
-        recs = json.loads(cache.read_text())
-    else:
-        idx = np.round(np.linspace(0, len(info.queries) - 1, a.timing_640)).astype(int)
-        qs = [(name, cv2.imread(str(info.paths["query_images"] / f"{name}.png"))[:, :, ::-1].copy(), T, False)
-              for name, T, _ in [info.queries[i] for i in idx]]
-        loc = Localizer(store, LocalizerConfig())
-        recs = run_queries(loc, qs, info.pinhole, info.gsd_m)
-        cache.write_text(json.dumps(recs, default=_json_default))
-    doc["timing_640_native"] = {
-        "note": (f"{a.timing_640} queries of {spec640['name']}: the scene generated at 640x480 (fx 512), its map built "
-                 f"from its 640x480 views with a 640 px fine grid (the CLI's default), localized with "
-                 f"LocalizerConfig() defaults; GSD(640) = altitude / 512. The same area and Gaussian count as the "
-                 f"320 px scene, so the map's Gaussians are ~2.9 query GSD apart."),
-        "num_gaussians": n_g, "summary": summarize(recs["main"]), "records": recs["main"]}
-    log(f"640x480 native timing: total median "
-        f"{doc['timing_640_native']['summary']['latency']['total']['median_ms']:.0f} ms")
+    store640 = MapStore(map640)
+
+    def native():
+        qs = [(name, cv2.imread(str(info640.paths["query_images"] / f"{name}.png"))[:, :, ::-1].copy(), T, False)
+              for name, T, _ in [info640.queries[i] for i in idx]]
+        return run_queries(Localizer(store640, LocalizerConfig()), qs, info640.pinhole, info640.gsd_m)
+
+    _record_timing(doc, "timing_640_native", a.work / "runs" / f"timing640native_q{a.timing_640}{a.tag}.json",
+                   store640,
+                   f"{a.timing_640} queries of {spec640['name']}: the scene generated at 640x480 (fx 512), its map "
+                   "built from its 640x480 views with a 640 px fine grid (the CLI's default), localized with "
+                   "LocalizerConfig() defaults; GSD(640) = altitude / 512. The same area and Gaussian count as the "
+                   "320 px scene, so the map's Gaussians are ~2.9 query GSD apart.", native)
     save()
 
 

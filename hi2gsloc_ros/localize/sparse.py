@@ -261,8 +261,7 @@ class SparseStage:
         screen = len(rotations) > 1
         kps = screen and qi.extractor.has_keypoint_scores
         t_feat, t_sparse, best, best_rotation = _ms(t0), 0.0, None, None
-        screened: list[tuple[float, DenseFeatures]] = []
-        screened_outputs: list[SparseOutput] = []
+        screened: list[tuple[float, SparseOutput]] = []  # (rotation, its screening output, with its features)
         accepted = False
         for rotation in rotations:
             tf = time.perf_counter()
@@ -270,10 +269,9 @@ class SparseStage:
             t_feat += _ms(tf)
             if feats is None:  # features() gives a reason exactly when it gives no features
                 return refused_output(reason, {"features": t_feat})
-            screened.append((rotation, feats))
             out = self.from_features(feats, prior, query.valid_fine, extractor_keypoints=kps,
                                      max_ransac_iterations=cfg.heading_screen_ransac_iterations if screen else None)
-            screened_outputs.append(out)
+            screened.append((rotation, out))
             t_sparse += out.timings_ms["sparse"]
             if best is None or _sparse_rank(out) > _sparse_rank(best):
                 best, best_rotation = out, rotation
@@ -281,13 +279,14 @@ class SparseStage:
                     and _inlier_ratio(out) >= cfg.heading_accept_inlier_ratio):
                 accepted = True
                 break  # a heading that explains this much is the right one (a wrong one explains very little)
-        decisive = accepted or _dominant(screened_outputs, cfg.min_inliers, cfg.heading_dominance_ratio)
+        decisive = accepted or _dominant([o for _, o in screened], cfg.min_inliers, cfg.heading_dominance_ratio)
         if screen and not decisive and cfg.heading_rescreen_ransac_iterations > cfg.heading_screen_ransac_iterations:
             # No candidate explained enough: a hard view, where the right heading's inlier ratio may be so low
             # that the capped RANSAC missed its consensus. Rank them again with the larger budget.
             best = None
-            for rotation, feats in screened:
-                out = self.from_features(feats, prior, query.valid_fine, extractor_keypoints=kps,
+            for rotation, first in screened:
+                assert first.features is not None  # from_features' outputs carry the features they were given
+                out = self.from_features(first.features, prior, query.valid_fine, extractor_keypoints=kps,
                                          max_ransac_iterations=cfg.heading_rescreen_ransac_iterations)
                 t_sparse += out.timings_ms["sparse"]
                 if best is None or _sparse_rank(out) > _sparse_rank(best):
